@@ -1,0 +1,80 @@
+"""Rule-based routing policies and the policy registry.
+
+A policy maps an :class:`~dgn_routing.observation.Observation` of a batch to actions of
+shape (B, P). Learned policies (``dgn:<name>``) register through :func:`register` so the
+CLI, evaluation and the ROS nodes resolve every policy by the same name.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Protocol
+
+import numpy as np
+
+from .observation import Observation
+from .topology import Topology
+
+__all__ = ["Policy", "RandomPolicy", "ShortestPathPolicy", "make_policy", "register", "BASELINES"]
+
+
+class Policy(Protocol):
+    name: str
+    #: run with link capacity lifted (the "Floyd, ignoring bandwidth" lower bound)
+    ignores_capacity: bool
+
+    def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray: ...
+
+
+class RandomPolicy:
+    """Uniform over the allowed actions (stay or any existing link)."""
+
+    name = "random"
+    ignores_capacity = False
+
+    def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray:
+        n_valid = obs.action_mask.sum(axis=2)  # allowed actions are 0..degree, contiguous
+        return np.floor(rng.random(n_valid.shape) * n_valid).astype(np.int64)
+
+
+class ShortestPathPolicy:
+    """Next hop on the shortest path by length (Floyd-Warshall tables of the topology).
+
+    ``bandwidth_limit=True`` ("shortest-bl", the paper's Floyd with bandwidth limit): the
+    packet keeps asking for its shortest-path link and waits while the link is full (the
+    simulator refuses the claim, counted as a blocked attempt). ``False`` ("shortest",
+    the paper's Floyd): the same route, simulated with link capacity lifted.
+    """
+
+    ignores_capacity: bool
+
+    def __init__(self, topology: Topology, bandwidth_limit: bool = True) -> None:
+        self.next_action = topology.next_action
+        self.ignores_capacity = not bandwidth_limit
+        self.name = "shortest-bl" if bandwidth_limit else "shortest"
+
+    def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray:
+        return self.next_action[obs.node, obs.target]
+
+
+PolicyFactory = Callable[[str, Topology], Policy]
+
+BASELINES = ("random", "shortest", "shortest-bl")
+_PREFIXES: dict[str, PolicyFactory] = {}
+
+
+def register(prefix: str, factory: PolicyFactory) -> None:
+    """Make ``<prefix>:<argument>`` resolve through ``factory(argument, topology)``."""
+    _PREFIXES[prefix] = factory
+
+
+def make_policy(name: str, topology: Topology) -> Policy:
+    """Resolve a policy name: a baseline, or ``<prefix>:<argument>`` of a registered kind."""
+    if name == "random":
+        return RandomPolicy()
+    if name in ("shortest", "shortest-bl"):
+        return ShortestPathPolicy(topology, bandwidth_limit=name == "shortest-bl")
+    prefix, sep, arg = name.partition(":")
+    if sep and prefix in _PREFIXES:
+        return _PREFIXES[prefix](arg, topology)
+    known = list(BASELINES) + [f"{p}:<name>" for p in _PREFIXES]
+    raise ValueError(f"unknown policy {name!r}; choose one of: {', '.join(known)}")

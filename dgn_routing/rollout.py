@@ -1,0 +1,99 @@
+"""Run a policy on a batch of simulated networks and collect its metrics."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .metrics import Summary, summarize
+from .observation import ObsSpec, observe
+from .policies import Policy
+from .sim import BatchedRoutingSim, Scenario
+from .topology import Topology
+
+__all__ = ["RunResult", "run_policy", "policy_rng"]
+
+
+def policy_rng(seed: int) -> np.random.Generator:
+    """The policy's own random stream, separate from the traffic's (same seed, other key)."""
+    return np.random.default_rng([seed, 1])
+
+
+@dataclass
+class RunResult:
+    topology: str
+    policy: str
+    scenario: Scenario
+    steps: int
+    warmup: int
+    batch: int
+    seed: int
+    summary: Summary
+    accounting: dict[str, int]
+    delivered_counted: int
+
+    def as_dict(self) -> dict:
+        """The metrics JSON shared by every policy (baselines and learned)."""
+        s = self.summary.as_dict()
+        return {
+            "policy": self.policy,
+            "topology": self.topology,
+            "packets": self.scenario.packets,
+            "arrival": self.scenario.arrival,
+            "steps": self.steps,
+            "warmup": self.warmup,
+            "counted_steps": self.steps - self.warmup,
+            "batch": self.batch,
+            "seed": self.seed,
+            **s,
+            # whole-run totals over all networks: injected = delivered + dropped + in_flight
+            "injected": self.accounting["injected"],
+            "delivered": self.accounting["delivered"],
+            "dropped": self.accounting["dropped"],
+            "in_flight": self.accounting["in_flight"],
+            "delivered_counted": self.delivered_counted,
+        }
+
+
+def run_policy(
+    topology: Topology,
+    scenario: Scenario,
+    policy: Policy,
+    steps: int,
+    warmup: int = 0,
+    batch: int = 1,
+    seed: int = 0,
+    spec: ObsSpec | None = None,
+    on_step: Callable[[int], None] | None = None,
+) -> RunResult:
+    """Run ``steps`` steps; metrics count the steps after the first ``warmup``.
+
+    A policy that ignores capacity (the Floyd lower bound) runs with capacity lifted.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if not 0 <= warmup < steps:
+        raise ValueError(f"warmup must be in 0..steps-1, got {warmup} for {steps} steps")
+    if policy.ignores_capacity:
+        scenario = scenario.with_(enforce_capacity=False)
+    sim = BatchedRoutingSim(topology, scenario, batch=batch, seed=seed)
+    rng = policy_rng(seed)
+    for t in range(steps):
+        if t == warmup:
+            sim.stats.reset()
+        sim.step(policy.act(observe(sim, spec), rng))
+        if on_step is not None:
+            on_step(t + 1)
+    acc = sim.accounting()
+    totals = {
+        "injected": int(acc["injected"].sum()),
+        "delivered": int(acc["delivered"].sum()),
+        "dropped": int(acc["dropped"].sum()),
+        "in_flight": int((acc["in_transit"] + acc["at_router"]).sum()),
+    }
+    return RunResult(
+        topology.name, policy.name, scenario, steps, warmup, batch, seed,
+        summarize(sim.stats), totals, int(sim.stats.delivered.sum()),
+    )

@@ -1,0 +1,363 @@
+"""Batched packet-routing simulator: B independent networks stepped at once in NumPy.
+
+The agents are packets. One step ``t`` (``t`` = 1, 2, ...) does what the original code's
+single loop over packets in index order does (a plain loop with that structure is
+:mod:`dgn_routing.reference`, and the tests check both agree exactly):
+
+1. **Packets on a link** count down. One that reaches 0 arrives at its router and
+   releases its link's capacity *at its turn in the index order*: higher-index packets
+   see the freed capacity in this step, lower-index ones only in the next. It does not act
+   until step ``t + 1``, so a hop over a link of length L costs L + 1 steps. Under the
+   "true" arrival rule a packet arriving at its target is delivered now (delay ``t - born``).
+2. **Packets at a router** act at their turn. One sitting at its own target (only possible
+   when injected there) is delivered (delay 1). Action 0 stays; action k sends on the
+   router's k-th link if ``load + size <= capacity`` (the capacity is shared by both
+   directions), else the packet stays and gets the blocked reward. Under the "dispatch"
+   rule (the original's) a packet sent onto its last link is credited and replaced at
+   once; its load stays on the link (a "ghost") until the transit would have ended.
+
+These two rules reproduce the scenario's reference figures on dgn20 at 20 packets
+(shortest path: 8.4 steps and 2.38 packets/step without the bandwidth limit, 9.8 and
+2.04 with it).
+
+3. **TTL** (optional): a packet alive ``ttl`` steps is dropped.
+4. **Replacement.** Every delivered or dropped packet is replaced by a new one (uniform
+   source and target, which may coincide, size uniform in [0, 1)) born at step ``t``.
+
+Accounting, per network, holds after every step:
+``injected == delivered + dropped + at_router + in_transit`` (checked in the tests).
+While a packet is in transit, ``node`` is the router it is heading to, as in the original.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+
+from .topology import Topology
+
+__all__ = ["Scenario", "BatchedRoutingSim", "StepResult", "ARRIVAL_RULES"]
+
+ARRIVAL_RULES = ("true", "dispatch")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """The traffic and link rules. Defaults are the original scenario's, except
+    ``arrival`` (the original credits at dispatch: ``arrival="dispatch"``)."""
+
+    packets: int = 20
+    capacity: float = 1.0
+    arrival: str = "true"
+    ttl: int = 0  # 0: no TTL, packets live until delivered
+    reward_delivered: float = 10.0
+    reward_blocked: float = -0.2
+    enforce_capacity: bool = True  # False only for the "shortest, ignoring bandwidth" baseline
+    neighbours: int = 3  # K: other packets in each packet's neighbourhood
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.packets, (int, np.integer)) or self.packets < 1:
+            raise ValueError(f"packets must be a positive integer, got {self.packets!r}")
+        if self.arrival not in ARRIVAL_RULES:
+            raise ValueError(f"arrival must be one of {ARRIVAL_RULES}, got {self.arrival!r}")
+        if self.ttl < 0:
+            raise ValueError(f"ttl must be >= 0 (0 disables it), got {self.ttl}")
+        if not self.capacity > 0:
+            raise ValueError(f"capacity must be > 0, got {self.capacity}")
+        if self.neighbours < 0:
+            raise ValueError(f"neighbours must be >= 0, got {self.neighbours}")
+
+    @classmethod
+    def original(cls, packets: int = 20) -> "Scenario":
+        """The original code's rules exactly (credit at dispatch)."""
+        return cls(packets=packets, arrival="dispatch")
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+    def with_(self, **changes: object) -> "Scenario":
+        return replace(self, **changes)
+
+
+@dataclass
+class StepResult:
+    """What one step did, per network and packet slot (arrays of shape (B, P))."""
+
+    rewards: np.ndarray
+    delivered: np.ndarray  # bool: the packet in this slot was delivered this step
+    dropped: np.ndarray  # bool: dropped by TTL this step
+    blocked: np.ndarray  # bool: tried a full link
+    delays: np.ndarray  # delay of the delivered packet (0 where not delivered)
+
+    @property
+    def done(self) -> np.ndarray:
+        """The slot's packet ended (its slot now holds a new packet)."""
+        return self.delivered | self.dropped
+
+
+@dataclass
+class SimStats:
+    """Running totals per network (arrays of shape (B,)), reset by :meth:`reset`."""
+
+    batch: int
+    steps: int = 0
+    delivered: np.ndarray = field(init=False)
+    dropped: np.ndarray = field(init=False)
+    delay_sum: np.ndarray = field(init=False)
+    blocked: np.ndarray = field(init=False)
+    attempts: np.ndarray = field(init=False)
+    load_sum: np.ndarray = field(init=False)  # sum over steps of mean link load / capacity
+    reward_sum: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        b = self.batch
+        self.steps = 0
+        self.delivered = np.zeros(b, np.int64)
+        self.dropped = np.zeros(b, np.int64)
+        self.delay_sum = np.zeros(b, np.int64)
+        self.blocked = np.zeros(b, np.int64)
+        self.attempts = np.zeros(b, np.int64)
+        self.load_sum = np.zeros(b, np.float64)
+        self.reward_sum = np.zeros(b, np.float64)
+
+
+class BatchedRoutingSim:
+    """B independent copies of one topology and scenario, deterministic by ``seed``.
+
+    State arrays have shape (B, P) for packets and (B, L) for links. ``step(actions)``
+    takes int actions of shape (B, P): 0 stays, k in 1..degree sends on link slot k-1;
+    actions of packets in transit are ignored. A sending action beyond the router's
+    degree is an error (policies must respect the action mask).
+    """
+
+    def __init__(self, topology: Topology, scenario: Scenario, batch: int = 1, seed: int = 0) -> None:
+        if not isinstance(batch, (int, np.integer)) or batch < 1:
+            raise ValueError(f"batch must be a positive integer, got {batch!r}")
+        self.topology = topology
+        self.scenario = scenario
+        self.batch = int(batch)
+        self.seed = seed
+        self._lengths = topology.lengths
+        self._link_of = topology.link_of
+        self._nbr_of = topology.nbr_of
+        self._degree = topology.degree
+        # Ring of ghost releases, indexed by (release step) % ring: a packet credited at
+        # dispatch or dropped on a link leaves its load there until its transit would end.
+        self._ring = topology.max_length + 1
+        self.stats = SimStats(self.batch)
+        self.reset(seed)
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start over: P fresh packets per network, empty links, step 0."""
+        if seed is not None:
+            self.seed = seed
+        self.rng = np.random.default_rng(self.seed)
+        b, p, n_links = self.batch, self.scenario.packets, self.topology.n_links
+        self.t = 0
+        self.node = np.empty((b, p), np.int64)
+        self.target = np.empty((b, p), np.int64)
+        self.size = np.empty((b, p), np.float64)
+        self.born = np.zeros((b, p), np.int64)
+        self.remaining = np.zeros((b, p), np.int64)  # transit steps left, 0 at a router
+        self.link = np.full((b, p), -1, np.int64)  # link in transit on, -1 at a router
+        self.hops = np.zeros((b, p), np.int64)
+        self.packet_id = np.zeros((b, p), np.int64)  # per-network serial number of the packet
+        self.load = np.zeros((b, n_links), np.float64)
+        self.count = np.zeros((b, n_links), np.int64)  # packets (and ghosts) on each link
+        self._ghost_load = np.zeros((self._ring, b, n_links), np.float64)
+        self._ghost_count = np.zeros((self._ring, b, n_links), np.int64)
+        self.injected = np.zeros(b, np.int64)
+        self.delivered_total = np.zeros(b, np.int64)
+        self.dropped_total = np.zeros(b, np.int64)
+        self._inject(np.ones((b, p), bool))
+        self.stats.reset()
+
+    def _inject(self, slots: np.ndarray) -> None:
+        """Fill the slots with new packets born now (one draw per slot, in (b, p) order)."""
+        n = int(slots.sum())
+        if n == 0:
+            return
+        r = self.topology.n_routers
+        self.node[slots] = self.rng.integers(0, r, n)
+        self.target[slots] = self.rng.integers(0, r, n)
+        self.size[slots] = self.rng.random(n)
+        self.born[slots] = self.t
+        self.remaining[slots] = 0
+        self.link[slots] = -1
+        self.hops[slots] = 0
+        # serial numbers: the k-th packet ever injected into network b has id k
+        per_net = slots.sum(axis=1)
+        rank = np.cumsum(slots, axis=1) - 1
+        self.packet_id[slots] = (self.injected[:, None] + rank)[slots]
+        self.injected += per_net
+
+    @property
+    def in_transit(self) -> np.ndarray:
+        return self.remaining > 0
+
+    def accounting(self) -> dict[str, np.ndarray]:
+        """Per-network counts that must satisfy injected = delivered + dropped + in flight."""
+        transit = self.in_transit.sum(axis=1)
+        return {
+            "injected": self.injected.copy(),
+            "delivered": self.delivered_total.copy(),
+            "dropped": self.dropped_total.copy(),
+            "in_transit": transit,
+            "at_router": self.scenario.packets - transit,
+        }
+
+    # ------------------------------------------------------------------ step
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        sc = self.scenario
+        b, p = self.node.shape
+        n_links = self.topology.n_links
+        actions = np.asarray(actions)
+        if actions.shape != (b, p):
+            raise ValueError(f"actions must have shape {(b, p)}, got {actions.shape}")
+        self.t += 1
+        t = self.t
+        rewards = np.zeros((b, p), np.float64)
+        delays = np.zeros((b, p), np.int64)
+
+        # ghosts (credited or dropped packets still on a link) leave at the step's start
+        slot = t % self._ring
+        self.load -= self._ghost_load[slot]
+        self.count -= self._ghost_count[slot]
+        self._ghost_load[slot] = 0.0
+        self._ghost_count[slot] = 0
+
+        # 1. transit: count down; arrivals release their link in index order (below)
+        moving = self.remaining > 0
+        self.remaining -= moving
+        arrived = moving & (self.remaining == 0)
+        at_target = (self.remaining == 0) & (self.node == self.target)
+        if sc.arrival == "true":
+            delivered = at_target.copy()
+        else:  # dispatch rule: only packets injected at their target are found here
+            delivered = at_target & ~arrived
+
+        # 2. decisions of packets that were at a router when the step began
+        acting = ~moving & ~delivered & (actions > 0)
+        ci, cp = np.nonzero(acting)
+        a = actions[ci, cp] - 1
+        here = self.node[ci, cp]
+        bad = a >= self._degree[here]
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"action {int(a[k]) + 1} for packet {int(cp[k])} of network {int(ci[k])} at router "
+                f"{int(here[k])}, which has {int(self._degree[here[k]])} links"
+            )
+        claim_links = self._link_of[here, a]
+        ri, rp = np.nonzero(arrived)
+        ok = self._settle(ri, rp, self.link[ri, rp], self.size[ri, rp], ci, cp, claim_links)
+        self.link[ri, rp] = -1
+
+        # admitted packets enter their links; refused ones stay and are penalised
+        ab, ap, al = ci[ok], cp[ok], claim_links[ok]
+        length = self._lengths[al]
+        self.node[ab, ap] = self._nbr_of[here[ok], a[ok]]
+        self.remaining[ab, ap] = length
+        self.link[ab, ap] = al
+        self.hops[ab, ap] += 1
+        blocked = np.zeros((b, p), bool)
+        blocked[ci[~ok], cp[~ok]] = True
+        self.stats.attempts += np.bincount(ci, minlength=b)
+        if sc.arrival == "dispatch":
+            last = self.node[ab, ap] == self.target[ab, ap]
+            delivered[ab[last], ap[last]] = True
+
+        rewards[blocked] = sc.reward_blocked
+        rewards[delivered] = sc.reward_delivered
+        delays[delivered] = t - self.born[delivered]
+
+        # 3. TTL
+        if sc.ttl > 0:
+            dropped = ~delivered & (t - self.born >= sc.ttl)
+        else:
+            dropped = np.zeros((b, p), bool)
+
+        # bookkeeping before the slots are refilled
+        n_del = delivered.sum(axis=1)
+        n_drop = dropped.sum(axis=1)
+        self.delivered_total += n_del
+        self.dropped_total += n_drop
+        st = self.stats
+        st.steps += 1
+        st.delivered += n_del
+        st.dropped += n_drop
+        st.delay_sum += delays.sum(axis=1)
+        st.blocked += blocked.sum(axis=1)
+        st.load_sum += self.load.mean(axis=1) / sc.capacity
+        st.reward_sum += rewards.sum(axis=1)
+
+        # 4. replacement; a finished packet still on a link leaves its load there as a
+        # ghost until its transit would have ended
+        done = delivered | dropped
+        gb, gp = np.nonzero(done & (self.remaining > 0))
+        if gb.size:
+            release = (t + self.remaining[gb, gp]) % self._ring
+            gl = self.link[gb, gp]
+            np.add.at(self._ghost_load, (release, gb, gl), self.size[gb, gp])
+            np.add.at(self._ghost_count, (release, gb, gl), 1)
+        self.remaining[done] = 0
+        self._inject(done)
+        return StepResult(rewards, delivered, dropped, blocked, delays)
+
+    def _settle(
+        self,
+        ri: np.ndarray,
+        rp: np.ndarray,
+        release_links: np.ndarray,
+        release_sizes: np.ndarray,
+        ci: np.ndarray,
+        cp: np.ndarray,
+        claim_links: np.ndarray,
+    ) -> np.ndarray:
+        """Apply this step's link events exactly as the original's single loop over packets
+        in index order would: an arriving packet releases its link when its turn comes, so
+        only higher-index packets see the freed capacity; a claim succeeds if the link's
+        load at its turn plus its size fits the capacity. Returns which claims succeeded.
+
+        Vectorised over the rank of an event within its (network, link) group, so the loop
+        runs as many times as the most events on one link in one step (usually 1 to 3)."""
+        n_links = self.topology.n_links
+        p = self.scenario.packets
+        n_rel = ri.size
+        links = np.concatenate([release_links, claim_links])
+        net = np.concatenate([ri, ci])
+        pkt = np.concatenate([rp, cp])
+        sizes = np.concatenate([-release_sizes, self.size[ci, cp]])
+        group = net * n_links + links
+        flat_load = self.load.reshape(-1)
+        flat_count = self.count.reshape(-1)
+        ok = np.ones(links.size, bool)
+        if links.size and self.scenario.enforce_capacity:
+            order = np.argsort(group * p + pkt)  # unique keys: group, then packet index
+            sg = group[order]
+            counts = np.bincount(sg, minlength=self.batch * n_links)
+            rank = np.arange(sg.size) - (np.cumsum(counts) - counts)[sg]
+            ssz = sizes[order]
+            is_claim = order >= n_rel
+            current = flat_load.copy()
+            ok_sorted = np.ones(sg.size, bool)
+            cap = self.scenario.capacity
+            for r in range(int(rank.max()) + 1):
+                sel = np.flatnonzero(rank == r)  # at most one event per group
+                g = sg[sel]
+                fits = ~is_claim[sel] | (current[g] + ssz[sel] <= cap)
+                ok_sorted[sel] = fits
+                current[g[fits]] += ssz[sel[fits]]
+            ok[order] = ok_sorted
+        np.add.at(flat_load, group[ok], sizes[ok])
+        np.add.at(flat_count, group[ok], np.where(np.arange(links.size)[ok] < n_rel, -1, 1))
+        flat_load[flat_count == 0] = 0.0  # no float residue on an empty link
+        return ok[n_rel:]
