@@ -29,7 +29,7 @@ import numpy as np
 from .sim import BatchedRoutingSim
 from .topology import Topology
 
-__all__ = ["OBS_VERSION", "ObsSpec", "Observation", "observe", "neighbourhoods"]
+__all__ = ["OBS_VERSION", "ObsSpec", "Observation", "Observer", "observe", "neighbourhoods"]
 
 OBS_VERSION = 1
 OWN_FEATURES = 5
@@ -103,9 +103,10 @@ def neighbourhoods(node: np.ndarray, topology: Topology, k: int) -> tuple[np.nda
     """First ``k`` other packets by index at the same or an adjacent router, for every
     packet of every network, without a loop over packets.
 
-    Only the first k + 1 packets of each router's bucket can be among the first k of any
-    neighbourhood (k others, plus possibly the packet itself), so each packet merges
-    (1 + degree) short sorted buckets instead of scanning all P packets.
+    Only the first k + 1 packets of each router's bucket can be among the first k + 1 of
+    any router's closed neighbourhood, so the k + 1 nearest-by-index packets of each
+    (network, router) are found by merging (1 + degree) short buckets; a packet then takes
+    its router's list without itself.
     """
     b, p = node.shape
     r = topology.n_routers
@@ -114,71 +115,95 @@ def neighbourhoods(node: np.ndarray, topology: Topology, k: int) -> tuple[np.nda
     idx_dtype = np.int16 if p < 2**15 - 1 else np.int32
     sentinel = p
     key = (np.arange(b)[:, None] * r + node).reshape(-1)
+    if b * r < 2**16:  # radix sort for small keys
+        key = key.astype(np.uint16)
     order = np.argsort(key, kind="stable")
-    sk = key[order]
+    sk = key[order].astype(np.int64)
     counts = np.bincount(sk, minlength=b * r)
     rank = np.arange(sk.size) - (np.cumsum(counts) - counts)[sk]
     first = np.full((b * r + 1, k + 1), sentinel, idx_dtype)  # last row: padding router
     keep = rank <= k
     first[sk[keep], rank[keep]] = (order[keep] % p).astype(idx_dtype)
-    around = np.concatenate([node[:, :, None], topology.nbr_of[node]], axis=2)  # (B, P, 1+D)
-    rows = np.where(around >= 0, np.arange(b)[:, None, None] * r + around, b * r)
-    cand = first[rows].reshape(b, p, -1)
-    cand[cand == np.arange(p, dtype=idx_dtype)[None, :, None]] = sentinel  # not itself
-    cand.sort(axis=2)
-    nb = cand[:, :, :k].astype(np.int64)
+    rows = np.where(topology.closed_nbhd >= 0, np.arange(b)[:, None, None] * r + topology.closed_nbhd, b * r)
+    near = first[rows].reshape(b * r, -1)  # per (network, router): (1+D)(k+1) candidates
+    near.sort(axis=1)
+    if near.shape[1] < k + 1:  # tiny graphs: fewer candidates than k + 1
+        near = np.pad(near, ((0, 0), (0, k + 1 - near.shape[1])), constant_values=sentinel)
+    cand = near[:, : k + 1][(np.arange(b)[:, None] * r + node)]  # (B, P, k+1), ascending
+    me = np.arange(p, dtype=idx_dtype)[None, :]
+    # columns unrolled over k (small): has_self, then shift past self where present
+    cols = [cand[:, :, j] for j in range(k + 1)]
+    has_self = cols[0] == me
+    for j in range(1, k + 1):
+        has_self |= cols[j] == me
+    nb = np.empty((b, p, k), np.int64)
+    for j in range(k):
+        nb[:, :, j] = np.where(has_self & (cols[j] >= me), cols[j + 1], cols[j])
     mask = nb < sentinel
-    if nb.shape[2] < k:  # fewer candidates than k (tiny graphs)
-        pad = k - nb.shape[2]
-        nb = np.pad(nb, ((0, 0), (0, 0), (0, pad)), constant_values=sentinel)
-        mask = np.pad(mask, ((0, 0), (0, 0), (0, pad)))
     nb[~mask] = 0
     return nb, mask
 
 
+class Observer:
+    """Builds observations for one (topology, spec, capacity). Everything that depends
+    only on (current router, target) is precomputed in one table, so a step costs one
+    gather plus the dynamic parts (transit state, size, link loads, neighbourhoods)."""
+
+    def __init__(self, topology: Topology, spec: ObsSpec, capacity: float = 1.0, neighbours: int | None = None) -> None:
+        spec.check(topology, spec.neighbours if neighbours is None else neighbours)
+        self.topology, self.spec, self.capacity = topology, spec, capacity
+        r, d, dt = topology.n_routers, spec.max_degree, topology.max_degree
+        exists = topology.link_of >= 0  # (R, Dt)
+        lengths = np.where(exists, topology.lengths[np.maximum(topology.link_of, 0)], 0)
+        dist_far = np.where(exists[:, :, None], topology.dist[np.maximum(topology.nbr_of, 0)], 0)  # (R, Dt, T)
+        best = topology.next_action  # (R, T)
+        static = np.zeros((r, r, spec.n_features), np.float32)
+        static[:, :, 3] = topology.dist / spec.dist_scale
+        static[:, :, 4] = np.eye(r)
+        slots = static[:, :, OWN_FEATURES : OWN_FEATURES + SLOT_FEATURES * d].reshape(r, r, d, SLOT_FEATURES)
+        slots[:, :, :dt, 0] = exists[:, None, :]
+        slots[:, :, :dt, 2] = (lengths / spec.length_scale)[:, None, :]
+        slots[:, :, :dt, 3] = dist_far.transpose(0, 2, 1) / spec.dist_scale
+        slots[:, :, :dt, 4] = exists[:, None, :] & (np.arange(dt)[None, None, :] + 1 == best[:, :, None])
+        if spec.router_ids:
+            base = OWN_FEATURES + SLOT_FEATURES * d
+            here, target = np.indices((r, r))
+            static[here, target, base + here] = 1.0
+            static[here, target, base + r + target] = 1.0
+        self.static = static
+        self._load_cols = OWN_FEATURES + 1 + SLOT_FEATURES * np.arange(dt)
+        # link slots padded with a column that always reads load 0
+        self._link_of = np.where(exists, topology.link_of, topology.n_links)
+        mask = np.zeros((r, 1 + d), bool)
+        mask[:, 0] = True
+        mask[:, 1 : 1 + dt] = exists
+        self._action_mask = mask
+
+    def __call__(self, sim: BatchedRoutingSim) -> Observation:
+        node, target = sim.node, sim.target
+        b, p = node.shape
+        in_transit = sim.remaining > 0
+        feats = self.static[node, target]  # (B, P, F), a fresh array
+        feats[:, :, 0] = in_transit
+        feats[:, :, 1] = sim.remaining / self.spec.length_scale
+        feats[:, :, 2] = sim.size
+        load_ext = np.concatenate([sim.load, np.zeros((b, 1))], axis=1)
+        router_load = load_ext[:, self._link_of]  # (B, R, Dt): per router first, then rows
+        slot_load = router_load.reshape(b * self.topology.n_routers, -1)[np.arange(b)[:, None] * self.topology.n_routers + node]
+        feats[:, :, self._load_cols] = slot_load / self.capacity
+        nb, nb_mask = neighbourhoods(node, self.topology, self.spec.neighbours)
+        loads = np.zeros((b, p, self.spec.max_degree))
+        loads[:, :, : slot_load.shape[2]] = slot_load
+        return Observation(feats, nb, nb_mask, self._action_mask[node], node, target, in_transit, sim.size, loads)
+
+
 def observe(sim: BatchedRoutingSim, spec: ObsSpec | None = None) -> Observation:
-    """Build the observation of every packet of every network in ``sim``."""
-    topo = sim.topology
-    sc = sim.scenario
+    """Build the observation of every packet of every network in ``sim`` (the Observer for
+    the sim's topology and spec is made once and kept on the sim)."""
     if spec is None:
-        spec = ObsSpec.for_topology(topo, neighbours=sc.neighbours)
-    d = spec.max_degree
-    node, target = sim.node, sim.target
-    b, p = node.shape
-    in_transit = sim.remaining > 0
-
-    link_of = topo.link_of[node]  # (B, P, Dt)
-    nbr_of = topo.nbr_of[node]
-    exists = link_of >= 0
-    safe_link = np.maximum(link_of, 0)
-    slot_load = np.where(exists, np.take_along_axis(sim.load, safe_link.reshape(b, -1), axis=1).reshape(link_of.shape), 0.0)
-    dist_far = np.where(exists, topo.dist[np.maximum(nbr_of, 0), target[:, :, None]], 0)
-    best = topo.next_action[node, target]  # 0 at target
-    on_path = exists & (np.arange(link_of.shape[2])[None, None, :] + 1 == best[:, :, None])
-
-    feats = np.zeros((b, p, spec.n_features), np.float32)
-    feats[:, :, 0] = in_transit
-    feats[:, :, 1] = sim.remaining / spec.length_scale
-    feats[:, :, 2] = sim.size
-    feats[:, :, 3] = topo.dist[node, target] / spec.dist_scale
-    feats[:, :, 4] = node == target
-    dt = link_of.shape[2]
-    slots = feats[:, :, OWN_FEATURES : OWN_FEATURES + SLOT_FEATURES * d].reshape(b, p, d, SLOT_FEATURES)
-    slots[:, :, :dt, 0] = exists
-    slots[:, :, :dt, 1] = slot_load / sc.capacity
-    slots[:, :, :dt, 2] = np.where(exists, topo.lengths[safe_link], 0) / spec.length_scale
-    slots[:, :, :dt, 3] = dist_far / spec.dist_scale
-    slots[:, :, :dt, 4] = on_path
-    if spec.router_ids:
-        base = OWN_FEATURES + SLOT_FEATURES * d
-        bi, pi = np.indices((b, p))
-        feats[bi, pi, base + node] = 1.0
-        feats[bi, pi, base + spec.router_ids + target] = 1.0
-
-    nb, nb_mask = neighbourhoods(node, topo, spec.neighbours)
-    action_mask = np.zeros((b, p, 1 + d), bool)
-    action_mask[:, :, 0] = True
-    action_mask[:, :, 1 : 1 + dt] = exists
-    loads = np.zeros((b, p, d))
-    loads[:, :, :dt] = slot_load
-    return Observation(feats, nb, nb_mask, action_mask, node, target, in_transit, sim.size, loads)
+        spec = ObsSpec.for_topology(sim.topology, neighbours=sim.scenario.neighbours)
+    cached = getattr(sim, "_observer", None)
+    if cached is None or cached.spec != spec:
+        cached = Observer(sim.topology, spec, sim.scenario.capacity, sim.scenario.neighbours)
+        sim._observer = cached
+    return cached(sim)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .observation import OWN_FEATURES, SLOT_FEATURES, ObsSpec
 from .sim import Scenario
 from .topology import Topology
 
@@ -18,6 +19,7 @@ __all__ = ["ReferenceLoopSim"]
 
 
 class _Packet:
+    # p.time: transit steps left (0 at a router), p.now: the router it is at or heading to
     __slots__ = ("now", "target", "size", "born", "edge", "time")
 
 
@@ -65,6 +67,46 @@ class ReferenceLoopSim:
         """(current router, target, size, in_transit) of every packet, for a policy."""
         ps = self.packets
         return [p.now for p in ps], [p.target for p in ps], [p.size for p in ps], [p.edge != -1 for p in ps]
+
+    def observe(self, spec: ObsSpec) -> tuple[list[list[float]], list[list[int]]]:
+        """Features and neighbour lists of every packet, built packet by packet as the
+        original does (the neighbour search scans all packets in index order)."""
+        topo, d = self.topo, spec.max_degree
+        feats: list[list[float]] = []
+        neighbours: list[list[int]] = []
+        for i, p in enumerate(self.packets):
+            f = [0.0] * spec.n_features
+            f[0] = float(p.edge != -1)
+            f[1] = p.time / spec.length_scale
+            f[2] = p.size
+            f[3] = topo.dist[p.now, p.target] / spec.dist_scale
+            f[4] = float(p.now == p.target)
+            best = topo.next_action[p.now, p.target]
+            for k, e in enumerate(self.router_edges[p.now]):
+                edge = self.edges[e]
+                far = edge.b if edge.a == p.now else edge.a
+                base = OWN_FEATURES + SLOT_FEATURES * k
+                f[base : base + SLOT_FEATURES] = [
+                    1.0,
+                    edge.load / self.sc.capacity,
+                    edge.length / spec.length_scale,
+                    topo.dist[far, p.target] / spec.dist_scale,
+                    float(best == k + 1),
+                ]
+            if spec.router_ids:
+                base = OWN_FEATURES + SLOT_FEATURES * d
+                f[base + p.now] = 1.0
+                f[base + spec.router_ids + p.target] = 1.0
+            feats.append(f)
+            near = {p.now, *(int(x) for x in topo.nbr_of[p.now] if x >= 0)}
+            found = []
+            for j, q in enumerate(self.packets):
+                if len(found) == spec.neighbours:
+                    break
+                if j != i and q.now in near:
+                    found.append(j)
+            neighbours.append(found)
+        return feats, neighbours
 
     def step(self, actions: list[int]) -> tuple[list[float], list[int]]:
         """One step; returns (rewards, delays) with delay 0 where nothing was delivered."""

@@ -257,9 +257,8 @@ class BatchedRoutingSim:
                 f"{int(here[k])}, which has {int(self._degree[here[k]])} links"
             )
         claim_links = self._link_of[here, a]
-        ri, rp = np.nonzero(arrived)
-        ok = self._settle(ri, rp, self.link[ri, rp], self.size[ri, rp], ci, cp, claim_links)
-        self.link[ri, rp] = -1
+        ok = self._settle(arrived, acting, ci, cp, claim_links)
+        self.link[arrived] = -1
 
         # admitted packets enter their links; refused ones stay and are penalised
         ab, ap, al = ci[ok], cp[ok], claim_links[ok]
@@ -313,51 +312,50 @@ class BatchedRoutingSim:
         return StepResult(rewards, delivered, dropped, blocked, delays)
 
     def _settle(
-        self,
-        ri: np.ndarray,
-        rp: np.ndarray,
-        release_links: np.ndarray,
-        release_sizes: np.ndarray,
-        ci: np.ndarray,
-        cp: np.ndarray,
-        claim_links: np.ndarray,
+        self, arrived: np.ndarray, acting: np.ndarray, ci: np.ndarray, cp: np.ndarray, claim_links: np.ndarray
     ) -> np.ndarray:
         """Apply this step's link events exactly as the original's single loop over packets
         in index order would: an arriving packet releases its link when its turn comes, so
         only higher-index packets see the freed capacity; a claim succeeds if the link's
         load at its turn plus its size fits the capacity. Returns which claims succeeded.
 
-        Vectorised over the rank of an event within its (network, link) group, so the loop
-        runs as many times as the most events on one link in one step (usually 1 to 3)."""
+        A packet has at most one event (arrivals do not act), so events are laid out per
+        packet slot, sorted by (network, link) with a stable sort that keeps index order,
+        and settled by rank within each group: the loop runs as many times as the most
+        events on one link in one step (usually 1 to 3)."""
         n_links = self.topology.n_links
-        p = self.scenario.packets
-        n_rel = ri.size
-        links = np.concatenate([release_links, claim_links])
-        net = np.concatenate([ri, ci])
-        pkt = np.concatenate([rp, cp])
-        sizes = np.concatenate([-release_sizes, self.size[ci, cp]])
-        group = net * n_links + links
+        b, p = arrived.shape
+        event_link = np.where(arrived, self.link, -1)
+        event_link[ci, cp] = claim_links
+        ei, ep = np.nonzero(event_link >= 0)  # row-major: per network in index order
+        sizes = self.size[ei, ep]
+        is_claim = acting[ei, ep]
+        delta = np.where(is_claim, sizes, -sizes)
+        group = ei * n_links + event_link[ei, ep]
         flat_load = self.load.reshape(-1)
         flat_count = self.count.reshape(-1)
-        ok = np.ones(links.size, bool)
-        if links.size and self.scenario.enforce_capacity:
-            order = np.argsort(group * p + pkt)  # unique keys: group, then packet index
+        ok = np.ones(group.size, bool)
+        if group.size and self.scenario.enforce_capacity:
+            key = group.astype(np.uint16) if b * n_links < 2**16 else group
+            order = np.argsort(key, kind="stable")  # stable: index order within a group
             sg = group[order]
-            counts = np.bincount(sg, minlength=self.batch * n_links)
+            counts = np.bincount(sg, minlength=b * n_links)
             rank = np.arange(sg.size) - (np.cumsum(counts) - counts)[sg]
-            ssz = sizes[order]
-            is_claim = order >= n_rel
+            sdelta = delta[order]
+            sclaim = is_claim[order]
             current = flat_load.copy()
             ok_sorted = np.ones(sg.size, bool)
             cap = self.scenario.capacity
             for r in range(int(rank.max()) + 1):
                 sel = np.flatnonzero(rank == r)  # at most one event per group
                 g = sg[sel]
-                fits = ~is_claim[sel] | (current[g] + ssz[sel] <= cap)
+                fits = ~sclaim[sel] | (current[g] + sdelta[sel] <= cap)
                 ok_sorted[sel] = fits
-                current[g[fits]] += ssz[sel[fits]]
+                current[g[fits]] += sdelta[sel[fits]]
             ok[order] = ok_sorted
-        np.add.at(flat_load, group[ok], sizes[ok])
-        np.add.at(flat_count, group[ok], np.where(np.arange(links.size)[ok] < n_rel, -1, 1))
+        size_total = b * n_links
+        flat_load += np.bincount(group[ok], weights=delta[ok], minlength=size_total)
+        flat_count += np.bincount(group[ok], weights=np.where(is_claim[ok], 1, -1), minlength=size_total).astype(np.int64)
         flat_load[flat_count == 0] = 0.0  # no float residue on an empty link
-        return ok[n_rel:]
+        # claims in (ci, cp) order are the same row-major order as the events' claims
+        return ok[is_claim]

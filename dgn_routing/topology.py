@@ -107,6 +107,9 @@ class Topology:
             fill[a] += 1
             fill[b] += 1
 
+        # the router itself then its neighbours, padded with -1 (neighbourhood lookups)
+        self.closed_nbhd = np.concatenate([np.arange(n)[:, None], self.nbr_of], axis=1)
+
         graph = self.to_networkx()
         if not nx.is_connected(graph):
             k = nx.number_connected_components(graph)
