@@ -9,6 +9,7 @@ shortest-path tables. Nothing here assumes a fixed degree.
 from __future__ import annotations
 
 import math
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -272,6 +273,16 @@ def _haversine_km(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
     return 2 * 6371.0 * math.asin(min(1.0, math.sqrt(h)))
 
 
+def _edges_in_file_order(path: Path) -> list[tuple[str, str]]:
+    """(source, target) of every <edge> in document order: networkx iterates edges by
+    adjacency, and a router's link order is its action order, so it must be the file's."""
+    edges = []
+    for _, elem in ET.iterparse(path):
+        if elem.tag.rsplit("}", 1)[-1] == "edge":
+            edges.append((elem.get("source"), elem.get("target")))
+    return edges
+
+
 def load_graphml(
     path: str | Path,
     largest_component: bool = False,
@@ -307,7 +318,7 @@ def load_graphml(
 
     pairs: dict[tuple[int, int], None] = {}
     self_loops = parallel = 0
-    for u, v in raw.edges():
+    for u, v in _edges_in_file_order(path):
         a, b = index[u], index[v]
         if a == b:
             self_loops += 1

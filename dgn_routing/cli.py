@@ -1,0 +1,302 @@
+"""The ``dgn-routing`` command line.
+
+Bad input (a missing or malformed topology, a disconnected graph without
+``--largest-component``, a non-positive count, an unknown policy, generator or config
+key) ends with one line ``dgn-routing: error: ...`` and exit status 2, no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any, Sequence
+
+from .config import ConfigError, load_params
+from .policies import BASELINES, make_policy
+from .rollout import RunResult, run_policy
+from .sim import ARRIVAL_RULES, Scenario
+from .topology import DEFAULT_LENGTH, Topology, TopologyError, load_topology
+
+__all__ = ["main"]
+
+
+class UsageError(Exception):
+    """Bad input from the user: reported in one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _int_at_least(minimum: int, what: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be a {what} integer, got {value}")
+        return value
+
+    return parse
+
+
+positive_int = _int_at_least(1, "positive")
+non_negative_int = _int_at_least(0, "non-negative")
+
+
+# Scenario and run options: (default, type). Config files may set exactly these keys.
+RUN_OPTIONS: dict[str, tuple[Any, Any]] = {
+    "topology": ("dgn20", str),
+    "packets": (20, positive_int),
+    "steps": (10000, positive_int),
+    "warmup": (None, non_negative_int),  # default: steps // 10
+    "batch": (8, positive_int),
+    "seed": (0, int),
+    "arrival": ("true", str),
+    "ttl": (0, non_negative_int),
+    "neighbours": (3, non_negative_int),
+    "policy": ("shortest-bl", str),
+    "largest_component": (False, bool),
+    "km_per_step": (None, float),
+    "default_length": (DEFAULT_LENGTH, positive_int),
+}
+
+
+def _add_run_options(p: argparse.ArgumentParser, policy: bool = True) -> None:
+    p.add_argument("--config", help="parameter file (ros__parameters format); flags override it")
+    p.add_argument("--topology", help="dgn20 (default), a .graphml file, or a generator spec "
+                   "such as nearest:n=50,degree=4,seed=1 | regular:n=30,degree=3,seed=0 | "
+                   "waxman:n=40,alpha=0.4,beta=0.2,seed=0")
+    p.add_argument("--packets", type=positive_int, help="packets in each network (default 20)")
+    p.add_argument("--steps", type=positive_int, help="steps to simulate (default 10000)")
+    p.add_argument("--warmup", type=non_negative_int, help="steps not counted in the metrics (default steps/10)")
+    p.add_argument("--batch", type=positive_int, help="independent networks simulated at once (default 8)")
+    p.add_argument("--seed", type=int, help="seed of traffic and policy randomness (default 0)")
+    p.add_argument("--arrival", choices=ARRIVAL_RULES, help="true: delivered when the last transit ends "
+                   "(default); dispatch: credited when sent onto the last link (the original)")
+    p.add_argument("--ttl", type=non_negative_int, help="drop packets older than this many steps (0: never)")
+    p.add_argument("--neighbours", type=non_negative_int, help="K packets in each neighbourhood (default 3)")
+    p.add_argument("--largest-component", dest="largest_component", action="store_const", const=True,
+                   help="keep only the largest connected component of a disconnected graph")
+    p.add_argument("--km-per-step", dest="km_per_step", type=float,
+                   help="GraphML: link length = great-circle km / this (default: dgn20's rule on the "
+                   "network scaled to the unit square)")
+    p.add_argument("--default-length", dest="default_length", type=positive_int,
+                   help=f"GraphML: length of links with an end without coordinates (default {DEFAULT_LENGTH})")
+    if policy:
+        p.add_argument("--policy", help=f"one of {', '.join(BASELINES)} (default shortest-bl)")
+
+
+def _resolve(args: argparse.Namespace) -> dict[str, Any]:
+    """Flags over config file over defaults."""
+    values = {k: d for k, (d, _) in RUN_OPTIONS.items()}
+    if getattr(args, "config", None):
+        for key, value in load_params(args.config, RUN_OPTIONS).items():
+            kind = RUN_OPTIONS[key][1]
+            try:
+                values[key] = value if kind in (str, bool) or value is None else kind(str(value))
+            except (argparse.ArgumentTypeError, ValueError) as exc:
+                raise ConfigError(f"{args.config}: {key}: {exc}") from None
+    for key in RUN_OPTIONS:
+        given = getattr(args, key, None)
+        if given is not None:
+            values[key] = given
+    if values["warmup"] is None:
+        values["warmup"] = values["steps"] // 10
+    if values["warmup"] >= values["steps"]:
+        raise UsageError(f"--warmup ({values['warmup']}) must be smaller than --steps ({values['steps']})")
+    return values
+
+
+def _topology(v: dict[str, Any]) -> Topology:
+    topo = load_topology(v["topology"], v["largest_component"], v["km_per_step"], v["default_length"])
+    for note in topo.notes:
+        print(f"note: {topo.name}: {note}", file=sys.stderr)
+    return topo
+
+
+def _scenario(v: dict[str, Any]) -> Scenario:
+    return Scenario(packets=v["packets"], arrival=str(v["arrival"]), ttl=v["ttl"], neighbours=v["neighbours"])
+
+
+def _progress(total: int, label: str, enabled: bool):
+    """A tqdm bar that only appears when the run lasts more than a couple of seconds."""
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=label, unit="step", delay=2.0, leave=False, file=sys.stderr)
+
+    def update(done: int) -> None:
+        if done % 100 == 0 or done == total:
+            bar.update(done - bar.n)
+
+    return update, bar.close
+
+
+def _run(topo: Topology, v: dict[str, Any], policy_name: str, show_progress: bool) -> RunResult:
+    policy = make_policy(policy_name, topo)
+    on_step, close = _progress(v["steps"], policy_name, show_progress)
+    try:
+        return run_policy(topo, _scenario(v), policy, v["steps"], v["warmup"], v["batch"], v["seed"], on_step=on_step)
+    finally:
+        close()
+
+
+def _fmt(mean: float, half: float | None, digits: int = 2) -> str:
+    if mean is None or math.isnan(mean):
+        return "-"
+    if half is None or math.isnan(half):
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {half:.{digits}f}"
+
+
+def format_table(results: list[dict[str, Any]]) -> str:
+    """A readable table of metrics JSON objects (95% CI over the batch's networks)."""
+    head = ["policy", "mean delay", "throughput", "link util.", "blocked/step", "delivered", "in flight"]
+    rows = []
+    for r in results:
+        ci = r["ci95"]
+        rows.append([
+            r["policy"],
+            _fmt(r["mean_delay"], ci["mean_delay"]),
+            _fmt(r["throughput"], ci["throughput"], 3),
+            _fmt(r["link_utilisation"], ci["link_utilisation"], 3),
+            _fmt(r["blocked_per_step"], ci["blocked_per_step"], 2),
+            str(r["delivered"]),
+            str(r["in_flight"]),
+        ])
+    widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(head)]
+    line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    r0 = results[0]
+    title = (
+        f"{r0['topology']}, {r0['packets']} packets, arrival={r0['arrival']}, {r0['counted_steps']} counted steps "
+        f"after {r0['warmup']} warm-up, {r0['batch']} networks (± = 95% CI), seed {r0['seed']}"
+    )
+    return "\n".join([title, line(head), line(["-" * w for w in widths]), *map(line, rows)])
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    v = _resolve(args)
+    topo = _topology(v)
+    result = _run(topo, v, v["policy"], show_progress=not args.json).as_dict()
+    print(json.dumps(result) if args.json else format_table([result]))
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    v = _resolve(args)
+    topo = _topology(v)
+    policies = args.policies.split(",") if args.policies else list(BASELINES)
+    results = [_run(topo, v, name, show_progress=not args.json).as_dict() for name in policies]
+    print(json.dumps(results) if args.json else format_table(results))
+    return 0
+
+
+def cmd_draw(args: argparse.Namespace) -> int:
+    v = _resolve(args)
+    topo = _topology(v)
+    from .figures import draw_steps
+
+    policy = make_policy(v["policy"], topo)
+    scenario = _scenario(v)
+    if policy.ignores_capacity:
+        scenario = scenario.with_(enforce_capacity=False)
+    draw_steps(topo, scenario, policy, v["steps"], v["seed"], args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_topology(args: argparse.Namespace) -> int:
+    v = _resolve(args)
+    topo = _topology(v)
+    info = {
+        "name": topo.name,
+        "routers": topo.n_routers,
+        "links": topo.n_links,
+        "degree_min": int(topo.degree.min()),
+        "degree_max": topo.max_degree,
+        "length_min": int(topo.lengths.min()),
+        "length_max": topo.max_length,
+        "diameter": topo.diameter,
+        "notes": list(topo.notes),
+    }
+    print(json.dumps(info) if args.json else topo.describe())
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import bench_sim
+
+    if args.what != "sim":
+        raise UsageError(f"unknown benchmark {args.what!r}; available: sim")
+    v = _resolve(args)
+    topo = _topology(v)
+    result = bench_sim(topo, _scenario(v), batch=v["batch"], steps=v["steps"], seed=v["seed"],
+                       reference=args.reference)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key:>28}: {value}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="dgn-routing", description="Decentralized packet routing with DGN.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("simulate", help="run one policy and print its metrics")
+    _add_run_options(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("compare", help="run several policies on the same traffic and print a table")
+    _add_run_options(p, policy=False)
+    p.add_argument("--policies", help=f"comma-separated (default {','.join(BASELINES)})")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("draw", help="draw the network with its packets at step t and t+1")
+    _add_run_options(p)
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.set_defaults(func=cmd_draw)
+
+    p = sub.add_parser("topology", help="describe a topology (and the import rules applied)")
+    _add_run_options(p, policy=False)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_topology)
+
+    p = sub.add_parser("bench", help="speed benchmarks (results as JSON with --json)")
+    p.add_argument("what", help="sim: observation + neighbourhoods + random actions + step")
+    _add_run_options(p, policy=False)
+    p.add_argument("--reference", action="store_true", help="also time the per-packet Python loop")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        return args.func(args)
+    except UsageError as exc:
+        print(f"dgn-routing: error: {str(exc).removeprefix('dgn-routing: ')}", file=sys.stderr)
+    except (TopologyError, ConfigError, ValueError) as exc:
+        print(f"dgn-routing: error: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("dgn-routing: interrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Thin adapters from the batched simulator to standard multi-agent env APIs."""

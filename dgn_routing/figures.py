@@ -1,0 +1,90 @@
+"""Figures: the network with its packets at two consecutive steps (the seed's Figures 6-7)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no display needed
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+
+from .observation import observe  # noqa: E402
+from .policies import Policy  # noqa: E402
+from .rollout import policy_rng  # noqa: E402
+from .sim import BatchedRoutingSim, Scenario  # noqa: E402
+from .topology import Topology  # noqa: E402
+
+__all__ = ["draw_network", "draw_steps"]
+
+
+def packet_positions(sim: BatchedRoutingSim, network: int = 0) -> np.ndarray:
+    """Where each packet is drawn: at its router (fanned out so they do not overlap), or
+    along its link by the fraction of the transit done."""
+    topo = sim.topology
+    pos = topo.positions
+    node, link, rem = sim.node[network], sim.link[network], sim.remaining[network]
+    out = pos[node].astype(float).copy()
+    span = float(np.ptp(pos, axis=0).max()) or 1.0
+    at = link < 0
+    for r in np.unique(node[at]):
+        here = np.flatnonzero(at & (node == r))
+        angle = 2 * np.pi * np.arange(len(here)) / max(len(here), 1)
+        out[here] += 0.025 * span * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    moving = np.flatnonzero(~at)
+    if moving.size:
+        ends = topo.edges[link[moving]]
+        origin = np.where(ends[:, 0] == node[moving], ends[:, 1], ends[:, 0])
+        done = 1.0 - rem[moving] / topo.lengths[link[moving]]
+        out[moving] = pos[origin] + (pos[node[moving]] - pos[origin]) * done[:, None]
+    return out
+
+
+def draw_network(ax, sim: BatchedRoutingSim, title: str, network: int = 0, vmax: float = 1.0):
+    """Links shaded by load, routers, and packets (waiting, blocked, in transit)."""
+    topo = sim.topology
+    pos = topo.positions
+    segments = pos[topo.edges]
+    load = sim.load[network] / sim.scenario.capacity
+    lines = LineCollection(segments, cmap="YlOrRd", linewidths=1.5 + 3 * np.minimum(load, 1.0), zorder=1)
+    lines.set_array(load)
+    lines.set_clim(0.0, vmax)
+    ax.add_collection(lines)
+    ax.scatter(pos[:, 0], pos[:, 1], s=120, c="#dfe7f2", edgecolors="#3b4f6b", zorder=2)
+    if topo.n_routers <= 40:
+        for i, (x, y) in enumerate(pos):
+            ax.annotate(str(i), (x, y), ha="center", va="center", fontsize=7, zorder=3)
+    pp = packet_positions(sim, network)
+    moving = sim.remaining[network] > 0
+    ax.scatter(pp[~moving, 0], pp[~moving, 1], s=14, c="#1f77b4", label="at router", zorder=4)
+    ax.scatter(pp[moving, 0], pp[moving, 1], s=14, c="#2ca02c", marker="s", label="in transit", zorder=4)
+    ax.set_title(title, fontsize=10)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    return lines
+
+
+def draw_steps(
+    topology: Topology, scenario: Scenario, policy: Policy, steps: int, seed: int, out: str | Path
+) -> Path:
+    """Run ``policy`` for ``steps`` steps, then draw step t = steps and t + 1 side by side."""
+    sim = BatchedRoutingSim(topology, scenario, batch=1, seed=seed)
+    rng = policy_rng(seed)
+    for _ in range(steps):
+        sim.step(policy.act(observe(sim), rng))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6))
+    draw_network(axes[0], sim, f"step {sim.t}")
+    result = sim.step(policy.act(observe(sim), rng))
+    lines = draw_network(axes[1], sim, f"step {sim.t}: {int(result.delivered.sum())} delivered, "
+                         f"{int(result.blocked.sum())} blocked")
+    axes[1].legend(loc="lower right", fontsize=8)
+    fig.colorbar(lines, ax=axes, shrink=0.7, label="link load / capacity")
+    fig.suptitle(f"{topology.name}, {scenario.packets} packets, policy {policy.name}, seed {seed}")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

@@ -1,0 +1,62 @@
+import math
+
+import numpy as np
+import pytest
+
+from dgn_routing.metrics import mean_ci, t_quantile_975
+from dgn_routing.policies import RandomPolicy, make_policy
+from dgn_routing.rollout import run_policy
+from dgn_routing.sim import Scenario
+from dgn_routing.topology import dgn20
+
+
+@pytest.mark.parametrize(
+    "policy,delay,throughput",
+    [("shortest", 8.4, 2.38), ("shortest-bl", 9.8, 2.04)],
+)
+def test_reference_figures_dgn20_20_packets(policy, delay, throughput):
+    """The scenario document's figures (true arrival, steps after 1000 counted): within 3%."""
+    topo = dgn20()
+    r = run_policy(topo, Scenario(20), make_policy(policy, topo), steps=13000, warmup=1000, batch=8, seed=0).as_dict()
+    assert r["mean_delay"] == pytest.approx(delay, rel=0.03)
+    assert r["throughput"] == pytest.approx(throughput, rel=0.03)
+    assert r["injected"] == r["delivered"] + r["in_flight"] + r["dropped"]
+
+
+def test_bandwidth_limit_costs_delay_and_random_is_worst():
+    topo = dgn20()
+    res = {
+        name: run_policy(topo, Scenario(40), make_policy(name, topo), steps=3000, warmup=300, batch=4, seed=1).as_dict()
+        for name in ("random", "shortest", "shortest-bl")
+    }
+    assert res["shortest"]["mean_delay"] < res["shortest-bl"]["mean_delay"] < res["random"]["mean_delay"]
+    assert res["shortest"]["blocked_per_step"] == 0 and res["shortest-bl"]["blocked_per_step"] > 0
+    assert 0 < res["shortest-bl"]["link_utilisation"] <= 1
+
+
+def test_random_policy_respects_the_mask_and_covers_it():
+    from dgn_routing.observation import observe
+    from dgn_routing.sim import BatchedRoutingSim
+    from dgn_routing.topology import load_topology
+
+    topo = load_topology("waxman:n=40,alpha=0.4,beta=0.4,seed=0")
+    sim = BatchedRoutingSim(topo, Scenario(200), batch=4, seed=0)
+    obs = observe(sim)
+    actions = np.stack([RandomPolicy().act(obs, np.random.default_rng(s)) for s in range(50)])
+    assert (actions <= topo.degree[sim.node][None]).all() and (actions >= 0).all()
+    assert actions.max() == topo.max_degree
+
+
+def test_unknown_policy_lists_choices():
+    with pytest.raises(ValueError, match="unknown policy 'floyd'.*shortest-bl"):
+        make_policy("floyd", dgn20())
+
+
+def test_mean_ci_uses_student_t():
+    v = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    mean, half = mean_ci(v)
+    assert mean == 3.0
+    assert half == pytest.approx(2.776 * np.std(v, ddof=1) / math.sqrt(5))
+    assert math.isnan(mean_ci(np.array([2.0]))[1])
+    assert mean_ci(np.array([np.nan, 1.0, 3.0]))[0] == 2.0
+    assert t_quantile_975(100) == 1.96

@@ -1,0 +1,196 @@
+import numpy as np
+import pytest
+
+from dgn_routing.topology import (
+    DEFAULT_LENGTH,
+    TopologyError,
+    dgn20,
+    load_graphml,
+    load_topology,
+    nearest_neighbour,
+    random_regular,
+    waxman,
+)
+
+
+def original_dgn20():
+    """The scenario document's procedure, written as the original does it: NumPy's
+    *global* legacy generator seeded with 476."""
+    np.random.seed(476)
+    pos = [(np.random.random(), np.random.random()) for _ in range(20)]
+    links, nbrs = [], [[] for _ in range(20)]
+    for i in range(20):
+        others = sorted(range(20), key=lambda j: (pos[i][0] - pos[j][0]) ** 2 + (pos[i][1] - pos[j][1]) ** 2)
+        for j in others:
+            if len(nbrs[i]) == 3:
+                break
+            if j != i and j not in nbrs[i] and len(nbrs[j]) < 3:
+                nbrs[i].append(j)
+                nbrs[j].append(i)
+                links.append((i, j))
+    lengths = [int(int(10 * np.hypot(pos[a][0] - pos[b][0], pos[a][1] - pos[b][1])) / 2 + 1) for a, b in links]
+    return np.array(pos), links, lengths, nbrs
+
+
+def test_dgn20_is_the_original_graph():
+    pos, links, lengths, nbrs = original_dgn20()
+    t = dgn20()
+    assert np.allclose(t.positions, pos)
+    assert [tuple(e) for e in t.edges] == links
+    assert list(t.lengths) == lengths
+    assert t.n_links == 30 and set(t.degree) == {3}
+    assert t.lengths.min() == 1 and t.lengths.max() == 5
+    # action k at router r sends on the k-th link created at r, towards nbrs[r][k]
+    for r in range(20):
+        assert list(t.nbr_of[r]) == nbrs[r]
+
+
+def test_dgn20_leaves_global_numpy_state_alone():
+    np.random.seed(1)
+    expected = np.random.random()
+    np.random.seed(1)
+    dgn20()
+    assert np.random.random() == expected
+
+
+def test_shortest_path_tables_are_consistent():
+    t = load_topology("waxman:n=30,alpha=0.3,beta=0.5,seed=3")
+    import networkx as nx
+
+    ref = dict(nx.all_pairs_dijkstra_path_length(t.to_networkx(), weight="length"))
+    for s in range(t.n_routers):
+        for d in range(t.n_routers):
+            assert t.dist[s, d] == ref[s][d]
+            a = t.next_action[s, d]
+            if s == d:
+                assert a == 0
+            else:  # the first hop lies on a shortest path
+                k = a - 1
+                assert t.lengths[t.link_of[s, k]] + t.dist[t.nbr_of[s, k], d] == t.dist[s, d]
+
+
+@pytest.mark.parametrize("make", [nearest_neighbour, random_regular])
+def test_generators_are_seeded_and_respect_degree(make):
+    a = make(n=40, degree=4, seed=7, largest_component=True)
+    b = make(n=40, degree=4, seed=7, largest_component=True)
+    c = make(n=40, degree=4, seed=8, largest_component=True)
+    assert np.array_equal(a.edges, b.edges) and np.array_equal(a.lengths, b.lengths)
+    assert not (a.edges.shape == c.edges.shape and np.array_equal(a.edges, c.edges))
+    assert a.max_degree <= 4
+    assert a.link_of.shape == (a.n_routers, a.max_degree)
+
+
+def test_random_regular_is_regular():
+    t = random_regular(n=30, degree=5, seed=1)
+    assert set(t.degree) == {5}
+
+
+def test_waxman_has_variable_degree_and_padding():
+    t = waxman(n=40, alpha=0.4, beta=0.4, seed=0)
+    assert t.degree.min() < t.max_degree
+    low = int(np.argmin(t.degree))
+    assert (t.link_of[low, t.degree[low]:] == -1).all()
+    assert (t.link_of[low, : t.degree[low]] >= 0).all()
+
+
+def test_generator_spec_errors_name_the_problem():
+    with pytest.raises(TopologyError, match="unknown topology or generator 'ring'"):
+        load_topology("ring:n=5")
+    with pytest.raises(TopologyError, match="unknown parameter"):
+        load_topology("nearest:n=10,colour=3")
+    with pytest.raises(TopologyError, match="not a number"):
+        load_topology("regular:n=ten")
+    with pytest.raises(TopologyError, match="n \\* degree must be even"):
+        load_topology("regular:n=5,degree=3")
+
+
+def _write_graphml(path, nodes, edges, multigraph=False):
+    """nodes: list of (id, lat, lon) with None for missing coordinates."""
+    lines = [
+        '<?xml version="1.0" encoding="utf-8"?>',
+        '<graphml xmlns="http://graphml.graphdrawing.org/xmlns">',
+        '<key attr.name="Latitude" attr.type="double" for="node" id="lat"/>',
+        '<key attr.name="Longitude" attr.type="double" for="node" id="lon"/>',
+        '<key attr.name="label" attr.type="string" for="node" id="label"/>',
+        '<graph edgedefault="undirected">',
+    ]
+    for nid, lat, lon in nodes:
+        data = f'<data key="label">R{nid}</data>'
+        if lat is not None:
+            data += f'<data key="lat">{lat}</data><data key="lon">{lon}</data>'
+        lines.append(f'<node id="{nid}">{data}</node>')
+    for k, (a, b) in enumerate(edges):
+        lines.append(f'<edge id="e{k}" source="{a}" target="{b}"/>')
+    lines += ["</graph>", "</graphml>"]
+    path.write_text("\n".join(lines))
+    return path
+
+
+def test_graphml_rules_parallel_selfloop_missing_coords(tmp_path):
+    f = _write_graphml(
+        tmp_path / "quirks.graphml",
+        [(0, 0.0, 0.0), (1, 0.0, 10.0), (2, 5.0, 5.0), (3, None, None)],
+        [(0, 1), (1, 0), (1, 2), (2, 2), (2, 3), (3, 0)],
+    )
+    t = load_graphml(f)
+    assert t.n_routers == 4 and t.n_links == 4  # one parallel merged, the self-loop dropped
+    notes = " ".join(t.notes)
+    assert "merged 1 parallel" in notes and "dropped 1 self-loop" in notes and "1 router(s) without coordinates" in notes
+    pairs = [tuple(sorted(e)) for e in t.edges]
+    assert pairs == [(0, 1), (1, 2), (2, 3), (0, 3)]
+    # links touching router 3 have the stated default length
+    assert t.lengths[2] == DEFAULT_LENGTH and t.lengths[3] == DEFAULT_LENGTH
+    # geographic scale: 0-1 spans the network's full extent, so dgn20's rule gives int(10/2+1) = 6
+    assert t.lengths[0] == 6
+    assert t.labels[3] == "R3"
+
+
+def test_graphml_km_per_step(tmp_path):
+    # 1 degree of longitude at the equator is about 111.2 km
+    f = _write_graphml(tmp_path / "line.graphml", [(0, 0.0, 0.0), (1, 0.0, 1.0), (2, 0.0, 3.0)], [(0, 1), (1, 2)])
+    t = load_graphml(f, km_per_step=50.0)
+    assert list(t.lengths) == [2, 4]  # round(111.2/50), round(222.4/50)
+
+
+def test_graphml_disconnected_needs_option(tmp_path):
+    f = _write_graphml(
+        tmp_path / "two.graphml",
+        [(0, 0, 0), (1, 0, 1), (2, 1, 1), (3, 5, 5), (4, 5, 6)],
+        [(0, 1), (1, 2), (3, 4)],
+    )
+    with pytest.raises(TopologyError, match="disconnected \\(2 components of sizes 3, 2\\).*--largest-component"):
+        load_graphml(f)
+    t = load_graphml(f, largest_component=True)
+    assert t.n_routers == 3 and "kept the largest component: 3 of 5" in " ".join(t.notes)
+
+
+def test_graphml_bad_files(tmp_path):
+    with pytest.raises(TopologyError, match="not found"):
+        load_topology(str(tmp_path / "nope.graphml"))
+    bad = tmp_path / "bad.graphml"
+    bad.write_text("<graphml><graph><node id='a'")
+    with pytest.raises(TopologyError, match="not a readable GraphML"):
+        load_topology(str(bad))
+
+
+def test_topology_zoo_real_quirks(zoo):
+    # Interoute has self-loops, Eunetworks parallel links and an isolated router,
+    # Abvt a router without coordinates
+    t = load_topology(str(zoo / "Interoute.graphml"), largest_component=True)
+    assert any("self-loop" in n for n in t.notes)
+    with pytest.raises(TopologyError, match="disconnected"):
+        load_topology(str(zoo / "Eunetworks.graphml"))
+    t = load_topology(str(zoo / "Eunetworks.graphml"), largest_component=True)
+    assert t.n_routers == 14 and any("parallel" in n for n in t.notes)
+    t = load_topology(str(zoo / "Abvt.graphml"))
+    assert any("without coordinates" in n for n in t.notes)
+
+
+def test_every_topology_zoo_network_loads(zoo):
+    files = sorted(zoo.glob("*.graphml"))
+    assert len(files) > 250
+    for f in files:
+        t = load_topology(str(f), largest_component=True)
+        assert t.n_routers >= 2
+        assert (t.dist < 10**9).all(), f.name  # connected
+        assert t.lengths.min() >= 1
