@@ -97,6 +97,7 @@ class Observation:
     in_transit: np.ndarray  # (B, P) bool
     size: np.ndarray  # (B, P)
     slot_load: np.ndarray  # (B, P, D) load of the current router's links, 0 beyond degree
+    degree: np.ndarray  # (B, P) links of the current router: actions 0..degree are allowed
 
 
 def neighbourhoods(node: np.ndarray, topology: Topology, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -121,15 +122,17 @@ def neighbourhoods(node: np.ndarray, topology: Topology, k: int) -> tuple[np.nda
     sk = key[order].astype(np.int64)
     counts = np.bincount(sk, minlength=b * r)
     rank = np.arange(sk.size) - (np.cumsum(counts) - counts)[sk]
-    first = np.full((b * r + 1, k + 1), sentinel, idx_dtype)  # last row: padding router
-    keep = rank <= k
-    first[sk[keep], rank[keep]] = (order[keep] % p).astype(idx_dtype)
+    # first[g, j]: the j-th packet (by index) of bucket g; column k + 1 collects the rest
+    first = np.full((b * r + 1, k + 2), sentinel, idx_dtype)  # last row: padding router
+    first.reshape(-1)[sk * (k + 2) + np.minimum(rank, k + 1)] = (order % p).astype(idx_dtype)
+    first = first[:, : k + 1]
     rows = np.where(topology.closed_nbhd >= 0, np.arange(b)[:, None, None] * r + topology.closed_nbhd, b * r)
-    near = first[rows].reshape(b * r, -1)  # per (network, router): (1+D)(k+1) candidates
+    near = np.take(first, rows.reshape(-1), axis=0).reshape(b * r, -1)  # (1+D)(k+1) per router
     near.sort(axis=1)
     if near.shape[1] < k + 1:  # tiny graphs: fewer candidates than k + 1
         near = np.pad(near, ((0, 0), (0, k + 1 - near.shape[1])), constant_values=sentinel)
-    cand = near[:, : k + 1][(np.arange(b)[:, None] * r + node)]  # (B, P, k+1), ascending
+    near = np.ascontiguousarray(near[:, : k + 1])
+    cand = np.take(near, (np.arange(b)[:, None] * r + node).reshape(-1), axis=0).reshape(b, p, k + 1)
     me = np.arange(p, dtype=idx_dtype)[None, :]
     # columns unrolled over k (small): has_self, then shift past self where present
     cols = [cand[:, :, j] for j in range(k + 1)]
@@ -170,8 +173,7 @@ class Observer:
             here, target = np.indices((r, r))
             static[here, target, base + here] = 1.0
             static[here, target, base + r + target] = 1.0
-        self.static = static
-        self._load_cols = OWN_FEATURES + 1 + SLOT_FEATURES * np.arange(dt)
+        self.static_flat = static.reshape(r * r, -1)  # row node * R + target
         # link slots padded with a column that always reads load 0
         self._link_of = np.where(exists, topology.link_of, topology.n_links)
         mask = np.zeros((r, 1 + d), bool)
@@ -183,18 +185,24 @@ class Observer:
         node, target = sim.node, sim.target
         b, p = node.shape
         in_transit = sim.remaining > 0
-        feats = self.static[node, target]  # (B, P, F), a fresh array
+        r = self.topology.n_routers
+        feats = np.take(self.static_flat, (node * r + target).reshape(-1), axis=0).reshape(b, p, -1)
         feats[:, :, 0] = in_transit
-        feats[:, :, 1] = sim.remaining / self.spec.length_scale
+        feats[:, :, 1] = sim.remaining * (1.0 / self.spec.length_scale)
         feats[:, :, 2] = sim.size
         load_ext = np.concatenate([sim.load, np.zeros((b, 1))], axis=1)
         router_load = load_ext[:, self._link_of]  # (B, R, Dt): per router first, then rows
-        slot_load = router_load.reshape(b * self.topology.n_routers, -1)[np.arange(b)[:, None] * self.topology.n_routers + node]
-        feats[:, :, self._load_cols] = slot_load / self.capacity
+        flat_node = (np.arange(b)[:, None] * r + node).reshape(-1)
+        slot_load = np.take(router_load.reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
+        dt = slot_load.shape[2]
+        feats[:, :, OWN_FEATURES + 1 : OWN_FEATURES + SLOT_FEATURES * dt : SLOT_FEATURES] = slot_load * (1.0 / self.capacity)
         nb, nb_mask = neighbourhoods(node, self.topology, self.spec.neighbours)
-        loads = np.zeros((b, p, self.spec.max_degree))
-        loads[:, :, : slot_load.shape[2]] = slot_load
-        return Observation(feats, nb, nb_mask, self._action_mask[node], node, target, in_transit, sim.size, loads)
+        if dt < self.spec.max_degree:
+            slot_load = np.pad(slot_load, ((0, 0), (0, 0), (0, self.spec.max_degree - dt)))
+        return Observation(
+            feats, nb, nb_mask, self._action_mask[node], node, target, in_transit, sim.size, slot_load,
+            self.topology.degree[node],
+        )
 
 
 def observe(sim: BatchedRoutingSim, spec: ObsSpec | None = None) -> Observation:

@@ -32,8 +32,8 @@ class RandomPolicy:
     ignores_capacity = False
 
     def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray:
-        n_valid = obs.action_mask.sum(axis=2)  # allowed actions are 0..degree, contiguous
-        return np.floor(rng.random(n_valid.shape) * n_valid).astype(np.int64)
+        n_valid = obs.degree + 1  # allowed actions are 0..degree, contiguous
+        return (rng.random(n_valid.shape) * n_valid).astype(np.int64)
 
 
 class ShortestPathPolicy:

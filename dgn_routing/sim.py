@@ -181,21 +181,21 @@ class BatchedRoutingSim:
 
     def _inject(self, slots: np.ndarray) -> None:
         """Fill the slots with new packets born now (one draw per slot, in (b, p) order)."""
-        n = int(slots.sum())
+        bi, pi = np.nonzero(slots)  # row-major, so draws go in (b, p) order
+        n = bi.size
         if n == 0:
             return
         r = self.topology.n_routers
-        self.node[slots] = self.rng.integers(0, r, n)
-        self.target[slots] = self.rng.integers(0, r, n)
-        self.size[slots] = self.rng.random(n)
-        self.born[slots] = self.t
-        self.remaining[slots] = 0
-        self.link[slots] = -1
-        self.hops[slots] = 0
+        self.node[bi, pi] = self.rng.integers(0, r, n)
+        self.target[bi, pi] = self.rng.integers(0, r, n)
+        self.size[bi, pi] = self.rng.random(n)
+        self.born[bi, pi] = self.t
+        self.remaining[bi, pi] = 0
+        self.link[bi, pi] = -1
+        self.hops[bi, pi] = 0
         # serial numbers: the k-th packet ever injected into network b has id k
-        per_net = slots.sum(axis=1)
-        rank = np.cumsum(slots, axis=1) - 1
-        self.packet_id[slots] = (self.injected[:, None] + rank)[slots]
+        per_net = np.bincount(bi, minlength=self.batch)
+        self.packet_id[bi, pi] = self.injected[bi] + np.arange(n) - (np.cumsum(per_net) - per_net)[bi]
         self.injected += per_net
 
     @property
@@ -355,7 +355,8 @@ class BatchedRoutingSim:
             ok[order] = ok_sorted
         size_total = b * n_links
         flat_load += np.bincount(group[ok], weights=delta[ok], minlength=size_total)
-        flat_count += np.bincount(group[ok], weights=np.where(is_claim[ok], 1, -1), minlength=size_total).astype(np.int64)
+        flat_count += np.bincount(group[ok & is_claim], minlength=size_total)
+        flat_count -= np.bincount(group[~is_claim], minlength=size_total)
         flat_load[flat_count == 0] = 0.0  # no float residue on an empty link
         # claims in (ci, cp) order are the same row-major order as the events' claims
         return ok[is_claim]
