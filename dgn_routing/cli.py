@@ -249,6 +249,54 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from .train.dqn import ALGOS, DQNConfig, config_from, train
+
+    overrides = {}
+    for key in DQNConfig.keys():
+        value = getattr(args, key, None)
+        if value is not None:
+            overrides[key] = value
+    if args.config:
+        extra = load_params(args.config, DQNConfig.keys())
+        overrides = {**extra, **overrides}
+    if args.algo not in ALGOS:
+        raise UsageError(f"--algo {args.algo!r} is not a DQN algorithm; choose one of {', '.join(ALGOS)}")
+    cfg = config_from(args.preset, **overrides)
+    if cfg.steps < 1 or cfg.packets < 1 or cfg.envs < 1:
+        raise UsageError("--steps, --packets and --envs must be positive")
+    result = train(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    summary = {
+        "checkpoint": str(result.final_checkpoint),
+        "baseline_shortest_bl": {"mean_delay": result.baseline["mean_delay"], "throughput": result.baseline["throughput"]},
+        "final": result.history[-1] if result.history else None,
+        "matched_baseline_at": result.matched_at,
+    }
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate, parse_scenarios, write_report
+
+    policies = [p.strip() for p in args.policies.split(",") if p.strip()]
+    scenarios = parse_scenarios(args.scenarios)
+    for sc in scenarios:  # resolve everything before the long part starts
+        topo = load_topology(sc.topology, largest_component=True)
+        for p in policies:
+            make_policy(p, topo)
+    total = len(policies) * len(scenarios) * args.seeds
+    from tqdm import tqdm
+
+    with tqdm(total=total, desc="evaluate", unit="run", file=sys.stderr, delay=2.0, leave=False) as bar:
+        rows = evaluate(policies, scenarios, args.seeds, args.steps, args.warmup, args.batch,
+                        on_run=lambda _: bar.update(1))
+    paths = write_report(rows, args.out, title=args.title)
+    print(paths["md"].read_text())
+    print(f"wrote {paths['md']}, {paths['json']}, {paths['png']}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="dgn-routing", description="Decentralized packet routing with DGN.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -274,6 +322,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_topology)
 
+    p = sub.add_parser("train", help="train a learned router (DQN family); writes checkpoints and logs")
+    p.add_argument("--algo", required=True, help="dgn, dgn-r, dgn-m, dqn or commnet")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, log.csv, tb/, state/)")
+    p.add_argument("--preset", default="tuned", help="hyperparameters: tuned (default) or original")
+    p.add_argument("--config", help="ros__parameters file of training keys")
+    p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--topology", help="dgn20 (default), a file, a generator spec, or mix:LO-HI")
+    p.add_argument("--eval-topology", dest="eval_topology")
+    p.add_argument("--packets", type=positive_int)
+    p.add_argument("--steps", type=positive_int, help="simulator steps (each steps --envs networks)")
+    p.add_argument("--envs", type=positive_int, help="parallel networks (default 4)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--arrival", choices=ARRIVAL_RULES)
+    p.add_argument("--max-degree", dest="max_degree", type=positive_int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--minibatch", type=positive_int)
+    p.add_argument("--buffer-size", dest="buffer_size", type=positive_int)
+    p.add_argument("--learning-starts", dest="learning_starts", type=non_negative_int)
+    p.add_argument("--eval-every", dest="eval_every", type=positive_int)
+    p.add_argument("--eval-steps", dest="eval_steps", type=positive_int)
+    p.add_argument("--threads", type=positive_int)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="policies x scenarios x seeds: markdown table, JSON, bar plot")
+    p.add_argument("--policies", required=True, help="comma-separated, e.g. shortest-bl,dgn:dgn20")
+    p.add_argument("--scenarios", default="dgn20@20,dgn20@40,dgn20@60", help="TOPOLOGY@PACKETS, comma-separated")
+    p.add_argument("--seeds", type=positive_int, default=5)
+    p.add_argument("--steps", type=positive_int, default=3000)
+    p.add_argument("--warmup", type=non_negative_int, default=500)
+    p.add_argument("--batch", type=positive_int, default=2, help="networks per seed")
+    p.add_argument("--out", required=True, help="path stem: writes .md, .json and .png")
+    p.add_argument("--title", default="Evaluation")
+    p.set_defaults(func=cmd_evaluate)
+
     p = sub.add_parser("bench", help="speed benchmarks (results as JSON with --json)")
     p.add_argument("what", help="sim: observation + neighbourhoods + random actions + step")
     _add_run_options(p, policy=False)
@@ -290,7 +373,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.func(args)
     except UsageError as exc:
         print(f"dgn-routing: error: {str(exc).removeprefix('dgn-routing: ')}", file=sys.stderr)
-    except (TopologyError, ConfigError, ValueError) as exc:
+    except (TopologyError, ConfigError, ValueError) as exc:  # CheckpointError is a ValueError
         print(f"dgn-routing: error: {exc}", file=sys.stderr)
     except KeyboardInterrupt:
         print("dgn-routing: interrupted", file=sys.stderr)

@@ -67,6 +67,15 @@ def register(prefix: str, factory: PolicyFactory) -> None:
     _PREFIXES[prefix] = factory
 
 
+def _load_learned(argument: str, topology: Topology) -> Policy:
+    from .learned import load_policy  # torch is imported only when a learned policy is asked for
+
+    return load_policy(argument, topology)
+
+
+register("dgn", _load_learned)
+
+
 def make_policy(name: str, topology: Topology) -> Policy:
     """Resolve a policy name: a baseline, or ``<prefix>:<argument>`` of a registered kind."""
     if name == "random":

@@ -78,6 +78,9 @@ def run_policy(
         raise ValueError(f"warmup must be in 0..steps-1, got {warmup} for {steps} steps")
     if policy.ignores_capacity:
         scenario = scenario.with_(enforce_capacity=False)
+    spec = spec or getattr(policy, "spec", None)  # a learned policy observes with its own spec
+    if spec is not None and spec.neighbours != scenario.neighbours:
+        scenario = scenario.with_(neighbours=spec.neighbours)
     sim = BatchedRoutingSim(topology, scenario, batch=batch, seed=seed)
     rng = policy_rng(seed)
     for t in range(steps):

@@ -202,6 +202,25 @@ class BatchedRoutingSim:
     def in_transit(self) -> np.ndarray:
         return self.remaining > 0
 
+    _STATE = ("node", "target", "size", "born", "remaining", "link", "hops", "packet_id", "load", "count",
+              "_ghost_load", "_ghost_count", "injected", "delivered_total", "dropped_total")
+
+    def state(self) -> tuple[dict[str, np.ndarray], dict]:
+        """Arrays and the generator state that together restore this sim exactly
+        (for resuming training; saved without pickle)."""
+        arrays = {k: getattr(self, k).copy() for k in self._STATE}
+        arrays["t"] = np.array([self.t], np.int64)
+        return arrays, self.rng.bit_generator.state
+
+    def set_state(self, arrays: dict[str, np.ndarray], rng_state: dict) -> None:
+        for key in self._STATE:
+            current = getattr(self, key)
+            if arrays[key].shape != current.shape:
+                raise ValueError(f"sim state {key}: shape {arrays[key].shape}, expected {current.shape}")
+            current[...] = arrays[key]
+        self.t = int(arrays["t"][0])
+        self.rng.bit_generator.state = rng_state
+
     def accounting(self) -> dict[str, np.ndarray]:
         """Per-network counts that must satisfy injected = delivered + dropped + in flight."""
         transit = self.in_transit.sum(axis=1)

@@ -1,0 +1,161 @@
+"""Checkpoints: weights in safetensors plus a JSON sidecar, written atomically.
+
+``NAME.safetensors`` holds only tensors (no pickle, so loading a file from anywhere runs
+no code). ``NAME.json`` says what the weights are for: model config, observation spec
+(with its version), topology and scenario, training steps, metrics, and the SHA-256 of
+the weights file. Loading checks all of it and fails with a :class:`CheckpointError`
+naming the problem: missing sidecar, not a safetensors file, wrong shapes, NaN/inf,
+another observation spec version, a hash mismatch.
+
+Writes go to a temporary file in the same folder, are fsynced, then renamed, so a crash
+never leaves a half checkpoint under the final name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as st_load_bytes
+from safetensors.torch import save as st_save_bytes
+
+from .models import ModelConfig, RoutingQNet
+from .observation import OBS_VERSION, ObsSpec
+
+__all__ = [
+    "CheckpointError",
+    "atomic_write_bytes",
+    "save_checkpoint",
+    "load_checkpoint",
+    "tensors_from_bytes",
+    "validate_state_dict",
+    "checkpoint_paths",
+    "FORMAT",
+]
+
+FORMAT = "dgn_routing.checkpoint"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used, with a message naming the problem."""
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
+    """(weights, sidecar) for ``X``, ``X.safetensors`` or ``X.json``."""
+    path = Path(path)
+    stem = path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
+    return stem.with_name(stem.name + ".safetensors"), stem.with_name(stem.name + ".json")
+
+
+def save_checkpoint(path: str | Path, model: RoutingQNet, spec: ObsSpec, meta: dict[str, Any]) -> Path:
+    """Write weights then sidecar (the sidecar carries the weights' hash, so a reader can
+    tell a matching pair). Returns the weights path."""
+    weights_path, sidecar_path = checkpoint_paths(path)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    data = st_save_bytes(tensors)
+    sidecar = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "model": model.config.to_dict(),
+        "obs_spec": spec.to_dict(),
+        "sha256": hashlib.sha256(data).hexdigest(),
+        **meta,
+    }
+    atomic_write_bytes(weights_path, data)
+    atomic_write_bytes(sidecar_path, (json.dumps(sidecar, indent=2, sort_keys=True) + "\n").encode())
+    return weights_path
+
+
+def tensors_from_bytes(data: bytes, what: str = "weights") -> dict[str, torch.Tensor]:
+    """Parse safetensors bytes (never pickle); a clear error for anything else."""
+    try:
+        return st_load_bytes(data)
+    except (SafetensorError, Exception) as exc:  # the parser raises several types on garbage
+        raise CheckpointError(f"{what}: not a safetensors file ({type(exc).__name__})") from None
+
+
+def validate_state_dict(model: RoutingQNet, tensors: dict[str, torch.Tensor], what: str = "weights") -> None:
+    """Same keys, same shapes, finite values: or a CheckpointError naming the first problem."""
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    extra = sorted(set(tensors) - set(expected))
+    if missing or extra:
+        raise CheckpointError(f"{what}: tensors do not match the model (missing {missing[:3]}, unexpected {extra[:3]})")
+    for key, ref in expected.items():
+        t = tensors[key]
+        if tuple(t.shape) != tuple(ref.shape):
+            raise CheckpointError(f"{what}: {key} has shape {tuple(t.shape)}, the model needs {tuple(ref.shape)}")
+        if t.is_floating_point() and not torch.isfinite(t).all():
+            raise CheckpointError(f"{what}: {key} contains NaN or infinite values")
+
+
+def load_checkpoint(path: str | Path) -> tuple[RoutingQNet, ObsSpec, dict[str, Any]]:
+    """Load and validate a checkpoint; returns (model in eval mode, its spec, sidecar)."""
+    weights_path, sidecar_path = checkpoint_paths(path)
+    if not weights_path.is_file():
+        raise CheckpointError(f"checkpoint not found: {weights_path}")
+    if not sidecar_path.is_file():
+        raise CheckpointError(f"{weights_path.name}: its sidecar {sidecar_path.name} is missing")
+    try:
+        sidecar = json.loads(sidecar_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{sidecar_path.name}: not valid JSON ({exc})") from None
+    if not isinstance(sidecar, dict) or sidecar.get("format") != FORMAT:
+        raise CheckpointError(f"{sidecar_path.name}: not a dgn_routing checkpoint sidecar")
+    data = weights_path.read_bytes()
+    if sidecar.get("sha256") and hashlib.sha256(data).hexdigest() != sidecar["sha256"]:
+        raise CheckpointError(f"{weights_path.name}: content does not match the hash in its sidecar")
+    tensors = tensors_from_bytes(data, weights_path.name)
+    try:
+        config = ModelConfig(**sidecar["model"])
+        spec = ObsSpec(**sidecar["obs_spec"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{sidecar_path.name}: bad model or obs_spec entry ({exc})") from None
+    if spec.version != OBS_VERSION:
+        raise CheckpointError(
+            f"{weights_path.name}: observation spec version {spec.version}, this code builds version {OBS_VERSION}"
+        )
+    if config.n_features != spec.n_features or config.n_actions != spec.n_actions:
+        raise CheckpointError(f"{sidecar_path.name}: model input/output sizes do not match its observation spec")
+    model = RoutingQNet(config)
+    validate_state_dict(model, tensors, weights_path.name)
+    model.load_state_dict(tensors)
+    model.eval()
+    return model, spec, sidecar
+
+
+def numpy_rng_state(rng: np.random.Generator) -> dict:
+    return rng.bit_generator.state
+
+
+def set_numpy_rng_state(rng: np.random.Generator, state: dict) -> None:
+    rng.bit_generator.state = state

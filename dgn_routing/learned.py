@@ -1,0 +1,76 @@
+"""Learned policies: a Q network acting greedily, and the ``dgn:<name>`` resolver.
+
+``dgn:<name>`` loads a shipped checkpoint by name (``dgn:dgn20``, ``dgn:general``, see
+``dgn_routing/checkpoints/``) or a checkpoint path (``dgn:runs/x/final`` with or without
+``.safetensors``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import CheckpointError, load_checkpoint
+from .models import RoutingQNet
+from .observation import Observation, ObsSpec
+from .topology import Topology
+
+__all__ = ["QNetPolicy", "load_policy", "shipped_checkpoints", "resolve_checkpoint", "SHIPPED_DIR"]
+
+SHIPPED_DIR = Path(__file__).resolve().parent / "checkpoints"
+
+
+def shipped_checkpoints() -> list[str]:
+    return sorted(p.stem for p in SHIPPED_DIR.glob("*.safetensors"))
+
+
+def resolve_checkpoint(name: str) -> Path:
+    if not name:
+        raise CheckpointError(f"dgn: needs a checkpoint name or path (shipped: {', '.join(shipped_checkpoints())})")
+    if "/" not in name and not name.endswith((".safetensors", ".json")):
+        shipped = SHIPPED_DIR / f"{name}.safetensors"
+        if shipped.is_file():
+            return shipped
+        if not Path(name + ".safetensors").is_file() and not Path(name).is_file():
+            raise CheckpointError(
+                f"no shipped policy named {name!r} (shipped: {', '.join(shipped_checkpoints()) or 'none'}) "
+                "and no checkpoint file of that name"
+            )
+    return Path(name)
+
+
+def q_values(model: RoutingQNet, obs: Observation) -> torch.Tensor:
+    with torch.no_grad():
+        q, _ = model(
+            torch.from_numpy(obs.features),
+            torch.from_numpy(obs.neighbours),
+            torch.from_numpy(obs.neighbour_mask),
+            torch.from_numpy(obs.action_mask),
+        )
+    return q
+
+
+class QNetPolicy:
+    """Greedy actions of a Q network over the allowed actions."""
+
+    ignores_capacity = False
+
+    def __init__(self, model: RoutingQNet, spec: ObsSpec, name: str) -> None:
+        self.model, self.spec, self.name = model, spec, name
+
+    def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray:
+        return q_values(self.model, obs).argmax(dim=-1).numpy()
+
+
+def load_policy(name: str, topology: Topology) -> QNetPolicy:
+    path = resolve_checkpoint(name)
+    model, spec, sidecar = load_checkpoint(path)
+    try:
+        spec.check(topology, spec.neighbours)
+    except ValueError as exc:
+        raise CheckpointError(f"{path.name}: observation spec does not fit {topology.name}: {exc}") from None
+    policy = QNetPolicy(model, spec, f"dgn:{name}")
+    policy.sidecar = sidecar
+    return policy

@@ -1,0 +1,163 @@
+"""DGN and its ablations/baselines as one PyTorch module family.
+
+All share one weight set across packets (the paper's parameter sharing) and take the
+batch's arrays as they come from :mod:`dgn_routing.observation`:
+
+- ``features`` (N, P, F) float, ``neighbours`` (N, P, K) long, ``neighbour_mask``
+  (N, P, K) bool, ``action_mask`` (N, P, A) bool; N independent networks (or replay
+  records) of P packets.
+
+Kinds:
+
+- ``dgn``: encoder MLP (2 x hidden, ReLU); two relation layers of multi-head dot-product
+  attention over each packet's neighbourhood (itself + up to K neighbours; masked slots
+  are left out of the softmax, so any degree works); Q head on [encoder, layer 1, layer 2].
+  (``dgn-r`` is the same network trained with the temporal relation regulariser.)
+- ``dgn-m``: the relation layers average V over the neighbourhood instead of attending.
+- ``dqn``: encoder and Q head only, no communication.
+- ``commnet``: two communication layers ``h' = relu(W_h h + W_c mean(neighbours' h))``, Q
+  head on the last one (Sukhbaatar et al. 2016, over the same neighbourhoods).
+
+``forward`` returns (Q values with masked actions at -inf-like, attention weights per
+relation layer (N, P, heads, 1 + K), or empty for kinds without attention).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+__all__ = ["ModelConfig", "RoutingQNet", "MODEL_KINDS", "gather_neighbourhood", "MASKED_Q"]
+
+MODEL_KINDS = ("dgn", "dgn-m", "dqn", "commnet")
+MASKED_Q = -1e9  # Q of a disallowed action: never the argmax, finite so losses stay finite
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    kind: str = "dgn"
+    n_features: int = 20
+    n_actions: int = 4
+    hidden: int = 128
+    heads: int = 8
+    relation_layers: int = 2
+
+    def __post_init__(self) -> None:
+        if self.kind not in MODEL_KINDS:
+            raise ValueError(f"unknown model kind {self.kind!r}; choose one of {MODEL_KINDS}")
+        if self.hidden % self.heads:
+            raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def gather_neighbourhood(h: torch.Tensor, neighbours: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows of ``h`` (N, P, D) for each packet's neighbourhood, itself first:
+    (N, P, 1 + K, D) and the matching mask (N, P, 1 + K)."""
+    n, p, d = h.shape
+    k = neighbours.shape[2]
+    self_idx = torch.arange(p, device=h.device).view(1, p, 1).expand(n, p, 1)
+    idx = torch.cat([self_idx, neighbours], dim=2)  # (N, P, 1+K)
+    rows = torch.gather(h, 1, idx.reshape(n, p * (1 + k), 1).expand(n, p * (1 + k), d))
+    full_mask = torch.cat([torch.ones(n, p, 1, dtype=torch.bool, device=h.device), mask], dim=2)
+    return rows.view(n, p, 1 + k, d), full_mask
+
+
+class AttentionRelation(nn.Module):
+    """One DGN convolution: multi-head dot-product attention of each packet (query) over
+    its neighbourhood (keys/values), heads concatenated, then a dense ReLU layer."""
+
+    def __init__(self, hidden: int, heads: int, mean_kernel: bool = False) -> None:
+        super().__init__()
+        self.heads, self.dh = heads, hidden // heads
+        self.mean_kernel = mean_kernel
+        self.q = nn.Linear(hidden, hidden)
+        self.k = nn.Linear(hidden, hidden)
+        self.v = nn.Linear(hidden, hidden)
+        self.out = nn.Linear(hidden, hidden)
+
+    def forward(self, h, neighbours, mask):
+        n, p, d = h.shape
+        # project every packet once, then gather its neighbourhood's keys and values
+        # (the same maths as projecting the gathered rows, 1 + K times cheaper)
+        kv = torch.relu(torch.cat([self.k(h), self.v(h)], dim=-1))
+        rows, full_mask = gather_neighbourhood(kv, neighbours, mask)  # (N,P,1+K,2D)
+        v = rows[..., d:].reshape(n, p, -1, self.heads, self.dh)
+        if self.mean_kernel:
+            w = full_mask.float() / full_mask.float().sum(dim=2, keepdim=True)
+            attn = w.unsqueeze(2).expand(n, p, self.heads, w.shape[2])
+        else:
+            q = torch.relu(self.q(h)).view(n, p, 1, self.heads, self.dh)
+            k = rows[..., :d].reshape(n, p, -1, self.heads, self.dh)
+            scores = (q * k).sum(-1) / math.sqrt(self.dh)  # (N,P,1+K,H)
+            scores = scores.masked_fill(~full_mask.unsqueeze(-1), float("-inf"))
+            attn = torch.softmax(scores, dim=2).permute(0, 1, 3, 2)  # (N,P,H,1+K)
+        mixed = torch.einsum("nphk,npkhd->nphd", attn, v).reshape(n, p, d)
+        return torch.relu(self.out(mixed)), attn
+
+
+class CommRelation(nn.Module):
+    """CommNet step: own state plus the mean of the neighbours' states (self excluded)."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.h = nn.Linear(hidden, hidden)
+        self.c = nn.Linear(hidden, hidden, bias=False)
+
+    def forward(self, h, neighbours, mask):
+        rows, full_mask = gather_neighbourhood(h, neighbours, mask)
+        others = full_mask[:, :, 1:].float()
+        comm = (rows[:, :, 1:] * others.unsqueeze(-1)).sum(2) / others.sum(2, keepdim=True).clamp(min=1.0)
+        return torch.relu(self.h(h) + self.c(comm)), None
+
+
+class RoutingQNet(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config
+        self.encoder = nn.Sequential(
+            nn.Linear(c.n_features, c.hidden), nn.ReLU(), nn.Linear(c.hidden, c.hidden), nn.ReLU()
+        )
+        if c.kind in ("dgn", "dgn-m"):
+            layers = [AttentionRelation(c.hidden, c.heads, mean_kernel=c.kind == "dgn-m") for _ in range(c.relation_layers)]
+        elif c.kind == "commnet":
+            layers = [CommRelation(c.hidden) for _ in range(c.relation_layers)]
+        else:
+            layers = []
+        self.relations = nn.ModuleList(layers)
+        if c.kind in ("dgn", "dgn-m"):
+            head_in = c.hidden * (1 + len(layers))  # concatenation of every layer's output
+        else:
+            head_in = c.hidden
+        self.q_head = nn.Linear(head_in, c.n_actions)
+
+    def submodules(self) -> dict[str, nn.Module]:
+        """Named parts (encoder, each relation layer, Q head): the units of evolution's
+        per-module copy."""
+        parts: dict[str, nn.Module] = {"encoder": self.encoder}
+        for i, layer in enumerate(self.relations):
+            parts[f"relations.{i}"] = layer
+        parts["q_head"] = self.q_head
+        return parts
+
+    def forward(self, features, neighbours, neighbour_mask, action_mask, return_hidden: bool = False):
+        h = self.encoder(features)
+        outputs, attentions = [h], []
+        for layer in self.relations:
+            h, attn = layer(h, neighbours, neighbour_mask)
+            outputs.append(h)
+            if attn is not None:
+                attentions.append(attn)
+        if self.config.kind in ("dgn", "dgn-m"):
+            z = torch.cat(outputs, dim=-1)
+        else:
+            z = h
+        q = self.q_head(z).masked_fill(~action_mask, MASKED_Q)
+        if return_hidden:
+            return q, attentions, outputs
+        return q, attentions

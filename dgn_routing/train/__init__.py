@@ -1,0 +1,1 @@
+"""Training: DQN for the shared-weight models (dqn.py)."""

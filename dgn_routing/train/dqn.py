@@ -1,0 +1,466 @@
+"""DQN training of the shared-weight routing models (DGN, DGN-R, DGN-M, DQN, CommNet).
+
+One readable loop, CleanRL style: a dataclass of hyperparameters, the batched simulator
+filling a compact replay of network-steps, a target network with soft updates, an
+epsilon schedule, periodic greedy evaluation on held-out seeds against
+shortest-path-with-bandwidth-limit, TensorBoard with fixed tags plus a CSV, and
+checkpoints (safetensors + sidecar) that a resumed run continues exactly.
+
+TensorBoard tags: ``eval/delay``, ``eval/throughput``, ``train/reward``,
+``train/td_loss``, ``train/epsilon``, ``perf/steps_per_s`` (x axis: environment steps,
+i.e. network-steps summed over the parallel networks).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..checkpoint import CheckpointError, atomic_write_bytes, save_checkpoint, tensors_from_bytes
+from ..learned import QNetPolicy
+from ..models import ModelConfig, RoutingQNet
+from ..observation import ObsSpec, observe
+from ..policies import ShortestPathPolicy
+from ..replay import StepReplay
+from ..rollout import run_policy
+from ..sim import BatchedRoutingSim, Scenario
+from ..topology import Topology, TopologyError, load_topology, nearest_neighbour, random_regular, waxman
+
+__all__ = ["DQNConfig", "PRESETS", "ALGOS", "train", "TopologyPool", "TrainResult"]
+
+ALGOS = ("dgn", "dgn-r", "dgn-m", "dqn", "commnet")
+
+
+@dataclass
+class DQNConfig:
+    algo: str = "dgn"
+    topology: str = "dgn20"  # a topology spec, or mix:N1-N2 for generated graphs of 10..N routers
+    eval_topology: str = ""  # default: the training topology (dgn20 for a mix)
+    packets: int = 40
+    steps: int = 20000  # simulator steps; each steps every parallel network once
+    envs: int = 4  # parallel networks
+    seed: int = 0
+    arrival: str = "true"
+    neighbours: int = 3
+    max_degree: int = 0  # 0: the topology's; a mix needs a cap (default 6)
+    buffer_size: int = 200000  # records (network-steps)
+    minibatch: int = 16  # records per update (each holds all packets)
+    gamma: float = 0.98
+    tau: float = 0.01
+    lr: float = 1e-3
+    learning_starts: int = 500  # simulator steps before updates begin
+    train_every: int = 1
+    eps_start: float = 0.3
+    eps_decay: float = 0.98
+    eps_decay_every: int = 100
+    eps_min: float = 0.01
+    reg_lambda: float = 0.03  # DGN-R temporal relation regulariser weight
+    hidden: int = 128
+    heads: int = 8
+    eval_every: int = 2000
+    eval_steps: int = 800
+    eval_envs: int = 4
+    eval_seed: int = 1_000_003
+    topology_every: int = 500  # a mix draws new graphs this often
+    threads: int = 2
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+#: "original": the constants of the authors' code; "tuned" (the default): what we train with.
+PRESETS: dict[str, dict] = {
+    "original": dict(minibatch=10, lr=1e-4, learning_starts=2000, eps_start=0.6, eps_decay=0.996,
+                     eps_decay_every=100, eps_min=0.01, tau=0.01, gamma=0.98, buffer_size=200000, envs=1),
+    "tuned": {},
+}
+
+
+class TopologyPool:
+    """Seeded random graphs of varying size and degree for training models that generalise:
+    nearest-neighbour (degree cap 2..4), random regular (degree 3..4) and Waxman graphs of
+    ``lo``..``hi`` routers, largest component kept, max degree at most ``max_degree``."""
+
+    def __init__(self, lo: int, hi: int, max_degree: int, seed: int) -> None:
+        self.lo, self.hi, self.max_degree = lo, hi, max_degree
+        self.rng = np.random.default_rng([seed, 7])
+
+    def draw(self) -> Topology:
+        for _ in range(200):
+            n = int(self.rng.integers(self.lo, self.hi + 1))
+            kind = int(self.rng.integers(3))
+            s = int(self.rng.integers(2**31))
+            try:
+                if kind == 0:
+                    t = nearest_neighbour(n, int(self.rng.integers(2, 5)), s, largest_component=True)
+                elif kind == 1:
+                    d = int(self.rng.integers(3, 5))
+                    t = random_regular(n + (n * d) % 2, d, s, largest_component=True)
+                else:
+                    t = waxman(n, float(self.rng.uniform(0.3, 0.6)), float(self.rng.uniform(0.3, 0.6)), s,
+                               largest_component=True)
+            except TopologyError:
+                continue
+            if t.max_degree <= self.max_degree and t.n_routers >= max(4, self.lo // 2):
+                return t
+        raise TopologyError(f"could not draw a graph of {self.lo}..{self.hi} routers with degree <= {self.max_degree}")
+
+
+def parse_mix(spec: str) -> tuple[int, int] | None:
+    if not spec.startswith("mix:"):
+        return None
+    try:
+        lo, hi = (int(x) for x in spec[4:].split("-"))
+    except ValueError:
+        raise TopologyError(f"{spec!r}: expected mix:LO-HI, e.g. mix:12-40") from None
+    if not 4 <= lo <= hi:
+        raise TopologyError(f"{spec!r}: need 4 <= LO <= HI")
+    return lo, hi
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    final_checkpoint: Path
+    history: list[dict] = field(default_factory=list)
+    baseline: dict = field(default_factory=dict)
+    matched_at: dict | None = None
+
+
+def soft_update(target: torch.nn.Module, online: torch.nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for t, o in zip(target.parameters(), online.parameters()):
+            t.mul_(1.0 - tau).add_(o, alpha=tau)
+
+
+def attention_kl(p_next: torch.Tensor, p_now: torch.Tensor) -> torch.Tensor:
+    """KL(p_next || p_now) per packet and head, summed over the neighbourhood; masked
+    slots have probability 0 in both and contribute nothing."""
+    eps = 1e-8
+    return (p_next * (torch.log(p_next + eps) - torch.log(p_now + eps))).sum(-1).mean()
+
+
+class _Envs:
+    """The parallel networks: one batched sim on a fixed topology, or one sim per network
+    on graphs drawn from a pool (replaced every ``topology_every`` steps)."""
+
+    def __init__(self, cfg: DQNConfig, scenario: Scenario, spec: ObsSpec, fixed: Topology | None, pool: TopologyPool | None):
+        self.cfg, self.scenario, self.spec, self.pool = cfg, scenario, spec, pool
+        if fixed is not None:
+            self.sims = [BatchedRoutingSim(fixed, scenario, batch=cfg.envs, seed=cfg.seed)]
+        else:
+            self.sims = [BatchedRoutingSim(pool.draw(), scenario, batch=1, seed=cfg.seed * 1000 + i) for i in range(cfg.envs)]
+        self.generation = 0
+
+    def maybe_redraw(self, step: int) -> list[int]:
+        """Replace pool graphs on schedule; returns the env indices whose stream restarted."""
+        if self.pool is None or step == 0 or step % self.cfg.topology_every:
+            return []
+        self.generation += 1
+        seed = self.cfg.seed * 1000 + self.generation * self.cfg.envs
+        self.sims = [BatchedRoutingSim(self.pool.draw(), self.scenario, batch=1, seed=seed + i) for i in range(self.cfg.envs)]
+        return list(range(self.cfg.envs))
+
+    def observe(self):
+        obs = [observe(sim, self.spec) for sim in self.sims]
+        cat = lambda name: np.concatenate([getattr(o, name) for o in obs], axis=0)  # noqa: E731
+        return cat("features"), cat("neighbours"), cat("neighbour_mask"), cat("action_mask"), cat("degree")
+
+    def step(self, actions: np.ndarray):
+        out, start = [], 0
+        for sim in self.sims:
+            out.append(sim.step(actions[start : start + sim.batch]))
+            start += sim.batch
+        return (np.concatenate([r.rewards for r in out]), np.concatenate([r.done for r in out]),
+                np.concatenate([r.delivered for r in out]), np.concatenate([r.delays for r in out]))
+
+
+def _model_config(cfg: DQNConfig, spec: ObsSpec) -> ModelConfig:
+    kind = "dgn" if cfg.algo == "dgn-r" else cfg.algo
+    return ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=cfg.hidden, heads=cfg.heads)
+
+
+def _epsilon(cfg: DQNConfig, step: int) -> float:
+    return max(cfg.eps_min, cfg.eps_start * cfg.eps_decay ** (step // cfg.eps_decay_every))
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
+    out = {}
+    for i, (p, st) in enumerate(opt.state.items()):
+        for k, v in st.items():
+            out[f"{i}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
+    return out
+
+
+def _load_optimizer_tensors(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], tensors: dict) -> None:
+    for i, p in enumerate(params):
+        st = {k.split(".", 1)[1]: v for k, v in tensors.items() if k.split(".", 1)[0] == str(i)}
+        if st:
+            opt.state[p] = st
+
+
+def train(
+    cfg: DQNConfig,
+    out: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> TrainResult:
+    """Train ``cfg.algo`` and write checkpoints, logs and the learning curve under ``out``.
+
+    ``resume=True`` continues the run saved in ``out/state`` (the same config) exactly
+    where it stopped: weights, target, optimiser, replay, simulators and generators.
+    """
+    if cfg.algo not in ALGOS:
+        raise ValueError(f"unknown algo {cfg.algo!r}; DQN trains one of {ALGOS}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+
+    mix = parse_mix(cfg.topology)
+    fixed = None if mix else load_topology(cfg.topology)
+    max_degree = cfg.max_degree or (6 if mix else fixed.max_degree)
+    pool = TopologyPool(mix[0], mix[1], max_degree, cfg.seed) if mix else None
+    eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
+    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree if not mix else max_degree), neighbours=cfg.neighbours)
+    spec.check(eval_topo, cfg.neighbours)
+    scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
+
+    model = RoutingQNet(_model_config(cfg, spec))
+    target = RoutingQNet(model.config)
+    target.load_state_dict(model.state_dict())
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    envs = _Envs(cfg, scenario, spec, fixed, pool)
+    n_envs = cfg.envs
+    replay = StepReplay(cfg.buffer_size, cfg.packets, spec.n_features, cfg.neighbours, spec.max_degree)
+    rng = np.random.default_rng([cfg.seed, 3])
+    state_dir = out / "state"
+    start_step, wall_before, history, prev_idx = 0, 0.0, [], None
+    matched_at = None
+
+    eval_scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
+    eval_warmup = cfg.eval_steps // 5
+    baseline = run_policy(eval_topo, eval_scenario, ShortestPathPolicy(eval_topo), cfg.eval_steps, eval_warmup,
+                          cfg.eval_envs, cfg.eval_seed).as_dict()
+
+    if resume:
+        (start_step, wall_before, history, prev_idx, matched_at) = _load_state(
+            state_dir, cfg, model, target, opt, replay, envs, rng)
+        log(f"resumed {out} at step {start_step}")
+    else:
+        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(out / "tb"), purge_step=start_step * n_envs if resume else None)
+    csv_path = out / "log.csv"
+    columns = ["step", "env_steps", "wall_s", "epsilon", "reward", "td_loss", "steps_per_s", "delay", "throughput",
+               "delay_ci95", "throughput_ci95", "baseline_delay", "baseline_throughput"]
+    if not resume or not csv_path.exists():
+        with csv_path.open("w", newline="") as f:
+            csv.writer(f).writerow(columns)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=start_step, desc=cfg.algo, unit="step", file=sys.stderr, leave=False)
+    t0 = time.perf_counter()
+    reward_acc, loss_acc, n_loss, rate_t, rate_step = 0.0, 0.0, 0, time.perf_counter(), start_step
+    last_eval: dict = history[-1] if history else {}
+
+    def wall() -> float:
+        return wall_before + time.perf_counter() - t0
+
+    step = start_step
+    while step < cfg.steps:
+        restarted = envs.maybe_redraw(step)
+        if restarted:
+            prev_idx = None
+        feats, nbrs, nmask, amask, degree = envs.observe()
+        eps = _epsilon(cfg, step)
+        with torch.no_grad():
+            q, _ = model(torch.from_numpy(feats), torch.from_numpy(nbrs), torch.from_numpy(nmask), torch.from_numpy(amask))
+        greedy = q.argmax(-1).numpy()
+        explore = rng.random(greedy.shape) < eps
+        random_a = (rng.random(greedy.shape) * (degree + 1)).astype(np.int64)
+        actions = np.where(explore, random_a, greedy)
+        rewards, done, delivered, delays = envs.step(actions)
+        idx = replay.add(feats, nbrs, nmask, actions, rewards, done)
+        if prev_idx is not None:
+            replay.link(prev_idx, idx)
+        prev_idx = idx
+        reward_acc += float(rewards.mean())
+        step += 1
+
+        if step >= cfg.learning_starts and step % cfg.train_every == 0 and replay.valid().size:
+            loss = _update(cfg, model, target, opt, replay, rng)
+            loss_acc += loss
+            n_loss += 1
+            soft_update(target, model, cfg.tau)
+
+        if bar is not None:
+            bar.update(1)
+        if step % cfg.eval_every == 0 or step == cfg.steps:
+            now = time.perf_counter()
+            rate = (step - rate_step) * n_envs / max(now - rate_t, 1e-9)
+            rate_t, rate_step = now, step
+            model.eval()
+            ev = run_policy(eval_topo, eval_scenario, QNetPolicy(model, spec, cfg.algo), cfg.eval_steps, eval_warmup,
+                            cfg.eval_envs, cfg.eval_seed).as_dict()
+            model.train()
+            row = {
+                "step": step, "env_steps": step * n_envs, "wall_s": round(wall(), 2), "epsilon": eps,
+                "reward": reward_acc / cfg.eval_every, "td_loss": loss_acc / max(n_loss, 1), "steps_per_s": rate,
+                "delay": ev["mean_delay"], "throughput": ev["throughput"],
+                "delay_ci95": ev["ci95"]["mean_delay"], "throughput_ci95": ev["ci95"]["throughput"],
+                "baseline_delay": baseline["mean_delay"], "baseline_throughput": baseline["throughput"],
+            }
+            history.append(row)
+            last_eval = row
+            reward_acc, loss_acc, n_loss = 0.0, 0.0, 0
+            with csv_path.open("a", newline="") as f:
+                csv.writer(f).writerow([row[c] for c in columns])
+            x = row["env_steps"]
+            for tag, key in (("eval/delay", "delay"), ("eval/throughput", "throughput"), ("train/reward", "reward"),
+                             ("train/td_loss", "td_loss"), ("train/epsilon", "epsilon"), ("perf/steps_per_s", "steps_per_s")):
+                if row[key] is not None and not (isinstance(row[key], float) and math.isnan(row[key])):
+                    writer.add_scalar(tag, row[key], x)
+            writer.flush()
+            if matched_at is None and row["delay"] <= baseline["mean_delay"]:
+                matched_at = {"step": step, "env_steps": row["env_steps"], "wall_s": row["wall_s"], "delay": row["delay"]}
+            if bar is not None:
+                bar.set_postfix(delay=f"{row['delay']:.2f}", thr=f"{row['throughput']:.2f}",
+                                bl=f"{baseline['mean_delay']:.2f}")
+            meta = _meta(cfg, eval_topo, scenario, step, n_envs, wall(), row, baseline, matched_at)
+            save_checkpoint(out / "latest", model, spec, meta)
+            _save_state(state_dir, cfg, step, wall(), history, prev_idx, matched_at, model, target, opt, replay, envs, rng)
+    if bar is not None:
+        bar.close()
+    writer.close()
+    meta = _meta(cfg, eval_topo, scenario, step, n_envs, wall(), last_eval, baseline, matched_at)
+    final = save_checkpoint(out / "final", model, spec, meta)
+    (out / "summary.json").write_text(json.dumps({"baseline": baseline, "matched_at": matched_at,
+                                                  "history": history}, indent=2) + "\n")
+    return TrainResult(out, final, history, baseline, matched_at)
+
+
+def _meta(cfg, eval_topo, scenario, step, n_envs, wall_s, row, baseline, matched_at) -> dict:
+    return {
+        "algo": cfg.algo,
+        "topology": cfg.topology,
+        "eval_topology": eval_topo.name,
+        "scenario": {"packets": scenario.packets, "arrival": scenario.arrival, "neighbours": scenario.neighbours},
+        "training": {"steps": step, "env_steps": step * n_envs, "wall_s": round(wall_s, 2), "seed": cfg.seed,
+                     "config": asdict(cfg)},
+        "metrics": {"eval": row, "baseline_shortest_bl": {"mean_delay": baseline["mean_delay"],
+                                                         "throughput": baseline["throughput"]},
+                    "matched_baseline_at": matched_at},
+    }
+
+
+def _update(cfg: DQNConfig, model, target, opt, replay: StepReplay, rng: np.random.Generator) -> float:
+    s = replay.sample(cfg.minibatch, rng)
+    t = lambda a: torch.from_numpy(a)  # noqa: E731
+    q, attn = model(t(s.features), t(s.neighbours), t(s.neighbour_mask), t(s.action_mask))
+    q_taken = q.gather(-1, t(s.actions).unsqueeze(-1)).squeeze(-1)
+    with torch.no_grad():
+        q_next, _ = target(t(s.next_features), t(s.next_neighbours), t(s.next_neighbour_mask), t(s.next_action_mask))
+        y = t(s.rewards) + cfg.gamma * (1.0 - t(s.done).float()) * q_next.max(-1).values
+    loss = F.smooth_l1_loss(q_taken, y)
+    if cfg.algo == "dgn-r" and attn:
+        # top layer's attention at t+1 over step t's neighbourhood (held fixed), from the
+        # target network, against the online attention at t
+        with torch.no_grad():
+            _, attn_next = target(t(s.next_features), t(s.neighbours), t(s.neighbour_mask), t(s.next_action_mask))
+        loss = loss + cfg.reg_lambda * attention_kl(attn_next[-1], attn[-1])
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+    opt.step()
+    return float(loss.item())
+
+
+def _save_state(state_dir: Path, cfg, step, wall_s, history, prev_idx, matched_at, model, target, opt, replay, envs, rng):
+    """Everything a resumed run needs, without pickle: tensors in safetensors, arrays in
+    .npy files inside an uncompressed .npz (read back with allow_pickle=False), the rest JSON."""
+    from safetensors.torch import save as st_save
+
+    state_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(state_dir / "model.safetensors", st_save({k: v.contiguous() for k, v in model.state_dict().items()}))
+    atomic_write_bytes(state_dir / "target.safetensors", st_save({k: v.contiguous() for k, v in target.state_dict().items()}))
+    atomic_write_bytes(state_dir / "optimizer.safetensors", st_save(_optimizer_tensors(opt)))
+    arrays = {f"replay.{k}": v for k, v in replay.state_arrays().items()}
+    sim_rng = []
+    for i, sim in enumerate(envs.sims):
+        sim_arrays, sim_state = sim.state()
+        arrays.update({f"sim{i}.{k}": v for k, v in sim_arrays.items()})
+        arrays.update({f"topo{i}.edges": sim.topology.edges, f"topo{i}.lengths": sim.topology.lengths,
+                       f"topo{i}.positions": sim.topology.positions})
+        sim_rng.append(sim_state)
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(state_dir / "arrays.npz", buf.getvalue())
+    meta = {
+        "config": asdict(cfg), "step": step, "wall_s": wall_s, "history": history,
+        "prev_idx": None if prev_idx is None else [int(x) for x in prev_idx],
+        "matched_at": matched_at, "rng": rng.bit_generator.state, "sim_rng": sim_rng,
+        "pool_generation": envs.generation,
+        "pool_rng": envs.pool.rng.bit_generator.state if envs.pool is not None else None,
+        "topology_names": [sim.topology.name for sim in envs.sims],
+    }
+    atomic_write_bytes(state_dir / "state.json", (json.dumps(meta) + "\n").encode())
+
+
+def _load_state(state_dir: Path, cfg, model, target, opt, replay, envs, rng):
+    if not (state_dir / "state.json").is_file():
+        raise CheckpointError(f"nothing to resume: {state_dir / 'state.json'} does not exist")
+    meta = json.loads((state_dir / "state.json").read_text())
+    saved = meta["config"]
+    differs = {k: (saved.get(k), v) for k, v in asdict(cfg).items() if k != "steps" and saved.get(k) != v}
+    if differs:
+        raise CheckpointError(f"cannot resume with a different config: {differs}")
+    for name, module in (("model", model), ("target", target)):
+        tensors = tensors_from_bytes((state_dir / f"{name}.safetensors").read_bytes(), f"{name}.safetensors")
+        module.load_state_dict(tensors)
+    _load_optimizer_tensors(opt, list(model.parameters()),
+                            tensors_from_bytes((state_dir / "optimizer.safetensors").read_bytes(), "optimizer"))
+    with np.load(state_dir / "arrays.npz", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    replay.load_state_arrays({k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith("replay.")})
+    if envs.pool is not None:  # the graphs in use are restored as saved, later draws continue
+        envs.pool.rng.bit_generator.state = meta["pool_rng"]
+        envs.generation = meta["pool_generation"]
+        envs.sims = [
+            BatchedRoutingSim(
+                Topology(arrays[f"topo{i}.edges"], arrays[f"topo{i}.lengths"], arrays[f"topo{i}.positions"],
+                         name=meta["topology_names"][i]),
+                envs.scenario, batch=1, seed=0)
+            for i in range(len(envs.sims))
+        ]
+    for i, sim in enumerate(envs.sims):
+        sim.set_state({k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(f"sim{i}.")}, meta["sim_rng"][i])
+    rng.bit_generator.state = meta["rng"]
+    prev = None if meta["prev_idx"] is None else np.array(meta["prev_idx"], np.int64)
+    return meta["step"], meta["wall_s"], meta["history"], prev, meta["matched_at"]
+
+
+def config_from(preset: str = "tuned", **overrides) -> DQNConfig:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    return replace(DQNConfig(), **{**PRESETS[preset], **overrides})

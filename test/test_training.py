@@ -1,0 +1,91 @@
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dgn_routing.checkpoint import CheckpointError, load_checkpoint
+from dgn_routing.train.dqn import attention_kl, config_from, train
+
+
+def tiny(**kw):
+    base = dict(packets=10, steps=120, envs=2, hidden=32, heads=4, minibatch=4, buffer_size=500,
+                learning_starts=20, eval_every=60, eval_steps=60, eval_envs=1, threads=1)
+    return config_from(**{**base, **kw})
+
+
+def weights(path):
+    model, _, _ = load_checkpoint(path)
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+@pytest.mark.parametrize("algo", ["dgn", "dgn-r", "dgn-m", "dqn", "commnet"])
+def test_each_algo_trains_and_writes_checkpoint_and_logs(tmp_path, algo):
+    result = train(tiny(algo=algo, steps=60, eval_every=60), tmp_path / algo, progress=False)
+    _, spec, sidecar = load_checkpoint(result.final_checkpoint)
+    assert sidecar["algo"] == algo and sidecar["training"]["steps"] == 60
+    assert sidecar["training"]["env_steps"] == 120
+    rows = list(csv.DictReader(open(tmp_path / algo / "log.csv")))
+    assert [int(r["step"]) for r in rows] == [60]
+    assert float(rows[0]["td_loss"]) > 0 and rows[0]["baseline_delay"]
+    assert any((tmp_path / algo / "tb").iterdir())
+
+
+def test_resume_continues_the_same_run_exactly(tmp_path):
+    straight = train(tiny(steps=120), tmp_path / "straight", progress=False)
+    train(tiny(steps=60), tmp_path / "split", progress=False)
+    resumed = train(tiny(steps=120), tmp_path / "split", resume=True, progress=False)
+    a, b = weights(straight.final_checkpoint), weights(resumed.final_checkpoint)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    for key in ("delay", "throughput", "td_loss", "reward"):
+        np.testing.assert_array_equal([h[key] for h in straight.history], [h[key] for h in resumed.history])
+
+
+def test_resume_refuses_another_config(tmp_path):
+    train(tiny(steps=60), tmp_path / "r", progress=False)
+    with pytest.raises(CheckpointError, match="different config"):
+        train(tiny(steps=120, lr=0.5), tmp_path / "r", resume=True, progress=False)
+
+
+def test_same_seed_same_weights(tmp_path):
+    a = train(tiny(steps=60), tmp_path / "a", progress=False)
+    b = train(tiny(steps=60), tmp_path / "b", progress=False)
+    wa, wb = weights(a.final_checkpoint), weights(b.final_checkpoint)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_mix_of_generated_graphs_trains_and_resumes(tmp_path):
+    cfg = tiny(topology="mix:8-14", steps=60, topology_every=30, max_degree=6)
+    train(cfg, tmp_path / "mix", progress=False)
+    r = train(tiny(topology="mix:8-14", steps=90, topology_every=30, max_degree=6), tmp_path / "mix", resume=True,
+              progress=False)
+    _, spec, sidecar = load_checkpoint(r.final_checkpoint)
+    assert spec.max_degree == 6 and spec.router_ids == 0 and sidecar["eval_topology"] == "dgn20"
+
+
+def test_attention_kl_is_zero_for_equal_and_positive_otherwise():
+    p = torch.softmax(torch.randn(2, 3, 4, 5), dim=-1)
+    assert attention_kl(p, p).abs() < 1e-6
+    q = torch.softmax(torch.randn(2, 3, 4, 5), dim=-1)
+    assert attention_kl(q, p) > 0
+    # masked slots (probability 0 in both) add nothing
+    p0 = torch.cat([p, torch.zeros(2, 3, 4, 1)], dim=-1)
+    q0 = torch.cat([q, torch.zeros(2, 3, 4, 1)], dim=-1)
+    assert torch.allclose(attention_kl(q0, p0), attention_kl(q, p), atol=1e-6)
+
+
+def test_cli_train_then_simulate(tmp_path):
+    from conftest import run_cli
+
+    out = tmp_path / "cli"
+    proc = run_cli("train", "--algo", "dgn", "--packets", "10", "--steps", "40", "--envs", "1", "--out", str(out),
+                   "--eval-every", "40", "--eval-steps", "40", "--learning-starts", "10", "--minibatch", "2",
+                   "--buffer-size", "200", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["checkpoint"].endswith("final.safetensors")
+    proc = run_cli("simulate", "--policy", f"dgn:{out / 'final'}", "--packets", "10", "--steps", "50", "--json")
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli("train", "--algo", "ppo", "--out", str(out))
+    assert proc.returncode == 2 and "not a DQN algorithm" in proc.stderr
