@@ -88,3 +88,76 @@ def draw_steps(
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def draw_learning_curves(runs: dict[str, str | Path], out: str | Path, baseline: dict | None = None) -> Path:
+    """Delay, throughput and TD loss against environment steps for several training runs
+    (each a run folder with log.csv), on shared axes; the baseline as a dashed line."""
+    import csv
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for label, folder in runs.items():
+        rows = list(csv.DictReader(open(Path(folder) / "log.csv")))
+        if not rows:
+            continue
+        x = [float(r["env_steps"]) for r in rows]
+        for ax, key in zip(axes, ("delay", "throughput", "td_loss")):
+            y = [float(r[key]) if r[key] not in ("", "nan") else np.nan for r in rows]
+            ax.plot(x, y, marker="o", ms=3, label=label)
+        if baseline is None:
+            baseline = {"delay": float(rows[0]["baseline_delay"]), "throughput": float(rows[0]["baseline_throughput"])}
+    if baseline:
+        axes[0].axhline(baseline["delay"], ls="--", c="k", lw=1, label="shortest-bl")
+        axes[1].axhline(baseline["throughput"], ls="--", c="k", lw=1, label="shortest-bl")
+    for ax, label in zip(axes, ("mean delay (greedy eval)", "throughput (greedy eval)", "TD loss (secondary)")):
+        ax.set_xlabel("environment steps (network-steps, all parallel networks)")
+        ax.set_ylabel(label)
+    axes[2].set_yscale("log")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def draw_attention(topology: Topology, scenario: Scenario, policy, steps: int, seed: int, out: str | Path) -> Path:
+    """One step's top-layer attention of a DGN policy: every packet linked to the
+    neighbours it attends to, line width and opacity by the weight (mean over heads)."""
+    import torch
+
+    sim = BatchedRoutingSim(topology, scenario, batch=1, seed=seed)
+    rng = policy_rng(seed)
+    for _ in range(steps):
+        sim.step(policy.act(observe(sim, policy.spec), rng))
+    obs = observe(sim, policy.spec)
+    with torch.no_grad():
+        _, attn = policy.model(torch.from_numpy(obs.features), torch.from_numpy(obs.neighbours),
+                               torch.from_numpy(obs.neighbour_mask), torch.from_numpy(obs.action_mask))
+    if not attn:
+        raise ValueError(f"{policy.name} has no attention to draw")
+    w = attn[-1][0].mean(dim=1).numpy()  # (P, 1+K)
+    fig, ax = plt.subplots(figsize=(8, 7))
+    draw_network(ax, sim, f"{topology.name}: top-layer attention at step {sim.t}, policy {policy.name}")
+    pp = packet_positions(sim)
+    segs, widths, alphas = [], [], []
+    for i in range(scenario.packets):
+        for k in range(obs.neighbours.shape[2]):
+            if obs.neighbour_mask[0, i, k]:
+                j = obs.neighbours[0, i, k]
+                segs.append([pp[i], pp[j]])
+                widths.append(0.5 + 5 * w[i, 1 + k])
+                alphas.append(min(1.0, 0.15 + w[i, 1 + k]))
+    if segs:
+        colors = [(0.5, 0.0, 0.6, a) for a in alphas]
+        ax.add_collection(LineCollection(segs, linewidths=widths, colors=colors, zorder=5))
+    self_w = w[:, 0]
+    ax.scatter(pp[:, 0], pp[:, 1], s=20 + 120 * self_w, facecolors="none", edgecolors="#7b1fa2", zorder=6,
+               label="ring: weight on itself")
+    ax.legend(loc="lower right", fontsize=8)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

@@ -1,7 +1,8 @@
 """Rule-based routing policies and the policy registry.
 
 A policy maps an :class:`~dgn_routing.observation.Observation` of a batch to actions of
-shape (B, P). Learned policies (``dgn:<name>``) register through :func:`register` so the
+shape (B, P). A policy that learns while it routes (Q-routing) may also define
+``before_step(sim)`` and ``after_step(sim, result)``; the rollout calls them. Learned policies (``dgn:<name>``) register through :func:`register` so the
 CLI, evaluation and the ROS nodes resolve every policy by the same name.
 """
 
@@ -73,7 +74,14 @@ def _load_learned(argument: str, topology: Topology) -> Policy:
     return load_policy(argument, topology)
 
 
+def _load_q_routing(argument: str, topology: Topology) -> Policy:
+    from .train.q_routing import load_q_policy
+
+    return load_q_policy(argument, topology)
+
+
 register("dgn", _load_learned)
+register("q-routing", _load_q_routing)
 
 
 def make_policy(name: str, topology: Topology) -> Policy:
@@ -83,7 +91,7 @@ def make_policy(name: str, topology: Topology) -> Policy:
     if name in ("shortest", "shortest-bl"):
         return ShortestPathPolicy(topology, bandwidth_limit=name == "shortest-bl")
     prefix, sep, arg = name.partition(":")
-    if sep and prefix in _PREFIXES:
+    if prefix in _PREFIXES and (sep or prefix == "q-routing"):
         return _PREFIXES[prefix](arg, topology)
-    known = list(BASELINES) + [f"{p}:<name>" for p in _PREFIXES]
+    known = list(BASELINES) + ["q-routing"] + [f"{p}:<name>" for p in _PREFIXES]
     raise ValueError(f"unknown policy {name!r}; choose one of: {', '.join(known)}")

@@ -107,16 +107,20 @@ class StepReplay:
             nf, nnb, nmask, nam,
         )
 
+    _ARRAYS = ("features", "neighbours", "actions", "rewards", "done", "next_index")
+
     def state_arrays(self) -> dict[str, np.ndarray]:
-        """Everything needed to restore the buffer (saved without pickle)."""
-        meta = np.array([self.cursor, self.size], np.int64)
-        return {"features": self.features, "neighbours": self.neighbours, "actions": self.actions,
-                "rewards": self.rewards, "done": self.done, "next_index": self.next_index, "meta": meta}
+        """The filled part of the buffer and its cursor (saved without pickle)."""
+        meta = np.array([self.cursor, self.size, self.capacity], np.int64)
+        return {**{k: getattr(self, k)[: self.size] for k in self._ARRAYS}, "meta": meta}
 
     def load_state_arrays(self, arrays: dict[str, np.ndarray]) -> None:
-        for key in ("features", "neighbours", "actions", "rewards", "done", "next_index"):
+        cursor, size, capacity = (int(x) for x in arrays["meta"])
+        if capacity != self.capacity:
+            raise ValueError(f"replay: saved capacity {capacity}, this run has {self.capacity}")
+        for key in self._ARRAYS:
             target = getattr(self, key)
-            if arrays[key].shape != target.shape:
-                raise ValueError(f"replay {key}: saved shape {arrays[key].shape}, expected {target.shape}")
-            target[...] = arrays[key]
-        self.cursor, self.size = (int(x) for x in arrays["meta"])
+            if arrays[key].shape[1:] != target.shape[1:] or arrays[key].shape[0] != size:
+                raise ValueError(f"replay {key}: saved shape {arrays[key].shape} does not fit {target.shape}")
+            target[:size] = arrays[key]
+        self.cursor, self.size = cursor, size

@@ -86,7 +86,12 @@ def run_policy(
     for t in range(steps):
         if t == warmup:
             sim.stats.reset()
-        sim.step(policy.act(observe(sim, spec), rng))
+        before, after = getattr(policy, "before_step", None), getattr(policy, "after_step", None)
+        if before is not None:
+            before(sim)
+        result = sim.step(policy.act(observe(sim, spec), rng))
+        if after is not None:
+            after(sim, result)
         if on_step is not None:
             on_step(t + 1)
     acc = sim.accounting()

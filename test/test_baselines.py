@@ -60,3 +60,46 @@ def test_mean_ci_uses_student_t():
     assert math.isnan(mean_ci(np.array([2.0]))[1])
     assert mean_ci(np.array([np.nan, 1.0, 3.0]))[0] == 2.0
     assert t_quantile_975(100) == 1.96
+
+
+def test_q_routing_learns_online_and_saves_its_table(tmp_path):
+    from dgn_routing.train.q_routing import QRoutingPolicy, load_q_policy, save_q_table
+
+    topo = dgn20()
+    policy = make_policy("q-routing", topo)
+    start = policy.q.copy()
+    r = run_policy(topo, Scenario(40), policy, steps=1500, warmup=300, batch=2, seed=3).as_dict()
+    assert r["delivered"] > 0 and r["injected"] == r["delivered"] + r["in_flight"]
+    changed = np.abs(policy.q - start) > 1e-9
+    assert changed.any()  # estimates moved with the congestion it saw
+    valid = topo.link_of >= 0
+    assert (policy.q[:, :, ~valid.any(axis=0)] >= 1e5).all() if (~valid).any() else True
+    path = save_q_table(tmp_path / "qr", policy, {"steps": 1500})
+    loaded = make_policy(f"q-routing:{path}", topo)
+    assert np.allclose(loaded.q, policy.q.astype(np.float32))
+    from dgn_routing.topology import load_topology
+    from dgn_routing.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match="not for"):
+        load_q_policy(str(path), load_topology("regular:n=20,degree=3,seed=0"))
+    assert isinstance(loaded, QRoutingPolicy)
+
+
+def test_q_routing_update_follows_the_rule():
+    """One packet, line 0-(2)-1-(1)-2, target 2: after it leaves router 1 after waiting 0
+    steps, Q[1, 2, slot to 2] moves eta of the way to (1 + 1) + 0."""
+    from dgn_routing.sim import BatchedRoutingSim
+    from dgn_routing.topology import Topology
+    from dgn_routing.train.q_routing import QRoutingPolicy
+    from dgn_routing.observation import observe
+
+    topo = Topology([(0, 1), (1, 2)], [2, 1], [(0, 0), (0.5, 0), (1, 0)])
+    policy = QRoutingPolicy(topo, eta=0.5)
+    policy.q[1, 2, 1] = 10.0  # router 1's slot 1 leads to 2
+    policy.q[1, 2, 0] = 50.0  # and looks better than going back to 0
+    sim = BatchedRoutingSim(topo, Scenario(1), seed=0)
+    sim.node[0, 0], sim.target[0, 0] = 1, 2
+    policy.before_step(sim)
+    sim_result = sim.step(policy.act(observe(sim), np.random.default_rng(0)))
+    policy.after_step(sim, sim_result)
+    assert policy.q[1, 2, 1] == pytest.approx(10.0 + 0.5 * (2.0 - 10.0))

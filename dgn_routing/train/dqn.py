@@ -65,6 +65,8 @@ class DQNConfig:
     eps_decay_every: int = 100
     eps_min: float = 0.01
     reg_lambda: float = 0.03  # DGN-R temporal relation regulariser weight
+    shaping: float = 0.5  # potential-based shaping weight c: phi = -c * steps-to-target (0 = off)
+    double_q: bool = True  # next action by the online network, valued by the target network
     hidden: int = 128
     heads: int = 8
     eval_every: int = 2000
@@ -82,7 +84,8 @@ class DQNConfig:
 #: "original": the constants of the authors' code; "tuned" (the default): what we train with.
 PRESETS: dict[str, dict] = {
     "original": dict(minibatch=10, lr=1e-4, learning_starts=2000, eps_start=0.6, eps_decay=0.996,
-                     eps_decay_every=100, eps_min=0.01, tau=0.01, gamma=0.98, buffer_size=200000, envs=1),
+                     eps_decay_every=100, eps_min=0.01, tau=0.01, gamma=0.98, buffer_size=200000, envs=1,
+                     shaping=0.0, double_q=False),
     "tuned": {},
 }
 
@@ -307,7 +310,7 @@ def train(
         step += 1
 
         if step >= cfg.learning_starts and step % cfg.train_every == 0 and replay.valid().size:
-            loss = _update(cfg, model, target, opt, replay, rng)
+            loss = _update(cfg, model, target, opt, replay, rng, spec)
             loss_acc += loss
             n_loss += 1
             soft_update(target, model, cfg.tau)
@@ -340,8 +343,11 @@ def train(
                 if row[key] is not None and not (isinstance(row[key], float) and math.isnan(row[key])):
                     writer.add_scalar(tag, row[key], x)
             writer.flush()
-            if matched_at is None and row["delay"] <= baseline["mean_delay"]:
-                matched_at = {"step": step, "env_steps": row["env_steps"], "wall_s": row["wall_s"], "delay": row["delay"]}
+            # "matched" needs both: a lower delay alone can hide packets that never arrive
+            if (matched_at is None and row["delay"] <= baseline["mean_delay"]
+                    and row["throughput"] >= baseline["throughput"]):
+                matched_at = {"step": step, "env_steps": row["env_steps"], "wall_s": row["wall_s"],
+                              "delay": row["delay"], "throughput": row["throughput"]}
             if bar is not None:
                 bar.set_postfix(delay=f"{row['delay']:.2f}", thr=f"{row['throughput']:.2f}",
                                 bl=f"{baseline['mean_delay']:.2f}")
@@ -372,14 +378,34 @@ def _meta(cfg, eval_topo, scenario, step, n_envs, wall_s, row, baseline, matched
     }
 
 
-def _update(cfg: DQNConfig, model, target, opt, replay: StepReplay, rng: np.random.Generator) -> float:
+def _potential(features: torch.Tensor, spec: ObsSpec, weight: float) -> torch.Tensor:
+    """-weight * (remaining transit steps + shortest distance to the target), read back
+    from the own-state features (columns 1 and 3)."""
+    return -weight * (features[..., 1] * spec.length_scale + features[..., 3] * spec.dist_scale)
+
+
+def _update(cfg: DQNConfig, model, target, opt, replay: StepReplay, rng: np.random.Generator, spec: ObsSpec) -> float:
     s = replay.sample(cfg.minibatch, rng)
     t = lambda a: torch.from_numpy(a)  # noqa: E731
     q, attn = model(t(s.features), t(s.neighbours), t(s.neighbour_mask), t(s.action_mask))
     q_taken = q.gather(-1, t(s.actions).unsqueeze(-1)).squeeze(-1)
+    not_done = 1.0 - t(s.done).float()
     with torch.no_grad():
-        q_next, _ = target(t(s.next_features), t(s.next_neighbours), t(s.next_neighbour_mask), t(s.next_action_mask))
-        y = t(s.rewards) + cfg.gamma * (1.0 - t(s.done).float()) * q_next.max(-1).values
+        next_inputs = (t(s.next_features), t(s.next_neighbours), t(s.next_neighbour_mask), t(s.next_action_mask))
+        q_next, _ = target(*next_inputs)
+        if cfg.double_q:
+            best = model(*next_inputs)[0].argmax(-1, keepdim=True)
+            v_next = q_next.gather(-1, best).squeeze(-1)
+        else:
+            v_next = q_next.max(-1).values
+        reward = t(s.rewards)
+        if cfg.shaping:
+            # potential-based shaping (Ng et al. 1999) keeps the optimal policy: r + g*phi(s') - phi(s),
+            # phi = -c * (transit steps left + shortest distance to target), 0 once delivered
+            phi = _potential(t(s.features), spec, cfg.shaping)
+            phi_next = _potential(t(s.next_features), spec, cfg.shaping) * not_done
+            reward = reward + cfg.gamma * phi_next - phi
+        y = reward + cfg.gamma * not_done * v_next
     loss = F.smooth_l1_loss(q_taken, y)
     if cfg.algo == "dgn-r" and attn:
         # top layer's attention at t+1 over step t's neighbourhood (held fixed), from the
