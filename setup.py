@@ -11,6 +11,8 @@ setup(
     version="0.1.0",
     description="Decentralized packet routing with DGN multi-agent RL, run as ROS 2 nodes",
     packages=find_packages(exclude=["test", "test.*", "benchmarks"]),
+    # the shipped pretrained policies (dgn:dgn20, dgn:general): safetensors + JSON sidecar
+    package_data={package_name: ["checkpoints/*.safetensors", "checkpoints/*.json", "checkpoints/*.md"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
@@ -27,6 +29,8 @@ setup(
         "gymnasium>=0.29",
         # exact pin: a newer or open range pulls a multi-GB CUDA build
         "torch==2.13.0",
+        "safetensors>=0.4",
+        "tensorboard>=2.14",
     ],
     extras_require={"test": ["pytest>=8"]},
     zip_safe=True,

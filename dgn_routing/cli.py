@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
 from typing import Any, Sequence
 
 from .config import ConfigError, load_params
@@ -260,8 +261,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.config:
         extra = load_params(args.config, DQNConfig.keys())
         overrides = {**extra, **overrides}
+    if args.algo == "q-routing":
+        from .train.q_routing import train_q_routing
+
+        cfg = config_from(args.preset, **overrides)
+        summary = train_q_routing(load_topology(cfg.topology), cfg.packets, cfg.steps, cfg.envs, cfg.seed, args.out)
+        print(json.dumps(summary, indent=2))
+        return 0
     if args.algo not in ALGOS:
-        raise UsageError(f"--algo {args.algo!r} is not a DQN algorithm; choose one of {', '.join(ALGOS)}")
+        raise UsageError(f"--algo {args.algo!r} is not a DQN algorithm; choose one of {', '.join(ALGOS)}, q-routing")
     cfg = config_from(args.preset, **overrides)
     if cfg.steps < 1 or cfg.packets < 1 or cfg.envs < 1:
         raise UsageError("--steps, --packets and --envs must be positive")
@@ -294,6 +302,28 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     paths = write_report(rows, args.out, title=args.title)
     print(paths["md"].read_text())
     print(f"wrote {paths['md']}, {paths['json']}, {paths['png']}", file=sys.stderr)
+    return 0
+
+
+def cmd_figure(args: argparse.Namespace) -> int:
+    from . import figures
+
+    if args.kind == "curves":
+        runs = {}
+        for item in (args.runs or "").split(","):
+            label, sep, folder = item.partition("=")
+            if not sep or not (Path(folder) / "log.csv").is_file():
+                raise UsageError(f"--runs item {item!r}: expected LABEL=RUN_FOLDER with a log.csv")
+            runs[label] = folder
+        out = figures.draw_learning_curves(runs, args.out)
+    elif args.kind == "attention":
+        v = _resolve(args)
+        topo = _topology(v)
+        policy = make_policy(v["policy"], topo)
+        out = figures.draw_attention(topo, _scenario(v), policy, v["steps"], v["seed"], args.out)
+    else:
+        raise UsageError(f"unknown figure {args.kind!r}; available: curves, attention")
+    print(f"wrote {out}")
     return 0
 
 
@@ -356,6 +386,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="path stem: writes .md, .json and .png")
     p.add_argument("--title", default="Evaluation")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("figure", help="curves: learning curves of runs; attention: one step of a DGN's attention")
+    p.add_argument("kind", help="curves | attention")
+    p.add_argument("--runs", help="curves: LABEL=RUN_FOLDER,... (folders written by train)")
+    p.add_argument("--out", required=True)
+    _add_run_options(p)
+    p.set_defaults(func=cmd_figure)
 
     p = sub.add_parser("bench", help="speed benchmarks (results as JSON with --json)")
     p.add_argument("what", help="sim: observation + neighbourhoods + random actions + step")

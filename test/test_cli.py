@@ -112,3 +112,20 @@ def test_topology_command_reports_rules(zoo):
     assert proc.returncode == 0, proc.stderr
     info = json.loads(proc.stdout)
     assert any("self-loop" in n for n in info["notes"])
+
+
+def test_evaluate_writes_table_json_and_plot(tmp_path):
+    out = tmp_path / "eval"
+    proc = run_cli("evaluate", "--policies", "random,shortest-bl", "--scenarios", "dgn20@10,regular:n=12,degree=3,seed=1@8",
+                   "--seeds", "3", "--steps", "200", "--warmup", "50", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    md = (tmp_path / "eval.md").read_text()
+    assert "| dgn20@10 | shortest-bl |" in md and "regular:n=12,degree=3,seed=1@8" in md
+    rows = json.loads((tmp_path / "eval.json").read_text())
+    assert len(rows) == 4 and all(len(r["per_seed_delay"]) == 3 and r["accounted"] for r in rows)
+    bl = next(r for r in rows if r["scenario"] == "dgn20@10" and r["policy"] == "shortest-bl")
+    rnd = next(r for r in rows if r["scenario"] == "dgn20@10" and r["policy"] == "random")
+    assert bl["mean_delay"] < rnd["mean_delay"]
+    assert (tmp_path / "eval.png").read_bytes()[:4] == b"\x89PNG"
+    bad = run_cli("evaluate", "--policies", "nope", "--out", str(out))
+    assert bad.returncode == 2 and "unknown policy 'nope'" in bad.stderr

@@ -89,3 +89,23 @@ def test_cli_train_then_simulate(tmp_path):
     assert proc.returncode == 0, proc.stderr
     proc = run_cli("train", "--algo", "ppo", "--out", str(out))
     assert proc.returncode == 2 and "not a DQN algorithm" in proc.stderr
+
+
+def test_guide_actions_are_shortest_path_with_wait():
+    from dgn_routing.observation import ObsSpec, observe
+    from dgn_routing.sim import BatchedRoutingSim, Scenario
+    from dgn_routing.topology import load_topology
+    from dgn_routing.train.dqn import _guide_actions
+
+    topo = load_topology("waxman:n=30,alpha=0.4,beta=0.4,seed=0")
+    sim = BatchedRoutingSim(topo, Scenario(60), batch=3, seed=1)
+    spec = ObsSpec(max_degree=topo.max_degree + 1)
+    for _ in range(30):
+        sim.step(topo.next_action[sim.node, sim.target])
+    o = observe(sim, spec)
+    expected = topo.next_action[sim.node, sim.target]
+    load = np.take_along_axis(o.slot_load, np.maximum(expected - 1, 0)[..., None], -1)[..., 0]
+    expected = np.where(load + sim.size > 1.0, 0, expected)
+    got = _guide_actions(o.features, spec)
+    assert np.array_equal(got, expected)
+    assert (got == 0).any() and (got > 0).any()

@@ -18,6 +18,9 @@ Kinds:
 - ``commnet``: two communication layers ``h' = relu(W_h h + W_c mean(neighbours' h))``, Q
   head on the last one (Sukhbaatar et al. 2016, over the same neighbourhoods).
 
+With ``allow_stay=False`` action 0 (stay) is masked: the packet always asks for a link
+and waits only when the simulator refuses it (a full link).
+
 ``forward`` returns (Q values with masked actions at -inf-like, attention weights per
 relation layer (N, P, heads, 1 + K), or empty for kinds without attention).
 """
@@ -44,6 +47,7 @@ class ModelConfig:
     hidden: int = 128
     heads: int = 8
     relation_layers: int = 2
+    allow_stay: bool = True  # False: the policy never idles on purpose; it waits only when refused
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -146,6 +150,9 @@ class RoutingQNet(nn.Module):
         return parts
 
     def forward(self, features, neighbours, neighbour_mask, action_mask, return_hidden: bool = False):
+        if not self.config.allow_stay:  # every router has a link, so one action always remains
+            action_mask = action_mask.clone()
+            action_mask[..., 0] = False
         h = self.encoder(features)
         outputs, attentions = [h], []
         for layer in self.relations:

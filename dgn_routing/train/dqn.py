@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from ..checkpoint import CheckpointError, atomic_write_bytes, save_checkpoint, tensors_from_bytes
 from ..learned import QNetPolicy
 from ..models import ModelConfig, RoutingQNet
-from ..observation import ObsSpec, observe
+from ..observation import OWN_FEATURES, SLOT_FEATURES, ObsSpec, observe
 from ..policies import ShortestPathPolicy
 from ..replay import StepReplay
 from ..rollout import run_policy
@@ -66,6 +66,9 @@ class DQNConfig:
     eps_min: float = 0.01
     reg_lambda: float = 0.03  # DGN-R temporal relation regulariser weight
     shaping: float = 0.5  # potential-based shaping weight c: phi = -c * steps-to-target (0 = off)
+    allow_stay: bool = False  # the tuned policy never idles on purpose (waits only when refused)
+    guide: float = 0.0  # share of decisions taken by the shortest-path rule at the start ...
+    guide_steps: int = 5000  # ... decaying linearly to 0 over these steps
     double_q: bool = True  # next action by the online network, valued by the target network
     hidden: int = 128
     heads: int = 8
@@ -85,7 +88,7 @@ class DQNConfig:
 PRESETS: dict[str, dict] = {
     "original": dict(minibatch=10, lr=1e-4, learning_starts=2000, eps_start=0.6, eps_decay=0.996,
                      eps_decay_every=100, eps_min=0.01, tau=0.01, gamma=0.98, buffer_size=200000, envs=1,
-                     shaping=0.0, double_q=False),
+                     shaping=0.0, double_q=False, guide=0.0, allow_stay=True),
     "tuned": {},
 }
 
@@ -191,7 +194,8 @@ class _Envs:
 
 def _model_config(cfg: DQNConfig, spec: ObsSpec) -> ModelConfig:
     kind = "dgn" if cfg.algo == "dgn-r" else cfg.algo
-    return ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=cfg.hidden, heads=cfg.heads)
+    return ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=cfg.hidden, heads=cfg.heads,
+                       allow_stay=cfg.allow_stay)
 
 
 def _epsilon(cfg: DQNConfig, step: int) -> float:
@@ -298,9 +302,16 @@ def train(
         with torch.no_grad():
             q, _ = model(torch.from_numpy(feats), torch.from_numpy(nbrs), torch.from_numpy(nmask), torch.from_numpy(amask))
         greedy = q.argmax(-1).numpy()
-        explore = rng.random(greedy.shape) < eps
-        random_a = (rng.random(greedy.shape) * (degree + 1)).astype(np.int64)
-        actions = np.where(explore, random_a, greedy)
+        u = rng.random(greedy.shape)
+        if cfg.allow_stay:
+            random_a = (rng.random(greedy.shape) * (degree + 1)).astype(np.int64)
+        else:
+            random_a = 1 + (rng.random(greedy.shape) * degree).astype(np.int64)
+        actions = np.where(u < eps, random_a, greedy)
+        p_guide = cfg.guide * max(0.0, 1.0 - step / cfg.guide_steps) if cfg.guide_steps else 0.0
+        if p_guide:
+            guided = (u >= eps) & (u < eps + p_guide)
+            actions = np.where(guided, _guide_actions(feats, spec, wait_when_full=cfg.allow_stay), actions)
         rewards, done, delivered, delays = envs.step(actions)
         idx = replay.add(feats, nbrs, nmask, actions, rewards, done)
         if prev_idx is not None:
@@ -376,6 +387,20 @@ def _meta(cfg, eval_topo, scenario, step, n_envs, wall_s, row, baseline, matched
                                                          "throughput": baseline["throughput"]},
                     "matched_baseline_at": matched_at},
     }
+
+
+def _guide_actions(features: np.ndarray, spec: ObsSpec, wait_when_full: bool = True) -> np.ndarray:
+    """Shortest path (waiting while its link looks full, if asked): read from the features
+    alone (the on-shortest-path flag and the load of each slot), so it works on any graph."""
+    base = OWN_FEATURES
+    slots = features[..., base : base + SLOT_FEATURES * spec.max_degree].reshape(*features.shape[:-1], spec.max_degree, SLOT_FEATURES)
+    on_path = slots[..., 4] > 0.5
+    a = np.where(on_path.any(-1), 1 + on_path.argmax(-1), 0)
+    if not wait_when_full:
+        return a
+    load = np.take_along_axis(slots[..., 1], np.maximum(a - 1, 0)[..., None], -1)[..., 0]
+    full = load + features[..., 2] > 1.0
+    return np.where((a > 0) & ~full, a, 0)
 
 
 def _potential(features: torch.Tensor, spec: ObsSpec, weight: float) -> torch.Tensor:

@@ -143,3 +143,23 @@ def load_q_policy(name: str, topology: Topology) -> QRoutingPolicy:
     if not np.isfinite(q).all():
         raise CheckpointError(f"{weights.name}: Q table contains NaN or infinite values")
     return QRoutingPolicy(topology, q=q, eta=float(meta.get("eta", 0.5)), name=f"q-routing:{name}")
+
+
+def train_q_routing(topology: Topology, packets: int, steps: int, envs: int, seed: int, out: str | Path,
+                    eta: float = 0.5, epsilon: float = 0.05, eval_steps: int = 800, eval_seed: int = 1_000_003) -> dict:
+    """Route (and learn) for ``steps`` steps on ``envs`` networks with a little exploration,
+    then evaluate the table on held-out seeds (still learning online, as Q-routing does)
+    and save it as ``out/final``."""
+    from ..rollout import run_policy
+    from ..sim import Scenario
+
+    out = Path(out)
+    policy = QRoutingPolicy(topology, eta=eta, epsilon=epsilon)
+    run_policy(topology, Scenario(packets), policy, steps, 0, envs, seed)
+    trained = QRoutingPolicy(topology, q=policy.q.copy(), eta=eta)
+    ev = run_policy(topology, Scenario(packets), trained, eval_steps, eval_steps // 5, 4, eval_seed).as_dict()
+    meta = {"algo": "q-routing", "training": {"steps": steps, "env_steps": steps * envs, "seed": seed,
+                                              "epsilon": epsilon},
+            "metrics": {"eval": {"delay": ev["mean_delay"], "throughput": ev["throughput"]}}}
+    path = save_q_table(out / "final", policy, meta)
+    return {"checkpoint": str(path), "eval": meta["metrics"]["eval"]}
