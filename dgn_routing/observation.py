@@ -4,13 +4,15 @@ Feature vector of one packet (``ObsSpec.n_features`` numbers, float32), version
 ``OBS_VERSION``. No raw ids: everything is either a flag, a normalised quantity, or a
 one-hot block.
 
-- own (5): in_transit flag, remaining transit steps / length_scale, size,
+- own (6): in_transit flag, remaining transit steps / length_scale, size,
   shortest distance from the current router (the one heading to while in transit) to the
-  target / dist_scale, at_target flag;
-- per link slot k = 0..max_degree-1 of the current router (5 each): slot exists, the link's
+  target / dist_scale, at_target flag, priority (packet slot index / P: lower indices
+  claim capacity first, so a packet needs it to reason about contention);
+- per link slot k = 0..max_degree-1 of the current router (6 each): slot exists, the link's
   load / capacity, its length / length_scale, shortest distance from its far end to the
-  target / dist_scale, on_shortest_path flag (the slot is the shortest-path next hop).
-  Slots beyond the router's degree are all zero;
+  target / dist_scale, on_shortest_path flag (the slot is the shortest-path next hop),
+  releasing: the load of packets that finish crossing the link in the coming step /
+  capacity (both end routers know it). Slots beyond the router's degree are all zero;
 - optional (``router_ids = R``): one-hot current router (R) then one-hot target (R). Only
   for models tied to one topology; off for models meant to generalise.
 
@@ -32,8 +34,8 @@ from .topology import Topology
 __all__ = ["OBS_VERSION", "ObsSpec", "Observation", "Observer", "observe", "neighbourhoods"]
 
 OBS_VERSION = 1
-OWN_FEATURES = 5
-SLOT_FEATURES = 5
+OWN_FEATURES = 6
+SLOT_FEATURES = 6
 
 
 @dataclass(frozen=True)
@@ -190,12 +192,22 @@ class Observer:
         feats[:, :, 0] = in_transit
         feats[:, :, 1] = sim.remaining * (1.0 / self.spec.length_scale)
         feats[:, :, 2] = sim.size
+        feats[:, :, 5] = np.arange(p) / p
+        n_links = self.topology.n_links
         load_ext = np.concatenate([sim.load, np.zeros((b, 1))], axis=1)
-        router_load = load_ext[:, self._link_of]  # (B, R, Dt): per router first, then rows
+        # load leaving each link in the coming step: packets one step from the end, and ghosts
+        ending = sim.remaining == 1
+        eb, ep = np.nonzero(ending)
+        releasing = np.bincount(eb * (n_links + 1) + sim.link[eb, ep], weights=sim.size[eb, ep],
+                                minlength=b * (n_links + 1)).astype(np.float64, copy=False).reshape(b, n_links + 1)
+        releasing[:, :n_links] += sim.ghost_release(sim.t + 1)
         flat_node = (np.arange(b)[:, None] * r + node).reshape(-1)
-        slot_load = np.take(router_load.reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
+        slot_load = np.take(load_ext[:, self._link_of].reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
+        slot_rel = np.take(releasing[:, self._link_of].reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
         dt = slot_load.shape[2]
-        feats[:, :, OWN_FEATURES + 1 : OWN_FEATURES + SLOT_FEATURES * dt : SLOT_FEATURES] = slot_load * (1.0 / self.capacity)
+        end = OWN_FEATURES + SLOT_FEATURES * dt
+        feats[:, :, OWN_FEATURES + 1 : end : SLOT_FEATURES] = slot_load * (1.0 / self.capacity)
+        feats[:, :, OWN_FEATURES + 5 : end : SLOT_FEATURES] = slot_rel * (1.0 / self.capacity)
         nb, nb_mask = neighbourhoods(node, self.topology, self.spec.neighbours)
         if dt < self.spec.max_degree:
             slot_load = np.pad(slot_load, ((0, 0), (0, 0), (0, self.spec.max_degree - dt)))

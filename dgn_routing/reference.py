@@ -74,6 +74,13 @@ class ReferenceLoopSim:
         topo, d = self.topo, spec.max_degree
         feats: list[list[float]] = []
         neighbours: list[list[int]] = []
+        releasing: dict[int, float] = {}  # load leaving each link in the coming step
+        for p in self.packets:
+            if p.edge != -1 and p.time == 1:
+                releasing[p.edge] = releasing.get(p.edge, 0.0) + p.size
+        for release, e, s in self.ghosts:
+            if release == self.t + 1:
+                releasing[e] = releasing.get(e, 0.0) + s
         for i, p in enumerate(self.packets):
             f = [0.0] * spec.n_features
             f[0] = float(p.edge != -1)
@@ -81,6 +88,7 @@ class ReferenceLoopSim:
             f[2] = p.size
             f[3] = topo.dist[p.now, p.target] / spec.dist_scale
             f[4] = float(p.now == p.target)
+            f[5] = i / len(self.packets)
             best = topo.next_action[p.now, p.target]
             for k, e in enumerate(self.router_edges[p.now]):
                 edge = self.edges[e]
@@ -92,6 +100,7 @@ class ReferenceLoopSim:
                     edge.length / spec.length_scale,
                     topo.dist[far, p.target] / spec.dist_scale,
                     float(best == k + 1),
+                    releasing.get(e, 0.0) / self.sc.capacity,
                 ]
             if spec.router_ids:
                 base = OWN_FEATURES + SLOT_FEATURES * d

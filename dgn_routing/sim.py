@@ -198,6 +198,10 @@ class BatchedRoutingSim:
         self.packet_id[bi, pi] = self.injected[bi] + np.arange(n) - (np.cumsum(per_net) - per_net)[bi]
         self.injected += per_net
 
+    def ghost_release(self, step: int) -> np.ndarray:
+        """(B, L) load that ghosts release at the start of ``step``."""
+        return self._ghost_load[step % self._ring]
+
     @property
     def in_transit(self) -> np.ndarray:
         return self.remaining > 0
