@@ -250,6 +250,32 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_bool(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes", "on"):
+        return True
+    if text.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"{text!r} is not a boolean (true/false)")
+
+
+def _add_config_flags(p: argparse.ArgumentParser) -> None:
+    """One flag per training hyperparameter (``--eps-start``, ...), typed from the dataclass."""
+    from dataclasses import fields
+
+    from .train.dqn import DQNConfig
+
+    counts = {"packets", "steps", "envs", "minibatch", "buffer_size", "eval_every", "eval_steps", "eval_envs",
+              "threads", "hidden", "heads", "topology_every"}
+    for f in fields(DQNConfig):
+        if f.name == "algo":
+            continue
+        kind = {int: int, float: float, bool: _parse_bool, str: str}[type(f.default)]
+        if f.name in counts:
+            kind = positive_int
+        p.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind,
+                       help=f"default {f.default!r} (tuned preset)")
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from .train.dqn import ALGOS, DQNConfig, config_from, train
 
@@ -271,9 +297,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.algo not in ALGOS:
         raise UsageError(f"--algo {args.algo!r} is not a DQN algorithm; choose one of {', '.join(ALGOS)}, q-routing")
     cfg = config_from(args.preset, **overrides)
-    if cfg.steps < 1 or cfg.packets < 1 or cfg.envs < 1:
-        raise UsageError("--steps, --packets and --envs must be positive")
-    result = train(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    result = train(cfg, args.out, resume=args.resume, progress=not args.quiet,
+                   command="dgn-routing " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else None)
     summary = {
         "checkpoint": str(result.final_checkpoint),
         "baseline_shortest_bl": {"mean_delay": result.baseline["mean_delay"], "throughput": result.baseline["throughput"]},
@@ -359,21 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="ros__parameters file of training keys")
     p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--topology", help="dgn20 (default), a file, a generator spec, or mix:LO-HI")
-    p.add_argument("--eval-topology", dest="eval_topology")
-    p.add_argument("--packets", type=positive_int)
-    p.add_argument("--steps", type=positive_int, help="simulator steps (each steps --envs networks)")
-    p.add_argument("--envs", type=positive_int, help="parallel networks (default 4)")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--arrival", choices=ARRIVAL_RULES)
-    p.add_argument("--max-degree", dest="max_degree", type=positive_int)
-    p.add_argument("--lr", type=float)
-    p.add_argument("--minibatch", type=positive_int)
-    p.add_argument("--buffer-size", dest="buffer_size", type=positive_int)
-    p.add_argument("--learning-starts", dest="learning_starts", type=non_negative_int)
-    p.add_argument("--eval-every", dest="eval_every", type=positive_int)
-    p.add_argument("--eval-steps", dest="eval_steps", type=positive_int)
-    p.add_argument("--threads", type=positive_int)
+    _add_config_flags(p)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="policies x scenarios x seeds: markdown table, JSON, bar plot")

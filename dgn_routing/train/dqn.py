@@ -223,6 +223,7 @@ def train(
     resume: bool = False,
     progress: bool = True,
     log: Callable[[str], None] | None = None,
+    command: str | None = None,
 ) -> TrainResult:
     """Train ``cfg.algo`` and write checkpoints, logs and the learning curve under ``out``.
 
@@ -362,22 +363,23 @@ def train(
             if bar is not None:
                 bar.set_postfix(delay=f"{row['delay']:.2f}", thr=f"{row['throughput']:.2f}",
                                 bl=f"{baseline['mean_delay']:.2f}")
-            meta = _meta(cfg, eval_topo, scenario, step, n_envs, wall(), row, baseline, matched_at)
+            meta = _meta(cfg, eval_topo, scenario, step, n_envs, wall(), row, baseline, matched_at, command)
             save_checkpoint(out / "latest", model, spec, meta)
             _save_state(state_dir, cfg, step, wall(), history, prev_idx, matched_at, model, target, opt, replay, envs, rng)
     if bar is not None:
         bar.close()
     writer.close()
-    meta = _meta(cfg, eval_topo, scenario, step, n_envs, wall(), last_eval, baseline, matched_at)
+    meta = _meta(cfg, eval_topo, scenario, step, n_envs, wall(), last_eval, baseline, matched_at, command)
     final = save_checkpoint(out / "final", model, spec, meta)
     (out / "summary.json").write_text(json.dumps({"baseline": baseline, "matched_at": matched_at,
                                                   "history": history}, indent=2) + "\n")
     return TrainResult(out, final, history, baseline, matched_at)
 
 
-def _meta(cfg, eval_topo, scenario, step, n_envs, wall_s, row, baseline, matched_at) -> dict:
+def _meta(cfg, eval_topo, scenario, step, n_envs, wall_s, row, baseline, matched_at, command=None) -> dict:
     return {
         "algo": cfg.algo,
+        "command": command or _equivalent_command(cfg),
         "topology": cfg.topology,
         "eval_topology": eval_topo.name,
         "scenario": {"packets": scenario.packets, "arrival": scenario.arrival, "neighbours": scenario.neighbours},
@@ -407,6 +409,16 @@ def _potential(features: torch.Tensor, spec: ObsSpec, weight: float) -> torch.Te
     """-weight * (remaining transit steps + shortest distance to the target), read back
     from the own-state features (columns 1 and 3)."""
     return -weight * (features[..., 1] * spec.length_scale + features[..., 3] * spec.dist_scale)
+
+
+def _equivalent_command(cfg: DQNConfig) -> str:
+    """The ``dgn-routing train`` line that reproduces this config (non-default keys)."""
+    default = DQNConfig()
+    parts = ["dgn-routing", "train", "--algo", cfg.algo]
+    for f in fields(cfg):
+        if f.name != "algo" and getattr(cfg, f.name) != getattr(default, f.name):
+            parts += [f"--{f.name.replace('_', '-')}", str(getattr(cfg, f.name))]
+    return " ".join(parts + ["--out", "RUN_FOLDER"])
 
 
 def _update(cfg: DQNConfig, model, target, opt, replay: StepReplay, rng: np.random.Generator, spec: ObsSpec) -> float:
