@@ -195,7 +195,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     v = _resolve(args)
     topo = _topology(v)
-    policies = args.policies.split(",") if args.policies else list(BASELINES)
+    if args.policies:
+        policies = args.policies.split(",")
+    else:
+        from .checkpoint import CheckpointError
+        from .learned import shipped_checkpoints
+
+        policies = list(BASELINES) + ["q-routing"]
+        for name in shipped_checkpoints():
+            try:
+                make_policy(f"dgn:{name}", topo)
+                policies.append(f"dgn:{name}")
+            except CheckpointError as exc:
+                print(f"note: dgn:{name} left out: {exc}", file=sys.stderr)
     results = [_run(topo, v, name, show_progress=not args.json).as_dict() for name in policies]
     print(json.dumps(results) if args.json else format_table(results))
     return 0
@@ -363,7 +375,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="run several policies on the same traffic and print a table")
     _add_run_options(p, policy=False)
-    p.add_argument("--policies", help=f"comma-separated (default {','.join(BASELINES)})")
+    p.add_argument("--policies", help=f"comma-separated (default {','.join(BASELINES)},q-routing and the "
+                   "shipped dgn: policies that fit the topology)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_compare)
 

@@ -48,7 +48,7 @@ def test_simulate_table_and_generator_and_graphml(zoo):
 def test_compare_prints_all_baselines():
     proc = run_cli("compare", "--steps", "400", "--batch", "2")
     assert proc.returncode == 0, proc.stderr
-    for name in ("random", "shortest", "shortest-bl"):
+    for name in ("random", "shortest", "shortest-bl", "q-routing", "dgn:dgn20"):
         assert f"\n{name} " in proc.stdout
 
 

@@ -30,6 +30,7 @@ def test_each_algo_trains_and_writes_checkpoint_and_logs(tmp_path, algo):
     assert [int(r["step"]) for r in rows] == [60]
     assert float(rows[0]["td_loss"]) > 0 and rows[0]["baseline_delay"]
     assert any((tmp_path / algo / "tb").iterdir())
+    load_checkpoint(tmp_path / algo / "best")  # model selected on the evaluation seeds
 
 
 def test_resume_continues_the_same_run_exactly(tmp_path):

@@ -289,6 +289,7 @@ def train(
     t0 = time.perf_counter()
     reward_acc, loss_acc, n_loss, rate_t, rate_step = 0.0, 0.0, 0, time.perf_counter(), start_step
     last_eval: dict = history[-1] if history else {}
+    best_score = min((_selection_score(h, baseline) for h in history), default=None)
 
     def wall() -> float:
         return wall_before + time.perf_counter() - t0
@@ -365,6 +366,10 @@ def train(
                                 bl=f"{baseline['mean_delay']:.2f}")
             meta = _meta(cfg, eval_topo, scenario, step, n_envs, wall(), row, baseline, matched_at, command)
             save_checkpoint(out / "latest", model, spec, meta)
+            score = _selection_score(row, baseline)
+            if best_score is None or score < best_score:  # model selection on the evaluation seeds
+                best_score = score
+                save_checkpoint(out / "best", model, spec, meta)
             _save_state(state_dir, cfg, step, wall(), history, prev_idx, matched_at, model, target, opt, replay, envs, rng)
     if bar is not None:
         bar.close()
@@ -409,6 +414,14 @@ def _potential(features: torch.Tensor, spec: ObsSpec, weight: float) -> torch.Te
     """-weight * (remaining transit steps + shortest distance to the target), read back
     from the own-state features (columns 1 and 3)."""
     return -weight * (features[..., 1] * spec.length_scale + features[..., 3] * spec.dist_scale)
+
+
+def _selection_score(row: dict, baseline: dict) -> tuple:
+    """Lower is better: evaluations at or above the baseline's throughput first, ranked by
+    delay; the rest by throughput (a low delay with packets left behind ranks last)."""
+    if row["throughput"] >= baseline["throughput"] and row["delay"] == row["delay"]:
+        return (0, row["delay"])
+    return (1, -row["throughput"])
 
 
 def _equivalent_command(cfg: DQNConfig) -> str:

@@ -1,0 +1,35 @@
+"""The shipped pretrained policies load by name and route."""
+
+import json
+
+import pytest
+
+from dgn_routing.learned import SHIPPED_DIR, shipped_checkpoints
+from dgn_routing.policies import make_policy
+from dgn_routing.rollout import run_policy
+from dgn_routing.sim import Scenario
+from dgn_routing.topology import dgn20, load_topology
+
+
+def test_both_shipped_policies_are_there():
+    assert {"dgn20", "general"} <= set(shipped_checkpoints())
+
+
+@pytest.mark.parametrize("name", ["dgn20", "general"])
+def test_shipped_policy_routes_on_dgn20_at_40_packets(name):
+    topo = dgn20()
+    policy = make_policy(f"dgn:{name}", topo)
+    learned = run_policy(topo, Scenario(40), policy, steps=1500, warmup=300, batch=2, seed=424242).as_dict()
+    random = run_policy(topo, Scenario(40), make_policy("random", topo), steps=1500, warmup=300, batch=2,
+                        seed=424242).as_dict()
+    assert learned["mean_delay"] < random["mean_delay"]
+    assert learned["injected"] == learned["delivered"] + learned["in_flight"] + learned["dropped"]
+    sidecar = json.loads((SHIPPED_DIR / f"{name}.json").read_text())
+    assert sidecar["command"].startswith("dgn-routing train")
+
+
+def test_general_policy_runs_on_an_unseen_zoo_network(zoo):
+    topo = load_topology(str(zoo / "Aarnet.graphml"))
+    policy = make_policy("dgn:general", topo)
+    r = run_policy(topo, Scenario(38), policy, steps=600, warmup=100, batch=1, seed=5).as_dict()
+    assert r["delivered"] > 0
