@@ -12,7 +12,6 @@ import json
 import shutil
 import sys
 from dataclasses import fields
-from pathlib import Path
 
 from dgn_routing.checkpoint import checkpoint_paths, load_checkpoint
 from dgn_routing.learned import SHIPPED_DIR

@@ -65,6 +65,10 @@ class QNetPolicy:
 
 
 def load_policy(name: str, topology: Topology) -> QNetPolicy:
+    # Inference runs on a few hundred packets a step: one thread is fastest, and more
+    # threads oversubscribe cores shared with other processes (measured: 1.8 ms vs 88 ms a
+    # step with two training processes on the 2-core machine).
+    torch.set_num_threads(1)
     path = resolve_checkpoint(name)
     model, spec, sidecar = load_checkpoint(path)
     try:

@@ -241,7 +241,6 @@ class BatchedRoutingSim:
     def step(self, actions: np.ndarray) -> StepResult:
         sc = self.scenario
         b, p = self.node.shape
-        n_links = self.topology.n_links
         actions = np.asarray(actions)
         if actions.shape != (b, p):
             raise ValueError(f"actions must have shape {(b, p)}, got {actions.shape}")
