@@ -205,3 +205,19 @@ def test_simulate_with_a_checkpoint_and_bad_ones(tmp_path):
     proc = run_cli("simulate", "--policy", f"dgn:{path}", "--topology", "waxman:n=40,alpha=0.4,beta=0.4,seed=0",
                    "--steps", "10")
     assert proc.returncode == 2 and "does not fit" in proc.stderr
+
+
+def test_slot_head_scores_identical_links_the_same():
+    spec = ObsSpec(max_degree=4)
+    torch.manual_seed(0)
+    model = RoutingQNet(ModelConfig(n_features=spec.n_features, n_actions=spec.n_actions, hidden=16, heads=2,
+                                    slot_head=True))
+    f = torch.rand(1, 5, spec.n_features)
+    from dgn_routing.observation import OWN_FEATURES, SLOT_FEATURES
+
+    a, b = OWN_FEATURES + SLOT_FEATURES, OWN_FEATURES + 2 * SLOT_FEATURES  # slots 1 and 2
+    f[..., b : b + SLOT_FEATURES] = f[..., a : a + SLOT_FEATURES]
+    nb = torch.zeros(1, 5, 3, dtype=torch.long)
+    q, _ = model(f, nb, torch.zeros(1, 5, 3, dtype=torch.bool), torch.ones(1, 5, spec.n_actions, dtype=torch.bool))
+    assert torch.allclose(q[..., 2], q[..., 3])
+    assert not torch.allclose(q[..., 1], q[..., 2])

@@ -33,6 +33,9 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from ..observation import OWN_FEATURES as OWN_FEATURES_IN
+from ..observation import SLOT_FEATURES as SLOT_FEATURES_IN
+
 __all__ = ["ModelConfig", "RoutingQNet", "MODEL_KINDS", "gather_neighbourhood", "MASKED_Q"]
 
 MODEL_KINDS = ("dgn", "dgn-m", "dqn", "commnet")
@@ -48,6 +51,7 @@ class ModelConfig:
     heads: int = 8
     relation_layers: int = 2
     allow_stay: bool = True  # False: the policy never idles on purpose; it waits only when refused
+    slot_head: bool = False  # True: one shared scorer per link slot (see RoutingQNet)
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -119,6 +123,24 @@ class CommRelation(nn.Module):
         return torch.relu(self.h(h) + self.c(comm)), None
 
 
+class SlotQHead(nn.Module):
+    """Per-slot Q values from the packet's representation z and each slot's own features."""
+
+    def __init__(self, z_dim: int, hidden: int, slots: int, slot_features: int) -> None:
+        super().__init__()
+        self.slots, self.slot_features = slots, slot_features
+        self.stay = nn.Linear(z_dim, 1)
+        self.score = nn.Sequential(nn.Linear(z_dim + slot_features, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, z: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        start = OWN_FEATURES_IN
+        slot = features[..., start : start + self.slots * self.slot_features]
+        slot = slot.reshape(*features.shape[:-1], self.slots, self.slot_features)
+        zz = z.unsqueeze(-2).expand(*z.shape[:-1], self.slots, z.shape[-1])
+        send = self.score(torch.cat([zz, slot], dim=-1)).squeeze(-1)
+        return torch.cat([self.stay(z), send], dim=-1)
+
+
 class RoutingQNet(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -138,7 +160,13 @@ class RoutingQNet(nn.Module):
             head_in = c.hidden * (1 + len(layers))  # concatenation of every layer's output
         else:
             head_in = c.hidden
-        self.q_head = nn.Linear(head_in, c.n_actions)
+        if c.slot_head:
+            # Q(send on slot k) = g([z, features of slot k]) with one g for every slot, and
+            # Q(stay) = linear(z): the same link gets the same score whatever its slot number,
+            # which is what lets one model serve routers of any degree and link order.
+            self.q_head = SlotQHead(head_in, c.hidden, c.n_actions - 1, SLOT_FEATURES_IN)
+        else:
+            self.q_head = nn.Linear(head_in, c.n_actions)
 
     def submodules(self) -> dict[str, nn.Module]:
         """Named parts (encoder, each relation layer, Q head): the units of evolution's
@@ -164,7 +192,7 @@ class RoutingQNet(nn.Module):
             z = torch.cat(outputs, dim=-1)
         else:
             z = h
-        q = self.q_head(z).masked_fill(~action_mask, MASKED_Q)
+        q = (self.q_head(z, features) if self.config.slot_head else self.q_head(z)).masked_fill(~action_mask, MASKED_Q)
         if return_hidden:
             return q, attentions, outputs
         return q, attentions

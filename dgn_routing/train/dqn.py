@@ -67,6 +67,7 @@ class DQNConfig:
     reg_lambda: float = 0.03  # DGN-R temporal relation regulariser weight
     shaping: float = 0.5  # potential-based shaping weight c: phi = -c * steps-to-target (0 = off)
     allow_stay: bool = False  # the tuned policy never idles on purpose (waits only when refused)
+    slot_head: bool = False  # shared per-slot Q scorer (for models that must generalise across graphs)
     guide: float = 0.0  # share of decisions taken by the shortest-path rule at the start ...
     guide_steps: int = 5000  # ... decaying linearly to 0 over these steps
     double_q: bool = True  # next action by the online network, valued by the target network
@@ -195,7 +196,7 @@ class _Envs:
 def _model_config(cfg: DQNConfig, spec: ObsSpec) -> ModelConfig:
     kind = "dgn" if cfg.algo == "dgn-r" else cfg.algo
     return ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=cfg.hidden, heads=cfg.heads,
-                       allow_stay=cfg.allow_stay)
+                       allow_stay=cfg.allow_stay, slot_head=cfg.slot_head)
 
 
 def _epsilon(cfg: DQNConfig, step: int) -> float:
