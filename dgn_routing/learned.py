@@ -57,8 +57,9 @@ class QNetPolicy:
 
     ignores_capacity = False
 
-    def __init__(self, model: RoutingQNet, spec: ObsSpec, name: str) -> None:
+    def __init__(self, model: RoutingQNet, spec: ObsSpec, name: str, sidecar: dict | None = None) -> None:
         self.model, self.spec, self.name = model, spec, name
+        self.sidecar = sidecar or {}  # what the checkpoint says about itself (training, metrics)
 
     def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray:
         return q_values(self.model, obs).argmax(dim=-1).numpy()
@@ -75,6 +76,4 @@ def load_policy(name: str, topology: Topology) -> QNetPolicy:
         spec.check(topology, spec.neighbours)
     except ValueError as exc:
         raise CheckpointError(f"{path.name}: observation spec does not fit {topology.name}: {exc}") from None
-    policy = QNetPolicy(model, spec, f"dgn:{name}")
-    policy.sidecar = sidecar
-    return policy
+    return QNetPolicy(model, spec, f"dgn:{name}", sidecar)

@@ -244,7 +244,7 @@ def train(
     max_degree = cfg.max_degree or (6 if mix else fixed.max_degree)
     pool = TopologyPool(mix[0], mix[1], max_degree, cfg.seed) if mix else None
     eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
-    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree if not mix else max_degree), neighbours=cfg.neighbours)
+    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours)
     spec.check(eval_topo, cfg.neighbours)
     scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
 
