@@ -115,6 +115,8 @@ def neighbourhoods(node: np.ndarray, topology: Topology, k: int) -> tuple[np.nda
     r = topology.n_routers
     if k == 0:
         return np.zeros((b, p, 0), np.int64), np.zeros((b, p, 0), bool)
+    if p <= 64:
+        return _neighbourhoods_bitmask(node, topology, k)
     idx_dtype = np.int8 if p < 127 else np.int16 if p < 2**15 - 1 else np.int32
     sentinel = p
     key = (np.arange(b)[:, None] * r + node).reshape(-1)
@@ -146,6 +148,53 @@ def neighbourhoods(node: np.ndarray, topology: Topology, k: int) -> tuple[np.nda
         nb[:, :, j] = np.where(has_self & (cols[j] >= me), cols[j + 1], cols[j])
     mask = nb < sentinel
     nb[~mask] = 0
+    return nb, mask
+
+
+_BIT = np.left_shift(np.uint64(1), np.arange(64, dtype=np.uint64))
+# de Bruijn sequence for 64 bits: the index of a single set bit x is
+# _DEBRUIJN_INDEX[(x * _DEBRUIJN) >> 58] (the multiplication wraps modulo 2**64, as meant)
+_DEBRUIJN = np.uint64(0x03F79D71B4CB0A89)
+_DEBRUIJN_INDEX = np.zeros(64, np.int64)
+_DEBRUIJN_INDEX[(_BIT * _DEBRUIJN) >> np.uint64(58)] = np.arange(64)
+_HALF_WEIGHTS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _half_weights(p: int) -> tuple[np.ndarray, np.ndarray]:
+    """2**i split into the low and high 32 bits, per packet index i < p (cached)."""
+    if p not in _HALF_WEIGHTS:
+        i = np.arange(p)
+        _HALF_WEIGHTS[p] = (np.where(i < 32, np.ldexp(1.0, i), 0.0), np.where(i >= 32, np.ldexp(1.0, i - 32), 0.0))
+    return _HALF_WEIGHTS[p]
+
+
+def _neighbourhoods_bitmask(node: np.ndarray, topology: Topology, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The same answer for P <= 64 packets: each (network, router) bucket as a 64-bit set of
+    packet indices (summing distinct powers of two is an OR; two float64 bincounts of 32-bit
+    halves keep the sums exact), the closed neighbourhood as the OR of its buckets, then the
+    k lowest set bits of each packet's set without itself."""
+    b, p = node.shape
+    r = topology.n_routers
+    key = (np.arange(b)[:, None] * r + node).reshape(-1)
+    w_lo, w_hi = _half_weights(p)
+    lo = np.bincount(key, weights=np.tile(w_lo, b), minlength=b * r)
+    hi = np.bincount(key, weights=np.tile(w_hi, b), minlength=b * r)
+    bucket = np.empty(b * r + 1, np.uint64)
+    bucket[:-1] = lo.astype(np.uint64) | (hi.astype(np.uint64) << np.uint64(32))
+    bucket[-1] = 0  # padding router: empty
+    rows = np.where(topology.closed_nbhd >= 0, np.arange(b)[:, None, None] * r + topology.closed_nbhd, b * r)
+    gathered = bucket[rows]  # (B, R, 1 + D)
+    near = gathered[:, :, 0].copy()
+    for j in range(1, gathered.shape[2]):
+        near |= gathered[:, :, j]
+    m = near.reshape(-1)[key].reshape(b, p) & ~_BIT[:p][None, :]
+    nb = np.zeros((b, p, k), np.int64)
+    mask = np.zeros((b, p, k), bool)
+    for j in range(k):  # k lowest set bits, one per pass
+        low = m & (~m + np.uint64(1))
+        mask[:, :, j] = low != 0
+        nb[:, :, j] = _DEBRUIJN_INDEX[(low * _DEBRUIJN) >> np.uint64(58)]  # 0 where empty
+        m ^= low
     return nb, mask
 
 

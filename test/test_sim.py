@@ -185,9 +185,10 @@ def test_capacity_lifted_never_blocks():
 
 @pytest.mark.parametrize("topo_spec", ["dgn20", "waxman:n=30,alpha=0.3,beta=0.5,seed=3"])
 @pytest.mark.parametrize("router_ids", [False, True])
-def test_observation_equals_reference_loop(topo_spec, router_ids):
+@pytest.mark.parametrize("packets", [45, 100])  # <= 64: bit-set neighbourhoods; above: bucket merge
+def test_observation_equals_reference_loop(topo_spec, router_ids, packets):
     topo = load_topology(topo_spec)
-    scenario = Scenario(45, neighbours=4)
+    scenario = Scenario(packets, neighbours=4)
     spec = ObsSpec.for_topology(topo, neighbours=4, router_ids=router_ids)
     batched = BatchedRoutingSim(topo, scenario, batch=1, seed=2)
     ref = ReferenceLoopSim(topo, scenario, seed=2)
