@@ -251,10 +251,9 @@ class Observer:
                                 minlength=b * (n_links + 1)).astype(np.float64, copy=False).reshape(b, n_links + 1)
         releasing[:, :n_links] += sim.ghost_release(sim.t + 1)
         flat_node = (np.arange(b)[:, None] * r + node).reshape(-1)
-        # both dynamic link quantities in one gather: (B, L+1, 2) -> per router -> per packet
-        link_state = np.stack([load_ext, releasing], axis=2)[:, self._link_of]  # (B, R, Dt, 2)
-        per_packet = np.take(link_state.reshape(b * r, -1, 2), flat_node, axis=0).reshape(b, p, -1, 2)
-        slot_load, slot_rel = per_packet[..., 0], per_packet[..., 1]
+        # per router first (B, R, Dt), then one row per packet
+        slot_load = np.take(load_ext[:, self._link_of].reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
+        slot_rel = np.take(releasing[:, self._link_of].reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
         dt = slot_load.shape[2]
         end = OWN_FEATURES + SLOT_FEATURES * dt
         feats[:, :, OWN_FEATURES + 1 : end : SLOT_FEATURES] = slot_load * (1.0 / self.capacity)
