@@ -342,9 +342,10 @@ class BatchedRoutingSim:
         load at its turn plus its size fits the capacity. Returns which claims succeeded.
 
         A packet has at most one event (arrivals do not act), so events are laid out per
-        packet slot, sorted by (network, link) with a stable sort that keeps index order,
-        and settled by rank within each group: the loop runs as many times as the most
-        events on one link in one step (usually 1 to 3)."""
+        packet slot. A claim alone on its link is checked at once; events on links with a
+        claim and another event are sorted by (network, link) with a stable sort that keeps
+        index order, and settled by rank within each group: the loop runs as many times as
+        the most events on one link in one step."""
         n_links = self.topology.n_links
         b, p = arrived.shape
         event_link = np.where(arrived, self.link, -1)
@@ -356,26 +357,35 @@ class BatchedRoutingSim:
         group = ei * n_links + event_link[ei, ep]
         flat_load = self.load.reshape(-1)
         flat_count = self.count.reshape(-1)
+        size_total = b * n_links
         ok = np.ones(group.size, bool)
         if group.size and self.scenario.enforce_capacity:
-            key = group.astype(np.uint16) if b * n_links < 2**16 else group
-            order = np.argsort(key, kind="stable")  # stable: index order within a group
-            sg = group[order]
-            counts = np.bincount(sg, minlength=b * n_links)
-            rank = np.arange(sg.size) - (np.cumsum(counts) - counts)[sg]
-            sdelta = delta[order]
-            sclaim = is_claim[order]
-            current = flat_load.copy()
-            ok_sorted = np.ones(sg.size, bool)
             cap = self.scenario.capacity
-            for r in range(int(rank.max()) + 1):
-                sel = np.flatnonzero(rank == r)  # at most one event per group
-                g = sg[sel]
-                fits = ~sclaim[sel] | (current[g] + sdelta[sel] <= cap)
-                ok_sorted[sel] = fits
-                current[g[fits]] += sdelta[sel[fits]]
-            ok[order] = ok_sorted
-        size_total = b * n_links
+            counts = np.bincount(group, minlength=size_total)
+            claims = np.bincount(group[is_claim], minlength=size_total)
+            # order matters only on a link with a claim and another event; a lone claim is
+            # checked against the load as it stands
+            contested = (counts[group] > 1) & (claims[group] > 0)
+            lone = is_claim & ~contested
+            ok[lone] = flat_load[group[lone]] + delta[lone] <= cap
+            picked = np.flatnonzero(contested)
+            if picked.size:
+                key = group[picked].astype(np.uint16) if size_total < 2**16 else group[picked]
+                order = picked[np.argsort(key, kind="stable")]  # stable: index order within a group
+                sg = group[order]
+                in_group = np.bincount(sg, minlength=size_total)
+                rank = np.arange(sg.size) - (np.cumsum(in_group) - in_group)[sg]
+                sdelta = delta[order]
+                sclaim = is_claim[order]
+                current = flat_load.copy()
+                ok_sorted = np.ones(sg.size, bool)
+                for r in range(int(rank.max()) + 1):
+                    sel = np.flatnonzero(rank == r)  # at most one event per group
+                    g = sg[sel]
+                    fits = ~sclaim[sel] | (current[g] + sdelta[sel] <= cap)
+                    ok_sorted[sel] = fits
+                    current[g[fits]] += sdelta[sel[fits]]
+                ok[order] = ok_sorted
         flat_load += np.bincount(group[ok], weights=delta[ok], minlength=size_total)
         flat_count += np.bincount(group[ok & is_claim], minlength=size_total)
         flat_count -= np.bincount(group[~is_claim], minlength=size_total)
