@@ -30,6 +30,7 @@ def main() -> int:
     ap.add_argument("--min-seconds", type=float, default=1.0)
     ap.add_argument("--packets", default="20,40,60")
     ap.add_argument("--batches", default="1,4,16,64,256,1024")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the best of each is kept")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
@@ -37,19 +38,30 @@ def main() -> int:
     rows, refs = [], {}
     for packets in map(int, args.packets.split(",")):
         scenario = Scenario(packets)
-        ref = bench_reference(topo, scenario, steps=50, min_seconds=args.min_seconds)
-        refs[packets] = ref["packet_steps_per_s"]
-        print(f"reference loop, {packets} packets: {ref['packet_steps_per_s']:.3g} packet-steps/s", file=sys.stderr)
-        for batch in map(int, args.batches.split(",")):
-            r = bench_sim(topo, scenario, batch=batch, steps=20, min_seconds=args.min_seconds)
-            r["speedup_vs_reference"] = r["packet_steps_per_s"] / ref["packet_steps_per_s"]
+        best: dict[int, dict] = {}
+        ref_best = 0.0
+        # interleave the loop and the batched runs and keep each one's best repeat: the
+        # machine's speed drifts by tens of percent over a minute, and a ratio of two
+        # numbers timed far apart would measure the drift
+        for _ in range(args.repeats):
+            ref = bench_reference(topo, scenario, steps=50, min_seconds=args.min_seconds)
+            ref_best = max(ref_best, ref["packet_steps_per_s"])
+            for batch in map(int, args.batches.split(",")):
+                r = bench_sim(topo, scenario, batch=batch, steps=20, min_seconds=args.min_seconds)
+                if batch not in best or r["packet_steps_per_s"] > best[batch]["packet_steps_per_s"]:
+                    best[batch] = r
+        refs[packets] = ref_best
+        print(f"reference loop, {packets} packets: {ref_best:.3g} packet-steps/s", file=sys.stderr)
+        for batch, r in best.items():
+            r["speedup_vs_reference"] = r["packet_steps_per_s"] / ref_best
+            r["repeats"] = args.repeats
             rows.append(r)
             print(f"  batch {batch:5d}: {r['packet_steps_per_s']:.3g} packet-steps/s "
                   f"({r['speedup_vs_reference']:.1f}x), peak {r['peak_traced_mb']} MB", file=sys.stderr)
     best60 = max((r for r in rows if r["packets"] == 60), key=lambda r: r["packet_steps_per_s"], default=None)
     b1_60 = next((r for r in rows if r["packets"] == 60 and r["batch"] == 1), None)
     result = {
-        "benchmark": "sim full step on dgn20, one core",
+        "benchmark": "sim full step on dgn20, one core; best of interleaved repeats for loop and batched alike",
         "command": "python benchmarks/bench_sim.py",
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),

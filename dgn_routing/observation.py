@@ -227,10 +227,7 @@ class Observer:
         self.static_flat = static.reshape(r * r, -1)  # row node * R + target
         # link slots padded with a column that always reads load 0
         self._link_of = np.where(exists, topology.link_of, topology.n_links)
-        mask = np.zeros((r, 1 + d), bool)
-        mask[:, 0] = True
-        mask[:, 1 : 1 + dt] = exists
-        self._action_mask = mask
+        self._actions = np.arange(1 + d)  # action a is allowed where a <= degree
 
     def __call__(self, sim: BatchedRoutingSim) -> Observation:
         node, target = sim.node, sim.target
@@ -261,10 +258,9 @@ class Observer:
         nb, nb_mask = neighbourhoods(node, self.topology, self.spec.neighbours)
         if dt < self.spec.max_degree:
             slot_load = np.pad(slot_load, ((0, 0), (0, 0), (0, self.spec.max_degree - dt)))
-        return Observation(
-            feats, nb, nb_mask, self._action_mask[node], node, target, in_transit, sim.size, slot_load,
-            self.topology.degree[node],
-        )
+        degree = self.topology.degree[node]
+        action_mask = self._actions <= degree[:, :, None]  # stay, then one action per link
+        return Observation(feats, nb, nb_mask, action_mask, node, target, in_transit, sim.size, slot_load, degree)
 
 
 def observe(sim: BatchedRoutingSim, spec: ObsSpec | None = None) -> Observation:
