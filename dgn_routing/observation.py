@@ -152,11 +152,6 @@ def neighbourhoods(node: np.ndarray, topology: Topology, k: int) -> tuple[np.nda
 
 
 _BIT = np.left_shift(np.uint64(1), np.arange(64, dtype=np.uint64))
-# de Bruijn sequence for 64 bits: the index of a single set bit x is
-# _DEBRUIJN_INDEX[(x * _DEBRUIJN) >> 58] (the multiplication wraps modulo 2**64, as meant)
-_DEBRUIJN = np.uint64(0x03F79D71B4CB0A89)
-_DEBRUIJN_INDEX = np.zeros(64, np.int64)
-_DEBRUIJN_INDEX[(_BIT * _DEBRUIJN) >> np.uint64(58)] = np.arange(64)
 _HALF_WEIGHTS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
 
@@ -188,13 +183,16 @@ def _neighbourhoods_bitmask(node: np.ndarray, topology: Topology, k: int) -> tup
     for j in range(1, gathered.shape[2]):
         near |= gathered[:, :, j]
     m = near.reshape(-1)[key].reshape(b, p) & ~_BIT[:p][None, :]
-    nb = np.zeros((b, p, k), np.int64)
-    mask = np.zeros((b, p, k), bool)
-    for j in range(k):  # k lowest set bits, one per pass
+    found = []
+    for _ in range(k):  # k lowest set bits, one per pass
         low = m & (~m + np.uint64(1))
-        mask[:, :, j] = low != 0
-        nb[:, :, j] = _DEBRUIJN_INDEX[(low * _DEBRUIJN) >> np.uint64(58)]  # 0 where empty
+        found.append(low)
         m ^= low
+    lows = np.stack(found, axis=2)
+    mask = lows != 0
+    # a power of two 2**i as float64 has exponent field 1023 + i: read i from the bits
+    nb = (lows.astype(np.float64).view(np.int64) >> 52) - 1023
+    nb[~mask] = 0
     return nb, mask
 
 
