@@ -122,7 +122,7 @@ class ReferenceLoopSim:
         sc = self.sc
         self.t += 1
         t = self.t
-        for release, e, s in [g for g in self.ghosts if g[0] == t]:
+        for _, e, s in [g for g in self.ghosts if g[0] == t]:
             edge = self.edges[e]
             edge.load -= s
             edge.count -= 1

@@ -13,8 +13,6 @@ is treated as "stay" and flagged in ``infos[agent]["invalid_action"]``.
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
@@ -52,11 +50,9 @@ class RoutingParallelEnv(ParallelEnv):
         )
         self._act_space = spaces.Discrete(self.spec.n_actions)
 
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Space:
-        return self._obs_space
+        return self._obs_space  # the same object every call, as the API test requires
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> spaces.Space:
         return self._act_space
 

@@ -205,7 +205,7 @@ def _epsilon(cfg: DQNConfig, step: int) -> float:
 
 def _optimizer_tensors(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
     out = {}
-    for i, (p, st) in enumerate(opt.state.items()):
+    for i, st in enumerate(opt.state.values()):  # Adam creates state in parameter order
         for k, v in st.items():
             out[f"{i}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
     return out
