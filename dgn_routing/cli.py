@@ -218,11 +218,7 @@ def cmd_draw(args: argparse.Namespace) -> int:
     topo = _topology(v)
     from .figures import draw_steps
 
-    policy = make_policy(v["policy"], topo)
-    scenario = _scenario(v)
-    if policy.ignores_capacity:
-        scenario = scenario.with_(enforce_capacity=False)
-    draw_steps(topo, scenario, policy, v["steps"], v["seed"], args.out)
+    draw_steps(topo, _scenario(v), make_policy(v["policy"], topo), v["steps"], v["seed"], args.out)
     print(f"wrote {args.out}")
     return 0
 

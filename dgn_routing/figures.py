@@ -13,7 +13,7 @@ from matplotlib.collections import LineCollection  # noqa: E402
 
 from .observation import observe  # noqa: E402
 from .policies import Policy  # noqa: E402
-from .rollout import policy_rng  # noqa: E402
+from .rollout import policy_rng, policy_setting, policy_step  # noqa: E402
 from .sim import BatchedRoutingSim, Scenario  # noqa: E402
 from .topology import Topology  # noqa: E402
 
@@ -40,6 +40,16 @@ def packet_positions(sim: BatchedRoutingSim, network: int = 0) -> np.ndarray:
         done = 1.0 - rem[moving] / topo.lengths[link[moving]]
         out[moving] = pos[origin] + (pos[node[moving]] - pos[origin]) * done[:, None]
     return out
+
+
+def _advance(topology: Topology, scenario: Scenario, policy: Policy, steps: int, seed: int):
+    """One network run ``steps`` steps under the policy's own setting (as run_policy does)."""
+    scenario, spec = policy_setting(policy, scenario)
+    sim = BatchedRoutingSim(topology, scenario, batch=1, seed=seed)
+    rng = policy_rng(seed)
+    for _ in range(steps):
+        policy_step(sim, policy, rng, spec)
+    return sim, rng, spec
 
 
 def draw_network(ax, sim: BatchedRoutingSim, title: str, network: int = 0, vmax: float = 1.0):
@@ -71,13 +81,10 @@ def draw_steps(
     topology: Topology, scenario: Scenario, policy: Policy, steps: int, seed: int, out: str | Path
 ) -> Path:
     """Run ``policy`` for ``steps`` steps, then draw step t = steps and t + 1 side by side."""
-    sim = BatchedRoutingSim(topology, scenario, batch=1, seed=seed)
-    rng = policy_rng(seed)
-    for _ in range(steps):
-        sim.step(policy.act(observe(sim), rng))
+    sim, rng, spec = _advance(topology, scenario, policy, steps, seed)
     fig, axes = plt.subplots(1, 2, figsize=(12, 6))
     draw_network(axes[0], sim, f"step {sim.t}")
-    result = sim.step(policy.act(observe(sim), rng))
+    result = policy_step(sim, policy, rng, spec)
     lines = draw_network(axes[1], sim, f"step {sim.t}: {int(result.delivered.sum())} delivered, "
                          f"{int(result.blocked.sum())} blocked")
     axes[1].legend(loc="lower right", fontsize=8)
@@ -127,11 +134,8 @@ def draw_attention(topology: Topology, scenario: Scenario, policy, steps: int, s
     neighbours it attends to, line width and opacity by the weight (mean over heads)."""
     import torch
 
-    sim = BatchedRoutingSim(topology, scenario, batch=1, seed=seed)
-    rng = policy_rng(seed)
-    for _ in range(steps):
-        sim.step(policy.act(observe(sim, policy.spec), rng))
-    obs = observe(sim, policy.spec)
+    sim, _, spec = _advance(topology, scenario, policy, steps, seed)
+    obs = observe(sim, spec)
     with torch.no_grad():
         _, attn = policy.model(torch.from_numpy(obs.features), torch.from_numpy(obs.neighbours),
                                torch.from_numpy(obs.neighbour_mask), torch.from_numpy(obs.action_mask))

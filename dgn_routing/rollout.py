@@ -10,10 +10,10 @@ import numpy as np
 from .metrics import Summary, summarize
 from .observation import ObsSpec, observe
 from .policies import Policy
-from .sim import BatchedRoutingSim, Scenario
+from .sim import BatchedRoutingSim, Scenario, StepResult
 from .topology import Topology
 
-__all__ = ["RunResult", "run_policy", "policy_rng"]
+__all__ = ["RunResult", "run_policy", "policy_rng", "policy_setting", "policy_step"]
 
 
 def policy_rng(seed: int) -> np.random.Generator:
@@ -57,6 +57,28 @@ class RunResult:
         }
 
 
+def policy_setting(policy: Policy, scenario: Scenario, spec: ObsSpec | None = None) -> tuple[Scenario, ObsSpec | None]:
+    """The scenario and observation spec a policy runs under: capacity lifted for the
+    Floyd lower bound, a learned policy's own spec (and its neighbourhood size)."""
+    if policy.ignores_capacity:
+        scenario = scenario.with_(enforce_capacity=False)
+    spec = spec or getattr(policy, "spec", None)
+    if spec is not None and spec.neighbours != scenario.neighbours:
+        scenario = scenario.with_(neighbours=spec.neighbours)
+    return scenario, spec
+
+
+def policy_step(sim: BatchedRoutingSim, policy: Policy, rng: np.random.Generator, spec: ObsSpec | None) -> StepResult:
+    """Observe, act and step once, calling a learning policy's before/after hooks."""
+    before, after = getattr(policy, "before_step", None), getattr(policy, "after_step", None)
+    if before is not None:
+        before(sim)
+    result = sim.step(policy.act(observe(sim, spec), rng))
+    if after is not None:
+        after(sim, result)
+    return result
+
+
 def run_policy(
     topology: Topology,
     scenario: Scenario,
@@ -70,28 +92,19 @@ def run_policy(
 ) -> RunResult:
     """Run ``steps`` steps; metrics count the steps after the first ``warmup``.
 
-    A policy that ignores capacity (the Floyd lower bound) runs with capacity lifted.
+    The policy runs under :func:`policy_setting`.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     if not 0 <= warmup < steps:
         raise ValueError(f"warmup must be in 0..steps-1, got {warmup} for {steps} steps")
-    if policy.ignores_capacity:
-        scenario = scenario.with_(enforce_capacity=False)
-    spec = spec or getattr(policy, "spec", None)  # a learned policy observes with its own spec
-    if spec is not None and spec.neighbours != scenario.neighbours:
-        scenario = scenario.with_(neighbours=spec.neighbours)
+    scenario, spec = policy_setting(policy, scenario, spec)
     sim = BatchedRoutingSim(topology, scenario, batch=batch, seed=seed)
     rng = policy_rng(seed)
     for t in range(steps):
         if t == warmup:
             sim.stats.reset()
-        before, after = getattr(policy, "before_step", None), getattr(policy, "after_step", None)
-        if before is not None:
-            before(sim)
-        result = sim.step(policy.act(observe(sim, spec), rng))
-        if after is not None:
-            after(sim, result)
+        policy_step(sim, policy, rng, spec)
         if on_step is not None:
             on_step(t + 1)
     acc = sim.accounting()
