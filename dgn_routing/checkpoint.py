@@ -20,7 +20,6 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load_bytes
@@ -151,11 +150,3 @@ def load_checkpoint(path: str | Path) -> tuple[RoutingQNet, ObsSpec, dict[str, A
     model.load_state_dict(tensors)
     model.eval()
     return model, spec, sidecar
-
-
-def numpy_rng_state(rng: np.random.Generator) -> dict:
-    return rng.bit_generator.state
-
-
-def set_numpy_rng_state(rng: np.random.Generator, state: dict) -> None:
-    rng.bit_generator.state = state

@@ -143,21 +143,27 @@ class Topology:
         return f"Topology({self.describe()})"
 
 
+def all_pairs_shortest(n: int, edges: np.ndarray, weights: np.ndarray, inf) -> np.ndarray:
+    """Floyd-Warshall over undirected weighted links; ``inf`` where unreachable (pick it so
+    that inf + inf does not overflow the weights' dtype)."""
+    dist = np.full((n, n), inf, dtype=np.asarray(weights).dtype)
+    np.fill_diagonal(dist, 0)
+    a, b = edges[:, 0], edges[:, 1]
+    dist[a, b] = weights
+    dist[b, a] = weights
+    for k in range(n):
+        np.minimum(dist, dist[:, k : k + 1] + dist[k : k + 1, :], out=dist)
+    return dist
+
+
 def _shortest_path_tables(topo: Topology) -> tuple[np.ndarray, np.ndarray]:
     """All-pairs shortest path by length (Floyd-Warshall) and the next action on it.
 
     ``next_action[r, t]`` is 0 at the target and otherwise 1 + the link slot of the first
     hop; ties go to the lowest slot, i.e. the link created first.
     """
-    n = topo.n_routers
     inf = np.iinfo(np.int64).max // 4
-    dist = np.full((n, n), inf, dtype=np.int64)
-    np.fill_diagonal(dist, 0)
-    a, b = topo.edges[:, 0], topo.edges[:, 1]
-    dist[a, b] = topo.lengths
-    dist[b, a] = topo.lengths
-    for k in range(n):
-        np.minimum(dist, dist[:, k : k + 1] + dist[k : k + 1, :], out=dist)
+    dist = all_pairs_shortest(topo.n_routers, topo.edges, topo.lengths, inf)
     valid = topo.link_of >= 0
     slot_len = np.where(valid, topo.lengths[np.maximum(topo.link_of, 0)], inf)  # (R, D)
     via = slot_len[:, :, None] + dist[np.maximum(topo.nbr_of, 0)]  # (R, D, T)

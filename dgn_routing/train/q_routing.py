@@ -25,7 +25,7 @@ import torch
 from ..checkpoint import CheckpointError, atomic_write_bytes, checkpoint_paths, tensors_from_bytes
 from ..observation import Observation
 from ..sim import BatchedRoutingSim, StepResult
-from ..topology import Topology
+from ..topology import Topology, all_pairs_shortest
 
 __all__ = ["QRoutingPolicy", "save_q_table", "load_q_policy", "topology_fingerprint"]
 
@@ -96,15 +96,7 @@ class QRoutingPolicy:
 
 def _steps_estimate(topo: Topology) -> np.ndarray:
     """Shortest delivery time in steps counting each hop as length + 1."""
-    n = topo.n_routers
-    d = np.full((n, n), BIG)
-    np.fill_diagonal(d, 0.0)
-    a, b = topo.edges[:, 0], topo.edges[:, 1]
-    d[a, b] = topo.lengths + 1
-    d[b, a] = topo.lengths + 1
-    for k in range(n):
-        np.minimum(d, d[:, k : k + 1] + d[k : k + 1, :], out=d)
-    return d
+    return all_pairs_shortest(topo.n_routers, topo.edges, (topo.lengths + 1).astype(np.float64), BIG)
 
 
 def save_q_table(path: str | Path, policy: QRoutingPolicy, meta: dict) -> Path:
