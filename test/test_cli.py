@@ -129,3 +129,10 @@ def test_evaluate_writes_table_json_and_plot(tmp_path):
     assert (tmp_path / "eval.png").read_bytes()[:4] == b"\x89PNG"
     bad = run_cli("evaluate", "--policies", "nope", "--out", str(out))
     assert bad.returncode == 2 and "unknown policy 'nope'" in bad.stderr
+
+
+def test_draw_with_a_learned_policy_of_another_spec(tmp_path):
+    out = tmp_path / "general.png"  # dgn:general observes max degree 6 on a degree-3 graph
+    proc = run_cli("draw", "--policy", "dgn:general", "--packets", "20", "--steps", "10", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert out.read_bytes()[:4] == b"\x89PNG"
