@@ -17,7 +17,7 @@ from .reference import ReferenceLoopSim
 from .sim import BatchedRoutingSim, Scenario
 from .topology import Topology
 
-__all__ = ["bench_sim", "bench_reference"]
+__all__ = ["bench_reference", "bench_sim"]
 
 
 def _timed_steps(step, steps: int, min_seconds: float) -> tuple[int, float]:

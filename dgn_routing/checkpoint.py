@@ -29,14 +29,14 @@ from .models import ModelConfig, RoutingQNet
 from .observation import OBS_VERSION, ObsSpec
 
 __all__ = [
+    "FORMAT",
     "CheckpointError",
     "atomic_write_bytes",
-    "save_checkpoint",
+    "checkpoint_paths",
     "load_checkpoint",
+    "save_checkpoint",
     "tensors_from_bytes",
     "validate_state_dict",
-    "checkpoint_paths",
-    "FORMAT",
 ]
 
 FORMAT = "dgn_routing.checkpoint"

@@ -11,8 +11,9 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from .config import ConfigError, load_params
 from .policies import BASELINES, make_policy
@@ -302,8 +303,32 @@ def cmd_train(args: argparse.Namespace) -> int:
         summary = train_q_routing(load_topology(cfg.topology), cfg.packets, cfg.steps, cfg.envs, cfg.seed, args.out)
         print(json.dumps(summary, indent=2))
         return 0
+    from .train.evolution import EVO_ALGOS, EvoConfig, train_population
+
+    evo_flags = {k: getattr(args, k) for k in ("population", "interval", "episode_steps", "eta", "workers")
+                 if getattr(args, k, None) is not None}
+    if args.algo in EVO_ALGOS:
+        if args.resume:
+            raise UsageError("--resume is for the single-model algorithms; the evolution experiment resumes per run")
+        if args.config:  # one file may hold both sets of keys
+            evo_keys = [k for k in EvoConfig.keys() if k != "algo"]
+            both = load_params(args.config, DQNConfig.keys() + tuple(evo_keys))
+            overrides = {**{k: v for k, v in both.items() if k in DQNConfig.keys()}, **overrides}
+            evo_flags = {**{k: v for k, v in both.items() if k in evo_keys}, **evo_flags}
+        overrides.pop("algo", None)
+        evo = EvoConfig(algo=args.algo, dqn=config_from(args.preset, **overrides), **evo_flags)
+        result = train_population(evo, args.out, progress=not args.quiet)
+        print(json.dumps({"checkpoint": str(result.final_checkpoint), "generations": len(result.generations),
+                          "baseline_shortest_bl": {"mean_delay": result.baseline["mean_delay"],
+                                                   "throughput": result.baseline["throughput"]},
+                          "final": result.history[-1] if result.history else None,
+                          "matched_baseline_at": result.matched_at}, indent=2))
+        return 0
+    if evo_flags:
+        raise UsageError(f"--{next(iter(evo_flags)).replace('_', '-')} applies only to {', '.join(EVO_ALGOS)}")
     if args.algo not in ALGOS:
-        raise UsageError(f"--algo {args.algo!r} is not a DQN algorithm; choose one of {', '.join(ALGOS)}, q-routing")
+        raise UsageError(f"--algo {args.algo!r} is not a training algorithm; choose one of {', '.join(ALGOS)}, "
+                         f"q-routing, {', '.join(EVO_ALGOS)}")
     cfg = config_from(args.preset, **overrides)
     result = train(cfg, args.out, resume=args.resume, progress=not args.quiet,
                    command="dgn-routing " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else None)
@@ -314,6 +339,18 @@ def cmd_train(args: argparse.Namespace) -> int:
         "matched_baseline_at": result.matched_at,
     }
     print(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    if args.which != "evolution":
+        raise UsageError(f"unknown experiment {args.which!r}; there is: evolution")
+    from .experiment import run_evolution_experiment
+
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    report = run_evolution_experiment(variants, args.seeds, args.population, args.steps, args.packets,
+                                      Path(args.runs), Path(args.results), progress=not args.quiet)
+    print(report)
     return 0
 
 
@@ -387,7 +424,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_topology)
 
     p = sub.add_parser("train", help="train a learned router (DQN family); writes checkpoints and logs")
-    p.add_argument("--algo", required=True, help="dgn, dgn-r, dgn-m, dqn or commnet")
+    p.add_argument("--algo", required=True, help="dgn, dgn-r, dgn-m, dqn, commnet, q-routing, "
+                   "evo-independent, evo-shared, evo-mutation or mapper-a2c")
+    p.add_argument("--population", type=positive_int, help="evolution: members M (default 4)")
+    p.add_argument("--interval", type=positive_int, help="evolution: episodes K per generation (default 2)")
+    p.add_argument("--episode-steps", dest="episode_steps", type=positive_int,
+                   help="evolution: steps T in an episode of the continuing task (default 100)")
+    p.add_argument("--eta", type=float, help="evolution rate (default 1.0)")
+    p.add_argument("--workers", type=positive_int, help="evolution: threads stepping members (default 2)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, log.csv, tb/, state/)")
     p.add_argument("--preset", default="tuned", help="hyperparameters: tuned (default) or original")
     p.add_argument("--config", help="ros__parameters file of training keys")
@@ -413,6 +457,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     _add_run_options(p)
     p.set_defaults(func=cmd_figure)
+
+    p = sub.add_parser("experiment", help="evolution: single DGN vs the evolutionary variants (resumable)")
+    p.add_argument("which", help="evolution")
+    p.add_argument("--seeds", type=positive_int, default=3)
+    p.add_argument("--population", type=positive_int, default=4)
+    p.add_argument("--steps", type=positive_int, default=2000, help="simulator steps per member (the single DGN "
+                   "gets population x this, the same environment steps in total)")
+    p.add_argument("--packets", type=positive_int, default=40)
+    p.add_argument("--variants", default="dgn,evo-independent,evo-shared,evo-mutation,mapper-a2c")
+    p.add_argument("--runs", default="runs/evolution", help="run folders (finished runs are reused)")
+    p.add_argument("--results", default="benchmarks/results", help="where evolution.md/.json/.png go")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("bench", help="speed benchmarks (results as JSON with --json)")
     p.add_argument("what", help="sim: observation + neighbourhoods + random actions + step")

@@ -13,8 +13,9 @@ know is an error that names it: a typo never silently falls back to a default.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import yaml
 

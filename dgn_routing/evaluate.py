@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -17,7 +17,7 @@ from .rollout import run_policy
 from .sim import Scenario
 from .topology import load_topology
 
-__all__ = ["ScenarioSpec", "parse_scenarios", "evaluate", "write_report"]
+__all__ = ["ScenarioSpec", "evaluate", "parse_scenarios", "write_report"]
 
 
 @dataclass(frozen=True)

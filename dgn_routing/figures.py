@@ -7,15 +7,15 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # files only, no display needed
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.collections import LineCollection  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.collections import LineCollection
 
-from .observation import observe  # noqa: E402
-from .policies import Policy  # noqa: E402
-from .rollout import policy_rng, policy_setting, policy_step  # noqa: E402
-from .sim import BatchedRoutingSim, Scenario  # noqa: E402
-from .topology import Topology  # noqa: E402
+from .observation import observe
+from .policies import Policy
+from .rollout import policy_rng, policy_setting, policy_step
+from .sim import BatchedRoutingSim, Scenario
+from .topology import Topology
 
 __all__ = ["draw_network", "draw_steps"]
 

@@ -17,7 +17,7 @@ from .models import RoutingQNet
 from .observation import Observation, ObsSpec
 from .topology import Topology
 
-__all__ = ["QNetPolicy", "load_policy", "shipped_checkpoints", "resolve_checkpoint", "SHIPPED_DIR"]
+__all__ = ["SHIPPED_DIR", "QNetPolicy", "load_policy", "resolve_checkpoint", "shipped_checkpoints"]
 
 SHIPPED_DIR = Path(__file__).resolve().parent / "checkpoints"
 

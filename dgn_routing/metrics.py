@@ -9,7 +9,7 @@ import numpy as np
 
 from .sim import SimStats
 
-__all__ = ["mean_ci", "t_quantile_975", "network_metrics", "Summary", "summarize"]
+__all__ = ["Summary", "mean_ci", "network_metrics", "summarize", "t_quantile_975"]
 
 # Two-sided 95% Student t quantiles for 1..30 degrees of freedom (standard table values).
 _T975 = (

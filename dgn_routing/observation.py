@@ -31,7 +31,7 @@ import numpy as np
 from .sim import BatchedRoutingSim
 from .topology import Topology
 
-__all__ = ["OBS_VERSION", "ObsSpec", "Observation", "Observer", "observe", "neighbourhoods"]
+__all__ = ["OBS_VERSION", "ObsSpec", "Observation", "Observer", "neighbourhoods", "observe"]
 
 OBS_VERSION = 1
 OWN_FEATURES = 6
@@ -61,7 +61,7 @@ class ObsSpec:
         return asdict(self)
 
     @classmethod
-    def for_topology(cls, topology: Topology, neighbours: int = 3, router_ids: bool = False, **kw) -> "ObsSpec":
+    def for_topology(cls, topology: Topology, neighbours: int = 3, router_ids: bool = False, **kw) -> ObsSpec:
         return cls(
             max_degree=topology.max_degree,
             neighbours=neighbours,

@@ -8,14 +8,15 @@ CLI, evaluation and the ROS nodes resolve every policy by the same name.
 
 from __future__ import annotations
 
-from typing import Callable, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
 from .observation import Observation
 from .topology import Topology
 
-__all__ = ["Policy", "RandomPolicy", "ShortestPathPolicy", "make_policy", "register", "BASELINES"]
+__all__ = ["BASELINES", "Policy", "RandomPolicy", "ShortestPathPolicy", "make_policy", "register"]
 
 
 class Policy(Protocol):
@@ -69,7 +70,9 @@ def register(prefix: str, factory: PolicyFactory) -> None:
 
 
 def _load_learned(argument: str, topology: Topology) -> Policy:
-    from .learned import load_policy  # torch is imported only when a learned policy is asked for
+    from .learned import (
+        load_policy,  # torch is imported only when a learned policy is asked for
+    )
 
     return load_policy(argument, topology)
 

@@ -20,11 +20,11 @@ __all__ = ["ReferenceLoopSim"]
 
 class _Packet:
     # p.time: transit steps left (0 at a router), p.now: the router it is at or heading to
-    __slots__ = ("now", "target", "size", "born", "edge", "time")
+    __slots__ = ("born", "edge", "now", "size", "target", "time")
 
 
 class _Edge:
-    __slots__ = ("a", "b", "length", "load", "count")
+    __slots__ = ("a", "b", "count", "length", "load")
 
 
 class ReferenceLoopSim:

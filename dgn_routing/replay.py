@@ -19,7 +19,7 @@ import numpy as np
 
 from .observation import OWN_FEATURES, SLOT_FEATURES
 
-__all__ = ["StepReplay", "ReplaySample"]
+__all__ = ["ReplaySample", "StepReplay"]
 
 
 @dataclass

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -13,7 +13,7 @@ from .policies import Policy
 from .sim import BatchedRoutingSim, Scenario, StepResult
 from .topology import Topology
 
-__all__ = ["RunResult", "run_policy", "policy_rng", "policy_setting", "policy_step"]
+__all__ = ["RunResult", "policy_rng", "policy_setting", "policy_step", "run_policy"]
 
 
 def policy_rng(seed: int) -> np.random.Generator:

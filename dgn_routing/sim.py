@@ -37,7 +37,7 @@ import numpy as np
 
 from .topology import Topology
 
-__all__ = ["Scenario", "BatchedRoutingSim", "StepResult", "ARRIVAL_RULES"]
+__all__ = ["ARRIVAL_RULES", "BatchedRoutingSim", "Scenario", "StepResult"]
 
 ARRIVAL_RULES = ("true", "dispatch")
 
@@ -69,7 +69,7 @@ class Scenario:
             raise ValueError(f"neighbours must be >= 0, got {self.neighbours}")
 
     @classmethod
-    def original(cls, packets: int = 20) -> "Scenario":
+    def original(cls, packets: int = 20) -> Scenario:
         """The original code's rules exactly (credit at dispatch)."""
         return cls(packets=packets, arrival="dispatch")
 
@@ -77,7 +77,7 @@ class Scenario:
     def keys(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
 
-    def with_(self, **changes: object) -> "Scenario":
+    def with_(self, **changes: object) -> Scenario:
         return replace(self, **changes)
 
 

@@ -17,16 +17,16 @@ import networkx as nx
 import numpy as np
 
 __all__ = [
+    "DEFAULT_LENGTH",
+    "GENERATORS",
     "Topology",
     "TopologyError",
     "dgn20",
+    "load_graphml",
+    "load_topology",
     "nearest_neighbour",
     "random_regular",
     "waxman",
-    "load_graphml",
-    "load_topology",
-    "GENERATORS",
-    "DEFAULT_LENGTH",
 ]
 
 #: Length (time steps) given to a link with an end that has no coordinates: the middle

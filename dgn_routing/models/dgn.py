@@ -36,7 +36,7 @@ from torch import nn
 from ..observation import OWN_FEATURES as OWN_FEATURES_IN
 from ..observation import SLOT_FEATURES as SLOT_FEATURES_IN
 
-__all__ = ["ModelConfig", "RoutingQNet", "MODEL_KINDS", "gather_neighbourhood", "MASKED_Q"]
+__all__ = ["MASKED_Q", "MODEL_KINDS", "ModelConfig", "RoutingQNet", "gather_neighbourhood"]
 
 MODEL_KINDS = ("dgn", "dgn-m", "dqn", "commnet")
 MASKED_Q = -1e9  # Q of a disallowed action: never the argmax, finite so losses stay finite

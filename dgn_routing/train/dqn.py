@@ -18,15 +18,20 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..checkpoint import CheckpointError, atomic_write_bytes, save_checkpoint, tensors_from_bytes
+from ..checkpoint import (
+    CheckpointError,
+    atomic_write_bytes,
+    save_checkpoint,
+    tensors_from_bytes,
+)
 from ..learned import QNetPolicy
 from ..models import ModelConfig, RoutingQNet
 from ..observation import OWN_FEATURES, SLOT_FEATURES, ObsSpec, observe
@@ -34,9 +39,16 @@ from ..policies import ShortestPathPolicy
 from ..replay import StepReplay
 from ..rollout import run_policy
 from ..sim import BatchedRoutingSim, Scenario
-from ..topology import Topology, TopologyError, load_topology, nearest_neighbour, random_regular, waxman
+from ..topology import (
+    Topology,
+    TopologyError,
+    load_topology,
+    nearest_neighbour,
+    random_regular,
+    waxman,
+)
 
-__all__ = ["DQNConfig", "PRESETS", "ALGOS", "train", "TopologyPool", "TrainResult"]
+__all__ = ["ALGOS", "PRESETS", "DQNConfig", "TopologyPool", "TrainResult", "train"]
 
 ALGOS = ("dgn", "dgn-r", "dgn-m", "dqn", "commnet")
 
@@ -181,7 +193,7 @@ class _Envs:
 
     def observe(self):
         obs = [observe(sim, self.spec) for sim in self.sims]
-        cat = lambda name: np.concatenate([getattr(o, name) for o in obs], axis=0)  # noqa: E731
+        cat = lambda name: np.concatenate([getattr(o, name) for o in obs], axis=0)
         return cat("features"), cat("neighbours"), cat("neighbour_mask"), cat("action_mask"), cat("degree")
 
     def step(self, actions: np.ndarray):
@@ -201,6 +213,28 @@ def _model_config(cfg: DQNConfig, spec: ObsSpec) -> ModelConfig:
 
 def _epsilon(cfg: DQNConfig, step: int) -> float:
     return max(cfg.eps_min, cfg.eps_start * cfg.eps_decay ** (step // cfg.eps_decay_every))
+
+
+def select_actions(cfg: DQNConfig, model: RoutingQNet, obs: tuple, rng: np.random.Generator, step: int,
+                   spec: ObsSpec) -> np.ndarray:
+    """Epsilon-greedy actions (plus the decaying shortest-path guide, if set) for the
+    observation arrays ``(features, neighbours, neighbour_mask, action_mask, degree)``."""
+    feats, nbrs, nmask, amask, degree = obs
+    eps = _epsilon(cfg, step)
+    with torch.no_grad():
+        q, _ = model(torch.from_numpy(feats), torch.from_numpy(nbrs), torch.from_numpy(nmask), torch.from_numpy(amask))
+    greedy = q.argmax(-1).numpy()
+    u = rng.random(greedy.shape)
+    if cfg.allow_stay:
+        random_a = (rng.random(greedy.shape) * (degree + 1)).astype(np.int64)
+    else:
+        random_a = 1 + (rng.random(greedy.shape) * degree).astype(np.int64)
+    actions = np.where(u < eps, random_a, greedy)
+    p_guide = cfg.guide * max(0.0, 1.0 - step / cfg.guide_steps) if cfg.guide_steps else 0.0
+    if p_guide:
+        guided = (u >= eps) & (u < eps + p_guide)
+        actions = np.where(guided, _guide_actions(feats, spec, wait_when_full=cfg.allow_stay), actions)
+    return actions
 
 
 def _optimizer_tensors(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
@@ -302,19 +336,7 @@ def train(
             prev_idx = None
         feats, nbrs, nmask, amask, degree = envs.observe()
         eps = _epsilon(cfg, step)
-        with torch.no_grad():
-            q, _ = model(torch.from_numpy(feats), torch.from_numpy(nbrs), torch.from_numpy(nmask), torch.from_numpy(amask))
-        greedy = q.argmax(-1).numpy()
-        u = rng.random(greedy.shape)
-        if cfg.allow_stay:
-            random_a = (rng.random(greedy.shape) * (degree + 1)).astype(np.int64)
-        else:
-            random_a = 1 + (rng.random(greedy.shape) * degree).astype(np.int64)
-        actions = np.where(u < eps, random_a, greedy)
-        p_guide = cfg.guide * max(0.0, 1.0 - step / cfg.guide_steps) if cfg.guide_steps else 0.0
-        if p_guide:
-            guided = (u >= eps) & (u < eps + p_guide)
-            actions = np.where(guided, _guide_actions(feats, spec, wait_when_full=cfg.allow_stay), actions)
+        actions = select_actions(cfg, model, (feats, nbrs, nmask, amask, degree), rng, step, spec)
         rewards, done, delivered, delays = envs.step(actions)
         idx = replay.add(feats, nbrs, nmask, actions, rewards, done)
         if prev_idx is not None:
@@ -437,7 +459,7 @@ def _equivalent_command(cfg: DQNConfig) -> str:
 
 def _update(cfg: DQNConfig, model, target, opt, replay: StepReplay, rng: np.random.Generator, spec: ObsSpec) -> float:
     s = replay.sample(cfg.minibatch, rng)
-    t = lambda a: torch.from_numpy(a)  # noqa: E731
+    t = lambda a: torch.from_numpy(a)
     q, attn = model(t(s.features), t(s.neighbours), t(s.neighbour_mask), t(s.action_mask))
     q_taken = q.gather(-1, t(s.actions).unsqueeze(-1)).squeeze(-1)
     not_done = 1.0 - t(s.done).float()

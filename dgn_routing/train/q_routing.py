@@ -22,12 +22,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..checkpoint import CheckpointError, atomic_write_bytes, checkpoint_paths, tensors_from_bytes
+from ..checkpoint import (
+    CheckpointError,
+    atomic_write_bytes,
+    checkpoint_paths,
+    tensors_from_bytes,
+)
 from ..observation import Observation
 from ..sim import BatchedRoutingSim, StepResult
 from ..topology import Topology, all_pairs_shortest
 
-__all__ = ["QRoutingPolicy", "save_q_table", "load_q_policy", "topology_fingerprint"]
+__all__ = ["QRoutingPolicy", "load_q_policy", "save_q_table", "topology_fingerprint"]
 
 BIG = 1e6
 
