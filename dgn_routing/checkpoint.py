@@ -34,6 +34,7 @@ __all__ = [
     "atomic_write_bytes",
     "checkpoint_paths",
     "load_checkpoint",
+    "checkpoint_from_bytes",
     "save_checkpoint",
     "tensors_from_bytes",
     "validate_state_dict",
@@ -130,23 +131,32 @@ def load_checkpoint(path: str | Path) -> tuple[RoutingQNet, ObsSpec, dict[str, A
         raise CheckpointError(f"{sidecar_path.name}: not valid JSON ({exc})") from None
     if not isinstance(sidecar, dict) or sidecar.get("format") != FORMAT:
         raise CheckpointError(f"{sidecar_path.name}: not a dgn_routing checkpoint sidecar")
-    data = weights_path.read_bytes()
+    return checkpoint_from_bytes(weights_path.read_bytes(), sidecar, weights_path.name)
+
+
+def checkpoint_from_bytes(data: bytes, sidecar: dict[str, Any], what: str = "weights",
+                          require_hash: bool = False) -> tuple[RoutingQNet, ObsSpec, dict[str, Any]]:
+    """Validate weights bytes (safetensors, never pickle) against their sidecar: hash,
+    observation spec version, model sizes, shapes, finite values. The same checks serve a
+    file on disk and a weights broadcast off the wire."""
+    if not isinstance(sidecar, dict) or sidecar.get("format") != FORMAT:
+        raise CheckpointError(f"{what}: sidecar is not a dgn_routing checkpoint sidecar")
+    if require_hash and not sidecar.get("sha256"):
+        raise CheckpointError(f"{what}: no content hash to check")
     if sidecar.get("sha256") and hashlib.sha256(data).hexdigest() != sidecar["sha256"]:
-        raise CheckpointError(f"{weights_path.name}: content does not match the hash in its sidecar")
-    tensors = tensors_from_bytes(data, weights_path.name)
+        raise CheckpointError(f"{what}: content does not match the hash in its sidecar")
+    tensors = tensors_from_bytes(data, what)
     try:
         config = ModelConfig(**sidecar["model"])
         spec = ObsSpec(**sidecar["obs_spec"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{sidecar_path.name}: bad model or obs_spec entry ({exc})") from None
+        raise CheckpointError(f"{what}: bad model or obs_spec entry ({exc})") from None
     if spec.version != OBS_VERSION:
-        raise CheckpointError(
-            f"{weights_path.name}: observation spec version {spec.version}, this code builds version {OBS_VERSION}"
-        )
+        raise CheckpointError(f"{what}: observation spec version {spec.version}, this code builds version {OBS_VERSION}")
     if config.n_features != spec.n_features or config.n_actions != spec.n_actions:
-        raise CheckpointError(f"{sidecar_path.name}: model input/output sizes do not match its observation spec")
+        raise CheckpointError(f"{what}: model input/output sizes do not match its observation spec")
     model = RoutingQNet(config)
-    validate_state_dict(model, tensors, weights_path.name)
+    validate_state_dict(model, tensors, what)
     model.load_state_dict(tensors)
     model.eval()
     return model, spec, sidecar

@@ -89,7 +89,7 @@ def test_cli_train_then_simulate(tmp_path):
     proc = run_cli("simulate", "--policy", f"dgn:{out / 'final'}", "--packets", "10", "--steps", "50", "--json")
     assert proc.returncode == 0, proc.stderr
     proc = run_cli("train", "--algo", "ppo", "--out", str(out))
-    assert proc.returncode == 2 and "not a DQN algorithm" in proc.stderr
+    assert proc.returncode == 2 and "is not a training algorithm" in proc.stderr
 
 
 def test_guide_actions_are_shortest_path_with_wait():

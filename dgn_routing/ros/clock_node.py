@@ -1,0 +1,125 @@
+"""Clock and traffic node (lockstep): starts each tick, injects the scenario's traffic.
+
+It waits until every router says it is connected (a tick-0 report), sends tick 1 with the
+initial packets, and sends tick t + 1 once every router has reported tick t, with the
+replacements of the packets that ended in t drawn by :class:`TrafficSource` (the
+simulator's seeded draws in its order). It prints a status line every ``status_every``
+ticks and ends the run after ``ticks`` ticks (a stop tick), or on Ctrl-C.
+
+    python -m dgn_routing.ros.clock_node --config NET.yaml
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from dgn_routing_msgs.msg import Tick, TickReport
+from rclpy.node import Node
+
+from ..distributed import TrafficSource
+from .common import RELIABLE, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin
+from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg
+from .params import NetworkParams, load_network_params
+
+__all__ = ["ClockNode", "main"]
+
+
+class ClockNode(Node):
+    def __init__(self, params: NetworkParams, topology) -> None:
+        super().__init__("dgn_clock", start_parameter_services=False)
+        self.params, self.topology = params, topology
+        self.n = topology.n_routers
+        self.traffic = TrafficSource(topology, params.scenario(), params.seed)
+        self.pub = self.create_publisher(Tick, TOPIC_TICK, RELIABLE)
+        self.create_subscription(TickReport, TOPIC_REPORTS, self._on_report, RELIABLE)
+        self.bad = BadMessageLog(self.get_logger())
+        self.ready: set[int] = set()
+        self.reports: dict[int, dict[int, TickReport]] = {}
+        self.tick = 0
+        self.finished = False
+        self.delivered = 0
+        self.delay_sum = 0
+        self.lost = 0
+        self.fallbacks = 0
+        self.t_start = None
+        self.last_policy = ""
+        self.create_timer(0.5, self._maybe_start)
+
+    def _maybe_start(self) -> None:
+        if self.tick == 0 and len(self.ready) == self.n and self.pub.get_subscription_count() >= 1:
+            self.get_logger().info(f"all {self.n} routers connected; starting")
+            self.t_start = time.perf_counter()
+            self._send(1, self.traffic.initial())
+
+    def _send(self, t: int, packets) -> None:
+        self.tick = t
+        self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t, injected=[packet_msg(p) for p in packets]))
+
+    def _on_report(self, msg: TickReport) -> None:
+        try:
+            check_version(msg, "tick report")
+            if msg.router >= self.n:
+                raise BadMessage(f"router {msg.router} is not in the topology")
+        except BadMessage as exc:
+            self.bad.drop(getattr(msg, "router", "?"), TOPIC_REPORTS, str(exc))
+            return
+        if msg.tick == 0:
+            self.ready.add(int(msg.router))
+            return
+        self.reports.setdefault(int(msg.tick), {})[int(msg.router)] = msg
+        while len(self.reports.get(self.tick, {})) == self.n and not self.finished:
+            done = self.reports.pop(self.tick)
+            ended = []
+            for rep in done.values():
+                for e in rep.ended:
+                    ended.append(int(e.slot))
+                    if e.reason == "delivered":
+                        self.delivered += 1
+                        self.delay_sum += e.delay
+                    else:
+                        self.lost += 1
+                self.fallbacks += rep.fallback
+                if rep.decisions and not rep.fallback:
+                    self.last_policy = f"{rep.policy_name} v{rep.policy_version}"
+            t = self.tick
+            if t % self.params.status_every == 0:
+                self._status(t)
+            if self.params.ticks and t >= self.params.ticks:
+                self.finished = True
+                self._status(t)
+                self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t + 1, stop=True))
+                return
+            self._send(t + 1, self.traffic.draw(ended, t))
+
+    def _status(self, t: int) -> None:
+        wall = time.perf_counter() - self.t_start
+        mean = self.delay_sum / self.delivered if self.delivered else float("nan")
+        print(f"tick {t}: delivered {self.delivered} (mean delay {mean:.2f}), lost {self.lost}, "
+              f"throughput {self.delivered / t:.3f}/tick, {t / wall:.1f} ticks/s, policy {self.last_policy or '-'}, "
+              f"fallback decisions {self.fallbacks}", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="dgn_routing lockstep clock and traffic source")
+    ap.add_argument("--config", required=True)
+    args, ros_args = ap.parse_known_args(argv)
+    params = load_network_params(args.config)
+    topo = params.validate()
+    init_ros(ros_args)
+    node = ClockNode(params, topo)
+    # after the stop tick, linger a moment so reliable delivery of it completes
+    stop_at = []
+
+    def until() -> bool:
+        if node.finished and not stop_at:
+            stop_at.append(time.perf_counter() + 0.5)
+        return bool(stop_at) and time.perf_counter() > stop_at[0]
+
+    spin([node], until=until)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""What every node shares: topic names, QoS profiles, the spin loop, bad-message counting."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from collections import defaultdict
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+__all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "TOPIC_RESPONSE", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
+           "TOPIC_TRANSITIONS", "SERVICE_SWAP", "exchange_topic", "RELIABLE", "LATCHED", "spin", "BadMessageLog",
+           "init_ros"]
+
+TOPIC_TICK = "/dgn/tick"
+TOPIC_REPORTS = "/dgn/reports"
+TOPIC_REQUEST = "/dgn/inference/request"
+TOPIC_RESPONSE = "/dgn/inference/response"
+TOPIC_WEIGHTS = "/dgn/weights"
+TOPIC_FAULTS = "/dgn/faults"
+TOPIC_TRANSITIONS = "/dgn/transitions"
+SERVICE_SWAP = "/dgn/swap_policy"
+
+
+def exchange_topic(router: int) -> str:
+    return f"/dgn/router_{router}/exchange"
+
+
+# Lockstep messages must not be lost or dropped by a shallow history: reliable, deep.
+RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+# The latest weights for late joiners.
+LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def init_ros(argv: list[str] | None = None) -> None:
+    rclpy.init(args=argv)
+    # SIGTERM from the launcher: the same clean path as Ctrl-C
+    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+
+
+def make_executor():
+    """EventsExecutor where available (fastest here; driven by spin_once, its spin() hangs
+    with these wheels), else the single-threaded one. Never the multi-threaded one."""
+    try:
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor()
+    except ImportError:  # pragma: no cover
+        from rclpy.executors import SingleThreadedExecutor
+
+        return SingleThreadedExecutor()
+
+
+def spin(nodes, until=lambda: False, timeout: float = 0.05) -> None:
+    """Drive the nodes until ``until()`` or shutdown (Ctrl-C, SIGTERM)."""
+    from rclpy._rclpy_pybind11 import RCLError
+
+    ex = make_executor()
+    for n in nodes:
+        ex.add_node(n)
+    try:
+        while rclpy.ok() and not until():
+            ex.spin_once(timeout_sec=timeout)
+    except (KeyboardInterrupt, ExternalShutdownException, RCLError):
+        pass
+    finally:
+        for n in nodes:
+            try:
+                ex.remove_node(n)
+                n.destroy_node()
+            except Exception:  # noqa: BLE001 - the context may already be gone
+                pass
+        ex.shutdown()
+        rclpy.try_shutdown()
+
+
+class BadMessageLog:
+    """Counts dropped messages by reason and logs the first one per sender."""
+
+    def __init__(self, logger) -> None:
+        self.logger = logger
+        self.counts: dict[str, int] = defaultdict(int)
+        self._seen: set = set()
+
+    def drop(self, sender, topic: str, reason: str) -> None:
+        self.counts[topic] += 1
+        if (sender, topic) not in self._seen:
+            self._seen.add((sender, topic))
+            self.logger.warning(f"dropped a bad message on {topic} from {sender}: {reason} "
+                                "(further ones from this sender are counted, not logged)")
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+def now_ms() -> float:
+    return time.perf_counter() * 1000.0
+
+
+def log_dir_ok() -> None:
+    if not os.environ.get("ROS_LOG_DIR") and not os.environ.get("HOME"):
+        sys.stderr.write("set ROS_LOG_DIR (or HOME): rclpy needs a writable log folder\n")

@@ -1,0 +1,175 @@
+"""Messages <-> the routing core's payloads, with validation.
+
+Every decoder checks the schema version and the values it will use (ids in range, sizes
+finite, array lengths consistent) and raises :class:`BadMessage` naming the problem; the
+nodes count, log once per sender, and drop such a message.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from dgn_routing_msgs.msg import (
+    Delivery,
+    Ghost,
+    Grant,
+    InferenceRequest,
+    LinkEvent,
+    LinkState,
+    ObservationRow,
+    Packet,
+    RouterExchange,
+    TickReport,
+)
+
+from ..distributed import Ended, LocalTable, PacketState
+from ..observation import OBS_VERSION
+
+__all__ = ["BadMessage", "SCHEMA_VERSION", "exchange_msg", "exchange_payload", "packet_msg", "packet_state",
+           "request_msg", "request_table", "report_msg", "check_version"]
+
+SCHEMA_VERSION = RouterExchange.SCHEMA_VERSION
+
+
+class BadMessage(ValueError):
+    """A message that cannot be used (the reason is the text)."""
+
+
+def check_version(msg, what: str) -> None:
+    if msg.schema_version != SCHEMA_VERSION:
+        raise BadMessage(f"{what}: schema version {msg.schema_version}, this node speaks {SCHEMA_VERSION}")
+
+
+def packet_msg(p: PacketState) -> Packet:
+    return Packet(pid=p.pid, slot=p.slot, source=p.source, target=p.target, size=float(p.size), injected_at=p.born,
+                  hops=p.hops, remaining=p.remaining, link=p.link)
+
+
+def packet_state(m: Packet, n_routers: int, n_links: int, packets: int) -> PacketState:
+    if m.slot >= packets or m.source >= n_routers or m.target >= n_routers:
+        raise BadMessage(f"packet {m.pid}: slot/source/target out of range")
+    if not (math.isfinite(m.size) and 0.0 <= m.size < 1.0):
+        raise BadMessage(f"packet {m.pid}: size {m.size} is not in [0, 1)")
+    if m.link >= n_links or m.link < -1:
+        raise BadMessage(f"packet {m.pid}: link {m.link} out of range")
+    return PacketState(int(m.slot), int(m.pid), int(m.source), int(m.target), float(m.size), int(m.injected_at),
+                       int(m.remaining), int(m.link), int(m.hops))
+
+
+def exchange_msg(phase: int, tick: int, sender: int, payload: dict) -> RouterExchange:
+    msg = RouterExchange(schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, tick=tick, phase=phase, sender=sender)
+    if phase == RouterExchange.PHASE_LINKS:
+        msg.packets = [Packet(slot=s, target=t, size=float(z), remaining=r, link=lk) for s, t, z, r, lk in payload["packets"]]
+        msg.links = [LinkState(link=lk, load=float(ld), ghost_release=float(g)) for lk, ld, g in payload["links"]]
+    elif phase in (RouterExchange.PHASE_OBS, RouterExchange.PHASE_RELAY):
+        msg.rows = [ObservationRow(slot=s, features=np.asarray(f, np.float32), neighbours=np.asarray(nb, np.int32))
+                    for s, f, nb in payload["rows"]]
+    elif phase == RouterExchange.PHASE_EVENTS:
+        msg.events = [LinkEvent(link=lk, slot=s, size=float(z), is_claim=bool(c)) for lk, s, z, c in payload["events"]]
+    elif phase == RouterExchange.PHASE_GRANTS:
+        msg.grants = [Grant(link=lk, slot=s, ok=bool(ok)) for lk, s, ok in payload["grants"]]
+    elif phase == RouterExchange.PHASE_FORWARD:
+        msg.packets = [packet_msg(p) for p in payload["packets"]]
+        msg.packet_to = [int(x) for x in payload.get("packet_to", [])]
+        msg.ghosts = [Ghost(slot=s, link=lk, release_tick=t, size=float(z)) for s, lk, t, z in payload["ghosts"]]
+    else:
+        raise ValueError(f"unknown phase {phase}")
+    return msg
+
+
+def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets: int, n_features: int,
+                     k: int) -> dict:
+    """Decode and validate one exchange message into the core's payload for its phase."""
+    check_version(msg, f"exchange from router {msg.sender}")
+    if msg.obs_version != OBS_VERSION:
+        raise BadMessage(f"exchange from router {msg.sender}: observation spec version {msg.obs_version}, "
+                         f"this node builds {OBS_VERSION}")
+    ph = msg.phase
+
+    def link_ok(lk: int) -> int:
+        if not 0 <= lk < n_links:
+            raise BadMessage(f"exchange from router {msg.sender}: link {lk} out of range")
+        return int(lk)
+
+    def slot_ok(s: int) -> int:
+        if not 0 <= s < packets:
+            raise BadMessage(f"exchange from router {msg.sender}: slot {s} out of range")
+        return int(s)
+
+    def size_ok(z: float) -> float:
+        if not (math.isfinite(z) and -1e-9 <= z <= 1e6):
+            raise BadMessage(f"exchange from router {msg.sender}: non-finite or negative quantity {z}")
+        return float(z)
+
+    if ph == RouterExchange.PHASE_LINKS:
+        return {"packets": [(slot_ok(p.slot), int(p.target), size_ok(p.size), int(p.remaining), int(p.link))
+                            for p in msg.packets],
+                "links": [(link_ok(s.link), size_ok(s.load), size_ok(s.ghost_release)) for s in msg.links]}
+    if ph in (RouterExchange.PHASE_OBS, RouterExchange.PHASE_RELAY):
+        rows = []
+        for r in msg.rows:
+            f = np.asarray(r.features, np.float32)
+            if f.shape != (n_features,) or not np.isfinite(f).all():
+                raise BadMessage(f"exchange from router {msg.sender}: observation of slot {r.slot} has "
+                                 f"{f.size} features (need {n_features}) or non-finite values")
+            nb = [int(x) for x in r.neighbours]
+            if len(nb) != k or any(x >= packets or x < -1 for x in nb):
+                raise BadMessage(f"exchange from router {msg.sender}: bad neighbourhood for slot {r.slot}")
+            rows.append((slot_ok(r.slot), f, nb))
+        return {"rows": rows}
+    if ph == RouterExchange.PHASE_EVENTS:
+        return {"events": [(link_ok(e.link), slot_ok(e.slot), size_ok(e.size), bool(e.is_claim)) for e in msg.events]}
+    if ph == RouterExchange.PHASE_GRANTS:
+        return {"grants": [(link_ok(g.link), slot_ok(g.slot), bool(g.ok)) for g in msg.grants]}
+    if ph == RouterExchange.PHASE_FORWARD:
+        if len(msg.packet_to) != len(msg.packets):
+            raise BadMessage(f"exchange from router {msg.sender}: {len(msg.packets)} packets, {len(msg.packet_to)} receivers")
+        return {"packets": [(int(to), packet_state(p, n_routers, n_links, packets)) for p, to in zip(msg.packets, msg.packet_to)],
+                "ghosts": [(slot_ok(g.slot), link_ok(g.link), int(g.release_tick), size_ok(g.size)) for g in msg.ghosts]}
+    raise BadMessage(f"exchange from router {msg.sender}: unknown phase {ph}")
+
+
+def request_msg(table: LocalTable, request_id: int, router: int, tick: int) -> InferenceRequest:
+    n, f = table.features.shape
+    k = table.neighbours.shape[1]
+    nb = np.where(table.neighbour_mask, table.neighbours, -1).astype(np.int32)
+    return InferenceRequest(
+        schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, request_id=request_id, router=router, tick=tick,
+        n_rows=n, n_own=table.n_own, n_features=f, n_neighbours=k, n_actions=table.action_mask.shape[1],
+        features=table.features.reshape(-1), neighbours=nb.reshape(-1),
+        action_mask=table.action_mask.reshape(-1).astype(np.uint8).tobytes(), slots=table.slots.astype(np.uint16),
+    )
+
+
+def request_table(msg: InferenceRequest, n_features: int, k: int, n_actions: int) -> LocalTable:
+    """Decode and validate an inference request against the policy's observation spec."""
+    check_version(msg, f"inference request {msg.request_id}")
+    if msg.obs_version != OBS_VERSION:
+        raise BadMessage(f"request {msg.request_id}: observation spec version {msg.obs_version}, policy has {OBS_VERSION}")
+    n = msg.n_rows
+    if (msg.n_features, msg.n_neighbours, msg.n_actions) != (n_features, k, n_actions):
+        raise BadMessage(f"request {msg.request_id}: shape (F={msg.n_features}, K={msg.n_neighbours}, "
+                         f"A={msg.n_actions}) does not match the policy's ({n_features}, {k}, {n_actions})")
+    feats = np.asarray(msg.features, np.float32)
+    nb = np.asarray(msg.neighbours, np.int64)
+    am = np.frombuffer(bytes(msg.action_mask), np.uint8)
+    if feats.size != n * n_features or nb.size != n * k or am.size != n * n_actions or len(msg.slots) != n:
+        raise BadMessage(f"request {msg.request_id}: array lengths do not match n_rows={n}")
+    if msg.n_own > n or not np.isfinite(feats).all() or (nb >= n).any() or (nb < -1).any():
+        raise BadMessage(f"request {msg.request_id}: non-finite features or neighbour index out of range")
+    nb = nb.reshape(n, k)
+    mask = nb >= 0
+    return LocalTable(feats.reshape(n, n_features), np.where(mask, nb, 0), mask, am.reshape(n, n_actions) > 0,
+                      np.asarray(msg.slots, np.int64), int(msg.n_own), np.zeros(int(msg.n_own), np.int64))
+
+
+def report_msg(tick: int, router: int, ended: list[Ended], blocked: list[int], decisions: int, policy_name: str,
+               policy_version: int, fallback: bool, latency_ms: float) -> TickReport:
+    return TickReport(
+        schema_version=SCHEMA_VERSION, tick=tick, router=router,
+        ended=[Delivery(pid=e.pid, slot=e.slot, source=e.source, target=e.target, injected_at=e.born, tick=e.tick,
+                        delay=e.delay, hops=e.hops, reason=e.reason, router=e.router) for e in ended],
+        blocked=blocked, decisions=decisions, policy_name=policy_name, policy_version=policy_version,
+        fallback=fallback, latency_ms=float(latency_ms),
+    )

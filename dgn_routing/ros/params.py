@@ -1,0 +1,85 @@
+"""The network's parameters (one ``ros__parameters`` file for the whole network) and
+their validation. No rclpy here: the launcher checks everything before starting a process."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+from ..config import ConfigError, load_params
+from ..policies import make_policy
+from ..sim import ARRIVAL_RULES, Scenario
+from ..topology import Topology, load_topology
+
+__all__ = ["NetworkParams", "MODES", "load_network_params"]
+
+MODES = ("lockstep", "free-running")
+
+
+@dataclass(frozen=True)
+class NetworkParams:
+    topology: str = "dgn20"
+    largest_component: bool = True  # a Topology Zoo file may be disconnected: keep its largest part (printed)
+    packets: int = 20
+    arrival: str = "true"
+    ttl: int = 0
+    neighbours: int = 3
+    seed: int = 0
+    mode: str = "lockstep"  # lockstep: a clock ticks every router; free-running: each router on its own timer
+    ticks: int = 0  # lockstep: stop after this many ticks (0: until stopped)
+    tick_period_ms: float = 20.0  # free-running: each router's timer
+    policy: str = "dgn:dgn20"  # shortest-bl, or dgn:<name or checkpoint> served by the policy node
+    policy_deadline_ms: float = 2000.0  # no answer in time: shortest-path-with-bandwidth-limit, said in the report
+    policy_nodes: int = 1
+    trainer: bool = False
+    record: str = ""  # rosbag2 folder (MCAP) to write; empty: no recording
+    routers_per_process: int = 1  # 1: one process per router; N: groups of N routers share a process's executor
+    status_every: int = 50  # ticks between status lines
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+    def scenario(self) -> Scenario:
+        return Scenario(packets=self.packets, arrival=self.arrival, ttl=self.ttl, neighbours=self.neighbours)
+
+    def load_topology(self) -> Topology:
+        return load_topology(self.topology, largest_component=self.largest_component)
+
+    def validate(self) -> Topology:
+        """Every check that can fail before a process starts; returns the topology."""
+        if self.mode not in MODES:
+            raise ConfigError(f"mode {self.mode!r}: choose one of {', '.join(MODES)}")
+        if self.arrival not in ARRIVAL_RULES:
+            raise ConfigError(f"arrival {self.arrival!r}: choose one of {', '.join(ARRIVAL_RULES)}")
+        for name in ("packets", "routers_per_process", "policy_nodes", "status_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.policy_deadline_ms <= 0 or self.tick_period_ms <= 0:
+            raise ConfigError("policy_deadline_ms and tick_period_ms must be > 0")
+        self.scenario()
+        topo = self.load_topology()
+        if self.packets > 65535:
+            raise ConfigError("packets must fit the messages' uint16 slot")
+        make_policy(self.policy, topo)  # a name that does not resolve fails here
+        if self.policy not in ("shortest-bl",) and not self.policy.startswith("dgn:"):
+            raise ConfigError(f"policy {self.policy!r}: the network runs shortest-bl or dgn:<name>")
+        return topo
+
+    def to_yaml(self, path: Path, node: str = "dgn_routing") -> Path:
+        import yaml
+
+        path.write_text(yaml.safe_dump({node: {"ros__parameters": asdict(self)}}, sort_keys=False))
+        return path
+
+    def with_(self, **kw) -> NetworkParams:
+        return replace(self, **kw)
+
+
+def load_network_params(path: str | Path, **overrides) -> NetworkParams:
+    values = load_params(path, NetworkParams.keys())
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        return NetworkParams(**values)
+    except TypeError as exc:
+        raise ConfigError(f"{Path(path).name}: {exc}") from None

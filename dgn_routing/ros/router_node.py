@@ -1,0 +1,289 @@
+"""Router node: one router of the network, a thin adapter over :class:`RouterCore`.
+
+It publishes one :class:`RouterExchange` per phase of a tick on its own topic and
+subscribes to its graph neighbours' topics (nothing else about the network reaches it:
+the topology file is configuration, the state is local). A phase's output is computed
+as soon as every neighbour's message for the phase before it is in; the lockstep clock
+only starts ticks. Decisions: an :class:`InferenceRequest` with the two-hop local table
+to the policy node(s); no answer within ``policy_deadline_ms``: shortest path with
+bandwidth limit, reported as a fallback.
+
+    python -m dgn_routing.ros.router_node --config NET.yaml --routers 0,1,2
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport
+from rclpy.node import Node
+
+from ..distributed import PHASES, RouterCore
+from ..observation import Observer, ObsSpec
+from .common import (
+    RELIABLE,
+    TOPIC_REPORTS,
+    TOPIC_REQUEST,
+    TOPIC_RESPONSE,
+    TOPIC_TICK,
+    BadMessageLog,
+    exchange_topic,
+    init_ros,
+    spin,
+)
+from .convert import BadMessage, check_version, exchange_msg, exchange_payload, packet_state, report_msg, request_msg
+from .params import NetworkParams, load_network_params
+
+__all__ = ["RouterNode", "main"]
+
+P_LINKS, P_OBS, P_RELAY, P_EVENTS, P_GRANTS, P_FORWARD = range(1, 7)
+assert len(PHASES) == 6
+
+
+def policy_spec(params: NetworkParams, topology) -> ObsSpec:
+    """The observation spec the routers build: the policy checkpoint's own (read from its
+    sidecar, no torch needed), else the topology's."""
+    if params.policy.startswith("dgn:"):
+        import json
+
+        from ..checkpoint import checkpoint_paths
+        from ..learned import resolve_checkpoint
+
+        _, sidecar = checkpoint_paths(resolve_checkpoint(params.policy[4:]))
+        spec = ObsSpec(**json.loads(sidecar.read_text())["obs_spec"])
+        spec.check(topology, spec.neighbours)
+        return spec
+    return ObsSpec.for_topology(topology, neighbours=params.neighbours)
+
+
+class RouterNode(Node):
+    def __init__(self, router: int, params: NetworkParams, topology, spec: ObsSpec, observer: Observer) -> None:
+        super().__init__(f"router_{router}", start_parameter_services=False)
+        self.router, self.params, self.topology, self.spec = router, params, topology, spec
+        scenario = params.scenario().with_(neighbours=spec.neighbours)
+        self.core = RouterCore(router, topology, scenario, spec, observer)
+        self.neighbours = list(self.core.neighbours)
+        self.use_policy = params.policy.startswith("dgn:")
+        self.bad = BadMessageLog(self.get_logger())
+        self.pub = self.create_publisher(RouterExchange, exchange_topic(router), RELIABLE)
+        self.subs = [self.create_subscription(RouterExchange, exchange_topic(n), self._on_exchange, RELIABLE)
+                     for n in self.neighbours]
+        self.create_subscription(Tick, TOPIC_TICK, self._on_tick, RELIABLE)
+        self.report_pub = self.create_publisher(TickReport, TOPIC_REPORTS, RELIABLE)
+        if self.use_policy:
+            self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
+            self.create_subscription(InferenceResponse, TOPIC_RESPONSE, self._on_response, RELIABLE)
+        self.inbox: dict[tuple[int, int], dict[int, dict]] = {}
+        self.ticks: dict[int, Tick] = {}
+        self.done_tick = 0
+        self.tick = 0
+        self.waiting_for = 0  # the phase whose neighbour messages we wait for (0: idle)
+        self.stopped = False
+        self.request_id = 0
+        self.pending_request = None
+        self.table = None
+        self.deadline_timer = None
+        self.request_t0 = 0.0
+        self.ready_timer = self.create_timer(0.2, self._announce_ready)
+        self.ready = False
+        self.last_policy = ("shortest-bl", 0)
+        self.fallbacks = 0
+
+    # ------------------------------------------------------------------ readiness
+
+    def matched(self) -> bool:
+        """Every neighbour's exchange topic, the clock, and the policy are connected."""
+        if self.pub.get_subscription_count() < len(self.neighbours):
+            return False
+        if any(s.get_publisher_count() < 1 for s in self.subs):
+            return False
+        if self.count_publishers(TOPIC_TICK) < 1 or self.report_pub.get_subscription_count() < 1:
+            return False
+        if self.use_policy and (self.req_pub.get_subscription_count() < self.params.policy_nodes
+                                or self.count_publishers(TOPIC_RESPONSE) < self.params.policy_nodes):
+            return False
+        return True
+
+    def _announce_ready(self) -> None:
+        # tick 0 reports say "ready"; the clock starts when every router has sent one
+        if self.done_tick > 0 or self.tick > 0:
+            self.ready_timer.cancel()
+            return
+        if self.matched():
+            self.report_pub.publish(TickReport(schema_version=RouterExchange.SCHEMA_VERSION, tick=0, router=self.router))
+
+    # ------------------------------------------------------------------ inputs
+
+    def _on_tick(self, msg: Tick) -> None:
+        try:
+            check_version(msg, "tick")
+        except BadMessage as exc:
+            self.bad.drop("clock", TOPIC_TICK, str(exc))
+            return
+        if msg.stop:
+            self.stopped = True
+            return
+        self.ticks[int(msg.tick)] = msg
+        self._advance()
+
+    def _on_exchange(self, msg: RouterExchange) -> None:
+        sender = int(msg.sender)
+        if sender not in self.neighbours:
+            self.bad.drop(sender, "exchange", f"router {sender} is not a neighbour of {self.router}")
+            return
+        try:
+            payload = exchange_payload(msg, self.topology.n_routers, self.topology.n_links, self.params.packets,
+                                       self.spec.n_features, self.spec.neighbours)
+        except BadMessage as exc:
+            self.bad.drop(sender, "exchange", str(exc))
+            return
+        except Exception as exc:  # noqa: BLE001 - a message must never take the node down
+            self.bad.drop(sender, "exchange", f"{type(exc).__name__}: {exc}")
+            return
+        if msg.tick <= self.done_tick:
+            return  # a duplicate of a finished tick
+        self.inbox.setdefault((int(msg.tick), int(msg.phase)), {})[sender] = payload
+        self._advance()
+
+    def _on_response(self, msg: InferenceResponse) -> None:
+        if self.pending_request is None or msg.request_id != self.pending_request or msg.router != self.router:
+            return
+        n_own = self.table.n_own
+        if msg.error or len(msg.actions) != n_own:
+            self._decided(None, msg.error or f"{len(msg.actions)} actions for {n_own} packets")
+            return
+        actions = np.frombuffer(bytes(msg.actions), np.uint8).astype(np.int64)
+        deg = len(self.core.links)
+        if (actions > deg).any():
+            self._decided(None, f"action beyond the router's {deg} links")
+            return
+        self.last_policy = (msg.policy_name, int(msg.policy_version))
+        self._decided(actions, None)
+
+    def _on_deadline(self) -> None:
+        if self.pending_request is not None:
+            self._decided(None, f"no policy answer within {self.params.policy_deadline_ms:.0f} ms")
+
+    # ------------------------------------------------------------------ the tick
+
+    def _have(self, phase: int) -> dict[int, dict] | None:
+        got = self.inbox.get((self.tick, phase), {})
+        return got if len(got) == len(self.neighbours) else None
+
+    def _publish(self, phase: int, payload: dict) -> None:
+        self.pub.publish(exchange_msg(phase, self.tick, self.router, payload))
+        self.waiting_for = phase
+
+    def _advance(self) -> None:
+        while True:
+            if self.waiting_for == 0:
+                t = self.done_tick + 1
+                if t not in self.ticks:
+                    return
+                self.tick = t
+                msg = self.ticks.pop(t)
+                try:
+                    self.core.add_packets([packet_state(p, self.topology.n_routers, self.topology.n_links,
+                                                        self.params.packets) for p in msg.injected
+                                           if p.source == self.router])
+                except BadMessage as exc:
+                    self.bad.drop("clock", TOPIC_TICK, str(exc))
+                self.latency_ms, self.fallback = 0.0, False
+                self._publish(P_LINKS, self.core.links_payload(t))
+                continue
+            if self.waiting_for == "decide":
+                return
+            got = self._have(self.waiting_for)
+            if got is None:
+                return
+            t = self.tick
+            if self.waiting_for == P_LINKS:
+                self._publish(P_OBS, self.core.obs_payload(t, got))
+            elif self.waiting_for == P_OBS:
+                self._publish(P_RELAY, self.core.relay_payload(t, got))
+            elif self.waiting_for == P_RELAY:
+                self.table = self.core.local_table(got)
+                if self.use_policy and self.table.n_own > 0:
+                    self.request_id += 1
+                    self.pending_request = (self.router << 40) | self.request_id
+                    self.waiting_for = "decide"
+                    self.request_t0 = time.perf_counter()
+                    self.deadline_timer = self.create_timer(self.params.policy_deadline_ms / 1000.0, self._on_deadline)
+                    self.req_pub.publish(request_msg(self.table, self.pending_request, self.router, t))
+                    return
+                self._send_events(self.core.fallback_actions(self.table))
+            elif self.waiting_for == P_EVENTS:
+                self._publish(P_GRANTS, self.core.grants_payload(t, got))
+            elif self.waiting_for == P_GRANTS:
+                per_nbr, ended, info = self.core.forward_payload(t, got)
+                packets, to, ghosts = [], [], []
+                for n in self.neighbours:
+                    for p in per_nbr[n]["packets"]:
+                        packets.append(p)
+                        to.append(n)
+                    ghosts.extend(per_nbr[n]["ghosts"])
+                self._publish(P_FORWARD, {"packets": packets, "packet_to": to, "ghosts": ghosts})
+                name, version = self.last_policy if self.use_policy and not self.fallback else ("shortest-bl", 0)
+                self.report_pub.publish(report_msg(t, self.router, ended, info["blocked"], self.table.n_own, name,
+                                                   version, self.fallback, self.latency_ms))
+            elif self.waiting_for == P_FORWARD:
+                mine = {}
+                for n, payload in got.items():
+                    mine[n] = {"packets": [p for to, p in payload["packets"] if to == self.router],
+                               "ghosts": [g for g in payload["ghosts"] if g[1] in self.core.load
+                                          and self.core.far[g[1]] == n]}
+                try:
+                    self.core.receive_forward(mine)
+                except ValueError as exc:
+                    self.bad.drop("neighbour", "exchange", str(exc))
+                for key in [k for k in self.inbox if k[0] <= t]:
+                    del self.inbox[key]
+                self.done_tick = t
+                self.waiting_for = 0
+
+    def _send_events(self, actions: np.ndarray) -> None:
+        self._publish(P_EVENTS, self.core.events_payload(self.tick, self.table.slots[: self.table.n_own], actions))
+
+    def _decided(self, actions, problem: str | None) -> None:
+        if self.deadline_timer is not None:
+            self.deadline_timer.cancel()
+            self.destroy_timer(self.deadline_timer)
+            self.deadline_timer = None
+        self.pending_request = None
+        self.latency_ms = (time.perf_counter() - self.request_t0) * 1000.0
+        if actions is None:
+            self.fallbacks += 1
+            self.fallback = True
+            if self.fallbacks == 1 or self.fallbacks % 100 == 0:
+                self.get_logger().warning(f"tick {self.tick}: {problem}; shortest-path-with-bandwidth-limit "
+                                          f"decides ({self.fallbacks} fallbacks so far)")
+            actions = self.core.fallback_actions(self.table)
+        self._send_events(actions)
+        self._advance()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="dgn_routing router node(s)")
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--routers", required=True, help="comma-separated router ids served by this process")
+    args, ros_args = ap.parse_known_args(argv)
+    params = load_network_params(args.config)
+    topo = params.validate()
+    ids = [int(x) for x in args.routers.split(",") if x != ""]
+    bad = [r for r in ids if not 0 <= r < topo.n_routers]
+    if bad:
+        print(f"router id(s) {bad} not in {topo.name} (0..{topo.n_routers - 1})", file=sys.stderr)
+        return 2
+    spec = policy_spec(params, topo)
+    observer = Observer(topo, spec, params.scenario().capacity, spec.neighbours)
+    init_ros(ros_args)
+    nodes = [RouterNode(r, params, topo, spec, observer) for r in ids]
+    spin(nodes, until=lambda: all(n.stopped for n in nodes))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,6 @@
+# The lockstep clock: tick t starts; the packets injected after tick t - 1 come with it.
+uint16 SCHEMA_VERSION=1
+uint16 schema_version
+uint32 tick
+Packet[] injected
+bool stop
