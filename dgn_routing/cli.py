@@ -354,6 +354,57 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_build_interfaces(args: argparse.Namespace) -> int:
+    from .ros.interfaces import build_interfaces
+
+    stamp = build_interfaces(force=args.force)
+    print(f"dgn_routing_msgs installed under {stamp.parents[2]}")
+    return 0
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    from .ros.launch import launch
+    from .ros.params import load_network_params
+
+    params = load_network_params(args.config, ticks=args.ticks, policy=args.policy, record=args.record)
+    run = launch(params, duration=args.duration, workdir=Path(args.workdir) if args.workdir else None)
+    failed = {n: p.returncode for n, p in run.procs.items() if p.returncode not in (0, -15)}
+    print(f"stopped {len(run.procs)} processes; logs in {run.workdir}" + (f"; exit codes {failed}" if failed else ""))
+    return 0
+
+
+def cmd_swap(args: argparse.Namespace) -> int:
+    from .ros.swap import swap_policy
+
+    ok, message, version = swap_policy(args.policy, args.timeout)
+    print(f"{'swapped' if ok else 'refused'}: {message} (policy version {version})")
+    return 0 if ok else 1
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from .analyze import analyze_recording, write_analysis
+
+    result = analyze_recording(args.bag)
+    if args.out:
+        write_analysis(result, Path(args.out), title=f"Recording {args.bag}")
+    if args.json:
+        print(json.dumps(result["totals"], indent=2))
+    else:
+        t = result["totals"]
+        print(f"{args.bag}: {t['ticks']} ticks, injected {t['injected']}, delivered {t['delivered']}, in flight "
+              f"{t['in_flight']}, lost {t['lost'] or 0}; mean delay {t['mean_delay']:.2f}, throughput "
+              f"{t['throughput']:.3f}/tick; fallback decisions {t['fallback_decisions']}; policies "
+              f"{t['decisions_by_policy']}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .ros.demo import run_demo
+
+    print(run_demo(args.ticks, Path(args.out), args.routers_per_process))
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluate import evaluate, parse_scenarios, write_report
 
@@ -470,6 +521,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--results", default="benchmarks/results", help="where evolution.md/.json/.png go")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser("build-interfaces", help="build msg_schemas/ into the ROS interface package dgn_routing_msgs")
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(func=cmd_build_interfaces)
+
+    p = sub.add_parser("launch", help="start a whole ROS network from a parameters file (ros__parameters)")
+    p.add_argument("config", help="e.g. config/dgn20_lockstep.yaml")
+    p.add_argument("--duration", type=float, help="stop everything after this many seconds")
+    p.add_argument("--ticks", type=non_negative_int, help="override the file's ticks (lockstep)")
+    p.add_argument("--policy", help="override the file's policy")
+    p.add_argument("--record", help="override the file's record folder")
+    p.add_argument("--workdir", help="where logs and the effective parameters go (default: a temporary folder)")
+    p.set_defaults(func=cmd_launch)
+
+    p = sub.add_parser("swap", help="swap the running network's policy live")
+    p.add_argument("--policy", required=True, help="dgn:<shipped name or checkpoint>")
+    p.add_argument("--timeout", type=float, default=10.0)
+    p.set_defaults(func=cmd_swap)
+
+    p = sub.add_parser("analyze", help="analyse a recorded run (rosbag2 folder)")
+    p.add_argument("bag")
+    p.add_argument("--json", action="store_true", help="print the totals as JSON")
+    p.add_argument("--out", help="path stem for the markdown report, PNG plot and JSON")
+    p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser("demo", help="the main job: dgn20 as ROS processes, a live policy swap, recorded and analysed")
+    p.add_argument("--ticks", type=positive_int, default=600)
+    p.add_argument("--out", default="demo_run", help="folder for the recordings and the analysis")
+    p.add_argument("--routers-per-process", dest="routers_per_process", type=positive_int, default=5)
+    p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("bench", help="speed benchmarks (results as JSON with --json)")
     p.add_argument("what", help="sim: observation + neighbourhoods + random actions + step")

@@ -31,7 +31,7 @@ import numpy as np
 from .sim import BatchedRoutingSim
 from .topology import Topology
 
-__all__ = ["OBS_VERSION", "ObsSpec", "Observation", "Observer", "neighbourhoods", "observe"]
+__all__ = ["OBS_VERSION", "ObsSpec", "Observation", "Observer", "compatible", "embed", "neighbourhoods", "observe"]
 
 OBS_VERSION = 1
 OWN_FEATURES = 6
@@ -271,3 +271,33 @@ def observe(sim: BatchedRoutingSim, spec: ObsSpec | None = None) -> Observation:
         cached = Observer(sim.topology, spec, sim.scenario.capacity, sim.scenario.neighbours)
         sim._observer = cached
     return cached(sim)
+
+
+def compatible(spec: ObsSpec, model_spec: ObsSpec) -> str | None:
+    """Why observations built with ``spec`` cannot feed a model built for ``model_spec``
+    (None if they can: same version, neighbourhood size, scales and ids, and a model
+    degree at least the observations'; the extra link slots are then zero, exactly what
+    the model would see on a router of that lower degree)."""
+    if spec.version != model_spec.version:
+        return f"observation spec version {model_spec.version}, the routers build {spec.version}"
+    for key in ("neighbours", "router_ids", "length_scale", "dist_scale"):
+        if getattr(spec, key) != getattr(model_spec, key):
+            return f"{key} {getattr(model_spec, key)}, the routers use {getattr(spec, key)}"
+    if model_spec.max_degree < spec.max_degree:
+        return f"model max degree {model_spec.max_degree} below the network's {spec.max_degree}"
+    return None
+
+
+def embed(features: np.ndarray, action_mask: np.ndarray, spec: ObsSpec, model_spec: ObsSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Features and action masks of ``spec`` laid out for ``model_spec`` (see :func:`compatible`)."""
+    d, big = spec.max_degree, model_spec.max_degree
+    if d == big:
+        return features, action_mask
+    lead = features.shape[:-1]
+    out = np.zeros(lead + (model_spec.n_features,), np.float32)
+    out[..., : OWN_FEATURES + SLOT_FEATURES * d] = features[..., : OWN_FEATURES + SLOT_FEATURES * d]
+    if spec.router_ids:
+        out[..., OWN_FEATURES + SLOT_FEATURES * big :] = features[..., OWN_FEATURES + SLOT_FEATURES * d :]
+    mask = np.zeros(lead + (model_spec.n_actions,), bool)
+    mask[..., : 1 + d] = action_mask
+    return out, mask

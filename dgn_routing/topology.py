@@ -482,6 +482,12 @@ def load_topology(
     ``waxman:n=40,alpha=0.4,beta=0.2,seed=0``."""
     if spec == "dgn20":
         return dgn20()
+    if spec.startswith("zoo:"):  # a Topology Zoo network shipped with the package (CC BY 4.0)
+        shipped = Path(__file__).resolve().parent / "topologies" / f"{spec[4:]}.graphml"
+        if not shipped.is_file():
+            names = sorted(p.stem for p in shipped.parent.glob("*.graphml"))
+            raise TopologyError(f"{spec!r}: no shipped Topology Zoo network of that name (shipped: {', '.join(names)})")
+        return load_graphml(shipped, largest_component, km_per_step, default_length)
     if spec.lower().endswith((".graphml", ".xml")) or Path(spec).is_file():
         return load_graphml(spec, largest_component, km_per_step, default_length)
     gen = _parse_generator(spec)

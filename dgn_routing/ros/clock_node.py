@@ -45,10 +45,14 @@ class ClockNode(Node):
         self.fallbacks = 0
         self.t_start = None
         self.last_policy = ""
+        self.router_tick: dict[int, int] = {}
+        self.next_status = params.status_every
         self.create_timer(0.5, self._maybe_start)
 
     def _maybe_start(self) -> None:
-        if self.tick == 0 and len(self.ready) == self.n and self.pub.get_subscription_count() >= 1:
+        recorder = 1 if self.params.record else 0  # a recording must not miss the first tick
+        if (self.tick == 0 and len(self.ready) == self.n and self.pub.get_subscription_count() >= self.n + recorder
+                and self.count_subscribers(TOPIC_REPORTS) >= 1 + recorder):
             self.get_logger().info(f"all {self.n} routers connected; starting")
             self.t_start = time.perf_counter()
             self._send(1, self.traffic.initial())
@@ -67,6 +71,9 @@ class ClockNode(Node):
             return
         if msg.tick == 0:
             self.ready.add(int(msg.router))
+            return
+        if self.params.mode == "free-running":
+            self._free_report(msg)
             return
         self.reports.setdefault(int(msg.tick), {})[int(msg.router)] = msg
         while len(self.reports.get(self.tick, {})) == self.n and not self.finished:
@@ -92,6 +99,32 @@ class ClockNode(Node):
                 self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t + 1, stop=True))
                 return
             self._send(t + 1, self.traffic.draw(ended, t))
+
+    def _free_report(self, rep: TickReport) -> None:
+        """Free-running: replace ended packets at once; each router ticks on its own timer."""
+        ended = []
+        for e in rep.ended:
+            ended.append(int(e.slot))
+            if e.reason == "delivered":
+                self.delivered += 1
+                self.delay_sum += e.delay
+            else:
+                self.lost += 1
+        self.fallbacks += rep.fallback
+        if rep.decisions and not rep.fallback:
+            self.last_policy = f"{rep.policy_name} v{rep.policy_version}"
+        self.router_tick[int(rep.router)] = int(rep.tick)
+        if ended:
+            self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=int(rep.tick),
+                                  injected=[packet_msg(p) for p in self.traffic.draw(ended, int(rep.tick))]))
+        low = min(self.router_tick.values()) if len(self.router_tick) == self.n else 0
+        if low >= self.next_status:
+            self.next_status += self.params.status_every
+            self._status(low)
+        if self.params.ticks and low >= self.params.ticks and not self.finished:
+            self.finished = True
+            self._status(low)
+            self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=low + 1, stop=True))
 
     def _status(self, t: int) -> None:
         wall = time.perf_counter() - self.t_start

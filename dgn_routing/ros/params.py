@@ -61,9 +61,15 @@ class NetworkParams:
         topo = self.load_topology()
         if self.packets > 65535:
             raise ConfigError("packets must fit the messages' uint16 slot")
-        make_policy(self.policy, topo)  # a name that does not resolve fails here
-        if self.policy not in ("shortest-bl",) and not self.policy.startswith("dgn:"):
+        if self.policy != "shortest-bl" and not self.policy.startswith("dgn:"):
             raise ConfigError(f"policy {self.policy!r}: the network runs shortest-bl or dgn:<name>")
+        policy = make_policy(self.policy, topo)  # a name that does not resolve fails here
+        if self.policy.startswith("dgn:"):
+            from ..observation import ObsSpec, compatible
+
+            problem = compatible(ObsSpec.for_topology(topo, neighbours=self.neighbours), policy.spec)
+            if problem:
+                raise ConfigError(f"policy {self.policy}: {problem}")
         return topo
 
     def to_yaml(self, path: Path, node: str = "dgn_routing") -> Path:

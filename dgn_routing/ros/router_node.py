@@ -43,19 +43,9 @@ P_LINKS, P_OBS, P_RELAY, P_EVENTS, P_GRANTS, P_FORWARD = range(1, 7)
 assert len(PHASES) == 6
 
 
-def policy_spec(params: NetworkParams, topology) -> ObsSpec:
-    """The observation spec the routers build: the policy checkpoint's own (read from its
-    sidecar, no torch needed), else the topology's."""
-    if params.policy.startswith("dgn:"):
-        import json
-
-        from ..checkpoint import checkpoint_paths
-        from ..learned import resolve_checkpoint
-
-        _, sidecar = checkpoint_paths(resolve_checkpoint(params.policy[4:]))
-        spec = ObsSpec(**json.loads(sidecar.read_text())["obs_spec"])
-        spec.check(topology, spec.neighbours)
-        return spec
+def network_spec(params: NetworkParams, topology) -> ObsSpec:
+    """What every router builds: the topology's degree and the configured K (a policy
+    built for a higher degree reads the same with zero extra slots, see observation.embed)."""
     return ObsSpec.for_topology(topology, neighbours=params.neighbours)
 
 
@@ -87,6 +77,11 @@ class RouterNode(Node):
         self.table = None
         self.deadline_timer = None
         self.request_t0 = 0.0
+        self.free_running = params.mode == "free-running"
+        self.started = False
+        self.injections: list = []  # free-running: packets for this router, added at its next tick
+        if self.free_running:
+            self.create_timer(params.tick_period_ms / 1000.0, self._on_timer)
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
         self.ready = False
         self.last_policy = ("shortest-bl", 0)
@@ -100,7 +95,8 @@ class RouterNode(Node):
             return False
         if any(s.get_publisher_count() < 1 for s in self.subs):
             return False
-        if self.count_publishers(TOPIC_TICK) < 1 or self.report_pub.get_subscription_count() < 1:
+        listeners = 1 + (1 if self.params.record else 0)  # the clock, and the recorder: it must miss nothing
+        if self.count_publishers(TOPIC_TICK) < 1 or self.report_pub.get_subscription_count() < listeners:
             return False
         if self.use_policy and (self.req_pub.get_subscription_count() < self.params.policy_nodes
                                 or self.count_publishers(TOPIC_RESPONSE) < self.params.policy_nodes):
@@ -126,8 +122,21 @@ class RouterNode(Node):
         if msg.stop:
             self.stopped = True
             return
+        if self.free_running:  # ticks are this router's own; a clock message only injects
+            self.injections.extend(p for p in msg.injected if p.source == self.router)
+            self.started = True
+            return
         self.ticks[int(msg.tick)] = msg
         self._advance()
+
+    def _on_timer(self) -> None:
+        if self.started and self.waiting_for == 0 and not self.stopped:
+            t = self.done_tick + 1
+            for p in self.injections:
+                p.injected_at = t - 1  # born at the end of the tick before its first
+            self.ticks[t] = Tick(schema_version=RouterExchange.SCHEMA_VERSION, tick=t, injected=self.injections)
+            self.injections = []
+            self._advance()
 
     def _on_exchange(self, msg: RouterExchange) -> None:
         sender = int(msg.sender)
@@ -277,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         print(f"router id(s) {bad} not in {topo.name} (0..{topo.n_routers - 1})", file=sys.stderr)
         return 2
-    spec = policy_spec(params, topo)
+    spec = network_spec(params, topo)
     observer = Observer(topo, spec, params.scenario().capacity, spec.neighbours)
     init_ros(ros_args)
     nodes = [RouterNode(r, params, topo, spec, observer) for r in ids]

@@ -1,0 +1,115 @@
+"""``dgn-routing launch``: start a whole network from one parameters file, and stop it.
+
+``launch_ros`` has no wheels, so this is ours: it validates the parameters (a key that
+does not exist, a router id or policy that does not resolve: an error before anything
+starts), writes the effective parameters file, starts the policy node(s), the router
+processes (``routers_per_process`` routers share one process's executor), the recorder
+and the clock, relays the clock's status lines, and on Ctrl-C, ``--duration`` or the end
+of the run stops every process it started (SIGTERM to each process group, SIGKILL after a
+grace period), so nothing is left behind.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .params import NetworkParams
+
+__all__ = ["Launch", "launch"]
+
+
+@dataclass
+class Launch:
+    params: NetworkParams
+    workdir: Path
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    lines: list[str] = field(default_factory=list)
+
+    def start(self, name: str, module: str, *args: str, echo: bool = False) -> subprocess.Popen:
+        log = open(self.workdir / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
+        cmd = [sys.executable, "-m", module, "--config", str(self.config), *args]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE if echo else log, stderr=log if echo else subprocess.STDOUT,
+                                start_new_session=True, env=dict(os.environ), text=True)
+        proc._log = log  # type: ignore[attr-defined]
+        self.procs[name] = proc
+        if echo:
+            threading.Thread(target=self._relay, args=(proc,), daemon=True).start()
+        return proc
+
+    def _relay(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            self.lines.append(line.rstrip())
+            print(line.rstrip(), flush=True)
+
+    def stop(self, grace: float = 5.0) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.time() + grace
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                proc.wait()
+        for proc in self.procs.values():
+            proc._log.close()  # type: ignore[attr-defined]
+
+
+def router_groups(n: int, per_process: int) -> list[list[int]]:
+    return [list(range(i, min(n, i + per_process))) for i in range(0, n, per_process)]
+
+
+def launch(params: NetworkParams, duration: float | None = None, workdir: Path | None = None,
+           quiet: bool = False, on_started=None) -> Launch:
+    """Run the network until the clock's last tick, ``duration`` seconds, or Ctrl-C.
+    ``on_started(run)`` is called (in another thread) once every process is started."""
+    topo = params.validate()
+    workdir = Path(workdir or tempfile.mkdtemp(prefix="dgn_launch_"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("ROS_LOG_DIR", str(workdir / "ros_logs"))
+    run = Launch(params, workdir)
+    run.config = params.to_yaml(workdir / "network.yaml")
+    t0 = time.time()
+    try:
+        if params.policy.startswith("dgn:"):
+            for i in range(params.policy_nodes):
+                run.start(f"policy_{i}", "dgn_routing.ros.policy_node", "--name", f"dgn_policy_{i}")
+        for group in router_groups(topo.n_routers, params.routers_per_process):
+            run.start(f"routers_{group[0]}-{group[-1]}", "dgn_routing.ros.router_node",
+                      "--routers", ",".join(map(str, group)))
+        if params.record:
+            run.start("recorder", "dgn_routing.ros.recorder_node", "--out", str(params.record))
+        clock = run.start("clock", "dgn_routing.ros.clock_node", echo=not quiet)
+        if on_started is not None:
+            threading.Thread(target=on_started, args=(run,), daemon=True).start()
+        while clock.poll() is None:
+            if duration is not None and time.time() - t0 > duration:
+                break
+            dead = [n for n, p in run.procs.items() if p.poll() not in (None, 0)]
+            if dead:
+                raise RuntimeError(f"{', '.join(dead)} exited early; see {workdir}")
+            time.sleep(0.1)
+        # the routers stop on the clock's stop tick; give them a moment, then stop the rest
+        end = time.time() + 3.0
+        while time.time() < end and any(p.poll() is None for n, p in run.procs.items() if n.startswith("routers")):
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        print("dgn-routing launch: interrupted, stopping every process", file=sys.stderr)
+    finally:
+        run.stop()
+    return run

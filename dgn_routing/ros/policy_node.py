@@ -1,0 +1,200 @@
+"""Policy node: DGN inference for routers' local neighbourhood requests, live weight swaps.
+
+- Requests arriving together are answered from one batched forward pass (padded to the
+  largest table; padding rows are masked out of every neighbourhood). The node keeps no
+  state between requests, so several instances give identical answers.
+- Weights: a :class:`WeightsBroadcast` on ``/dgn/weights`` (reliable, transient-local:
+  a node that starts late gets the latest) or a ``/dgn/swap_policy`` service call with a
+  checkpoint name. Each swap is validated (safetensors only, never pickle; content hash;
+  observation spec and model sizes equal to the running ones; shapes; finite values) and
+  logged with its version; a rejected one keeps the policy in force and says why. A swap
+  happens between two batches (one executor thread), so no request is dropped or
+  answered half by one policy and half by another. A service swap is re-broadcast, so
+  every policy node follows it.
+
+    python -m dgn_routing.ros.policy_node --config NET.yaml [--name policy_0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+
+import numpy as np
+import torch
+from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse, WeightsBroadcast
+from dgn_routing_msgs.srv import SwapPolicy
+from rclpy.node import Node
+
+from ..checkpoint import CheckpointError, checkpoint_from_bytes, checkpoint_paths
+from ..learned import QNetPolicy, load_policy, resolve_checkpoint
+from ..observation import ObsSpec, compatible, embed
+from .common import LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_RESPONSE, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin
+from .convert import SCHEMA_VERSION, BadMessage, check_version, request_table
+from .params import load_network_params
+
+__all__ = ["PolicyNode", "main", "weights_message"]
+
+
+def weights_message(checkpoint: str, version: int) -> WeightsBroadcast:
+    """A checkpoint (shipped name or path) as a weights broadcast."""
+    weights, sidecar = checkpoint_paths(resolve_checkpoint(checkpoint))
+    data = weights.read_bytes()
+    return WeightsBroadcast(schema_version=SCHEMA_VERSION, version=version, name=f"dgn:{checkpoint}",
+                            sha256=hashlib.sha256(data).hexdigest(), sidecar_json=sidecar.read_text(),
+                            safetensors=data)
+
+
+class PolicyNode(Node):
+    def __init__(self, name: str, policy: str, topology, neighbours: int) -> None:
+        super().__init__(name, start_parameter_services=False)
+        self.topology = topology
+        # what the routers send: the topology's degree; a model built for a higher degree
+        # gets the same observations with zero extra slots (observation.embed)
+        self.request_spec = ObsSpec.for_topology(topology, neighbours=neighbours)
+        self.policy: QNetPolicy = load_policy(policy[4:] if policy.startswith("dgn:") else policy, topology)
+        problem = compatible(self.request_spec, self.policy.spec)
+        if problem:
+            raise CheckpointError(f"{policy}: {problem}")
+        self.policy_name = policy
+        self.sha = self.policy.sidecar.get("sha256", "")
+        self.version = 1
+        self.bad = BadMessageLog(self.get_logger())
+        self.queue: list[InferenceRequest] = []
+        self.pub = self.create_publisher(InferenceResponse, TOPIC_RESPONSE, RELIABLE)
+        self.create_subscription(InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE)
+        self.weights_pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
+        self.create_subscription(WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED)
+        self.create_service(SwapPolicy, SERVICE_SWAP, self._on_swap)
+        self.swaps: list[dict] = []  # every swap tried: version, name, accepted, reason
+        self.answered = 0
+        self.batches = 0
+        self._flush_timer = None
+        self.get_logger().info(f"serving {policy} (version {self.version}, sha256 {self.sha[:12]})")
+
+    # ------------------------------------------------------------------ inference
+
+    def _on_request(self, msg: InferenceRequest) -> None:
+        self.queue.append(msg)
+        if self._flush_timer is None:  # answer everything that arrived together in one batch
+            self._flush_timer = self.create_timer(0.0005, self._flush)
+
+    def _flush(self) -> None:
+        self._flush_timer.cancel()
+        self.destroy_timer(self._flush_timer)
+        self._flush_timer = None
+        batch, self.queue = self.queue, []
+        spec, model_spec = self.request_spec, self.policy.spec
+        tables = []
+        for msg in batch:
+            try:
+                tables.append((msg, request_table(msg, spec.n_features, spec.neighbours, spec.n_actions)))
+            except BadMessage as exc:
+                self.bad.drop(getattr(msg, "router", "?"), TOPIC_REQUEST, str(exc))
+                self._respond(msg, b"", error=str(exc))
+            except Exception as exc:  # noqa: BLE001 - a request must never take the node down
+                self.bad.drop(getattr(msg, "router", "?"), TOPIC_REQUEST, f"{type(exc).__name__}: {exc}")
+                self._respond(msg, b"", error=f"undecodable request ({type(exc).__name__})")
+        if not tables:
+            return
+        n = max(t.features.shape[0] for _, t in tables)
+        b = len(tables)
+        feats = np.zeros((b, n, spec.n_features), np.float32)
+        nbrs = np.zeros((b, n, spec.neighbours), np.int64)
+        nmask = np.zeros((b, n, spec.neighbours), bool)
+        amask = np.zeros((b, n, spec.n_actions), bool)
+        for i, (_, t) in enumerate(tables):
+            r = t.features.shape[0]
+            feats[i, :r], nbrs[i, :r], nmask[i, :r], amask[i, :r] = t.features, t.neighbours, t.neighbour_mask, t.action_mask
+        feats, amask = embed(feats, amask, spec, model_spec)
+        with torch.no_grad():
+            q, _ = self.policy.model(torch.from_numpy(feats), torch.from_numpy(nbrs), torch.from_numpy(nmask),
+                                     torch.from_numpy(amask))
+        actions = q.argmax(-1).numpy().astype(np.uint8)
+        self.batches += 1
+        for i, (msg, t) in enumerate(tables):
+            self._respond(msg, actions[i, : t.n_own].tobytes())
+
+    def _respond(self, msg: InferenceRequest, actions: bytes, error: str = "") -> None:
+        self.answered += 1
+        self.pub.publish(InferenceResponse(schema_version=SCHEMA_VERSION, request_id=msg.request_id, router=msg.router,
+                                           tick=msg.tick, actions=actions, policy_name=self.policy_name,
+                                           policy_version=self.version, policy_sha256=self.sha, error=error))
+
+    # ------------------------------------------------------------------ swaps
+
+    def try_swap(self, data: bytes, sidecar_json: str, sha256: str, name: str, version: int) -> tuple[bool, str]:
+        """Validate and swap in; (accepted, reason). The old policy stays on any problem."""
+        try:
+            if hashlib.sha256(data).hexdigest() != sha256:
+                raise CheckpointError("content hash does not match the announced sha256")
+            try:
+                sidecar = json.loads(sidecar_json)
+            except json.JSONDecodeError as exc:
+                raise CheckpointError(f"sidecar is not JSON ({exc.msg})") from None
+            model, spec, sidecar = checkpoint_from_bytes(data, sidecar, name, require_hash=True)
+            problem = compatible(self.request_spec, spec)
+            if problem:
+                raise CheckpointError(f"observation spec does not fit the network: {problem}")
+        except CheckpointError as exc:
+            reason = str(exc)
+            self.swaps.append({"version": version, "name": name, "accepted": False, "reason": reason})
+            self.get_logger().warning(f"rejected weights {name} v{version}: {reason}; keeping {self.policy_name} "
+                                      f"v{self.version}")
+            return False, reason
+        self.policy = QNetPolicy(model, spec, name, sidecar)
+        self.policy_name, self.version, self.sha = name, version, sha256
+        self.swaps.append({"version": version, "name": name, "accepted": True, "reason": ""})
+        self.get_logger().info(f"swapped to {name} v{version} (sha256 {sha256[:12]})")
+        return True, f"swapped to {name} v{version}"
+
+    def _on_weights(self, msg: WeightsBroadcast) -> None:
+        try:
+            check_version(msg, "weights broadcast")
+        except BadMessage as exc:
+            self.bad.drop(msg.name, TOPIC_WEIGHTS, str(exc))
+            return
+        if msg.version <= self.version and msg.sha256 == self.sha:
+            return  # our own broadcast, or one we already run
+        if msg.version <= self.version:
+            self.get_logger().warning(f"ignored weights {msg.name} v{msg.version}: not newer than v{self.version}")
+            return
+        self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, int(msg.version))
+
+    def _on_swap(self, request, response):
+        name = request.policy
+        try:
+            if not name.startswith("dgn:"):
+                raise CheckpointError(f"{name!r}: the policy node serves dgn:<name or checkpoint>")
+            msg = weights_message(name[4:], self.version + 1)
+        except (CheckpointError, OSError) as exc:
+            response.ok, response.message, response.version = False, str(exc), self.version
+            return response
+        ok, reason = self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, msg.version)
+        if ok:
+            self.weights_pub.publish(msg)  # every other policy node follows
+        response.ok, response.message, response.version = ok, reason, self.version
+        return response
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="dgn_routing policy node")
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--name", default="dgn_policy")
+    args, ros_args = ap.parse_known_args(argv)
+    params = load_network_params(args.config)
+    topo = params.validate()
+    if not params.policy.startswith("dgn:"):
+        print(f"policy {params.policy!r} needs no policy node", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    init_ros(ros_args)
+    node = PolicyNode(args.name, params.policy, topo, params.neighbours)
+    spin([node])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,329 @@
+"""The ROS 2 runtime: real nodes in real processes, checked from their recordings."""
+
+import hashlib
+import json
+import os
+import pickle
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import REPO, run_cli
+from dgn_routing.policies import make_policy
+from dgn_routing.sim import Scenario
+from dgn_routing.topology import load_topology
+from test_distributed import sim_ended
+
+
+@pytest.fixture(scope="module", autouse=True)
+def ros_env(tmp_path_factory):
+    try:
+        import dgn_routing_msgs.msg  # noqa: F401
+    except ImportError:
+        pytest.fail("dgn_routing_msgs is not built: run `dgn-routing build-interfaces` (the README's install does)")
+    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR")}
+    os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 200)  # parallel runs never hear each other
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ["ROS_LOG_DIR"] = str(tmp_path_factory.mktemp("ros_logs"))
+    yield
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+def run_network(tmp_path, name, **kw):
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+
+    params = NetworkParams(record=str(tmp_path / f"{name}_bag"), status_every=50, **kw)
+    run = launch(params, duration=240, workdir=tmp_path / f"{name}_logs", quiet=True)
+    codes = {n: p.returncode for n, p in run.procs.items()}
+    assert all(c in (0, -15) for c in codes.values()), (codes, [(p.name, p.read_text()[-2000:])
+                                                             for p in (tmp_path / f"{name}_logs").glob("*.log")])
+    return tmp_path / f"{name}_bag"
+
+
+def recorded_ended(bag):
+    from dgn_routing.analyze import read_recording
+
+    reports = [m for m in read_recording(bag)["/dgn/reports"] if m.tick > 0]
+    ended = sorted((int(e.tick), int(e.slot), int(e.pid), int(e.delay) if e.reason == "delivered" else -1)
+                   for r in reports for e in r.ended)
+    return ended, reports
+
+
+@pytest.mark.parametrize("policy,per_process,packets", [
+    ("shortest-bl", 1, 40),  # one process per router: 20 router processes
+    ("dgn:dgn20", 5, 40),  # routers grouped, DGN through the policy node
+])
+def test_lockstep_network_delivers_exactly_what_the_simulator_delivers(tmp_path, policy, per_process, packets):
+    ticks = 150
+    bag = run_network(tmp_path, "net", policy=policy, routers_per_process=per_process, packets=packets, ticks=ticks,
+                      seed=7)
+    got, reports = recorded_ended(bag)
+    topo = load_topology("dgn20")
+    pol = make_policy(policy, topo)
+    expected = sim_ended(topo, Scenario(packets=packets), pol, ticks, seed=7, spec=getattr(pol, "spec", None))
+    assert len(expected) > 300
+    assert got == expected
+    assert len(reports) == 20 * ticks and not any(r.fallback for r in reports)
+    if policy.startswith("dgn:"):
+        assert {r.policy_name for r in reports if r.decisions} == {"dgn:dgn20"}
+
+
+def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path):
+    from dgn_routing.analyze import analyze_recording
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+
+    params = NetworkParams(policy="dgn:dgn20", packets=40, ticks=400, routers_per_process=10,
+                           record=str(tmp_path / "bag"), status_every=20)
+    swap_result = []
+
+    def swap_when_running(run):
+        while not any(line.startswith("tick 100:") for line in run.lines):
+            if all(p.poll() is not None for p in run.procs.values()):
+                return
+            time.sleep(0.05)
+        swap_result.append(run_cli("swap", "--policy", "dgn:general", timeout=60))
+
+    run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=swap_when_running)
+    assert all(p.returncode in (0, -15) for p in run.procs.values())
+    assert swap_result and swap_result[0].returncode == 0, swap_result
+    assert "swapped to dgn:general v2" in swap_result[0].stdout
+    result = analyze_recording(tmp_path / "bag")
+    totals = result["totals"]
+    timeline = totals["policy_timeline"]
+    assert [e["policy"] for e in timeline] == ["dgn:dgn20 v1", "dgn:general v2"]
+    _, reports = recorded_ended(tmp_path / "bag")
+    switch = timeline[1]["first_tick"]
+    assert switch > 100
+    for r in reports:
+        if r.decisions:
+            expected = ("dgn:dgn20", 1) if r.tick < switch else ("dgn:general", 2)
+            # the policy node swaps between batches: a tick's routers may straddle the swap, never go back
+            if r.tick > switch:
+                assert (r.policy_name, r.policy_version) == expected, (r.tick, r.policy_name)
+            elif r.tick < switch:
+                assert (r.policy_name, r.policy_version) == expected
+    assert totals["fallback_decisions"] == 0  # every request was answered
+    assert len(reports) == 20 * 400
+    assert totals["injected"] == totals["delivered"] + totals["in_flight"] + sum(totals["lost"].values())
+    assert [w["version"] for w in totals["weights_broadcasts"]] == [2]
+
+
+def test_policy_node_paused_routers_fall_back_then_resume_dgn(tmp_path):
+    import signal
+
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+
+    params = NetworkParams(policy="dgn:dgn20", packets=20, ticks=160, routers_per_process=20, status_every=10,
+                           policy_deadline_ms=150, record=str(tmp_path / "bag"))
+
+    def pause_policy(run):
+        while not any(line.startswith("tick 30:") for line in run.lines):
+            if all(p.poll() is not None for p in run.procs.values()):
+                return
+            time.sleep(0.02)
+        pid = run.procs["policy_0"].pid
+        os.kill(pid, signal.SIGSTOP)  # the policy node stops answering
+        time.sleep(2.0)
+        os.kill(pid, signal.SIGCONT)
+
+    run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=pause_policy)
+    assert all(p.returncode in (0, -15) for p in run.procs.values())
+    _, reports = recorded_ended(tmp_path / "bag")
+    assert len(reports) == 20 * 160  # nothing got stuck
+    deciding = sorted((r for r in reports if r.decisions), key=lambda r: r.tick)
+    fallback_ticks = [r.tick for r in deciding if r.fallback]
+    assert fallback_ticks and all(r.policy_name == "shortest-bl" for r in deciding if r.fallback)
+    dgn_ticks = [r.tick for r in deciding if not r.fallback]
+    assert min(dgn_ticks) < min(fallback_ticks) and max(dgn_ticks) > max(fallback_ticks)  # DGN resumed
+    assert "shortest-path-with-bandwidth-limit decides" in (tmp_path / "logs" / "routers_0-19.log").read_text()
+
+
+def test_recording_reads_back_with_another_reader_mcap_ros2(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    bag = run_network(tmp_path, "rec", policy="shortest-bl", routers_per_process=20, packets=20, ticks=30)
+    meta = (bag / "metadata.yaml").read_text()
+    assert "storage_identifier: mcap" in meta
+    mcap_file = next(bag.glob("*.mcap"))
+    ticks, reports, schemas = [], [], set()
+    with open(mcap_file, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, _message, msg in reader.iter_decoded_messages(topics=["/dgn/tick", "/dgn/reports"]):
+            schemas.add((channel.topic, schema.name))
+            (ticks if channel.topic == "/dgn/tick" else reports).append(msg)
+    assert schemas == {("/dgn/tick", "dgn_routing_msgs/msg/Tick"), ("/dgn/reports", "dgn_routing_msgs/msg/TickReport")}
+    assert [m.tick for m in ticks][:3] == [1, 2, 3] and max(m.tick for m in ticks) == 31  # 30 ticks, then stop
+    got, _ = recorded_ended(bag)
+    delivered_mcap = sorted((int(e.tick), int(e.slot), int(e.pid), int(e.delay))
+                            for r in reports if r.tick > 0 for e in r.ended)
+    assert delivered_mcap == got and len(got) > 20
+
+
+def test_analyze_json_totals_account_for_every_packet(tmp_path):
+    bag = run_network(tmp_path, "acc", policy="shortest-bl", routers_per_process=20, packets=30, ticks=60, ttl=15)
+    proc = run_cli("analyze", str(bag), "--json", "--out", str(tmp_path / "report"))
+    assert proc.returncode == 0, proc.stderr
+    t = json.loads(proc.stdout)
+    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
+    assert t["lost"].get("ttl", 0) > 0 and t["unaccounted"] == 0
+    assert 0 < t["mean_delay"] < 15 and t["throughput"] > 0.5
+    assert (tmp_path / "report.md").is_file() and (tmp_path / "report.png").stat().st_size > 1000
+
+
+# --- bad input -------------------------------------------------------------------------
+
+def test_bad_launch_input_fails_before_anything_starts(tmp_path):
+    bad_key = tmp_path / "bad_key.yaml"
+    bad_key.write_text("dgn_routing:\n  ros__parameters:\n    topology: dgn20\n    packetz: 20\n")
+    proc = run_cli("launch", str(bad_key))
+    assert proc.returncode == 2 and "'packetz' do not exist" in proc.stderr
+    bad_policy = tmp_path / "bad_policy.yaml"
+    bad_policy.write_text("dgn_routing:\n  ros__parameters:\n    policy: dgn:no_such_model\n")
+    proc = run_cli("launch", str(bad_policy))
+    assert proc.returncode == 2 and "no_such_model" in proc.stderr
+    ok = tmp_path / "ok.yaml"
+    ok.write_text("dgn_routing:\n  ros__parameters:\n    policy: shortest-bl\n")
+    proc = subprocess.run([sys.executable, "-m", "dgn_routing.ros.router_node", "--config", str(ok), "--routers", "3,99"],
+                          capture_output=True, text=True, timeout=60, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    assert proc.returncode == 2 and "99" in proc.stderr and "not in dgn20" in proc.stderr
+
+
+def _policy_node():
+    import rclpy
+
+    from dgn_routing.ros.policy_node import PolicyNode
+
+    if not rclpy.ok():
+        rclpy.init()
+    return PolicyNode("test_policy_node", "dgn:dgn20", load_topology("dgn20"), 3)
+
+
+def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy():
+    import rclpy
+    import torch
+    from safetensors.torch import save
+
+    from dgn_routing.ros.policy_node import weights_message
+
+    node = _policy_node()
+    try:
+        good = weights_message("general", 5)
+        before = {k: v.clone() for k, v in node.policy.model.state_dict().items()}
+
+        def variant(**kw):
+            msg = weights_message("general", 5)
+            for k, v in kw.items():
+                setattr(msg, k, v)
+            return msg
+
+        sidecar = json.loads(good.sidecar_json)
+        tensors = {k: v.clone() for k, v in load_tensors(bytes(good.safetensors)).items()}
+        nan = {k: v.clone() for k, v in tensors.items()}
+        next(iter(nan.values())).view(-1)[0] = float("nan")
+        nan_bytes = save(nan)
+        wrong_shape = dict(tensors)
+        key = next(iter(wrong_shape))
+        wrong_shape[key] = torch.zeros(3, 3)
+        shape_bytes = save(wrong_shape)
+        executed = []
+        pickle_bytes = pickle.dumps(_Boom(executed))
+        narrow = dict(sidecar, obs_spec=dict(sidecar["obs_spec"], neighbours=5))
+        cases = {
+            "hash": variant(sha256="0" * 64),
+            "nan": variant(safetensors=nan_bytes, sha256=hashlib.sha256(nan_bytes).hexdigest(),
+                           sidecar_json=json.dumps(dict(sidecar, sha256=hashlib.sha256(nan_bytes).hexdigest()))),
+            "shape": variant(safetensors=shape_bytes, sha256=hashlib.sha256(shape_bytes).hexdigest(),
+                             sidecar_json=json.dumps(dict(sidecar, sha256=hashlib.sha256(shape_bytes).hexdigest()))),
+            "pickle": variant(safetensors=pickle_bytes, sha256=hashlib.sha256(pickle_bytes).hexdigest(),
+                              sidecar_json=json.dumps(dict(sidecar, sha256=hashlib.sha256(pickle_bytes).hexdigest()))),
+            "spec": variant(sidecar_json=json.dumps(narrow)),
+            "schema": variant(schema_version=99),
+        }
+        for label, msg in cases.items():
+            node._on_weights(msg)
+            assert node.version == 1 and node.policy_name == "dgn:dgn20", label
+        reasons = [s["reason"] for s in node.swaps]
+        assert len(reasons) == 5  # the wrong schema version is dropped before validation
+        assert any("hash" in r for r in reasons) and any("NaN" in r for r in reasons)
+        assert any("shape" in r for r in reasons) and any("not a safetensors file" in r for r in reasons)
+        assert any("neighbours" in r for r in reasons)
+        assert not executed  # the pickle payload never ran
+        after = node.policy.model.state_dict()
+        assert all(torch.equal(before[k], after[k]) for k in before)
+        node._on_weights(good)
+        assert node.version == 5 and node.policy_name == "dgn:general" and node.swaps[-1]["accepted"]
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def load_tensors(data):
+    from safetensors.torch import load
+
+    return load(data)
+
+
+class _Boom:
+    """Unpickling this would run os.system; the test records whether it ever ran."""
+
+    def __init__(self, log):
+        self.log = log
+
+    def __reduce__(self):
+        return (self.log.append, ("executed",))
+
+
+def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones():
+    import rclpy
+    from dgn_routing_msgs.msg import InferenceRequest
+
+    from dgn_routing.distributed import RouterCore
+    from dgn_routing.observation import ObsSpec
+    from dgn_routing.ros.convert import request_msg
+
+    node = _policy_node()
+    try:
+        answers = []
+        node._respond = lambda msg, actions, error="": answers.append((msg.request_id, actions, error))
+        topo = load_topology("dgn20")
+        spec = ObsSpec.for_topology(topo, neighbours=3)
+        rng = np.random.default_rng(0)
+        table = _random_table(rng, spec)
+        node._on_request(request_msg(table, 7, 3, 1))
+        bad = InferenceRequest(schema_version=1, obs_version=1, request_id=8, n_rows=2, n_own=1, n_features=5,
+                               n_neighbours=3, n_actions=4)
+        node._on_request(bad)
+        node._flush()
+        got = dict((rid, (a, e)) for rid, a, e in answers)
+        policy = make_policy("dgn:dgn20", topo)
+        expected = policy.act(table.observation(3, topo), None)[0, : table.n_own].astype(np.uint8).tobytes()
+        assert got[7] == (expected, "")
+        assert got[8][0] == b"" and "does not match" in got[8][1]
+        assert node.bad.total == 1
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def _random_table(rng, spec):
+    from dgn_routing.distributed import LocalTable
+
+    n = 9
+    feats = rng.random((n, spec.n_features)).astype(np.float32)
+    nb = rng.integers(0, n, (n, spec.neighbours))
+    mask = rng.random((n, spec.neighbours)) < 0.7
+    am = np.ones((n, spec.n_actions), bool)
+    return LocalTable(feats, np.where(mask, nb, 0), mask, am, np.arange(n), 4, np.zeros(4, np.int64))
