@@ -47,13 +47,14 @@ def run_demo(ticks: int, out: Path, routers_per_process: int = 5) -> str:
         shutil.rmtree(out)
     out.mkdir(parents=True)
     os.environ.setdefault("ROS_LOG_DIR", str(out / "ros_logs"))
-    base = NetworkParams(ticks=ticks, routers_per_process=routers_per_process, status_every=max(1, ticks // 10))
+    base = NetworkParams(packets=40, ticks=ticks, routers_per_process=routers_per_process,
+                         status_every=max(1, ticks // 20))
     swapped: list[str] = []
 
     def swap_half_way(run) -> None:
         while any(p.poll() is None for p in run.procs.values()):
             for line in list(run.lines):
-                if line.startswith("tick ") and int(line.split(":")[0].split()[1]) >= ticks // 2:
+                if line.startswith("tick ") and int(line.split(":")[0].split()[1]) >= ticks // 3:
                     proc = subprocess.run([sys.executable, "-m", "dgn_routing.cli", "swap", "--policy", "dgn:general"],
                                           capture_output=True, text=True, env=dict(os.environ))
                     swapped.append((proc.stdout or proc.stderr).strip())
@@ -61,7 +62,7 @@ def run_demo(ticks: int, out: Path, routers_per_process: int = 5) -> str:
                     return
             time.sleep(0.05)
 
-    print(f"== dgn20, {ticks} ticks, dgn:dgn20 then dgn:general (live swap half way) ==", flush=True)
+    print(f"== dgn20, {ticks} ticks, dgn:dgn20 then dgn:general (live swap a third of the way in) ==", flush=True)
     launch(base.with_(policy="dgn:dgn20", record=str(out / "dgn_bag")), workdir=out / "dgn_logs",
            on_started=swap_half_way)
     print("== the same traffic with shortest-bl ==", flush=True)
