@@ -327,3 +327,35 @@ def _random_table(rng, spec):
     mask = rng.random((n, spec.neighbours)) < 0.7
     am = np.ones((n, spec.n_actions), bool)
     return LocalTable(feats, np.where(mask, nb, 0), mask, am, np.arange(n), 4, np.zeros(4, np.int64))
+
+
+def test_trainer_learns_online_from_transitions_and_the_policy_node_swaps_its_weights(tmp_path):
+    from dgn_routing.checkpoint import load_checkpoint
+
+    bag = run_network(tmp_path, "tr", policy="dgn:dgn20", routers_per_process=20, packets=30, ticks=200,
+                      trainer=True, trainer_episode_ticks=30, trainer_eval_steps=100,
+                      trainer_out=str(tmp_path / "trainer"))
+    gens = [json.loads(x) for x in (tmp_path / "trainer" / "generations.jsonl").read_text().splitlines()]
+    assert len(gens) >= 2
+    assert [g["version"] for g in gens] == list(range(2, 2 + len(gens)))
+    assert gens[-1]["replay_records"] >= 60 and gens[-1]["td_loss"] > 0  # one shared buffer of joined ticks
+    model, spec, sidecar = load_checkpoint(tmp_path / "trainer" / "latest")  # loadable as dgn:<path>
+    assert sidecar["generation"] == len(gens)
+    _, reports = recorded_ended(bag)
+    used = {(r.policy_name, r.policy_version) for r in reports if r.decisions and not r.fallback}
+    assert ("dgn:dgn20", 1) in used and ("trainer:gen1", 2) in used
+
+
+def test_free_running_routers_on_their_own_timers_route_and_account_for_every_packet(tmp_path):
+    from dgn_routing.analyze import analyze_recording
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import load_network_params
+
+    params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
+    run = launch(params, duration=12, workdir=tmp_path / "logs", quiet=True)
+    assert all(p.returncode in (0, -15) for p in run.procs.values())
+    t = analyze_recording(tmp_path / "bag")["totals"]
+    assert t["ticks"] > 20 and t["delivered"] > 40 and t["unaccounted"] == 0
+    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
+    assert t["in_flight"] <= params.packets  # replacement traffic: never more than P in the network
+    assert set(t["decisions_by_policy"]) == {"dgn:dgn20 v1"}

@@ -21,7 +21,7 @@ from rclpy.node import Node
 from ..distributed import TrafficSource
 from .common import RELIABLE, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg
-from .params import NetworkParams, load_network_params
+from .params import NetworkParams, config_from_args, guarded, load_network_params
 
 __all__ = ["ClockNode", "main"]
 
@@ -134,11 +134,12 @@ class ClockNode(Node):
               f"fallback decisions {self.fallbacks}", flush=True)
 
 
+@guarded
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="dgn_routing lockstep clock and traffic source")
-    ap.add_argument("--config", required=True)
+    ap.add_argument("--config", help="the network parameters file (or --ros-args --params-file FILE)")
     args, ros_args = ap.parse_known_args(argv)
-    params = load_network_params(args.config)
+    params = load_network_params(config_from_args(args.config, ros_args))
     topo = params.validate()
     init_ros(ros_args)
     node = ClockNode(params, topo)

@@ -92,6 +92,9 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
         for group in router_groups(topo.n_routers, params.routers_per_process):
             run.start(f"routers_{group[0]}-{group[-1]}", "dgn_routing.ros.router_node",
                       "--routers", ",".join(map(str, group)))
+        if params.trainer:
+            run.start("trainer", "dgn_routing.ros.trainer_node", "--out",
+                      str(params.trainer_out or workdir / "trainer"))
         if params.record:
             run.start("recorder", "dgn_routing.ros.recorder_node", "--out", str(params.record))
         clock = run.start("clock", "dgn_routing.ros.clock_node", echo=not quiet)

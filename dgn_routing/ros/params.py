@@ -11,7 +11,7 @@ from ..policies import make_policy
 from ..sim import ARRIVAL_RULES, Scenario
 from ..topology import Topology, load_topology
 
-__all__ = ["NetworkParams", "MODES", "load_network_params"]
+__all__ = ["MODES", "NetworkParams", "config_from_args", "load_network_params"]
 
 MODES = ("lockstep", "free-running")
 
@@ -31,7 +31,13 @@ class NetworkParams:
     policy: str = "dgn:dgn20"  # shortest-bl, or dgn:<name or checkpoint> served by the policy node
     policy_deadline_ms: float = 2000.0  # no answer in time: shortest-path-with-bandwidth-limit, said in the report
     policy_nodes: int = 1
-    trainer: bool = False
+    trainer: bool = False  # a trainer node learns online from the routers' transitions
+    trainer_population: int = 2  # members trained on the one shared buffer (evo-shared)
+    trainer_episode_ticks: int = 100  # an episode of the continuing task, in ticks
+    trainer_interval: int = 1  # episodes per generation: then select, and broadcast the best
+    trainer_eta: float = 1.0
+    trainer_eval_steps: int = 200  # in-process greedy evaluation of each member (its fitness)
+    trainer_out: str = ""  # checkpoints (default: the launch's work folder)
     record: str = ""  # rosbag2 folder (MCAP) to write; empty: no recording
     routers_per_process: int = 1  # 1: one process per router; N: groups of N routers share a process's executor
     status_every: int = 50  # ticks between status lines
@@ -82,6 +88,17 @@ class NetworkParams:
         return replace(self, **kw)
 
 
+def config_from_args(config: str | None, ros_args: list[str]) -> str:
+    """``--config FILE``, or the ``--params-file FILE`` of ``--ros-args`` (as ``ros2 run`` passes it)."""
+    if config:
+        return config
+    if "--params-file" in ros_args:
+        i = ros_args.index("--params-file")
+        if i + 1 < len(ros_args):
+            return ros_args[i + 1]
+    raise ConfigError("no parameters: pass --config FILE or --ros-args --params-file FILE")
+
+
 def load_network_params(path: str | Path, **overrides) -> NetworkParams:
     values = load_params(path, NetworkParams.keys())
     values.update({k: v for k, v in overrides.items() if v is not None})
@@ -89,3 +106,21 @@ def load_network_params(path: str | Path, **overrides) -> NetworkParams:
         return NetworkParams(**values)
     except TypeError as exc:
         raise ConfigError(f"{Path(path).name}: {exc}") from None
+
+
+def guarded(main):
+    """A node's ``main``: bad parameters end with one line and exit status 2, before ROS starts."""
+    import functools
+    import sys
+
+    from ..topology import TopologyError
+
+    @functools.wraps(main)
+    def wrapper(argv=None):
+        try:
+            return main(argv)
+        except (ConfigError, TopologyError, ValueError) as exc:  # CheckpointError is a ValueError
+            print(f"{main.__module__.rsplit('.', 1)[-1]}: error: {exc}", file=sys.stderr)
+            return 2
+
+    return wrapper

@@ -33,7 +33,7 @@ from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
 from .common import LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_RESPONSE, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin
 from .convert import SCHEMA_VERSION, BadMessage, check_version, request_table
-from .params import load_network_params
+from .params import config_from_args, guarded, load_network_params
 
 __all__ = ["PolicyNode", "main", "weights_message"]
 
@@ -179,12 +179,13 @@ class PolicyNode(Node):
         return response
 
 
+@guarded
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="dgn_routing policy node")
-    ap.add_argument("--config", required=True)
+    ap.add_argument("--config", help="the network parameters file (or --ros-args --params-file FILE)")
     ap.add_argument("--name", default="dgn_policy")
     args, ros_args = ap.parse_known_args(argv)
-    params = load_network_params(args.config)
+    params = load_network_params(config_from_args(args.config, ros_args))
     topo = params.validate()
     if not params.policy.startswith("dgn:"):
         print(f"policy {params.policy!r} needs no policy node", file=sys.stderr)

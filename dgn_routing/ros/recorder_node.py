@@ -26,7 +26,7 @@ from .common import (
     init_ros,
     spin,
 )
-from .params import load_network_params
+from .params import config_from_args, guarded, load_network_params
 
 __all__ = ["RecorderNode", "DEFAULT_TOPICS", "typestore", "main"]
 
@@ -91,12 +91,13 @@ class RecorderNode(Node):
         self.writer.close()
 
 
+@guarded
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="dgn_routing recorder (rosbag2, MCAP)")
-    ap.add_argument("--config", required=True)
+    ap.add_argument("--config", help="the network parameters file (or --ros-args --params-file FILE)")
     ap.add_argument("--out", help="bag folder (default: the config's record)")
     args, ros_args = ap.parse_known_args(argv)
-    params = load_network_params(args.config)
+    params = load_network_params(config_from_args(args.config, ros_args))
     out = Path(args.out or params.record)
     if not str(out):
         print("no --out and no record in the config", file=sys.stderr)

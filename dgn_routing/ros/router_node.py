@@ -18,7 +18,7 @@ import sys
 import time
 
 import numpy as np
-from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport
+from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport, Transition
 from rclpy.node import Node
 
 from ..distributed import PHASES, RouterCore
@@ -29,13 +29,14 @@ from .common import (
     TOPIC_REQUEST,
     TOPIC_RESPONSE,
     TOPIC_TICK,
+    TOPIC_TRANSITIONS,
     BadMessageLog,
     exchange_topic,
     init_ros,
     spin,
 )
 from .convert import BadMessage, check_version, exchange_msg, exchange_payload, packet_state, report_msg, request_msg
-from .params import NetworkParams, load_network_params
+from .params import NetworkParams, config_from_args, guarded, load_network_params
 
 __all__ = ["RouterNode", "main"]
 
@@ -66,6 +67,8 @@ class RouterNode(Node):
         if self.use_policy:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
             self.create_subscription(InferenceResponse, TOPIC_RESPONSE, self._on_response, RELIABLE)
+        if params.trainer:
+            self.transition_pub = self.create_publisher(Transition, TOPIC_TRANSITIONS, RELIABLE)
         self.inbox: dict[tuple[int, int], dict[int, dict]] = {}
         self.ticks: dict[int, Tick] = {}
         self.done_tick = 0
@@ -97,6 +100,8 @@ class RouterNode(Node):
             return False
         listeners = 1 + (1 if self.params.record else 0)  # the clock, and the recorder: it must miss nothing
         if self.count_publishers(TOPIC_TICK) < 1 or self.report_pub.get_subscription_count() < listeners:
+            return False
+        if self.params.trainer and self.transition_pub.get_subscription_count() < 1:
             return False
         if self.use_policy and (self.req_pub.get_subscription_count() < self.params.policy_nodes
                                 or self.count_publishers(TOPIC_RESPONSE) < self.params.policy_nodes):
@@ -238,6 +243,8 @@ class RouterNode(Node):
                 name, version = self.last_policy if self.use_policy and not self.fallback else ("shortest-bl", 0)
                 self.report_pub.publish(report_msg(t, self.router, ended, info["blocked"], self.table.n_own, name,
                                                    version, self.fallback, self.latency_ms))
+                if self.params.trainer:
+                    self._publish_transition(t, info["rewards"], {e.slot for e in ended})
             elif self.waiting_for == P_FORWARD:
                 mine = {}
                 for n, payload in got.items():
@@ -253,7 +260,23 @@ class RouterNode(Node):
                 self.done_tick = t
                 self.waiting_for = 0
 
+    def _publish_transition(self, t: int, rewards: dict[int, float], done: set[int]) -> None:
+        """Own packets' rows (neighbours as slots), what they did and got: the trainer
+        joins every router's rows of a tick into one network-step record."""
+        rows = sorted(self.core._own_rows.items())
+        k = self.spec.neighbours
+        self.transition_pub.publish(Transition(
+            schema_version=RouterExchange.SCHEMA_VERSION, router=self.router, tick=t, n_rows=len(rows),
+            n_features=self.spec.n_features, n_neighbours=k,
+            features=np.concatenate([f for _, (f, _) in rows]).astype(np.float32) if rows else np.zeros(0, np.float32),
+            neighbours=np.array([x for _, (_, nb) in rows for x in nb], np.int32),
+            slots=np.array([s for s, _ in rows], np.uint16),
+            actions=bytes(int(self.last_actions.get(s, 0)) for s, _ in rows),
+            rewards=np.array([rewards.get(s, 0.0) for s, _ in rows], np.float32),
+            done=[s in done for s, _ in rows]))
+
     def _send_events(self, actions: np.ndarray) -> None:
+        self.last_actions = dict(zip((int(x) for x in self.table.slots[: self.table.n_own]), (int(a) for a in actions)))
         self._publish(P_EVENTS, self.core.events_payload(self.tick, self.table.slots[: self.table.n_own], actions))
 
     def _decided(self, actions, problem: str | None) -> None:
@@ -274,12 +297,13 @@ class RouterNode(Node):
         self._advance()
 
 
+@guarded
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="dgn_routing router node(s)")
-    ap.add_argument("--config", required=True)
+    ap.add_argument("--config", help="the network parameters file (or --ros-args --params-file FILE)")
     ap.add_argument("--routers", required=True, help="comma-separated router ids served by this process")
     args, ros_args = ap.parse_known_args(argv)
-    params = load_network_params(args.config)
+    params = load_network_params(config_from_args(args.config, ros_args))
     topo = params.validate()
     ids = [int(x) for x in args.routers.split(",") if x != ""]
     bad = [r for r in ids if not 0 <= r < topo.n_routers]

@@ -1,0 +1,220 @@
+"""The ROS runtime under load (issue 5): dgn20, 20 routers, free-running, on this machine.
+
+For routers grouped 1, 5 and 20 to a process, one run each (same traffic seed, policy
+``dgn:dgn20`` through one policy node, recorder on):
+
+- packet-hops/s sustained (hops of the packets that ended, over the recorded span),
+  ticks/s, delivered packets/s;
+- decision latency (a router's request to its actions) p50/p99, from the tick reports;
+- swap latency: a weights broadcast published by this script half way, to the first
+  decision made with it (both stamped with the system clock: the publish here, the
+  report's arrival at the recorder);
+- CPU (cores used) and peak RSS of every process;
+- the floor: raw rclpy round trips between two processes in the same run.
+
+    python benchmarks/bench_ros.py [--seconds 20] [--groups 1,5,20]
+
+Writes benchmarks/results/ros.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+ECHO = r"""
+import rclpy, sys
+from rclpy.node import Node
+from dgn_routing_msgs.msg import Tick
+from dgn_routing.ros.common import RELIABLE, spin
+rclpy.init()
+n = Node("echo")
+pub = n.create_publisher(Tick, "/bench/pong", RELIABLE)
+n.create_subscription(Tick, "/bench/ping", lambda m: pub.publish(m), RELIABLE)
+spin([n])
+"""
+
+
+def round_trip_floor(count: int = 300) -> dict:
+    import rclpy
+    from dgn_routing_msgs.msg import Tick
+    from rclpy.node import Node
+
+    from dgn_routing.ros.common import RELIABLE, make_executor
+
+    echo = subprocess.Popen([sys.executable, "-c", ECHO], env=dict(os.environ, PYTHONPATH=str(REPO)))
+    rclpy.init()
+    node = Node("bench_ping")
+    got = []
+    pub = node.create_publisher(Tick, "/bench/ping", RELIABLE)
+    node.create_subscription(Tick, "/bench/pong", lambda m: got.append(time.perf_counter()), RELIABLE)
+    ex = make_executor()
+    ex.add_node(node)
+    end = time.time() + 30
+    while (pub.get_subscription_count() < 1 or node.count_publishers("/bench/pong") < 1) and time.time() < end:
+        ex.spin_once(timeout_sec=0.05)
+    times = []
+    for i in range(count):
+        t0 = time.perf_counter()
+        n0 = len(got)
+        pub.publish(Tick(schema_version=1, tick=i))
+        while len(got) == n0 and time.perf_counter() - t0 < 1.0:
+            ex.spin_once(timeout_sec=0.001)
+        if len(got) > n0:
+            times.append((got[-1] - t0) * 1000)
+    ex.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown()
+    echo.terminate()
+    echo.wait()
+    t = np.array(times[20:])  # after warm-up
+    return {"p50_ms": round(float(np.percentile(t, 50)), 3), "p99_ms": round(float(np.percentile(t, 99)), 3),
+            "count": int(t.size)}
+
+
+def proc_stats(pid: int) -> dict:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    ticks = os.sysconf("SC_CLK_TCK")
+    cpu = (int(fields[11]) + int(fields[12]) + int(fields[13]) + int(fields[14])) / ticks
+    rss = 0
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                rss = int(line.split()[1]) / 1024
+    return {"cpu_s": cpu, "peak_rss_mb": rss}
+
+
+def publish_weights(version: int, result: dict) -> None:
+    import rclpy
+    from rclpy.node import Node
+
+    from dgn_routing.ros.common import LATCHED, TOPIC_WEIGHTS
+    from dgn_routing.ros.policy_node import weights_message
+
+    rclpy.init()
+    node = Node("bench_swap")
+    from dgn_routing_msgs.msg import WeightsBroadcast
+
+    pub = node.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
+    end = time.time() + 10
+    while pub.get_subscription_count() < 1 and time.time() < end:
+        time.sleep(0.05)
+    msg = weights_message("dgn20", version)
+    result["published_ns"] = time.time_ns()
+    pub.publish(msg)
+    time.sleep(1.0)
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def one_run(group: int, seconds: float, work: Path) -> dict:
+    from rosbags.rosbag2 import Reader
+
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+    from dgn_routing.ros.recorder_node import typestore
+
+    bag = work / f"bag_{group}"
+    params = NetworkParams(policy="dgn:dgn20", packets=40, mode="free-running", tick_period_ms=1.0,
+                           routers_per_process=group, record=str(bag), status_every=100000,
+                           policy_deadline_ms=500.0)
+    stats: dict[str, dict] = {}
+    swap: dict = {}
+
+    def watch(run):
+        t0 = time.time()
+        swapped = False
+        while time.time() - t0 < seconds + 5:
+            for name, p in run.procs.items():
+                if p.poll() is None:
+                    try:
+                        stats[name] = {**proc_stats(p.pid), "wall_s": time.time() - t0}
+                    except OSError:
+                        pass
+            if not swapped and time.time() - t0 > seconds / 2:
+                swapped = True
+                threading.Thread(target=publish_weights, args=(77, swap), daemon=True).start()
+            time.sleep(0.5)
+
+    launch(params, duration=seconds, workdir=work / f"logs_{group}", quiet=True, on_started=watch)
+    store = typestore()
+    reports, first_new = [], None
+    with Reader(bag) as reader:
+        for conn, stamp, raw in reader.messages():
+            if conn.topic != "/dgn/reports":
+                continue
+            m = store.deserialize_cdr(raw, conn.msgtype)
+            if m.tick == 0:
+                continue
+            reports.append((stamp, m))
+            if first_new is None and m.policy_version == 77 and m.decisions:
+                first_new = stamp
+    stamps = np.array([s for s, _ in reports], np.int64)
+    span = (stamps.max() - stamps.min()) / 1e9
+    hops = sum(e.hops for _, m in reports for e in m.ended)
+    delivered = sum(1 for _, m in reports for e in m.ended if e.reason == "delivered")
+    lat = np.array([m.latency_ms for _, m in reports if m.decisions and not m.fallback and m.latency_ms > 0])
+    ticks = max(m.tick for _, m in reports)
+    procs = {name: {"cores_used": round(s["cpu_s"] / max(s["wall_s"], 1e-9), 3),
+                    "peak_rss_mb": round(s["peak_rss_mb"], 1)} for name, s in stats.items()}
+    return {
+        "routers_per_process": group,
+        "processes": len(procs),
+        "recorded_span_s": round(span, 1),
+        "ticks": int(ticks), "ticks_per_s": round(ticks / span, 1),
+        "packet_hops_per_s": round(hops / span, 1),
+        "delivered_per_s": round(delivered / span, 1),
+        "decision_latency_ms": {"p50": round(float(np.percentile(lat, 50)), 2),
+                                "p99": round(float(np.percentile(lat, 99)), 2), "decisions": int(lat.size)},
+        "fallback_reports": int(sum(m.fallback for _, m in reports)),
+        "swap_latency_ms": round((first_new - swap["published_ns"]) / 1e6, 1) if first_new and swap else None,
+        "per_process": procs,
+        "total_peak_rss_mb": round(sum(p["peak_rss_mb"] for p in procs.values()), 1),
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--groups", default="1,5,20")
+    ap.add_argument("--out", default="benchmarks/results/ros.json")
+    args = ap.parse_args()
+    os.environ.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 50))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    work = Path(tempfile.mkdtemp(prefix="bench_ros_"))
+    os.environ.setdefault("ROS_LOG_DIR", str(work / "ros_logs"))
+    floor = round_trip_floor()
+    print("raw rclpy round trip:", floor, flush=True)
+    runs = []
+    for g in [int(x) for x in args.groups.split(",")]:
+        r = one_run(g, args.seconds, work)
+        print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
+        runs.append(r)
+    result = {
+        "command": f"python benchmarks/bench_ros.py --seconds {args.seconds:g} --groups {args.groups}",
+        "setup": "dgn20, 20 routers, 40 packets, free-running (1 ms timers: as fast as the protocol allows), "
+                 "policy dgn:dgn20 on one policy node, recorder on; 2-core machine",
+        "targets": {"packet_hops_per_s": 2000, "decision_p99_ms": 20, "swap_ms": 500},
+        "raw_rclpy_round_trip_two_processes": floor,
+        "runs": runs,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,191 @@
+"""Trainer node: online evolutionary training from the routers' transitions.
+
+Every router publishes its own packets' rows of a tick (features, neighbourhoods as slots,
+actions, rewards, ended flags). Once every router's rows of a tick are in, the trainer
+joins them into one network-step record of the shared :class:`StepReplay` (a record is
+indexed by slot, so neighbourhoods stay indices, as in-process) and links it to the
+tick before. A population of ``trainer_population`` DGN members, all starting from the
+deployed checkpoint (fine-tuning), makes one DQN update each per tick from that one
+buffer (``evo-shared``). Every ``trainer_interval`` episodes of ``trainer_episode_ticks``
+ticks each member is evaluated greedily in-process (its fitness: reward over
+``trainer_eval_steps`` steps of the core simulator, the same seeds for all), the
+evolutionary step runs, the best member is checkpointed and broadcast on ``/dgn/weights``
+with the next version, and the policy nodes swap it in.
+
+    python -m dgn_routing.ros.trainer_node --config NET.yaml [--out FOLDER]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from dgn_routing_msgs.msg import Transition, WeightsBroadcast
+from rclpy.node import Node
+
+from ..checkpoint import checkpoint_paths, save_checkpoint
+from ..learned import QNetPolicy, load_policy
+from ..models import RoutingQNet
+from ..observation import ObsSpec, embed
+from ..replay import StepReplay
+from ..rollout import run_policy
+from ..train.dqn import _update, config_from, soft_update
+from ..train.evolution import _copy_params, select
+from .common import LATCHED, RELIABLE, TOPIC_TRANSITIONS, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin
+from .convert import SCHEMA_VERSION, BadMessage, check_version
+from .params import NetworkParams, config_from_args, guarded, load_network_params
+
+__all__ = ["TrainerNode", "main"]
+
+
+class _Member:
+    def __init__(self, model: RoutingQNet, lr: float) -> None:
+        self.model = model
+        self.target = RoutingQNet(model.config)
+        self.target.load_state_dict(model.state_dict())
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=lr)
+
+
+class TrainerNode(Node):
+    def __init__(self, params: NetworkParams, topology, out: Path) -> None:
+        super().__init__("dgn_trainer", start_parameter_services=False)
+        self.params, self.topology, self.out = params, topology, out
+        out.mkdir(parents=True, exist_ok=True)
+        self.net_spec = ObsSpec.for_topology(topology, neighbours=params.neighbours)
+        base = load_policy(params.policy[4:], topology)
+        self.spec = base.spec
+        self.cfg = config_from(packets=params.packets, minibatch=8, learning_starts=20, eps_start=0.0)
+        self.members = []
+        for _ in range(params.trainer_population):
+            model = RoutingQNet(base.model.config)
+            model.load_state_dict(base.model.state_dict())
+            model.train()
+            self.members.append(_Member(model, self.cfg.lr))
+        self.replay = StepReplay(self.cfg.buffer_size, params.packets, self.spec.n_features, self.spec.neighbours,
+                                 self.spec.max_degree)  # the one shared buffer
+        self.rng = np.random.default_rng([params.seed, 21])
+        self.bad = BadMessageLog(self.get_logger())
+        self.pending: dict[int, dict[int, Transition]] = {}
+        self.prev_idx = None
+        self.last_tick = 0
+        self.generation = 0
+        self.version = 1
+        self.losses: list[float] = []
+        self.log_path = out / "generations.jsonl"
+        self.pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
+        self.create_subscription(WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED)
+        self.create_subscription(Transition, TOPIC_TRANSITIONS, self._on_transition, RELIABLE)
+
+    def _on_weights(self, msg: WeightsBroadcast) -> None:
+        self.version = max(self.version, int(msg.version))  # ours go out as the next version
+
+    def _on_transition(self, msg: Transition) -> None:
+        try:
+            check_version(msg, "transition")
+            if msg.router >= self.topology.n_routers or msg.n_features != self.net_spec.n_features:
+                raise BadMessage(f"router {msg.router} / {msg.n_features} features do not fit the network")
+            if len(msg.slots) != msg.n_rows or len(msg.features) != msg.n_rows * msg.n_features:
+                raise BadMessage("array lengths do not match n_rows")
+        except BadMessage as exc:
+            self.bad.drop(msg.router, TOPIC_TRANSITIONS, str(exc))
+            return
+        self.pending.setdefault(int(msg.tick), {})[int(msg.router)] = msg
+        while len(self.pending.get(self.last_tick + 1, {})) == self.topology.n_routers:
+            self.last_tick += 1
+            self._record(self.pending.pop(self.last_tick))
+            self._train_step()
+            if self.last_tick % (self.params.trainer_episode_ticks * self.params.trainer_interval) == 0:
+                self._generation()
+
+    def _record(self, parts: dict[int, Transition]) -> None:
+        p, k = self.params.packets, self.net_spec.neighbours
+        feats = np.zeros((1, p, self.net_spec.n_features), np.float32)
+        nbrs = np.full((1, p, k), -1, np.int64)
+        actions = np.zeros((1, p), np.int64)
+        rewards = np.zeros((1, p), np.float32)
+        done = np.zeros((1, p), bool)
+        for msg in parts.values():
+            slots = np.asarray(msg.slots, np.int64)
+            feats[0, slots] = np.asarray(msg.features, np.float32).reshape(-1, msg.n_features)
+            nbrs[0, slots] = np.asarray(msg.neighbours, np.int64).reshape(-1, k)
+            actions[0, slots] = np.frombuffer(bytes(msg.actions), np.uint8)
+            rewards[0, slots] = msg.rewards
+            done[0, slots] = msg.done
+        feats, _ = embed(feats, np.ones((1, p, self.net_spec.n_actions), bool), self.net_spec, self.spec)
+        mask = nbrs >= 0
+        idx = self.replay.add(feats, np.where(mask, nbrs, 0), mask, actions, rewards, done)
+        if self.prev_idx is not None:
+            self.replay.link(self.prev_idx, idx)
+        self.prev_idx = idx
+
+    def _train_step(self) -> None:
+        if self.last_tick < self.cfg.learning_starts or not self.replay.valid().size:
+            return
+        for m in self.members:
+            self.losses.append(_update(self.cfg, m.model, m.target, m.opt, self.replay, self.rng, self.spec))
+            soft_update(m.target, m.model, self.cfg.tau)
+
+    def _fitness(self, member: _Member) -> float:
+        member.model.eval()
+        res = run_policy(self.topology, self.params.scenario(), QNetPolicy(member.model, self.spec, "member"),
+                         self.params.trainer_eval_steps, self.params.trainer_eval_steps // 5, 2, 1_000_003 + self.generation)
+        member.model.train()
+        m = res.as_dict()  # reward per step: +10 per delivery, -0.2 per refused claim
+        return float(10.0 * m["throughput"] - 0.2 * m["blocked_per_step"])
+
+    def _generation(self) -> None:
+        self.generation += 1
+        rewards = [self._fitness(m) for m in self.members]
+        g = select(rewards, self.params.trainer_eta, self.rng)
+        best = self.members[g.best]
+        for i, row in enumerate(g.copies):
+            if row[0]:
+                _copy_params(self.members[i].model, best.model, self.members[i].opt, best.opt)
+                _copy_params(self.members[i].target, best.target)
+        self.version += 1
+        name = f"trainer:gen{self.generation}"
+        meta = {"algo": "evo-shared (online, ROS trainer)", "generation": self.generation, "tick": self.last_tick,
+                "fitness": rewards, "topology": self.topology.name,
+                "scenario": {"packets": self.params.packets, "arrival": self.params.arrival,
+                             "neighbours": self.params.neighbours}}
+        path = save_checkpoint(self.out / "latest", best.model, self.spec, meta)
+        save_checkpoint(self.out / f"gen{self.generation}", best.model, self.spec, meta)
+        weights, sidecar = checkpoint_paths(path)
+        data = weights.read_bytes()
+        self.pub.publish(WeightsBroadcast(schema_version=SCHEMA_VERSION, version=self.version, name=name,
+                                          sha256=hashlib.sha256(data).hexdigest(), sidecar_json=sidecar.read_text(),
+                                          safetensors=data))
+        entry = {"generation": self.generation, "tick": self.last_tick, "version": self.version, **g.as_dict(),
+                 "td_loss": float(np.mean(self.losses)) if self.losses else None, "replay_records": self.replay.size}
+        self.losses = []
+        with self.log_path.open("a") as f:
+            f.write(json.dumps(entry) + "\n")
+        self.get_logger().info(f"generation {self.generation} at tick {self.last_tick}: best member {g.best}, "
+                               f"broadcast as {name} v{self.version}")
+
+
+@guarded
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="dgn_routing trainer node")
+    ap.add_argument("--config", help="the network parameters file (or --ros-args --params-file FILE)")
+    ap.add_argument("--out", help="checkpoint folder (default: the config's trainer_out)")
+    args, ros_args = ap.parse_known_args(argv)
+    params = load_network_params(config_from_args(args.config, ros_args))
+    topo = params.validate()
+    if not params.policy.startswith("dgn:") or params.mode != "lockstep":
+        print("the trainer fine-tunes a dgn: policy in lockstep mode", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    init_ros(ros_args)
+    node = TrainerNode(params, topo, Path(args.out or params.trainer_out or "trainer_out"))
+    spin([node])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
