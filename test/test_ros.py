@@ -339,6 +339,7 @@ def test_trainer_learns_online_from_transitions_and_the_policy_node_swaps_its_we
     assert len(gens) >= 2
     assert [g["version"] for g in gens] == list(range(2, 2 + len(gens)))
     assert gens[-1]["replay_records"] >= 60 and gens[-1]["td_loss"] > 0  # one shared buffer of joined ticks
+    assert gens[-1]["updates_per_member"] > 10
     model, spec, sidecar = load_checkpoint(tmp_path / "trainer" / "latest")  # loadable as dgn:<path>
     assert sidecar["generation"] == len(gens)
     _, reports = recorded_ended(bag)

@@ -76,10 +76,14 @@ class TrainerNode(Node):
         self.generation = 0
         self.version = 1
         self.losses: list[float] = []
+        self.generation_due = False
+        self.updates = 0
+        self.gaps = 0
         self.log_path = out / "generations.jsonl"
         self.pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
         self.create_subscription(WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED)
         self.create_subscription(Transition, TOPIC_TRANSITIONS, self._on_transition, RELIABLE)
+        self.create_timer(0.005, self._work)
 
     def _on_weights(self, msg: WeightsBroadcast) -> None:
         self.version = max(self.version, int(msg.version))  # ours go out as the next version
@@ -95,12 +99,34 @@ class TrainerNode(Node):
             self.bad.drop(msg.router, TOPIC_TRANSITIONS, str(exc))
             return
         self.pending.setdefault(int(msg.tick), {})[int(msg.router)] = msg
-        while len(self.pending.get(self.last_tick + 1, {})) == self.topology.n_routers:
-            self.last_tick += 1
-            self._record(self.pending.pop(self.last_tick))
+        n = self.topology.n_routers
+        while True:
+            nxt = self.last_tick + 1
+            if len(self.pending.get(nxt, {})) == n:
+                self.last_tick = nxt
+                self._record(self.pending.pop(nxt))
+                if self.last_tick % (self.params.trainer_episode_ticks * self.params.trainer_interval) == 0:
+                    self.generation_due = True
+                continue
+            # a tick whose rows will not all come (lost while we were busy): skip it, and do
+            # not link across the gap
+            newest = max(self.pending, default=0)
+            if self.pending and newest - nxt > 50:
+                self.pending.pop(nxt, None)
+                self.last_tick, self.prev_idx, self.gaps = nxt, None, self.gaps + 1
+                continue
+            break
+
+    def _work(self) -> None:
+        """Timer: updates as time allows (at most one per member per recorded tick), and
+        the evolutionary step when a generation is due. Recording never waits for this."""
+        if self.generation_due:
+            self.generation_due = False
+            self._generation()
+            return
+        if self.updates < self.last_tick:
+            self.updates += 1
             self._train_step()
-            if self.last_tick % (self.params.trainer_episode_ticks * self.params.trainer_interval) == 0:
-                self._generation()
 
     def _record(self, parts: dict[int, Transition]) -> None:
         p, k = self.params.packets, self.net_spec.neighbours
@@ -124,7 +150,7 @@ class TrainerNode(Node):
         self.prev_idx = idx
 
     def _train_step(self) -> None:
-        if self.last_tick < self.cfg.learning_starts or not self.replay.valid().size:
+        if self.replay.size < self.cfg.learning_starts or not self.replay.valid().size:
             return
         for m in self.members:
             self.losses.append(_update(self.cfg, m.model, m.target, m.opt, self.replay, self.rng, self.spec))
@@ -161,7 +187,8 @@ class TrainerNode(Node):
                                           sha256=hashlib.sha256(data).hexdigest(), sidecar_json=sidecar.read_text(),
                                           safetensors=data))
         entry = {"generation": self.generation, "tick": self.last_tick, "version": self.version, **g.as_dict(),
-                 "td_loss": float(np.mean(self.losses)) if self.losses else None, "replay_records": self.replay.size}
+                 "td_loss": float(np.mean(self.losses)) if self.losses else None, "replay_records": self.replay.size,
+                 "updates_per_member": self.updates, "skipped_ticks": self.gaps}
         self.losses = []
         with self.log_path.open("a") as f:
             f.write(json.dumps(entry) + "\n")
