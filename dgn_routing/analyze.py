@@ -31,14 +31,25 @@ def read_recording(bag: str | Path) -> dict[str, list]:
     out: dict[str, list] = defaultdict(list)
     with Reader(bag) as reader:
         for conn, _stamp, raw in reader.messages():
-            out[conn.topic].append(store.deserialize_cdr(raw, conn.msgtype))
+            try:
+                msg = store.deserialize_cdr(raw, conn.msgtype)
+            except Exception:  # noqa: BLE001 - the recorder keeps whatever was on the wire
+                out["undecodable"].append(conn.topic)
+                continue
+            if getattr(msg, "schema_version", 1) != 1:  # another schema: not ours to interpret
+                out["undecodable"].append(conn.topic)
+                continue
+            out[conn.topic].append(msg)
     return out
 
 
 def analyze_recording(bag: str | Path) -> dict:
     msgs = read_recording(bag)
     ticks = [m for m in msgs.get("/dgn/tick", []) if not m.stop]
-    reports = [m for m in msgs.get("/dgn/reports", []) if m.tick > 0]
+    n = max((r.router for r in msgs.get("/dgn/reports", [])), default=-1)
+    # reports from routers that reported tick 0 (connected) are the network's; anything else on the topic is not
+    routers = {int(r.router) for r in msgs.get("/dgn/reports", []) if r.tick == 0} or set(range(n + 1))
+    reports = [m for m in msgs.get("/dgn/reports", []) if m.tick > 0 and int(m.router) in routers]
     injected = {int(p.pid): p for m in ticks for p in m.injected}
     ended = [e for r in reports for e in r.ended]
     delivered = [e for e in ended if e.reason == "delivered"]
@@ -74,6 +85,7 @@ def analyze_recording(bag: str | Path) -> dict:
         "policy_timeline": timeline,
         "decision_latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                                 "p99": float(np.percentile(lat, 99)) if lat.size else None},
+        "undecodable_messages": len(msgs.get("undecodable", [])),
         "weights_broadcasts": [{"name": w.name, "version": int(w.version)} for w in msgs.get("/dgn/weights", [])],
     }
     return {"totals": totals, "delivered": delivered, "per_tick": per_tick, "delays": delays}

@@ -360,3 +360,90 @@ def test_free_running_routers_on_their_own_timers_route_and_account_for_every_pa
     assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
     assert t["in_flight"] <= params.packets  # replacement traffic: never more than P in the network
     assert set(t["decisions_by_policy"]) == {"dgn:dgn20 v1"}
+
+
+def _fuzz(run, seed, count, done):
+    """Publish ``count`` bad messages (seeded) on the topics the nodes subscribe to."""
+    import rclpy
+    from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport
+    from rclpy.serialization import serialize_message
+
+    from dgn_routing.ros.common import RELIABLE, exchange_topic
+
+    while not any(line.startswith("tick 20:") for line in run.lines):
+        if all(p.poll() is not None for p in run.procs.values()):
+            return
+        time.sleep(0.02)
+    rng = np.random.default_rng(seed)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("fuzzer", context=ctx)
+    pubs = {
+        "exchange": node.create_publisher(RouterExchange, exchange_topic(3), RELIABLE),
+        "tick": node.create_publisher(Tick, "/dgn/tick", RELIABLE),
+        "reports": node.create_publisher(TickReport, "/dgn/reports", RELIABLE),
+        "response": node.create_publisher(InferenceResponse, "/dgn/inference/response", RELIABLE),
+        "request": node.create_publisher(InferenceRequest, "/dgn/inference/request", RELIABLE),
+    }
+    time.sleep(1.0)  # discovery
+    valid = serialize_message(RouterExchange(schema_version=1, obs_version=1, tick=5, phase=1, sender=3))
+    kinds = []
+    for i in range(count):
+        topic = list(pubs)[i % len(pubs)]
+        kind = int(rng.integers(4))
+        if kind == 0:  # random bytes
+            data = rng.integers(0, 256, int(rng.integers(0, 300)), dtype=np.uint8).tobytes()
+        elif kind == 1:  # truncated
+            data = valid[: int(rng.integers(1, len(valid)))]
+        elif kind == 2:  # wrong schema version
+            data = {"exchange": serialize_message(RouterExchange(schema_version=9, sender=3, tick=10**6)),
+                    "tick": serialize_message(Tick(schema_version=9, tick=10**6)),
+                    "reports": serialize_message(TickReport(schema_version=9, router=1, tick=10**6)),
+                    "response": serialize_message(InferenceResponse(schema_version=9, request_id=1)),
+                    "request": serialize_message(InferenceRequest(schema_version=9))}[topic]
+        else:  # NaN and out-of-range values
+            from dgn_routing_msgs.msg import ObservationRow
+
+            data = {"exchange": serialize_message(RouterExchange(
+                        schema_version=1, obs_version=1, sender=3, tick=10**6, phase=2,
+                        rows=[ObservationRow(slot=60000, features=[float("nan")] * 24, neighbours=[-7, 0, 0])])),
+                    "tick": serialize_message(Tick(schema_version=9, tick=10**6)),
+                    "reports": serialize_message(TickReport(schema_version=1, router=999, tick=10**6)),
+                    "response": serialize_message(InferenceResponse(schema_version=1, request_id=2**60, router=999)),
+                    "request": serialize_message(InferenceRequest(schema_version=1, obs_version=1, n_rows=3, n_own=9,
+                                                                  n_features=24, n_neighbours=3, n_actions=4,
+                                                                  features=[float("inf")] * 5))}[topic]
+        pubs[topic].publish(data)
+        kinds.append((topic, kind))
+        time.sleep(0.005)
+    time.sleep(0.5)
+    node.destroy_node()
+    rclpy.shutdown(context=ctx)
+    done.extend(kinds)
+
+
+def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+
+    ticks = 300
+    params = NetworkParams(policy="dgn:dgn20", packets=30, ticks=ticks, routers_per_process=5, seed=3,
+                           record=str(tmp_path / "bag"), status_every=10)
+    sent: list = []
+    run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False,
+                 on_started=lambda r: _fuzz(r, seed=11, count=150, done=sent))
+    assert all(p.returncode in (0, -15) for p in run.procs.values()), {n: p.returncode for n, p in run.procs.items()}
+    assert len(sent) == 150
+    got, reports = recorded_ended(tmp_path / "bag")
+    topo = load_topology("dgn20")
+    pol = make_policy("dgn:dgn20", topo)
+    assert got == sim_ended(topo, Scenario(packets=30), pol, ticks, seed=3, spec=pol.spec)  # routing unaffected
+    logs = {p.name: p.read_text() for p in (tmp_path / "logs").glob("*.log")}
+    routers = "".join(v for k, v in logs.items() if k.startswith("routers_"))
+    topo_nbrs = {int(x) for x in topo.nbr_of[3] if x >= 0}
+    droppers = {int(line.split("[router_")[1].split("]")[0]) for line in routers.splitlines()
+                if "dropped a bad message on /dgn/router_3/exchange" in line}
+    assert droppers == topo_nbrs  # every neighbour of router 3 (and only they) saw and dropped them
+    assert "dropped a bad message on /dgn/tick" in routers and "/dgn/inference/response" in routers
+    assert "dropped a bad message on /dgn/inference/request" in logs["policy_0.log"]
+    assert "dropped a bad message on /dgn/reports" in logs["clock.log"]

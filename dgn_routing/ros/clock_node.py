@@ -19,7 +19,7 @@ from dgn_routing_msgs.msg import Tick, TickReport
 from rclpy.node import Node
 
 from ..distributed import TrafficSource
-from .common import RELIABLE, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin
+from .common import RELIABLE, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
@@ -33,8 +33,8 @@ class ClockNode(Node):
         self.n = topology.n_routers
         self.traffic = TrafficSource(topology, params.scenario(), params.seed)
         self.pub = self.create_publisher(Tick, TOPIC_TICK, RELIABLE)
-        self.create_subscription(TickReport, TOPIC_REPORTS, self._on_report, RELIABLE)
         self.bad = BadMessageLog(self.get_logger())
+        subscribe(self, TickReport, TOPIC_REPORTS, self._on_report, RELIABLE, self.bad)
         self.ready: set[int] = set()
         self.reports: dict[int, dict[int, TickReport]] = {}
         self.tick = 0

@@ -107,3 +107,24 @@ def now_ms() -> float:
 def log_dir_ok() -> None:
     if not os.environ.get("ROS_LOG_DIR") and not os.environ.get("HOME"):
         sys.stderr.write("set ROS_LOG_DIR (or HOME): rclpy needs a writable log folder\n")
+
+
+def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog):
+    """A subscription that never lets a bad message take the node down: it takes the raw
+    bytes, decodes them itself (a payload that does not decode is counted and dropped) and
+    runs ``callback`` under a guard (an exception there is counted against the message)."""
+    from rclpy.serialization import deserialize_message
+
+    def on_raw(raw: bytes) -> None:
+        try:
+            msg = deserialize_message(raw, msg_type)
+        except Exception as exc:  # noqa: BLE001 - rmw raises several types for garbage
+            bad.drop("(undecodable)", topic, f"{len(raw)} bytes that do not decode as {msg_type.__name__} "
+                                             f"({type(exc).__name__})")
+            return
+        try:
+            callback(msg)
+        except Exception as exc:  # noqa: BLE001
+            bad.drop(getattr(msg, "sender", getattr(msg, "router", "?")), topic, f"{type(exc).__name__}: {exc}")
+
+    return node.create_subscription(msg_type, topic, on_raw, qos, raw=True)

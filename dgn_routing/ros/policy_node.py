@@ -31,7 +31,7 @@ from rclpy.node import Node
 from ..checkpoint import CheckpointError, checkpoint_from_bytes, checkpoint_paths
 from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
-from .common import LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_RESPONSE, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin
+from .common import LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_RESPONSE, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin, subscribe
 from .convert import SCHEMA_VERSION, BadMessage, check_version, request_table
 from .params import config_from_args, guarded, load_network_params
 
@@ -64,9 +64,9 @@ class PolicyNode(Node):
         self.bad = BadMessageLog(self.get_logger())
         self.queue: list[InferenceRequest] = []
         self.pub = self.create_publisher(InferenceResponse, TOPIC_RESPONSE, RELIABLE)
-        self.create_subscription(InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE)
+        subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad)
         self.weights_pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
-        self.create_subscription(WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED)
+        subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad)
         self.create_service(SwapPolicy, SERVICE_SWAP, self._on_swap)
         self.swaps: list[dict] = []  # every swap tried: version, name, accepted, reason
         self.answered = 0

@@ -32,6 +32,7 @@ from .common import (
     TOPIC_TRANSITIONS,
     BadMessageLog,
     exchange_topic,
+    subscribe,
     init_ros,
     spin,
 )
@@ -60,13 +61,13 @@ class RouterNode(Node):
         self.use_policy = params.policy.startswith("dgn:")
         self.bad = BadMessageLog(self.get_logger())
         self.pub = self.create_publisher(RouterExchange, exchange_topic(router), RELIABLE)
-        self.subs = [self.create_subscription(RouterExchange, exchange_topic(n), self._on_exchange, RELIABLE)
+        self.subs = [subscribe(self, RouterExchange, exchange_topic(n), self._on_exchange, RELIABLE, self.bad)
                      for n in self.neighbours]
-        self.create_subscription(Tick, TOPIC_TICK, self._on_tick, RELIABLE)
+        subscribe(self, Tick, TOPIC_TICK, self._on_tick, RELIABLE, self.bad)
         self.report_pub = self.create_publisher(TickReport, TOPIC_REPORTS, RELIABLE)
         if self.use_policy:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
-            self.create_subscription(InferenceResponse, TOPIC_RESPONSE, self._on_response, RELIABLE)
+            subscribe(self, InferenceResponse, TOPIC_RESPONSE, self._on_response, RELIABLE, self.bad)
         if params.trainer:
             self.transition_pub = self.create_publisher(Transition, TOPIC_TRANSITIONS, RELIABLE)
         self.inbox: dict[tuple[int, int], dict[int, dict]] = {}
@@ -126,6 +127,12 @@ class RouterNode(Node):
             return
         if msg.stop:
             self.stopped = True
+            return
+        try:  # validate the injected packets now: a bad tick is dropped whole
+            for p in msg.injected:
+                packet_state(p, self.topology.n_routers, self.topology.n_links, self.params.packets)
+        except BadMessage as exc:
+            self.bad.drop("clock", TOPIC_TICK, str(exc))
             return
         if self.free_running:  # ticks are this router's own; a clock message only injects
             self.injections.extend(p for p in msg.injected if p.source == self.router)
@@ -199,12 +206,9 @@ class RouterNode(Node):
                     return
                 self.tick = t
                 msg = self.ticks.pop(t)
-                try:
-                    self.core.add_packets([packet_state(p, self.topology.n_routers, self.topology.n_links,
-                                                        self.params.packets) for p in msg.injected
-                                           if p.source == self.router])
-                except BadMessage as exc:
-                    self.bad.drop("clock", TOPIC_TICK, str(exc))
+                self.core.add_packets([packet_state(p, self.topology.n_routers, self.topology.n_links,
+                                                    self.params.packets) for p in msg.injected
+                                       if p.source == self.router])
                 self.latency_ms, self.fallback = 0.0, False
                 self._publish(P_LINKS, self.core.links_payload(t))
                 continue

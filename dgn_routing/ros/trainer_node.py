@@ -36,7 +36,7 @@ from ..replay import StepReplay
 from ..rollout import run_policy
 from ..train.dqn import _update, config_from, soft_update
 from ..train.evolution import _copy_params, select
-from .common import LATCHED, RELIABLE, TOPIC_TRANSITIONS, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin
+from .common import LATCHED, RELIABLE, TOPIC_TRANSITIONS, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin, subscribe
 from .convert import SCHEMA_VERSION, BadMessage, check_version
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
@@ -81,8 +81,8 @@ class TrainerNode(Node):
         self.gaps = 0
         self.log_path = out / "generations.jsonl"
         self.pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
-        self.create_subscription(WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED)
-        self.create_subscription(Transition, TOPIC_TRANSITIONS, self._on_transition, RELIABLE)
+        subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad)
+        subscribe(self, Transition, TOPIC_TRANSITIONS, self._on_transition, RELIABLE, self.bad)
         self.create_timer(0.005, self._work)
 
     def _on_weights(self, msg: WeightsBroadcast) -> None:
