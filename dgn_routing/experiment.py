@@ -108,6 +108,9 @@ def _report(variants, seeds, population, steps, packets, runs: Path, results: Pa
     for v in variants:
         rs = data[v]["runs"]
         matched = [r["matched_at"] for r in rs if r["matched_at"]]
+        # "matched" includes an exact tie: an early greedy policy that makes shortest-bl's
+        # decisions has its delay to the last digit; "beats" is strictly better on both
+        beat = [b for b in (_first_beat(r["history"], baseline) for r in rs) if b]
         final_d = _ci([r["history"][-1]["delay"] for r in rs])
         final_t = _ci([r["history"][-1]["throughput"] for r in rs])
         entry = {
@@ -115,6 +118,9 @@ def _report(variants, seeds, population, steps, packets, runs: Path, results: Pa
             # a seed that never matched counts as not matched, and the mean is over those that did
             "match_env_steps": _ci([m["env_steps"] for m in matched]),
             "match_wall_s": _ci([m["wall_s"] for m in matched]),
+            "seeds_beat": len(beat),
+            "beat_env_steps": _ci([b["env_steps"] for b in beat]),
+            "beat_wall_s": _ci([b["wall_s"] for b in beat]),
             "final_delay": final_d, "final_throughput": final_t,
             "env_steps": rs[0]["history"][-1]["env_steps"],
             "wall_s": _ci([r["history"][-1]["wall_s"] for r in rs]),
@@ -133,6 +139,13 @@ def _report(variants, seeds, population, steps, packets, runs: Path, results: Pa
                               "history": r["history"]} for r in data[v]["runs"]]} for v in variants}},
         indent=1) + "\n")
     return md
+
+
+def _first_beat(history: list[dict], baseline: dict) -> dict | None:
+    for row in history:
+        if row["delay"] < baseline["mean_delay"] - 1e-9 and row["throughput"] > baseline["throughput"] + 1e-9:
+            return row
+    return None
 
 
 def _fmt(pair: tuple[float, float], digits: int = 2) -> str:
@@ -155,14 +168,18 @@ def _markdown(rows, data, variants, seeds, population, steps, packets, baseline)
         f"Shortest path with bandwidth limit on the same evaluation traffic: delay {baseline['mean_delay']:.2f}, "
         f"throughput {baseline['throughput']:.3f}. \"Matched\" = delay at or below it *and* throughput at or above it.",
         "",
-        "| variant | seeds matched | env steps to match | wall s to match | final delay | final throughput | "
-        "env steps | wall s | peak RSS MB |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "\"Beats\" = strictly lower delay *and* strictly higher throughput: an early greedy DGN that makes "
+        "shortest-bl's own decisions ties it to the last digit, which counts as \"matched\".",
+        "",
+        "| variant | seeds matched | env steps to match | wall s to match | seeds beat | env steps to beat | "
+        "wall s to beat | final delay | final throughput | env steps | wall s | peak RSS MB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['variant']} | {r['seeds_matched']}/{r['seeds']} | {_fmt(r['match_env_steps'], 0)} | "
-            f"{_fmt(r['match_wall_s'], 0)} | {_fmt(r['final_delay'])} | {_fmt(r['final_throughput'], 3)} | "
+            f"{_fmt(r['match_wall_s'], 0)} | {r['seeds_beat']}/{r['seeds']} | {_fmt(r['beat_env_steps'], 0)} | "
+            f"{_fmt(r['beat_wall_s'], 0)} | {_fmt(r['final_delay'])} | {_fmt(r['final_throughput'], 3)} | "
             f"{int(r['env_steps'])} | {_fmt(r['wall_s'], 0)} | {r['peak_rss_mb']:.0f} |")
     lines += ["", "Plots: `evolution_curves.png` (delay and throughput against environment steps summed over members, "
               "and against wall time), `evolution_td_loss.png` (secondary).", "", "## Verdict", "", _verdict(data, variants)]
@@ -174,8 +191,8 @@ def _verdict(data, variants) -> str:
         return "The verdict needs both the single DGN and evo-shared runs."
     single, shared = data["dgn"]["summary"], data["evo-shared"]["summary"]
 
-    def speed(e):
-        return e["match_env_steps"][0] if e["seeds_matched"] == e["seeds"] else float("inf")
+    def speed(e):  # strictly better than the baseline: a tie is what an untrained shortest-path imitator gets
+        return e["beat_env_steps"][0] if e["seeds_beat"] == e["seeds"] else float("inf")
 
     s_single, s_shared = speed(single), speed(shared)
     d_single, d_shared = single["final_delay"], shared["final_delay"]
@@ -186,9 +203,10 @@ def _verdict(data, variants) -> str:
         final = "the single DGN lower beyond the CIs"
     else:
         final = "no difference beyond the CIs"
-    fmt = lambda x: "not on every seed" if x == float("inf") else f"after {x:.0f} environment steps"  # noqa: E731
+    fmt = lambda x: ("did not beat it on every seed" if x == float("inf")  # noqa: E731
+                     else f"first beat it after {x:.0f} environment steps on average")
     if s_single == s_shared == float("inf"):
-        claim = "cannot be judged on speed to the baseline (neither matched it on every seed)"
+        claim = "cannot be judged on speed to the baseline (neither beat it on every seed)"
     else:
         claim = "**holds**" if s_shared < s_single else "**does not hold**"
     m = data["evo-shared"]["runs"][0]
@@ -196,8 +214,9 @@ def _verdict(data, variants) -> str:
                        / (data["dgn"]["runs"][0]["history"][-1]["env_steps"] / max(1.0, data["dgn"]["runs"][0]["history"][-1]["step"])))
     return (
         f"The seed's claim, that a population sharing one replay buffer learns faster than the single-model baseline, "
-        f"{claim} here, counting environment steps summed over all members: evo-shared first matched "
-        f"shortest-path-with-bandwidth-limit {fmt(s_shared)} on average, the single DGN {fmt(s_single)}. "
+        f"{claim} here, counting environment steps summed over all members and taking \"learned\" to mean "
+        f"strictly beating shortest-path-with-bandwidth-limit: evo-shared {fmt(s_shared)}, the single DGN "
+        f"{fmt(s_single)}. "
         f"Final delay: evo-shared {_fmt(d_shared)}, single DGN {_fmt(d_single)} ({final}). "
         f"Counted per member, as the seed's plots did, a population's x axis would shrink {population}x."
     )
