@@ -36,7 +36,7 @@ def read_recording(bag: str | Path) -> dict[str, list]:
             except Exception:  # noqa: BLE001 - the recorder keeps whatever was on the wire
                 out["undecodable"].append(conn.topic)
                 continue
-            if getattr(msg, "schema_version", 1) != 1:  # another schema: not ours to interpret
+            if getattr(msg, "schema_version", None) != getattr(msg, "SCHEMA_VERSION", None):  # not ours to read
                 out["undecodable"].append(conn.topic)
                 continue
             out[conn.topic].append(msg)
@@ -70,6 +70,10 @@ def analyze_recording(bag: str | Path) -> dict:
     timeline = sorted(({"policy": k, "first_tick": v} for k, v in first_of.items()), key=lambda x: x["first_tick"])
     lat = np.array([r.latency_ms for r in reports if r.decisions and not r.fallback and r.latency_ms > 0])
     unknown_ended = sum(1 for e in ended if int(e.pid) not in injected)
+    link_load: dict[int, list[float]] = defaultdict(list)
+    for r in reports:
+        for ls in r.links:
+            link_load[int(ls.link)].append(float(ls.load))
     totals = {
         "ticks": int(last_tick),
         "injected": len(injected),
@@ -86,6 +90,9 @@ def analyze_recording(bag: str | Path) -> dict:
         "decision_latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                                 "p99": float(np.percentile(lat, 99)) if lat.size else None},
         "undecodable_messages": len(msgs.get("undecodable", [])),
+        # arrivals the traffic source could not admit (poisson traffic, every slot in use): never injected
+        "refused_at_entry": int(sum(f.count for f in msgs.get("/dgn/faults", []) if f.kind == "overload")),
+        "link_load_mean": {str(k): round(float(np.mean(v)), 4) for k, v in sorted(link_load.items())},
         "weights_broadcasts": [{"name": w.name, "version": int(w.version)} for w in msgs.get("/dgn/weights", [])],
     }
     return {"totals": totals, "delivered": delivered, "per_tick": per_tick, "delays": delays}
@@ -99,7 +106,7 @@ def write_analysis(result: dict, out_stem: Path, title: str = "Recorded run") ->
 
     t = result["totals"]
     out_stem.parent.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, axes = plt.subplots(1, 3, figsize=(16, 3.8))
     per_tick = result["per_tick"]
     if per_tick.size:
         w = max(1, per_tick.size // 50)
@@ -114,6 +121,12 @@ def write_analysis(result: dict, out_stem: Path, title: str = "Recorded run") ->
         axes[1].hist(result["delays"], bins=40)
     axes[1].set_xlabel("delay (ticks)")
     axes[1].set_ylabel("packets")
+    loads = t["link_load_mean"]
+    if loads:
+        axes[2].bar(range(len(loads)), list(loads.values()))
+        axes[2].set_xticks(range(len(loads)), list(loads), fontsize=6)
+    axes[2].set_xlabel("link")
+    axes[2].set_ylabel("mean load / capacity")
     fig.suptitle(title)
     fig.tight_layout()
     png = out_stem.with_suffix(".png")

@@ -459,6 +459,24 @@ class TrafficSource:
     def initial(self) -> list[PacketState]:
         return self.draw(list(range(self.scenario.packets)), 0)
 
+    def poisson(self, free_slots: list[int], t: int, rate: float) -> tuple[list[PacketState], int]:
+        """Poisson arrivals: ``rate`` new packets per router per tick on average (a count per
+        router, in router order, then a target and size per packet). Each takes the lowest free
+        slot; with none free an arrival is refused (returned as the count refused)."""
+        r = self.topology.n_routers
+        counts = self.rng.poisson(rate, r)
+        free = sorted(free_slots)
+        out, refused = [], 0
+        for router in range(r):
+            for _ in range(int(counts[router])):
+                target, size = int(self.rng.integers(0, r)), float(self.rng.random())
+                if not free:
+                    refused += 1
+                    continue
+                out.append(PacketState(free.pop(0), self.injected, router, target, size, t))
+                self.injected += 1
+        return out, refused
+
 
 @dataclass
 class LockstepResult:

@@ -19,6 +19,8 @@ from dgn_routing.sim import Scenario
 from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
 
+SCHEMA = 2  # msg_schemas' SCHEMA_VERSION
+
 
 @pytest.fixture(scope="module", autouse=True)
 def ros_env(tmp_path_factory):
@@ -59,14 +61,15 @@ def recorded_ended(bag):
     return ended, reports
 
 
-@pytest.mark.parametrize("policy,per_process,packets", [
-    ("shortest-bl", 1, 40),  # one process per router: 20 router processes
-    ("dgn:dgn20", 5, 40),  # routers grouped, DGN through the policy node
+@pytest.mark.parametrize("policy,per_process,packets,policy_nodes", [
+    ("shortest-bl", 1, 40, 1),  # one process per router: 20 router processes
+    ("dgn:dgn20", 5, 40, 2),  # routers grouped, DGN from two policy nodes (both answer; they must agree)
 ])
-def test_lockstep_network_delivers_exactly_what_the_simulator_delivers(tmp_path, policy, per_process, packets):
+def test_lockstep_network_delivers_exactly_what_the_simulator_delivers(tmp_path, policy, per_process, packets,
+                                                                       policy_nodes):
     ticks = 150
     bag = run_network(tmp_path, "net", policy=policy, routers_per_process=per_process, packets=packets, ticks=ticks,
-                      seed=7)
+                      seed=7, policy_nodes=policy_nodes)
     got, reports = recorded_ended(bag)
     topo = load_topology("dgn20")
     pol = make_policy(policy, topo)
@@ -303,7 +306,7 @@ def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones
         rng = np.random.default_rng(0)
         table = _random_table(rng, spec)
         node._on_request(request_msg(table, 7, 3, 1))
-        bad = InferenceRequest(schema_version=1, obs_version=1, request_id=8, n_rows=2, n_own=1, n_features=5,
+        bad = InferenceRequest(schema_version=SCHEMA, obs_version=1, request_id=8, n_rows=2, n_own=1, n_features=5,
                                n_neighbours=3, n_actions=4)
         node._on_request(bad)
         node._flush()
@@ -386,7 +389,7 @@ def _fuzz(run, seed, count, done):
         "request": node.create_publisher(InferenceRequest, "/dgn/inference/request", RELIABLE),
     }
     time.sleep(1.0)  # discovery
-    valid = serialize_message(RouterExchange(schema_version=1, obs_version=1, tick=5, phase=1, sender=3))
+    valid = serialize_message(RouterExchange(schema_version=SCHEMA, obs_version=1, tick=5, phase=1, sender=3))
     kinds = []
     for i in range(count):
         topic = list(pubs)[i % len(pubs)]
@@ -405,12 +408,12 @@ def _fuzz(run, seed, count, done):
             from dgn_routing_msgs.msg import ObservationRow
 
             data = {"exchange": serialize_message(RouterExchange(
-                        schema_version=1, obs_version=1, sender=3, tick=10**6, phase=2,
+                        schema_version=SCHEMA, obs_version=1, sender=3, tick=10**6, phase=2,
                         rows=[ObservationRow(slot=60000, features=[float("nan")] * 24, neighbours=[-7, 0, 0])])),
                     "tick": serialize_message(Tick(schema_version=9, tick=10**6)),
-                    "reports": serialize_message(TickReport(schema_version=1, router=999, tick=10**6)),
-                    "response": serialize_message(InferenceResponse(schema_version=1, request_id=2**60, router=999)),
-                    "request": serialize_message(InferenceRequest(schema_version=1, obs_version=1, n_rows=3, n_own=9,
+                    "reports": serialize_message(TickReport(schema_version=SCHEMA, router=999, tick=10**6)),
+                    "response": serialize_message(InferenceResponse(schema_version=SCHEMA, request_id=2**60, router=999)),
+                    "request": serialize_message(InferenceRequest(schema_version=SCHEMA, obs_version=1, n_rows=3, n_own=9,
                                                                   n_features=24, n_neighbours=3, n_actions=4,
                                                                   features=[float("inf")] * 5))}[topic]
         pubs[topic].publish(data)
@@ -447,3 +450,17 @@ def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
     assert "dropped a bad message on /dgn/tick" in routers and "/dgn/inference/response" in routers
     assert "dropped a bad message on /dgn/inference/request" in logs["policy_0.log"]
     assert "dropped a bad message on /dgn/reports" in logs["clock.log"]
+
+
+def test_poisson_arrivals_bounded_by_the_slots_refusals_counted(tmp_path):
+    bag = run_network(tmp_path, "poisson", policy="shortest-bl", routers_per_process=20, packets=30, ticks=120,
+                      traffic="poisson", arrival_rate=0.3, seed=2)
+    from dgn_routing.analyze import analyze_recording, read_recording
+
+    t = analyze_recording(bag)["totals"]
+    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
+    assert t["refused_at_entry"] > 0  # 6 arrivals a tick on average cannot all fit 30 slots
+    ticks = [m for m in read_recording(bag)["/dgn/tick"] if not m.stop]
+    sources = [p.source for m in ticks for p in m.injected]
+    assert len(set(sources)) == 20  # every router is a source
+    assert t["in_flight"] <= 30

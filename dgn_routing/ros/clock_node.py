@@ -15,11 +15,11 @@ import argparse
 import sys
 import time
 
-from dgn_routing_msgs.msg import Tick, TickReport
+from dgn_routing_msgs.msg import FaultEvent, Tick, TickReport
 from rclpy.node import Node
 
 from ..distributed import TrafficSource
-from .common import RELIABLE, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe
+from .common import RELIABLE, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
@@ -47,6 +47,12 @@ class ClockNode(Node):
         self.last_policy = ""
         self.router_tick: dict[int, int] = {}
         self.next_status = params.status_every
+        self.poisson = params.traffic == "poisson"
+        self.free_slots = set(range(params.packets)) if self.poisson else set()
+        self.refused = 0
+        self.fault_pub = self.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
+        if self.poisson and params.mode == "free-running":
+            self.create_timer(params.tick_period_ms / 1000.0, self._free_poisson)
         self.create_timer(0.5, self._maybe_start)
 
     def _maybe_start(self) -> None:
@@ -55,7 +61,7 @@ class ClockNode(Node):
                 and self.count_subscribers(TOPIC_REPORTS) >= 1 + recorder):
             self.get_logger().info(f"all {self.n} routers connected; starting")
             self.t_start = time.perf_counter()
-            self._send(1, self.traffic.initial())
+            self._send(1, self._arrivals([], 0) if self.poisson else self.traffic.initial())
 
     def _send(self, t: int, packets) -> None:
         self.tick = t
@@ -98,7 +104,28 @@ class ClockNode(Node):
                 self._status(t)
                 self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t + 1, stop=True))
                 return
-            self._send(t + 1, self.traffic.draw(ended, t))
+            self._send(t + 1, self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t))
+
+    def _arrivals(self, ended: list[int], t: int):
+        """Poisson traffic: ended slots become free; arrivals beyond the free slots are
+        refused at entry, counted and announced (a FaultEvent of kind overload)."""
+        self.free_slots.update(ended)
+        packets, refused = self.traffic.poisson(sorted(self.free_slots), t, self.params.arrival_rate)
+        self.free_slots.difference_update(p.slot for p in packets)
+        if refused:
+            self.refused += refused
+            self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=t, kind="overload", router=-1,
+                                              link=-1, count=refused,
+                                              reason=f"{refused} arrivals refused: all {self.params.packets} slots in use"))
+        return packets
+
+    def _free_poisson(self) -> None:
+        if self.tick >= 1 and not self.finished:
+            self.traffic_tick = getattr(self, "traffic_tick", 0) + 1
+            packets = self._arrivals([], self.traffic_tick)
+            if packets:
+                self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=self.traffic_tick,
+                                      injected=[packet_msg(p) for p in packets]))
 
     def _free_report(self, rep: TickReport) -> None:
         """Free-running: replace ended packets at once; each router ticks on its own timer."""
@@ -114,7 +141,9 @@ class ClockNode(Node):
         if rep.decisions and not rep.fallback:
             self.last_policy = f"{rep.policy_name} v{rep.policy_version}"
         self.router_tick[int(rep.router)] = int(rep.tick)
-        if ended:
+        if self.poisson:
+            self.free_slots.update(ended)
+        elif ended:
             self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=int(rep.tick),
                                   injected=[packet_msg(p) for p in self.traffic.draw(ended, int(rep.tick))]))
         low = min(self.router_tick.values()) if len(self.router_tick) == self.n else 0

@@ -27,6 +27,8 @@ class NetworkParams:
     seed: int = 0
     mode: str = "lockstep"  # lockstep: a clock ticks every router; free-running: each router on its own timer
     ticks: int = 0  # lockstep: stop after this many ticks (0: until stopped)
+    traffic: str = "replacement"  # replacement: an ended packet is replaced at once (the scenario's); poisson
+    arrival_rate: float = 0.1  # poisson: new packets per router per tick; at most `packets` in the network
     tick_period_ms: float = 20.0  # free-running: each router's timer
     policy: str = "dgn:dgn20"  # shortest-bl, or dgn:<name or checkpoint> served by the policy node
     policy_deadline_ms: float = 2000.0  # no answer in time: shortest-path-with-bandwidth-limit, said in the report
@@ -61,6 +63,10 @@ class NetworkParams:
         for name in ("packets", "routers_per_process", "policy_nodes", "status_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.traffic not in ("replacement", "poisson"):
+            raise ConfigError(f"traffic {self.traffic!r}: choose replacement or poisson")
+        if self.arrival_rate < 0:
+            raise ConfigError(f"arrival_rate must be >= 0, got {self.arrival_rate}")
         if self.policy_deadline_ms <= 0 or self.tick_period_ms <= 0:
             raise ConfigError("policy_deadline_ms and tick_period_ms must be > 0")
         self.scenario()

@@ -246,7 +246,7 @@ class RouterNode(Node):
                 self._publish(P_FORWARD, {"packets": packets, "packet_to": to, "ghosts": ghosts})
                 name, version = self.last_policy if self.use_policy and not self.fallback else ("shortest-bl", 0)
                 self.report_pub.publish(report_msg(t, self.router, ended, info["blocked"], self.table.n_own, name,
-                                                   version, self.fallback, self.latency_ms))
+                                                   version, self.fallback, self.latency_ms, self.core.load))
                 if self.params.trainer:
                     self._publish_transition(t, info["rewards"], {e.slot for e in ended})
             elif self.waiting_for == P_FORWARD:

@@ -1,6 +1,6 @@
 # A router's local neighbourhood for DGN inference: own packets' rows first (n_own),
 # then one-hop and two-hop packets. neighbours index rows of this table (-1 = masked).
-uint16 SCHEMA_VERSION=1
+uint16 SCHEMA_VERSION=2
 uint16 schema_version
 uint32 obs_version
 uint64 request_id

@@ -1,5 +1,5 @@
 # Actions for a request's own packets (0 = stay, k = send on the router's k-th link).
-uint16 SCHEMA_VERSION=1
+uint16 SCHEMA_VERSION=2
 uint16 schema_version
 uint64 request_id
 uint16 router

@@ -1,5 +1,5 @@
 # What a router did in a tick: packets that ended there, blocked claims, the policy used.
-uint16 SCHEMA_VERSION=1
+uint16 SCHEMA_VERSION=2
 uint16 schema_version
 uint32 tick
 uint16 router
@@ -10,3 +10,4 @@ string policy_name
 uint32 policy_version
 bool fallback            # shortest-path-with-bandwidth-limit was used (no policy answer in time)
 float64 latency_ms       # request to actions
+LinkState[] links        # the links this router arbitrates, after the tick (load; ghost_release unused)
