@@ -26,6 +26,7 @@ from safetensors.torch import load as st_load_bytes
 from safetensors.torch import save as st_save_bytes
 
 from .models import ModelConfig, RoutingQNet
+from .shipped import CheckpointError, checkpoint_paths
 from .observation import OBS_VERSION, ObsSpec
 
 __all__ = [
@@ -42,10 +43,6 @@ __all__ = [
 
 FORMAT = "dgn_routing.checkpoint"
 FORMAT_VERSION = 1
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used, with a message naming the problem."""
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -67,13 +64,6 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-
-
-def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
-    """(weights, sidecar) for ``X``, ``X.safetensors`` or ``X.json``."""
-    path = Path(path)
-    stem = path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
-    return stem.with_name(stem.name + ".safetensors"), stem.with_name(stem.name + ".json")
 
 
 def save_checkpoint(path: str | Path, model: RoutingQNet, spec: ObsSpec, meta: dict[str, Any]) -> Path:

@@ -271,7 +271,7 @@ def _add_config_flags(p: argparse.ArgumentParser) -> None:
     """One flag per training hyperparameter (``--eps-start``, ...), typed from the dataclass."""
     from dataclasses import fields
 
-    from .train.dqn import DQNConfig
+    from .train.hparams import DQNConfig
 
     counts = {"packets", "steps", "envs", "minibatch", "buffer_size", "eval_every", "eval_steps", "eval_envs",
               "threads", "hidden", "heads", "topology_every"}

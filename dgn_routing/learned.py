@@ -7,39 +7,17 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from .checkpoint import CheckpointError, load_checkpoint
+from .checkpoint import load_checkpoint
+from .shipped import SHIPPED_DIR, CheckpointError, resolve_checkpoint, shipped_checkpoints  # noqa: F401
 from .models import RoutingQNet
 from .observation import Observation, ObsSpec
 from .topology import Topology
 
 __all__ = ["SHIPPED_DIR", "QNetPolicy", "load_policy", "resolve_checkpoint", "shipped_checkpoints"]
-
-SHIPPED_DIR = Path(__file__).resolve().parent / "checkpoints"
-
-
-def shipped_checkpoints() -> list[str]:
-    return sorted(p.stem for p in SHIPPED_DIR.glob("*.safetensors"))
-
-
-def resolve_checkpoint(name: str) -> Path:
-    if not name:
-        raise CheckpointError(f"dgn: needs a checkpoint name or path (shipped: {', '.join(shipped_checkpoints())})")
-    if "/" not in name and not name.endswith((".safetensors", ".json")):
-        shipped = SHIPPED_DIR / f"{name}.safetensors"
-        if shipped.is_file():
-            return shipped
-        if not Path(name + ".safetensors").is_file() and not Path(name).is_file():
-            raise CheckpointError(
-                f"no shipped policy named {name!r} (shipped: {', '.join(shipped_checkpoints()) or 'none'}) "
-                "and no checkpoint file of that name"
-            )
-    return Path(name)
-
 
 def q_values(model: RoutingQNet, obs: Observation) -> torch.Tensor:
     with torch.no_grad():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dgn_routing.distributed import run_lockstep
-from dgn_routing.observation import ObsSpec, observe
+from dgn_routing.observation import observe
 from dgn_routing.policies import make_policy
 from dgn_routing.rollout import policy_rng
 from dgn_routing.sim import BatchedRoutingSim, Scenario

@@ -6,9 +6,7 @@ import os
 import pickle
 import subprocess
 import sys
-import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -293,7 +291,6 @@ def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones
     import rclpy
     from dgn_routing_msgs.msg import InferenceRequest
 
-    from dgn_routing.distributed import RouterCore
     from dgn_routing.observation import ObsSpec
     from dgn_routing.ros.convert import request_msg
 

@@ -7,7 +7,6 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 from ..config import ConfigError, load_params
-from ..policies import make_policy
 from ..sim import ARRIVAL_RULES, Scenario
 from ..topology import Topology, load_topology
 
@@ -75,11 +74,15 @@ class NetworkParams:
             raise ConfigError("packets must fit the messages' uint16 slot")
         if self.policy != "shortest-bl" and not self.policy.startswith("dgn:"):
             raise ConfigError(f"policy {self.policy!r}: the network runs shortest-bl or dgn:<name>")
-        policy = make_policy(self.policy, topo)  # a name that does not resolve fails here
-        if self.policy.startswith("dgn:"):
+        if self.policy.startswith("dgn:"):  # the checkpoint's sidecar only: no torch in router processes
             from ..observation import ObsSpec, compatible
+            from ..shipped import read_sidecar
 
-            problem = compatible(ObsSpec.for_topology(topo, neighbours=self.neighbours), policy.spec)
+            try:
+                spec = ObsSpec(**read_sidecar(self.policy[4:])["obs_spec"])
+            except (KeyError, TypeError) as exc:
+                raise ConfigError(f"policy {self.policy}: its sidecar has no valid obs_spec ({exc})") from None
+            problem = compatible(ObsSpec.for_topology(topo, neighbours=self.neighbours), spec)
             if problem:
                 raise ConfigError(f"policy {self.policy}: {problem}")
         return topo
