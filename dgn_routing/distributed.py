@@ -137,6 +137,10 @@ class RouterCore:
         self.count = {lk: 0 for lk in self.arbitrated}
         self.ghosts: dict[int, dict[int, list[float]]] = {}  # release tick -> link -> [sizes, in add order]
         self.packets: dict[int, PacketState] = {}
+        self.live_neighbours = list(self.neighbours)
+        self.down_links: set[int] = set()  # links of this router that carry no packets now
+        self._faults: tuple[frozenset, frozenset] = (frozenset(), frozenset())
+        self._observers: dict = {}
         self.t = 0
         self._own_rows: dict = {}
         self._obs_from: dict[int, dict] = {}
@@ -164,6 +168,43 @@ class RouterCore:
         """(slot, link, release tick, size), for links this router arbitrates."""
         for slot, link, tick, size in sorted(ghosts):
             self.ghosts.setdefault(tick, {}).setdefault(link, []).append(size)
+
+    def apply_faults(self, t: int, down_links: set[int], down_routers: set[int]) -> list[Ended]:
+        """At the start of tick ``t``: the network's current faults (every router gets the
+        same set with the tick). A link is down when cut or when its far router is down: it
+        carries no packets, reads as absent in observations and action masks, and shortest
+        paths avoid it. Returns this router's packets the change loses: in transit on a link
+        that went down (``link_down``, ``router_down`` when its far end died) and heading for
+        a router that is down (``target_down``)."""
+        key = (frozenset(down_links), frozenset(down_routers))
+        if key == self._faults:
+            return []
+        self._faults = key
+        topo = self.topology
+        usable = (topo.link_of >= 0) & ~np.isin(topo.link_of, list(down_links)) & ~np.isin(topo.nbr_of, list(down_routers))
+        if key not in self._observers:
+            self._observers[key] = Observer(topo, self.spec, self.scenario.capacity, self.scenario.neighbours,
+                                            usable=None if usable.all() or not (down_links or down_routers) else usable)
+        self.observer = self._observers[key]
+        self.live_neighbours = [n for n in self.neighbours if n not in down_routers]
+        self.down_links = {lk for lk, n in zip(self.links, self.neighbours) if lk in down_links or n in down_routers}
+        lost = []
+        for slot in sorted(self.packets):
+            p = self.packets[slot]
+            reason = None
+            if p.remaining > 0 and p.link in self.down_links:
+                reason = "router_down" if self.far[p.link] in down_routers else "link_down"
+            elif p.target in down_routers:
+                reason = "target_down"
+            if reason:
+                lost.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, reason, self.router))
+                del self.packets[slot]
+        for lk in self.arbitrated:  # nothing is on a down link any more
+            if lk in self.down_links:
+                self.load[lk], self.count[lk] = 0.0, 0
+                for per_tick in self.ghosts.values():
+                    per_tick.pop(lk, None)
+        return lost
 
     # ------------------------------------------------------------------ phases
 
@@ -198,15 +239,15 @@ class RouterCore:
             total = 0.0
             for _, s in sorted(ending[lk]):
                 total += s
-            releasing[lk] = total + ghost_next[lk]
+            releasing[lk] = total + ghost_next.get(lk, 0.0)
         own = sorted(self.packets.values(), key=lambda q: q.slot)
         obs = self.observer
         r, p_total = self.topology.n_routers, self.scenario.packets
         feats = obs.static_flat[[self.router * r + p.target for p in own]].copy() if own else \
             np.zeros((0, self.spec.n_features), np.float32)
         deg = len(self.links)
-        slot_load = np.array([load[lk] for lk in self.links], np.float64)
-        slot_rel = np.array([releasing[lk] for lk in self.links], np.float64)
+        slot_load = np.array([0.0 if lk in self.down_links else load.get(lk, 0.0) for lk in self.links], np.float64)
+        slot_rel = np.array([0.0 if lk in self.down_links else releasing[lk] for lk in self.links], np.float64)
         for i, p in enumerate(own):
             feats[i, 0] = p.remaining > 0
             feats[i, 1] = p.remaining * (1.0 / self.spec.length_scale)
@@ -272,7 +313,7 @@ class RouterCore:
 
     def fallback_actions(self, table: LocalTable) -> np.ndarray:
         """Shortest path with bandwidth limit for the own packets (no policy needed)."""
-        return self.topology.next_action[self.router, table.own_targets].astype(np.int64)
+        return self.observer.next_action[self.router, table.own_targets].astype(np.int64)
 
     def events_payload(self, t: int, own_slots: np.ndarray, actions: np.ndarray) -> dict:
         """Phase 5: countdown, arrivals, deliveries at the target, claims. Events for links
@@ -280,6 +321,7 @@ class RouterCore:
         sc = self.scenario
         acts = dict(zip((int(s) for s in own_slots), (int(a) for a in actions)))
         self._claims, self._releases, self._blocked, self._delivered = [], [], [], []
+        self._blocked_down: list[int] = []
         for slot in sorted(self.packets):
             p = self.packets[slot]
             moving = p.remaining > 0
@@ -300,6 +342,9 @@ class RouterCore:
                 if a > len(self.links):
                     raise ValueError(f"router {self.router}: action {a} for slot {slot}, the router has "
                                      f"{len(self.links)} links")
+                if self.links[a - 1] in self.down_links:
+                    self._blocked_down.append(slot)  # masked for policies; refused if asked anyway
+                    continue
                 self._claims.append((slot, self.links[a - 1], p.size))
         out = []
         for slot, lk, size in self._releases:
@@ -375,9 +420,13 @@ class RouterCore:
         rewards: dict[int, float] = {}
         moved: dict[int, list[PacketState]] = {n: [] for n in self.neighbours}
         ghosts: dict[int, list[tuple[int, int, int, float]]] = {n: [] for n in self.neighbours}
+        self._granted = getattr(self, "_granted", {})
         ended: list[Ended] = []
         own_ghosts = []
         delivered_slots = {p.slot for p in self._delivered}
+        for slot in self._blocked_down:
+            self._blocked.append(slot)
+            rewards[slot] = sc.reward_blocked
         for slot, lk, _size in self._claims:
             p = self.packets[slot]
             if not self._granted.get(slot, False):
@@ -419,7 +468,7 @@ class RouterCore:
                 self.packets.pop(p.slot, None)
         self._pending_own_ghosts = own_ghosts
         ended.sort(key=lambda e: e.slot)
-        payloads = {n: {"packets": moved[n], "ghosts": ghosts[n]} for n in self.neighbours}
+        payloads = {n: {"packets": moved[n], "ghosts": ghosts[n]} for n in self.live_neighbours}
         return payloads, ended, {"rewards": rewards, "blocked": sorted(self._blocked)}
 
     def receive_forward(self, forward_from: dict[int, dict]) -> None:
@@ -442,14 +491,20 @@ class TrafficSource:
         self.rng = np.random.default_rng(seed)
         self.injected = 0
 
-    def draw(self, slots: list[int], t: int) -> list[PacketState]:
+    def draw(self, slots: list[int], t: int, alive: list[int] | None = None) -> list[PacketState]:
+        """New packets for ``slots``; with ``alive`` (routers up), sources and targets among those."""
         slots = sorted(slots)
         n = len(slots)
         if n == 0:
             return []
         r = self.topology.n_routers
-        node = self.rng.integers(0, r, n)
-        target = self.rng.integers(0, r, n)
+        if alive is None or len(alive) == r:
+            node = self.rng.integers(0, r, n)
+            target = self.rng.integers(0, r, n)
+        else:
+            pool = np.asarray(sorted(alive))
+            node = pool[self.rng.integers(0, pool.size, n)]
+            target = pool[self.rng.integers(0, pool.size, n)]
         size = self.rng.random(n)
         out = [PacketState(s, self.injected + i, int(node[i]), int(target[i]), float(size[i]), t)
                for i, s in enumerate(slots)]
@@ -485,42 +540,67 @@ class LockstepResult:
 
 
 def run_lockstep(topology: Topology, scenario: Scenario, decide, ticks: int, seed: int = 0,
-                 spec: ObsSpec | None = None) -> LockstepResult:
+                 spec: ObsSpec | None = None, faults: dict[int, tuple[set[int], set[int]]] | None = None,
+                 on_tick=None) -> LockstepResult:
     """All routers in one process with an in-memory exchange: the reference the ROS
     network is checked against, and a test of the protocol itself. ``decide(router,
-    table)`` returns the own packets' actions (``None``: the router's fallback)."""
+    table)`` returns the own packets' actions (``None``: the router's fallback).
+    ``faults[t] = (down links, down routers)``: the fault state from tick ``t`` on (a router
+    that goes down loses its packets, ``router_down``; one that comes back starts empty).
+    ``on_tick(t, routers)`` is called after each tick (for tests)."""
     spec = spec or ObsSpec.for_topology(topology, neighbours=scenario.neighbours)
     observer = Observer(topology, spec, scenario.capacity, scenario.neighbours)
-    routers = [RouterCore(r, topology, scenario, spec, observer) for r in range(topology.n_routers)]
+
+    def make(r: int) -> RouterCore:
+        return RouterCore(r, topology, scenario, spec, observer)
+
+    routers = {r: make(r) for r in range(topology.n_routers)}
     traffic = TrafficSource(topology, scenario, seed)
     result = LockstepResult()
+    down_links: set[int] = set()
+    down_routers: set[int] = set()
 
     def deliver(packets):
         for p in packets:
             routers[p.source].add_packets([replace(p)])
 
     deliver(traffic.initial())
-    nbrs = {r.router: r.neighbours for r in routers}
     for t in range(1, ticks + 1):
-        links = {r.router: r.links_payload(t) for r in routers}
-        obs = {r.router: r.obs_payload(t, {n: links[n] for n in nbrs[r.router]}) for r in routers}
-        relay = {r.router: r.relay_payload(t, {n: obs[n] for n in nbrs[r.router]}) for r in routers}
+        ended: list[Ended] = []
+        if faults and t in faults:
+            new_links, new_routers = set(faults[t][0]), set(faults[t][1])
+            for r in sorted(new_routers - down_routers):  # its packets go with it
+                for p in routers.pop(r).packets.values():
+                    ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, "router_down", r))
+            for r in sorted(down_routers - new_routers):
+                routers[r] = make(r)
+            down_links, down_routers = new_links, new_routers
+        live = [routers[r] for r in sorted(routers)]
+        for r in live:
+            ended.extend(r.apply_faults(t, down_links, down_routers))
+        nbrs = {r.router: r.live_neighbours for r in live}
+        links = {r.router: r.links_payload(t) for r in live}
+        obs = {r.router: r.obs_payload(t, {n: links[n] for n in nbrs[r.router]}) for r in live}
+        relay = {r.router: r.relay_payload(t, {n: obs[n] for n in nbrs[r.router]}) for r in live}
         events = {}
-        for r in routers:
+        for r in live:
             table = r.local_table({n: relay[n] for n in nbrs[r.router]})
             actions = decide(r.router, table)
             if actions is None:
                 actions = r.fallback_actions(table)
             events[r.router] = r.events_payload(t, table.slots[: table.n_own], actions)
-        grants = {r.router: r.grants_payload(t, {n: events[n] for n in nbrs[r.router]}) for r in routers}
-        forwards, ended = {}, []
-        for r in routers:
+        grants = {r.router: r.grants_payload(t, {n: events[n] for n in nbrs[r.router]}) for r in live}
+        forwards = {}
+        for r in live:
             forwards[r.router], e, _ = r.forward_payload(t, {n: grants[n] for n in nbrs[r.router]})
             ended.extend(e)
-        for r in routers:
+        for r in live:
             r.receive_forward({n: forwards[n][r.router] for n in nbrs[r.router]})
         ended.sort(key=lambda e: e.slot)
         result.ended.extend(ended)
-        deliver(traffic.draw([e.slot for e in ended], t))
+        alive = None if not down_routers else [r for r in range(topology.n_routers) if r not in down_routers]
+        deliver(traffic.draw([e.slot for e in ended], t, alive))
+        if on_tick is not None:
+            on_tick(t, routers)
     result.injected = traffic.injected
     return result

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .sim import BatchedRoutingSim
-from .topology import Topology
+from .topology import Topology, shortest_path_tables
 
 __all__ = ["OBS_VERSION", "ObsSpec", "Observation", "Observer", "compatible", "embed", "neighbourhoods", "observe"]
 
@@ -201,16 +201,25 @@ class Observer:
     only on (current router, target) is precomputed in one table, so a step costs one
     gather plus the dynamic parts (transit state, size, link loads, neighbourhoods)."""
 
-    def __init__(self, topology: Topology, spec: ObsSpec, capacity: float = 1.0, neighbours: int | None = None) -> None:
+    def __init__(self, topology: Topology, spec: ObsSpec, capacity: float = 1.0, neighbours: int | None = None,
+                 usable: np.ndarray | None = None) -> None:
+        """``usable`` (R, Dt) bool: link slots that can carry packets (default: every link).
+        A slot that cannot (a cut link, a dead neighbour) reads as absent, and distances
+        and shortest-path flags come from the usable links only (unreachable: capped)."""
         spec.check(topology, spec.neighbours if neighbours is None else neighbours)
         self.topology, self.spec, self.capacity = topology, spec, capacity
         r, d, dt = topology.n_routers, spec.max_degree, topology.max_degree
         exists = topology.link_of >= 0  # (R, Dt)
+        if usable is not None:
+            exists = exists & usable
+        dist, best = shortest_path_tables(topology, None if usable is None else exists)
+        if usable is not None:  # unreachable targets read as one diameter beyond the farthest
+            dist = np.minimum(dist, 2 * topology.diameter + 1)
+        self.dist, self.next_action = dist, best
         lengths = np.where(exists, topology.lengths[np.maximum(topology.link_of, 0)], 0)
-        dist_far = np.where(exists[:, :, None], topology.dist[np.maximum(topology.nbr_of, 0)], 0)  # (R, Dt, T)
-        best = topology.next_action  # (R, T)
+        dist_far = np.where(exists[:, :, None], dist[np.maximum(topology.nbr_of, 0)], 0)  # (R, Dt, T)
         static = np.zeros((r, r, spec.n_features), np.float32)
-        static[:, :, 3] = topology.dist / spec.dist_scale
+        static[:, :, 3] = dist / spec.dist_scale
         static[:, :, 4] = np.eye(r)
         slots = static[:, :, OWN_FEATURES : OWN_FEATURES + SLOT_FEATURES * d].reshape(r, r, d, SLOT_FEATURES)
         slots[:, :, :dt, 0] = exists[:, None, :]
@@ -225,7 +234,10 @@ class Observer:
         self.static_flat = static.reshape(r * r, -1)  # row node * R + target
         # link slots padded with a column that always reads load 0
         self._link_of = np.where(exists, topology.link_of, topology.n_links)
-        self._actions = np.arange(1 + d)  # action a is allowed where a <= degree
+        # allowed actions per router: stay, then one per usable link slot
+        self._allowed = np.zeros((r, 1 + d), bool)
+        self._allowed[:, 0] = True
+        self._allowed[:, 1 : 1 + dt] = exists
 
     def __call__(self, sim: BatchedRoutingSim) -> Observation:
         node, target = sim.node, sim.target
@@ -257,7 +269,7 @@ class Observer:
         if dt < self.spec.max_degree:
             slot_load = np.pad(slot_load, ((0, 0), (0, 0), (0, self.spec.max_degree - dt)))
         degree = self.topology.degree[node]
-        action_mask = self._actions <= degree[:, :, None]  # stay, then one action per link
+        action_mask = self._allowed[node]  # stay, then one action per (usable) link
         return Observation(feats, nb, nb_mask, action_mask, node, target, in_transit, sim.size, slot_load, degree)
 
 

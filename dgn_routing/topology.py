@@ -156,21 +156,37 @@ def all_pairs_shortest(n: int, edges: np.ndarray, weights: np.ndarray, inf) -> n
     return dist
 
 
-def _shortest_path_tables(topo: Topology) -> tuple[np.ndarray, np.ndarray]:
+def _shortest_path_tables(topo: Topology, usable: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """All-pairs shortest path by length (Floyd-Warshall) and the next action on it.
 
     ``next_action[r, t]`` is 0 at the target and otherwise 1 + the link slot of the first
-    hop; ties go to the lowest slot, i.e. the link created first.
+    hop; ties go to the lowest slot, i.e. the link created first. ``usable`` (R, D) leaves
+    out link slots that cannot carry packets (a cut link, a dead neighbour): the slot
+    layout stays, unreachable targets get distance ``inf`` and next action 0 (wait).
     """
     inf = np.iinfo(np.int64).max // 4
-    dist = all_pairs_shortest(topo.n_routers, topo.edges, topo.lengths, inf)
     valid = topo.link_of >= 0
+    edges, lengths = topo.edges, topo.lengths
+    if usable is not None:
+        valid = valid & usable
+        ok_links = np.zeros(topo.n_links, bool)
+        ok_links[topo.link_of[valid]] = True
+        edges, lengths = edges[ok_links], lengths[ok_links]
+    dist = all_pairs_shortest(topo.n_routers, edges, lengths, inf)
     slot_len = np.where(valid, topo.lengths[np.maximum(topo.link_of, 0)], inf)  # (R, D)
     via = slot_len[:, :, None] + dist[np.maximum(topo.nbr_of, 0)]  # (R, D, T)
     via = np.where(valid[:, :, None], via, inf)
     next_action = 1 + np.argmin(via, axis=1)  # argmin keeps the first (lowest slot) tie
+    next_action[via.min(axis=1) >= inf] = 0  # unreachable: wait
     np.fill_diagonal(next_action, 0)
     return dist, next_action.astype(np.int64)
+
+
+def shortest_path_tables(topo: Topology, usable: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(dist, next_action)`` of the topology, or of its usable links only (see above)."""
+    if usable is None:
+        return topo.dist, topo.next_action
+    return _shortest_path_tables(topo, usable)
 
 
 # --------------------------------------------------------------------------- dgn20

@@ -58,6 +58,13 @@ class TrainerNode(Node):
         out.mkdir(parents=True, exist_ok=True)
         self.net_spec = ObsSpec.for_topology(topology, neighbours=params.neighbours)
         base = load_policy(params.policy[4:], topology)
+        self.generation = 0
+        if (out / "latest.safetensors").is_file():  # a restarted trainer resumes from its last checkpoint
+            resumed = load_policy(str(out / "latest"), topology)
+            if resumed.spec == base.spec and resumed.model.config == base.model.config:
+                base = resumed
+                self.generation = int(resumed.sidecar.get("generation", 0))
+                self.get_logger().info(f"resuming from {out / 'latest'} (generation {self.generation})")
         self.spec = base.spec
         self.cfg = config_from(packets=params.packets, minibatch=8, learning_starts=20, eps_start=0.0)
         self.members = []
@@ -73,7 +80,6 @@ class TrainerNode(Node):
         self.pending: dict[int, dict[int, Transition]] = {}
         self.prev_idx = None
         self.last_tick = 0
-        self.generation = 0
         self.version = 1
         self.losses: list[float] = []
         self.generation_due = False

@@ -1,0 +1,78 @@
+"""Faults in the router protocol (the core the ROS nodes run): a cut link, a dead router."""
+
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from dgn_routing.distributed import run_lockstep
+from dgn_routing.policies import make_policy
+from dgn_routing.sim import Scenario
+from dgn_routing.topology import load_topology
+
+
+@pytest.mark.parametrize("policy", ["shortest-bl", "dgn:dgn20"])
+def test_link_cut_and_router_down_every_packet_accounted_and_routed_around(policy):
+    topo = load_topology("dgn20")
+    scenario = Scenario(packets=40)
+    # the busiest link under shortest paths, and a router of degree 3
+    usage = Counter()
+    for a in range(topo.n_routers):
+        for b in range(topo.n_routers):
+            r = a
+            while r != b:
+                k = topo.next_action[r, b] - 1
+                usage[int(topo.link_of[r, k])] += 1
+                r = int(topo.nbr_of[r, k])
+    cut = usage.most_common(1)[0][0]
+    # the router to kill: the busiest at tick 99 of the same run with only the cut (deterministic)
+    busiest = {}
+
+    def pick(t, routers):
+        if t == 99:
+            busiest.update({r.router: len(r.packets) for r in routers.values()})
+
+    run_lockstep(topo, scenario, lambda r, table: None, 99, seed=4, faults={50: ({cut}, set())}, on_tick=pick)
+    dead = max((n, r) for r, n in busiest.items() if r not in topo.edges[cut])[1]
+    faults = {50: ({cut}, set()), 100: ({cut}, {dead}), 150: (set(), {dead}), 200: (set(), set())}
+    arbiter = int(topo.edges[cut].min())
+    seen = {"load_while_cut": 0.0, "load_after": 0.0, "held": 0}
+
+    def on_tick(t, routers):
+        if arbiter in routers:
+            load = routers[arbiter].load.get(cut, 0.0)
+            if 50 <= t < 150:
+                seen["load_while_cut"] = max(seen["load_while_cut"], load)
+            elif t >= 150:
+                seen["load_after"] = max(seen["load_after"], load)
+        if t == 99:  # what the router's death must lose: its packets, and those heading for it
+            dead_links = set(int(x) for x in topo.link_of[dead] if x >= 0)
+            seen["at_dead"] = len(routers[dead].packets) + sum(  # and those on the wire from it
+                1 for r in routers.values() if r.router != dead
+                for p in r.packets.values() if p.remaining > 0 and p.link in dead_links)
+            seen["for_dead"] = sum(1 for r in routers.values() if r.router != dead
+                                   for p in r.packets.values() if p.target == dead)
+        if 100 <= t < 200:
+            assert dead not in routers
+        seen["held"] = sum(len(r.packets) for r in routers.values())
+
+    if policy == "shortest-bl":
+        decide = lambda r, table: None  # noqa: E731
+        spec = None
+    else:
+        pol = make_policy(policy, topo)
+        spec = pol.spec
+        decide = lambda r, table: pol.act(table.observation(r, topo), None)[0, : table.n_own]  # noqa: E731
+    res = run_lockstep(topo, scenario.with_(neighbours=3), decide, 300, seed=4, spec=spec, faults=faults, on_tick=on_tick)
+    reasons = Counter(e.reason for e in res.ended)
+    assert res.injected == len(res.ended) + seen["held"]  # every packet: ended (with a reason) or held
+    assert seen["held"] == scenario.packets
+    assert seen["load_while_cut"] == 0.0  # nothing crossed the cut link
+    assert seen["load_after"] > 0.0  # restored: used again
+    assert reasons["router_down"] == seen["at_dead"] > 0
+    assert reasons["target_down"] == seen["for_dead"]
+    assert reasons["delivered"] > 500 and set(reasons) <= {"delivered", "router_down", "target_down", "link_down"}
+    born_while_down = [e for e in res.ended if 100 <= e.born < 199 and e.reason == "delivered"]
+    assert born_while_down and all(dead not in (e.source, e.target) for e in born_while_down)
+    late = [e for e in res.ended if e.born >= 200 and e.reason == "delivered"]
+    assert any(dead in (e.source, e.target) for e in late)  # back in the traffic
