@@ -381,6 +381,18 @@ def cmd_swap(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def cmd_fault(args: argparse.Namespace) -> int:
+    if args.what != "link":
+        raise UsageError(f"fault {args.what!r}: only link faults are requested this way (fault link A B down|up)")
+    from .ros.swap import request_link_fault
+
+    ok, message = request_link_fault(args.a, args.b, args.state, args.topology)
+    print(message)
+    if not ok:
+        raise UsageError(message)
+    return 0
+
+
 def cmd_analyze(args: argparse.Namespace) -> int:
     from .analyze import analyze_recording, write_analysis
 
@@ -539,6 +551,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="dgn:<shipped name or checkpoint>")
     p.add_argument("--timeout", type=float, default=10.0)
     p.set_defaults(func=cmd_swap)
+
+    p = sub.add_parser("fault", help="cut or restore a link of the running network: fault link A B down|up")
+    p.add_argument("what", help="link")
+    p.add_argument("a", type=int)
+    p.add_argument("b", type=int)
+    p.add_argument("state", help="down | up")
+    p.add_argument("--topology", default="dgn20", help="the running network's topology (to find the link)")
+    p.set_defaults(func=cmd_fault)
 
     p = sub.add_parser("analyze", help="analyse a recorded run (rosbag2 folder)")
     p.add_argument("bag")

@@ -461,3 +461,56 @@ def test_poisson_arrivals_bounded_by_the_slots_refusals_counted(tmp_path):
     sources = [p.source for m in ticks for p in m.injected]
     assert len(set(sources)) == 20  # every router is a source
     assert t["in_flight"] <= 30
+
+
+def _busiest_link(topo):
+    from collections import Counter
+
+    usage = Counter()
+    for a in range(topo.n_routers):
+        for b in range(topo.n_routers):
+            r = a
+            while r != b:
+                k = topo.next_action[r, b] - 1
+                usage[int(topo.link_of[r, k])] += 1
+                r = int(topo.nbr_of[r, k])
+    return usage.most_common(1)[0][0]
+
+
+def test_link_cut_and_restore_live_routes_around_and_equals_the_protocol_run(tmp_path):
+    from dgn_routing.analyze import read_recording
+    from dgn_routing.distributed import run_lockstep
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+
+    topo = load_topology("dgn20")
+    cut = _busiest_link(topo)
+    a, b = (int(x) for x in topo.edges[cut])
+    params = NetworkParams(policy="shortest-bl", packets=40, ticks=260, routers_per_process=20, seed=5,
+                           record=str(tmp_path / "bag"), status_every=10)
+    results = []
+
+    def faults(run):
+        for when, state in ((60, "down"), (160, "up")):
+            while not any(line.startswith(f"tick {when}:") for line in run.lines):
+                if all(p.poll() is not None for p in run.procs.values()):
+                    return
+                time.sleep(0.02)
+            results.append(run_cli("fault", "link", str(a), str(b), state, timeout=60))
+
+    run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=faults)
+    assert all(p.returncode in (0, -15) for p in run.procs.values())
+    assert len(results) == 2 and all(r.returncode == 0 for r in results), results
+    msgs = read_recording(tmp_path / "bag")
+    events = {f.kind: int(f.tick) for f in msgs["/dgn/faults"]}
+    down, up = events["link_down"], events["link_up"]
+    assert 60 < down < up <= 260
+    got, reports = recorded_ended(tmp_path / "bag")
+    arbiter_loads = {(int(r.tick)): ls.load for r in reports for ls in r.links if ls.link == cut}
+    assert all(arbiter_loads[t] == 0.0 for t in range(down, up))  # nothing crossed it while cut
+    assert any(arbiter_loads[t] > 0 for t in range(up, 261))  # and it carries traffic again
+    # the same faults at the same ticks in the in-process protocol: the same deliveries and losses
+    ref = run_lockstep(topo, Scenario(packets=40), lambda r, t: None, 260, seed=5,
+                       faults={down: ({cut}, set()), up: (set(), set())})
+    expected = sorted((e.tick, e.slot, e.pid, e.delay if e.reason == "delivered" else -1) for e in ref.ended)
+    assert got == expected

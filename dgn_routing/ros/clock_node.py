@@ -19,7 +19,7 @@ from dgn_routing_msgs.msg import FaultEvent, Tick, TickReport
 from rclpy.node import Node
 
 from ..distributed import TrafficSource
-from .common import RELIABLE, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe
+from .common import RELIABLE, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
@@ -51,6 +51,9 @@ class ClockNode(Node):
         self.free_slots = set(range(params.packets)) if self.poisson else set()
         self.refused = 0
         self.fault_pub = self.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
+        self.down_links: set[int] = set()
+        self.down_routers: set[int] = set()
+        subscribe(self, FaultEvent, TOPIC_FAULT_REQUEST, self._on_fault_request, RELIABLE, self.bad)
         if self.poisson and params.mode == "free-running":
             self.create_timer(params.tick_period_ms / 1000.0, self._free_poisson)
         self.create_timer(0.5, self._maybe_start)
@@ -63,9 +66,26 @@ class ClockNode(Node):
             self.t_start = time.perf_counter()
             self._send(1, self._arrivals([], 0) if self.poisson else self.traffic.initial())
 
+    def _on_fault_request(self, msg: FaultEvent) -> None:
+        """``link_down``/``link_up`` (link id): from the next tick on, for every router alike."""
+        check_version(msg, "fault request")
+        if msg.kind in ("link_down", "link_up"):
+            if not 0 <= msg.link < self.topology.n_links:
+                raise BadMessage(f"fault request: link {msg.link} is not in the topology")
+            (self.down_links.add if msg.kind == "link_down" else self.down_links.discard)(int(msg.link))
+        else:
+            raise BadMessage(f"fault request: unknown kind {msg.kind!r}")
+        self.get_logger().info(f"fault {msg.kind} link {msg.link} router {msg.router}: from tick {self.tick + 1}")
+        self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=self.tick + 1, kind=msg.kind,
+                                          router=msg.router, link=msg.link, reason=msg.reason or "requested"))
+
+    def _alive(self) -> list[int] | None:
+        return None if not self.down_routers else [r for r in range(self.n) if r not in self.down_routers]
+
     def _send(self, t: int, packets) -> None:
         self.tick = t
-        self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t, injected=[packet_msg(p) for p in packets]))
+        self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t, injected=[packet_msg(p) for p in packets],
+                              down_links=sorted(self.down_links), down_routers=sorted(self.down_routers)))
 
     def _on_report(self, msg: TickReport) -> None:
         try:
@@ -82,7 +102,7 @@ class ClockNode(Node):
             self._free_report(msg)
             return
         self.reports.setdefault(int(msg.tick), {})[int(msg.router)] = msg
-        while len(self.reports.get(self.tick, {})) == self.n and not self.finished:
+        while len(self.reports.get(self.tick, {})) >= self.n - len(self.down_routers) and not self.finished:
             done = self.reports.pop(self.tick)
             ended = []
             for rep in done.values():
@@ -104,7 +124,7 @@ class ClockNode(Node):
                 self._status(t)
                 self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t + 1, stop=True))
                 return
-            self._send(t + 1, self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t))
+            self._send(t + 1, self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t, self._alive()))
 
     def _arrivals(self, ended: list[int], t: int):
         """Poisson traffic: ended slots become free; arrivals beyond the free slots are

@@ -13,7 +13,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "TOPIC_RESPONSE", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
-           "TOPIC_TRANSITIONS", "SERVICE_SWAP", "exchange_topic", "RELIABLE", "LATCHED", "spin", "BadMessageLog",
+           "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "exchange_topic", "RELIABLE", "LATCHED", "spin", "BadMessageLog",
            "init_ros"]
 
 TOPIC_TICK = "/dgn/tick"
@@ -22,6 +22,7 @@ TOPIC_REQUEST = "/dgn/inference/request"
 TOPIC_RESPONSE = "/dgn/inference/response"
 TOPIC_WEIGHTS = "/dgn/weights"
 TOPIC_FAULTS = "/dgn/faults"
+TOPIC_FAULT_REQUEST = "/dgn/fault_request"
 TOPIC_TRANSITIONS = "/dgn/transitions"
 SERVICE_SWAP = "/dgn/swap_policy"
 

@@ -90,6 +90,7 @@ class RouterNode(Node):
         self.ready = False
         self.last_policy = ("shortest-bl", 0)
         self.fallbacks = 0
+        self.lost: list = []
 
     # ------------------------------------------------------------------ readiness
 
@@ -136,6 +137,7 @@ class RouterNode(Node):
             return
         if self.free_running:  # ticks are this router's own; a clock message only injects
             self.injections.extend(p for p in msg.injected if p.source == self.router)
+            self.fault_state = (list(msg.down_links), list(msg.down_routers))
             self.started = True
             return
         self.ticks[int(msg.tick)] = msg
@@ -146,7 +148,9 @@ class RouterNode(Node):
             t = self.done_tick + 1
             for p in self.injections:
                 p.injected_at = t - 1  # born at the end of the tick before its first
-            self.ticks[t] = Tick(schema_version=RouterExchange.SCHEMA_VERSION, tick=t, injected=self.injections)
+            down_links, down_routers = getattr(self, "fault_state", ([], []))
+            self.ticks[t] = Tick(schema_version=RouterExchange.SCHEMA_VERSION, tick=t, injected=self.injections,
+                                 down_links=down_links, down_routers=down_routers)
             self.injections = []
             self._advance()
 
@@ -192,7 +196,10 @@ class RouterNode(Node):
 
     def _have(self, phase: int) -> dict[int, dict] | None:
         got = self.inbox.get((self.tick, phase), {})
-        return got if len(got) == len(self.neighbours) else None
+        live = self.core.live_neighbours
+        if all(n in got for n in live):
+            return {n: got[n] for n in live}
+        return None
 
     def _publish(self, phase: int, payload: dict) -> None:
         self.pub.publish(exchange_msg(phase, self.tick, self.router, payload))
@@ -210,6 +217,7 @@ class RouterNode(Node):
                                                     self.params.packets) for p in msg.injected
                                        if p.source == self.router])
                 self.latency_ms, self.fallback = 0.0, False
+                self.lost = self.core.apply_faults(t, {int(x) for x in msg.down_links}, {int(x) for x in msg.down_routers})
                 self._publish(P_LINKS, self.core.links_payload(t))
                 continue
             if self.waiting_for == "decide":
@@ -238,13 +246,15 @@ class RouterNode(Node):
             elif self.waiting_for == P_GRANTS:
                 per_nbr, ended, info = self.core.forward_payload(t, got)
                 packets, to, ghosts = [], [], []
-                for n in self.neighbours:
+                for n in per_nbr:
                     for p in per_nbr[n]["packets"]:
                         packets.append(p)
                         to.append(n)
                     ghosts.extend(per_nbr[n]["ghosts"])
                 self._publish(P_FORWARD, {"packets": packets, "packet_to": to, "ghosts": ghosts})
                 name, version = self.last_policy if self.use_policy and not self.fallback else ("shortest-bl", 0)
+                ended = sorted(self.lost + ended, key=lambda e: e.slot)
+                self.lost = []
                 self.report_pub.publish(report_msg(t, self.router, ended, info["blocked"], self.table.n_own, name,
                                                    version, self.fallback, self.latency_ms, self.core.load))
                 if self.params.trainer:

@@ -4,3 +4,5 @@ uint16 schema_version
 uint32 tick
 Packet[] injected
 bool stop
+int32[] down_links       # the network's faults from this tick on: cut links ...
+int32[] down_routers     # ... and routers that are down (every router applies the same set)
