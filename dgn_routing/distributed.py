@@ -206,6 +206,12 @@ class RouterCore:
                     per_tick.pop(lk, None)
         return lost
 
+    def neighbour_down(self, router: int) -> None:
+        """A neighbour died mid-tick: stop waiting for it in this tick (its claims never
+        come, claims on links it arbitrates stay unanswered, i.e. refused). The next tick's
+        fault state takes its links down."""
+        self.live_neighbours = [n for n in self.live_neighbours if n != router]
+
     # ------------------------------------------------------------------ phases
 
     def links_payload(self, t: int) -> dict:

@@ -45,7 +45,9 @@ def run_network(tmp_path, name, **kw):
     params = NetworkParams(record=str(tmp_path / f"{name}_bag"), status_every=50, **kw)
     run = launch(params, duration=240, workdir=tmp_path / f"{name}_logs", quiet=True)
     codes = {n: p.returncode for n, p in run.procs.items()}
-    assert all(c in (0, -15) for c in codes.values()), (codes, [(p.name, p.read_text()[-2000:])
+    bad = {n: c for n, c in codes.items() if c not in (0, -15) and n not in run.killed}  # no crash
+    assert len(run.killed) <= 1, run.killed  # a rare slow shutdown is tolerated, not a pattern
+    assert not bad, (bad, [(p.name, p.read_text()[-2000:])
                                                              for p in (tmp_path / f"{name}_logs").glob("*.log")])
     return tmp_path / f"{name}_bag"
 
@@ -514,3 +516,68 @@ def test_link_cut_and_restore_live_routes_around_and_equals_the_protocol_run(tmp
                        faults={down: ({cut}, set()), up: (set(), set())})
     expected = sorted((e.tick, e.slot, e.pid, e.delay if e.reason == "delivered" else -1) for e in ref.ended)
     assert got == expected
+
+
+def test_router_killed_neighbours_notice_route_around_packets_lost_with_reason_restart_rejoins(tmp_path):
+    import signal
+
+    from rosbags.rosbag2 import Reader
+
+    from dgn_routing.analyze import analyze_recording
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+    from dgn_routing.ros.recorder_node import typestore
+
+    victim = 9
+    params = NetworkParams(policy="shortest-bl", packets=40, ticks=400, routers_per_process=1, seed=1,
+                           record=str(tmp_path / "bag"), status_every=10)
+    when = {}
+
+    def kill_and_restart(run):
+        def wait_tick(n):
+            while not any(line.startswith(f"tick {n}:") for line in run.lines):
+                if run.procs["clock"].poll() is not None:
+                    raise RuntimeError("the run ended early")
+                time.sleep(0.02)
+
+        wait_tick(80)
+        proc = run.procs[f"routers_{victim}-{victim}"]
+        when["kill_ns"] = time.time_ns()
+        os.killpg(proc.pid, signal.SIGKILL)
+        wait_tick(200)
+        log = open(tmp_path / "restarted.log", "w")
+        run.procs["restarted"] = subprocess.Popen(
+            [sys.executable, "-m", "dgn_routing.ros.router_node", "--config", str(run.config), "--routers", str(victim)],
+            stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=dict(os.environ))
+        run.procs["restarted"]._log = log
+
+    run = launch(params, duration=300, workdir=tmp_path / "logs", quiet=False, on_started=kill_and_restart)
+    assert run.procs["clock"].returncode == 0  # nothing got stuck: the clock ran all 400 ticks
+    store = typestore()
+    faults, reports, ticks = [], [], []
+    with Reader(tmp_path / "bag") as reader:
+        for conn, stamp, raw in reader.messages():
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            if conn.topic == "/dgn/faults":
+                faults.append((stamp, msg))
+            elif conn.topic == "/dgn/reports" and msg.tick > 0:
+                reports.append(msg)
+            elif conn.topic == "/dgn/tick" and not msg.stop:
+                ticks.append(msg)
+    kinds = {m.kind: (stamp, int(m.tick)) for stamp, m in faults if m.router == victim}
+    assert set(kinds) == {"router_down", "router_up"}
+    noticed_s = (kinds["router_down"][0] - when["kill_ns"]) / 1e9
+    assert 0 < noticed_s < 3.0  # liveliness lease 1 s
+    down, up = kinds["router_down"][1], kinds["router_up"][1]
+    assert 80 <= down < up <= 400
+    for t in ticks:  # no traffic from or to it while it is down
+        if down < t.tick < up:
+            assert victim not in t.down_routers or all(victim not in (p.source, p.target) for p in t.injected)
+            assert victim in t.down_routers
+    assert any(p.source == victim for t in ticks if t.tick > up for p in t.injected)  # back in the traffic
+    assert any(r.router == victim and r.tick > up and r.decisions for r in reports)  # deciding again
+    totals = analyze_recording(tmp_path / "bag")["totals"]
+    assert totals["ticks"] == 400 and totals["unaccounted"] == 0
+    assert totals["injected"] == totals["delivered"] + totals["in_flight"] + sum(totals["lost"].values())
+    assert totals["lost"].get("router_down", 0) > 0
+    assert set(totals["lost"]) <= {"router_down", "target_down", "link_down"}

@@ -19,8 +19,9 @@ from dgn_routing_msgs.msg import FaultEvent, Tick, TickReport
 from rclpy.node import Node
 
 from ..distributed import TrafficSource
-from .common import RELIABLE, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe
-from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg
+from .common import ALIVE, RELIABLE, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe, alive_topic
+from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, report_msg
+from ..distributed import Ended
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
 __all__ = ["ClockNode", "main"]
@@ -33,6 +34,7 @@ class ClockNode(Node):
         self.n = topology.n_routers
         self.traffic = TrafficSource(topology, params.scenario(), params.seed)
         self.pub = self.create_publisher(Tick, TOPIC_TICK, RELIABLE)
+        self.pub_reports = self.create_publisher(TickReport, TOPIC_REPORTS, RELIABLE)
         self.bad = BadMessageLog(self.get_logger())
         subscribe(self, TickReport, TOPIC_REPORTS, self._on_report, RELIABLE, self.bad)
         self.ready: set[int] = set()
@@ -54,6 +56,17 @@ class ClockNode(Node):
         self.down_links: set[int] = set()
         self.down_routers: set[int] = set()
         subscribe(self, FaultEvent, TOPIC_FAULT_REQUEST, self._on_fault_request, RELIABLE, self.bad)
+        # liveliness of every router process: a router that vanishes is down (its neighbours
+        # are told at once, mid-tick; every router applies it from the next tick)
+        from rclpy.event_handler import SubscriptionEventCallbacks
+        from std_msgs.msg import Empty
+
+        self.alive_seen: set[int] = set()
+        for r in range(self.n):
+            self.create_subscription(Empty, alive_topic(r), lambda m: None, ALIVE, event_callbacks=SubscriptionEventCallbacks(
+                liveliness=lambda e, r=r: self._on_liveliness(r, e)))
+        self.live: dict[int, object] = {}  # slot -> Packet msg of every packet in the network
+        self.died_in_tick: set[int] = set()
         if self.poisson and params.mode == "free-running":
             self.create_timer(params.tick_period_ms / 1000.0, self._free_poisson)
         self.create_timer(0.5, self._maybe_start)
@@ -65,6 +78,25 @@ class ClockNode(Node):
             self.get_logger().info(f"all {self.n} routers connected; starting")
             self.t_start = time.perf_counter()
             self._send(1, self._arrivals([], 0) if self.poisson else self.traffic.initial())
+
+    def _lost_with(self, done: dict) -> TickReport:
+        """The packets that went with routers that died in this tick: every packet in the
+        network that no live router holds and none reported ended. Published as the dead
+        router's report (reason router_down), so the recording accounts for each."""
+        held = set()
+        ended = set()
+        for r, rep in done.items():
+            ended.update(int(e.slot) for e in rep.ended)
+            if r not in self.down_routers:
+                held.update(int(x) for x in rep.holding)
+        dead = min(self.died_in_tick)
+        lost = [Ended(p.slot, p.pid, p.source, p.target, p.born, self.tick, 0, p.hops, "router_down", dead)
+                for slot, p in sorted(self.live.items()) if slot not in held and slot not in ended]
+        self.died_in_tick = set()
+        rep = report_msg(self.tick, dead, lost, [], 0, "", 0, False, 0.0)
+        self.pub_reports.publish(rep)  # so the recording has it
+        self.get_logger().warning(f"tick {self.tick}: {len(lost)} packets lost with router(s) that died")
+        return rep
 
     def _on_fault_request(self, msg: FaultEvent) -> None:
         """``link_down``/``link_up`` (link id): from the next tick on, for every router alike."""
@@ -79,11 +111,26 @@ class ClockNode(Node):
         self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=self.tick + 1, kind=msg.kind,
                                           router=msg.router, link=msg.link, reason=msg.reason or "requested"))
 
+    def _on_liveliness(self, router: int, event) -> None:
+        if event.alive_count > 0:
+            self.alive_seen.add(router)
+            return
+        if router in self.alive_seen and router not in self.down_routers and self.tick > 0 and not self.finished:
+            self.alive_seen.discard(router)
+            self.down_routers.add(router)
+            self.died_in_tick.add(router)
+            self.get_logger().warning(f"router {router} is gone (liveliness lost) at tick {self.tick}")
+            self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=self.tick, kind="router_down",
+                                              router=router, link=-1, reason="liveliness lost: process gone"))
+            self._complete_ticks()
+
     def _alive(self) -> list[int] | None:
         return None if not self.down_routers else [r for r in range(self.n) if r not in self.down_routers]
 
     def _send(self, t: int, packets) -> None:
         self.tick = t
+        for p in packets:
+            self.live[p.slot] = p
         self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t, injected=[packet_msg(p) for p in packets],
                               down_links=sorted(self.down_links), down_routers=sorted(self.down_routers)))
 
@@ -97,17 +144,31 @@ class ClockNode(Node):
             return
         if msg.tick == 0:
             self.ready.add(int(msg.router))
+            if int(msg.router) in self.down_routers and self.tick > 0:  # restarted: back from the next tick
+                self.down_routers.discard(int(msg.router))
+                self.get_logger().info(f"router {msg.router} is back; it rejoins at tick {self.tick + 1}")
+                self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=self.tick + 1, kind="router_up",
+                                                  router=msg.router, link=-1, reason="restarted"))
             return
         if self.params.mode == "free-running":
             self._free_report(msg)
             return
         self.reports.setdefault(int(msg.tick), {})[int(msg.router)] = msg
-        while len(self.reports.get(self.tick, {})) >= self.n - len(self.down_routers) and not self.finished:
+        self._complete_ticks()
+
+    def _complete_ticks(self) -> None:
+        while not self.finished:
+            got = self.reports.get(self.tick, {})
+            if not all(r in got for r in range(self.n) if r not in self.down_routers):
+                return
             done = self.reports.pop(self.tick)
+            if self.died_in_tick:
+                done[-1] = self._lost_with(done)
             ended = []
             for rep in done.values():
                 for e in rep.ended:
                     ended.append(int(e.slot))
+                    self.live.pop(int(e.slot), None)
                     if e.reason == "delivered":
                         self.delivered += 1
                         self.delay_sum += e.delay

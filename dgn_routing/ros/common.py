@@ -10,11 +10,12 @@ from collections import defaultdict
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.duration import Duration
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "TOPIC_RESPONSE", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "exchange_topic", "RELIABLE", "LATCHED", "spin", "BadMessageLog",
-           "init_ros"]
+           "init_ros", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
@@ -37,6 +38,17 @@ RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=R
 # The latest weights for late joiners.
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+# A router's "I am alive" topic: no messages, DDS asserts liveliness for the process; a
+# subscriber learns within the lease that the process is gone (SIGKILL included).
+LIVELINESS_LEASE_S = 1.0
+ALIVE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                   liveliness=LivelinessPolicy.AUTOMATIC, liveliness_lease_duration=Duration(seconds=LIVELINESS_LEASE_S))
+
+
+def alive_topic(router: int) -> str:
+    return f"/dgn/router_{router}/alive"
 
 
 def init_ros(argv: list[str] | None = None) -> None:

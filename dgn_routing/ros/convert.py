@@ -165,7 +165,8 @@ def request_table(msg: InferenceRequest, n_features: int, k: int, n_actions: int
 
 
 def report_msg(tick: int, router: int, ended: list[Ended], blocked: list[int], decisions: int, policy_name: str,
-               policy_version: int, fallback: bool, latency_ms: float, links: dict[int, float] | None = None) -> TickReport:
+               policy_version: int, fallback: bool, latency_ms: float, links: dict[int, float] | None = None,
+               holding: list[int] | None = None) -> TickReport:
     return TickReport(
         schema_version=SCHEMA_VERSION, tick=tick, router=router,
         ended=[Delivery(pid=e.pid, slot=e.slot, source=e.source, target=e.target, injected_at=e.born, tick=e.tick,
@@ -173,4 +174,5 @@ def report_msg(tick: int, router: int, ended: list[Ended], blocked: list[int], d
         blocked=blocked, decisions=decisions, policy_name=policy_name, policy_version=policy_version,
         fallback=fallback, latency_ms=float(latency_ms),
         links=[LinkState(link=lk, load=float(ld)) for lk, ld in sorted((links or {}).items())],
+        holding=sorted(holding or []),
     )

@@ -32,6 +32,8 @@ class Launch:
     workdir: Path
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     lines: list[str] = field(default_factory=list)
+    exited: set = field(default_factory=set)  # ended on their own with an error while the network ran
+    killed: set = field(default_factory=set)  # did not stop within the grace period: SIGKILL
 
     def start(self, name: str, module: str, *args: str, echo: bool = False) -> subprocess.Popen:
         log = open(self.workdir / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
@@ -61,6 +63,7 @@ class Launch:
             try:
                 proc.wait(timeout=max(0.1, deadline - time.time()))
             except subprocess.TimeoutExpired:
+                self.killed.add(next(n for n, p in self.procs.items() if p is proc))
                 try:
                     os.killpg(proc.pid, signal.SIGKILL)
                 except ProcessLookupError:
@@ -103,9 +106,11 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
         while clock.poll() is None:
             if duration is not None and time.time() - t0 > duration:
                 break
-            dead = [n for n, p in run.procs.items() if p.poll() not in (None, 0)]
-            if dead:
-                raise RuntimeError(f"{', '.join(dead)} exited early; see {workdir}")
+            for n, p in run.procs.items():  # a dead router or policy node is a fault the network survives
+                if p.poll() not in (None, 0) and n not in run.exited:
+                    run.exited.add(n)
+                    print(f"dgn-routing launch: {n} exited with code {p.returncode}; the network goes on "
+                          f"(logs in {workdir})", file=sys.stderr, flush=True)
             time.sleep(0.1)
         # the routers stop on the clock's stop tick; give them a moment, then stop the rest
         end = time.time() + 3.0

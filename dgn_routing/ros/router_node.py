@@ -18,19 +18,22 @@ import sys
 import time
 
 import numpy as np
-from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport, Transition
+from dgn_routing_msgs.msg import FaultEvent, InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport, Transition
 from rclpy.node import Node
 
 from ..distributed import PHASES, RouterCore
 from ..observation import Observer, ObsSpec
 from .common import (
+    ALIVE,
     RELIABLE,
+    TOPIC_FAULTS,
     TOPIC_REPORTS,
     TOPIC_REQUEST,
     TOPIC_RESPONSE,
     TOPIC_TICK,
     TOPIC_TRANSITIONS,
     BadMessageLog,
+    alive_topic,
     exchange_topic,
     subscribe,
     init_ros,
@@ -65,6 +68,11 @@ class RouterNode(Node):
                      for n in self.neighbours]
         subscribe(self, Tick, TOPIC_TICK, self._on_tick, RELIABLE, self.bad)
         self.report_pub = self.create_publisher(TickReport, TOPIC_REPORTS, RELIABLE)
+        from std_msgs.msg import Empty
+
+        self.alive_pub = self.create_publisher(Empty, alive_topic(router), ALIVE)  # liveliness only
+        subscribe(self, FaultEvent, TOPIC_FAULTS, self._on_fault, RELIABLE, self.bad)
+        self.joined = False
         if self.use_policy:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
             subscribe(self, InferenceResponse, TOPIC_RESPONSE, self._on_response, RELIABLE, self.bad)
@@ -112,7 +120,7 @@ class RouterNode(Node):
 
     def _announce_ready(self) -> None:
         # tick 0 reports say "ready"; the clock starts when every router has sent one
-        if self.done_tick > 0 or self.tick > 0:
+        if self.tick > 0:  # running (a restarted router kept out of step goes on announcing)
             self.ready_timer.cancel()
             return
         if self.matched():
@@ -135,6 +143,13 @@ class RouterNode(Node):
         except BadMessage as exc:
             self.bad.drop("clock", TOPIC_TICK, str(exc))
             return
+        if not self.free_running:
+            if self.router in msg.down_routers:  # restarted, not yet taken back: stay out of step
+                self.done_tick = max(self.done_tick, int(msg.tick))
+                return
+            if not self.joined and msg.tick > self.done_tick + 1:  # (re)joining a running network
+                self.done_tick = int(msg.tick) - 1
+            self.joined = True
         if self.free_running:  # ticks are this router's own; a clock message only injects
             self.injections.extend(p for p in msg.injected if p.source == self.router)
             self.fault_state = (list(msg.down_links), list(msg.down_routers))
@@ -142,6 +157,13 @@ class RouterNode(Node):
             return
         self.ticks[int(msg.tick)] = msg
         self._advance()
+
+    def _on_fault(self, msg: FaultEvent) -> None:
+        check_version(msg, "fault event")
+        if msg.kind == "router_down" and msg.router in self.core.live_neighbours:
+            self.get_logger().warning(f"neighbour {msg.router} is down ({msg.reason}); routing around it")
+            self.core.neighbour_down(int(msg.router))
+            self._advance()
 
     def _on_timer(self) -> None:
         if self.started and self.waiting_for == 0 and not self.stopped:
@@ -252,13 +274,11 @@ class RouterNode(Node):
                         to.append(n)
                     ghosts.extend(per_nbr[n]["ghosts"])
                 self._publish(P_FORWARD, {"packets": packets, "packet_to": to, "ghosts": ghosts})
-                name, version = self.last_policy if self.use_policy and not self.fallback else ("shortest-bl", 0)
-                ended = sorted(self.lost + ended, key=lambda e: e.slot)
+                self.ended = sorted(self.lost + ended, key=lambda e: e.slot)
                 self.lost = []
-                self.report_pub.publish(report_msg(t, self.router, ended, info["blocked"], self.table.n_own, name,
-                                                   version, self.fallback, self.latency_ms, self.core.load))
                 if self.params.trainer:
-                    self._publish_transition(t, info["rewards"], {e.slot for e in ended})
+                    self._publish_transition(t, info["rewards"], {e.slot for e in self.ended})
+                self.step_info = info
             elif self.waiting_for == P_FORWARD:
                 mine = {}
                 for n, payload in got.items():
@@ -271,6 +291,11 @@ class RouterNode(Node):
                     self.bad.drop("neighbour", "exchange", str(exc))
                 for key in [k for k in self.inbox if k[0] <= t]:
                     del self.inbox[key]
+                # the report comes once the tick is complete: what it holds now is exact
+                name, version = self.last_policy if self.use_policy and not self.fallback else ("shortest-bl", 0)
+                self.report_pub.publish(report_msg(t, self.router, self.ended, self.step_info["blocked"],
+                                                   self.table.n_own, name, version, self.fallback, self.latency_ms,
+                                                   self.core.load, list(self.core.packets)))
                 self.done_tick = t
                 self.waiting_for = 0
 

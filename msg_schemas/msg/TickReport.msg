@@ -10,4 +10,5 @@ string policy_name
 uint32 policy_version
 bool fallback            # shortest-path-with-bandwidth-limit was used (no policy answer in time)
 float64 latency_ms       # request to actions
+uint16[] holding         # slots of the packets this router holds after the tick (at it or heading to it)
 LinkState[] links        # the links this router arbitrates, after the tick (load; ghost_release unused)
