@@ -129,7 +129,7 @@ def one_run(group: int, seconds: float, work: Path) -> dict:
 
     bag = work / f"bag_{group}"
     params = NetworkParams(policy="dgn:dgn20", packets=40, mode="free-running", tick_period_ms=1.0,
-                           routers_per_process=group, record=str(bag), status_every=100000,
+                           routers_per_process=group, record=str(bag), status_every=50,
                            policy_deadline_ms=500.0)
     stats: dict[str, dict] = {}
     swap: dict = {}
@@ -137,19 +137,21 @@ def one_run(group: int, seconds: float, work: Path) -> dict:
     def watch(run):
         t0 = time.time()
         swapped = False
-        while time.time() - t0 < seconds + 5:
+        while time.time() - t0 < seconds + 20:
             for name, p in run.procs.items():
                 if p.poll() is None:
                     try:
                         stats[name] = {**proc_stats(p.pid), "wall_s": time.time() - t0}
                     except OSError:
                         pass
-            if not swapped and time.time() - t0 > seconds / 2:
+            if not swapped and any(line.startswith("tick ") and int(line.split(":")[0].split()[1]) >= 50
+                                   for line in list(run.lines)):
                 swapped = True
                 threading.Thread(target=publish_weights, args=(77, swap), daemon=True).start()
             time.sleep(0.5)
 
-    launch(params, duration=seconds, workdir=work / f"logs_{group}", quiet=True, on_started=watch)
+    # the recording starts when every router is connected; rates are over the recorded span
+    launch(params, duration=seconds + 15, workdir=work / f"logs_{group}", quiet=False, on_started=watch)
     store = typestore()
     reports, first_new = [], None
     with Reader(bag) as reader:

@@ -67,6 +67,7 @@ class ClockNode(Node):
                 liveliness=lambda e, r=r: self._on_liveliness(r, e)))
         self.live: dict[int, object] = {}  # slot -> Packet msg of every packet in the network
         self.died_in_tick: set[int] = set()
+        self.pending_up: set[int] = set()
         if self.poisson and params.mode == "free-running":
             self.create_timer(params.tick_period_ms / 1000.0, self._free_poisson)
         self.create_timer(0.5, self._maybe_start)
@@ -128,6 +129,8 @@ class ClockNode(Node):
         return None if not self.down_routers else [r for r in range(self.n) if r not in self.down_routers]
 
     def _send(self, t: int, packets) -> None:
+        self.down_routers -= self.pending_up
+        self.pending_up = set()
         self.tick = t
         for p in packets:
             self.live[p.slot] = p
@@ -145,7 +148,7 @@ class ClockNode(Node):
         if msg.tick == 0:
             self.ready.add(int(msg.router))
             if int(msg.router) in self.down_routers and self.tick > 0:  # restarted: back from the next tick
-                self.down_routers.discard(int(msg.router))
+                self.pending_up.add(int(msg.router))  # (this tick still runs without it)
                 self.get_logger().info(f"router {msg.router} is back; it rejoins at tick {self.tick + 1}")
                 self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=self.tick + 1, kind="router_up",
                                                   router=msg.router, link=-1, reason="restarted"))

@@ -90,10 +90,13 @@ class RouterNode(Node):
         self.deadline_timer = None
         self.request_t0 = 0.0
         self.free_running = params.mode == "free-running"
+        self.tick_started = 0.0
         self.started = False
         self.injections: list = []  # free-running: packets for this router, added at its next tick
         if self.free_running:
-            self.create_timer(params.tick_period_ms / 1000.0, self._on_timer)
+            # a tick that ends late starts the next at once; the timer starts one that ended early
+            # (and the first), and never wakes a process more often than every 20 ms
+            self.create_timer(max(params.tick_period_ms, 20.0) / 1000.0, self._on_timer)
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
         self.ready = False
         self.last_policy = ("shortest-bl", 0)
@@ -167,14 +170,19 @@ class RouterNode(Node):
 
     def _on_timer(self) -> None:
         if self.started and self.waiting_for == 0 and not self.stopped:
-            t = self.done_tick + 1
-            for p in self.injections:
-                p.injected_at = t - 1  # born at the end of the tick before its first
-            down_links, down_routers = getattr(self, "fault_state", ([], []))
-            self.ticks[t] = Tick(schema_version=RouterExchange.SCHEMA_VERSION, tick=t, injected=self.injections,
-                                 down_links=down_links, down_routers=down_routers)
-            self.injections = []
-            self._advance()
+            self._start_free_tick()
+
+    def _start_free_tick(self) -> None:
+        """Free-running: this router's next tick, at most one per tick_period_ms."""
+        self.tick_started = time.perf_counter()
+        t = self.done_tick + 1
+        for p in self.injections:
+            p.injected_at = t - 1  # born at the end of the tick before its first
+        down_links, down_routers = getattr(self, "fault_state", ([], []))
+        self.ticks[t] = Tick(schema_version=RouterExchange.SCHEMA_VERSION, tick=t, injected=self.injections,
+                             down_links=down_links, down_routers=down_routers)
+        self.injections = []
+        self._advance()
 
     def _on_exchange(self, msg: RouterExchange) -> None:
         sender = int(msg.sender)
@@ -298,6 +306,10 @@ class RouterNode(Node):
                                                    self.core.load, list(self.core.packets)))
                 self.done_tick = t
                 self.waiting_for = 0
+                if (self.free_running and self.started and not self.stopped and t not in self.ticks
+                        and (time.perf_counter() - self.tick_started) * 1000.0 >= self.params.tick_period_ms):
+                    self._start_free_tick()  # late already: no need to wait for the timer
+                    return
 
     def _publish_transition(self, t: int, rewards: dict[int, float], done: set[int]) -> None:
         """Own packets' rows (neighbours as slots), what they did and got: the trainer
