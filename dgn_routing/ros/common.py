@@ -15,7 +15,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "TOPIC_RESPONSE", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "exchange_topic", "RELIABLE", "LATCHED", "spin", "BadMessageLog",
-           "init_ros", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S"]
+           "init_ros", "ANSWERS", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
@@ -35,6 +35,11 @@ def exchange_topic(router: int) -> str:
 # Lockstep messages must not be lost or dropped by a shallow history: reliable, deep.
 RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
+# Policy answers: a router knows the policy node's writer exists, not that the writer has
+# matched the router's reader yet; a transient-local history lets a response published in
+# that moment still arrive (stale ones carry other request ids and are ignored).
+ANSWERS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # The latest weights for late joiners.
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -31,7 +31,7 @@ from rclpy.node import Node
 from ..checkpoint import CheckpointError, checkpoint_from_bytes, checkpoint_paths
 from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
-from .common import LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_RESPONSE, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin, subscribe
+from .common import ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_RESPONSE, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin, subscribe
 from .convert import SCHEMA_VERSION, BadMessage, check_version, request_table
 from .params import config_from_args, guarded, load_network_params
 
@@ -63,7 +63,7 @@ class PolicyNode(Node):
         self.version = 1
         self.bad = BadMessageLog(self.get_logger())
         self.queue: list[InferenceRequest] = []
-        self.pub = self.create_publisher(InferenceResponse, TOPIC_RESPONSE, RELIABLE)
+        self.pub = self.create_publisher(InferenceResponse, TOPIC_RESPONSE, ANSWERS)
         subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad)
         self.weights_pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
         subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad)

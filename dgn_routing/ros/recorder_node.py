@@ -16,6 +16,7 @@ from pathlib import Path
 from rclpy.node import Node
 
 from .common import (
+    ANSWERS,
     LATCHED,
     RELIABLE,
     TOPIC_FAULTS,
@@ -75,7 +76,7 @@ class RecorderNode(Node):
         for topic, name in topics.items():
             self.connections[topic] = self.writer.add_connection(topic, f"dgn_routing_msgs/msg/{name}",
                                                                  typestore=self.store)
-            qos = LATCHED if topic == TOPIC_WEIGHTS else RELIABLE
+            qos = LATCHED if topic == TOPIC_WEIGHTS else ANSWERS if topic == TOPIC_RESPONSE else RELIABLE
             self.create_subscription(getattr(msgs, name), topic, self._callback(topic), qos, raw=True)
 
     def _callback(self, topic: str):

@@ -25,6 +25,7 @@ from ..distributed import PHASES, RouterCore
 from ..observation import Observer, ObsSpec
 from .common import (
     ALIVE,
+    ANSWERS,
     RELIABLE,
     TOPIC_FAULTS,
     TOPIC_REPORTS,
@@ -75,7 +76,7 @@ class RouterNode(Node):
         self.joined = False
         if self.use_policy:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
-            subscribe(self, InferenceResponse, TOPIC_RESPONSE, self._on_response, RELIABLE, self.bad)
+            subscribe(self, InferenceResponse, TOPIC_RESPONSE, self._on_response, ANSWERS, self.bad)
         if params.trainer:
             self.transition_pub = self.create_publisher(Transition, TOPIC_TRANSITIONS, RELIABLE)
         self.inbox: dict[tuple[int, int], dict[int, dict]] = {}
