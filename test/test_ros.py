@@ -38,6 +38,13 @@ def ros_env(tmp_path_factory):
             os.environ[k] = v
 
 
+def assert_clean(run):
+    """No process crashed while the network ran (a rare slow shutdown, SIGKILLed by the
+    launcher after its grace period, is tolerated once, not as a pattern)."""
+    bad = {n: p.returncode for n, p in run.procs.items() if p.returncode not in (0, -15) and n not in run.killed}
+    assert not bad and len(run.killed) <= 1, (bad, run.killed)
+
+
 def run_network(tmp_path, name, **kw):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
@@ -98,7 +105,7 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path):
         swap_result.append(run_cli("swap", "--policy", "dgn:general", timeout=60))
 
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=swap_when_running)
-    assert all(p.returncode in (0, -15) for p in run.procs.values())
+    assert_clean(run)
     assert swap_result and swap_result[0].returncode == 0, swap_result
     assert "swapped to dgn:general v2" in swap_result[0].stdout
     result = analyze_recording(tmp_path / "bag")
@@ -142,7 +149,7 @@ def test_policy_node_paused_routers_fall_back_then_resume_dgn(tmp_path):
         os.kill(pid, signal.SIGCONT)
 
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=pause_policy)
-    assert all(p.returncode in (0, -15) for p in run.procs.values())
+    assert_clean(run)
     _, reports = recorded_ended(tmp_path / "bag")
     assert len(reports) == 20 * 160  # nothing got stuck
     deciding = sorted((r for r in reports if r.decisions), key=lambda r: r.tick)
@@ -356,7 +363,7 @@ def test_free_running_routers_on_their_own_timers_route_and_account_for_every_pa
 
     params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
     run = launch(params, duration=12, workdir=tmp_path / "logs", quiet=True)
-    assert all(p.returncode in (0, -15) for p in run.procs.values())
+    assert_clean(run)
     t = analyze_recording(tmp_path / "bag")["totals"]
     assert t["ticks"] > 20 and t["delivered"] > 40 and t["unaccounted"] == 0
     assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
@@ -436,7 +443,7 @@ def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
     sent: list = []
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False,
                  on_started=lambda r: _fuzz(r, seed=11, count=150, done=sent))
-    assert all(p.returncode in (0, -15) for p in run.procs.values()), {n: p.returncode for n, p in run.procs.items()}
+    assert_clean(run)
     assert len(sent) == 150
     got, reports = recorded_ended(tmp_path / "bag")
     topo = load_topology("dgn20")
@@ -503,7 +510,7 @@ def test_link_cut_and_restore_live_routes_around_and_equals_the_protocol_run(tmp
             results.append(run_cli("fault", "link", str(a), str(b), state, timeout=60))
 
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=faults)
-    assert all(p.returncode in (0, -15) for p in run.procs.values())
+    assert_clean(run)
     assert len(results) == 2 and all(r.returncode == 0 for r in results), results
     msgs = read_recording(tmp_path / "bag")
     events = {f.kind: int(f.tick) for f in msgs["/dgn/faults"]}

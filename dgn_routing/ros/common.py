@@ -94,7 +94,10 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05) -> None:
                 n.destroy_node()
             except Exception:  # noqa: BLE001 - the context may already be gone
                 pass
-        ex.shutdown()
+        try:
+            ex.shutdown()
+        except Exception:  # noqa: BLE001 - shutting down after SIGTERM: the context may be gone
+            pass
         rclpy.try_shutdown()
 
 

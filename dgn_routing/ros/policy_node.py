@@ -72,7 +72,17 @@ class PolicyNode(Node):
         self.answered = 0
         self.batches = 0
         self._flush_timer = None
+        self._warm_up()
         self.get_logger().info(f"serving {policy} (version {self.version}, sha256 {self.sha[:12]})")
+
+    def _warm_up(self) -> None:
+        """One forward pass before the first request: PyTorch's first call is slow (measured
+        over 200 ms), which would make the routers' first decisions miss the deadline."""
+        spec = self.policy.spec
+        with torch.no_grad():
+            self.policy.model(torch.zeros(1, 8, spec.n_features), torch.zeros(1, 8, spec.neighbours, dtype=torch.long),
+                              torch.zeros(1, 8, spec.neighbours, dtype=torch.bool),
+                              torch.ones(1, 8, spec.n_actions, dtype=torch.bool))
 
     # ------------------------------------------------------------------ inference
 

@@ -1,0 +1,89 @@
+"""Overload (the failure issue): offered traffic far above capacity for a long run.
+
+dgn20, free-running, Poisson arrivals at ``--rate`` packets per router per tick (20 routers:
+``20 * rate`` offered a tick against a network that delivers about 3), at most ``--packets``
+in the network (the queue bound: every slot in use means an arrival is refused at entry,
+counted). Samples every process's RSS every 5 s and reports the first and last samples and
+the peak, with the recording's totals.
+
+    python benchmarks/bench_overload.py [--seconds 120] [--rate 2.0] [--packets 60]
+
+Writes benchmarks/results/overload.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def rss_mb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=120.0)
+    ap.add_argument("--rate", type=float, default=2.0)
+    ap.add_argument("--packets", type=int, default=60)
+    ap.add_argument("--out", default="benchmarks/results/overload.json")
+    args = ap.parse_args()
+    os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 50))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    work = Path(tempfile.mkdtemp(prefix="bench_overload_"))
+    os.environ.setdefault("ROS_LOG_DIR", str(work / "ros_logs"))
+    from dgn_routing.analyze import analyze_recording
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+
+    params = NetworkParams(policy="shortest-bl", packets=args.packets, mode="free-running", tick_period_ms=20.0,
+                           traffic="poisson", arrival_rate=args.rate, routers_per_process=5,
+                           record=str(work / "bag"), status_every=500)
+    samples: list[dict] = []
+
+    def sample(run):
+        t0 = time.time()
+        while any(p.poll() is None for p in run.procs.values()):
+            samples.append({"t": round(time.time() - t0, 1),
+                            **{n: round(rss_mb(p.pid), 1) for n, p in run.procs.items() if p.poll() is None}})
+            time.sleep(5.0)
+
+    launch(params, duration=args.seconds, workdir=work / "logs", quiet=True, on_started=sample)
+    totals = analyze_recording(work / "bag")["totals"]
+    names = [k for k in samples[0] if k != "t"] if samples else []
+    steady = [s for s in samples if s["t"] >= 20]  # after start-up
+    result = {
+        "command": f"python benchmarks/bench_overload.py --seconds {args.seconds:g} --rate {args.rate:g} "
+                   f"--packets {args.packets}",
+        "setup": f"dgn20, free-running 20 ms ticks, poisson {args.rate:g}/router/tick offered "
+                 f"({20 * args.rate:g}/tick), queue bound {args.packets} packets, shortest-bl, 5 routers per process",
+        "totals": {k: totals[k] for k in ("ticks", "injected", "delivered", "in_flight", "lost", "refused_at_entry",
+                                          "unaccounted", "mean_delay", "throughput")},
+        "offered": round(totals["ticks"] * 20 * args.rate),
+        "rss_mb": {n: {"first_steady": steady[0].get(n) if steady else None,
+                       "last": steady[-1].get(n) if steady else None,
+                       "peak": max((s.get(n, 0.0) for s in samples), default=None)} for n in names},
+        "samples": samples,
+    }
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
