@@ -47,7 +47,7 @@ def run_demo(ticks: int, out: Path, routers_per_process: int = 5) -> str:
         shutil.rmtree(out)
     out.mkdir(parents=True)
     os.environ.setdefault("ROS_LOG_DIR", str(out / "ros_logs"))
-    base = NetworkParams(packets=40, ticks=ticks, routers_per_process=routers_per_process,
+    base = NetworkParams(packets=60, ticks=ticks, routers_per_process=routers_per_process,
                          status_every=max(1, ticks // 20))
     swapped: list[str] = []
 
