@@ -36,6 +36,17 @@ def rss_mb(pid: int) -> float:
     return 0.0
 
 
+def rss_summary(samples: list[dict], names: list[str]) -> dict:
+    """First sample after start-up (20 s), last sample while running, and peak, per process."""
+    out = {}
+    for n in names:
+        vals = [(x["t"], x[n]) for x in samples if n in x and x[n] > 0]
+        steady = [v for t, v in vals if t >= 20]
+        out[n] = {"first_steady": steady[0] if steady else None, "last": steady[-1] if steady else None,
+                  "peak": max((v for _, v in vals), default=None)}
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=120.0)
@@ -66,7 +77,6 @@ def main() -> int:
     launch(params, duration=args.seconds, workdir=work / "logs", quiet=True, on_started=sample)
     totals = analyze_recording(work / "bag")["totals"]
     names = [k for k in samples[0] if k != "t"] if samples else []
-    steady = [s for s in samples if s["t"] >= 20]  # after start-up
     result = {
         "command": f"python benchmarks/bench_overload.py --seconds {args.seconds:g} --rate {args.rate:g} "
                    f"--packets {args.packets}",
@@ -74,10 +84,9 @@ def main() -> int:
                  f"({20 * args.rate:g}/tick), queue bound {args.packets} packets, shortest-bl, 5 routers per process",
         "totals": {k: totals[k] for k in ("ticks", "injected", "delivered", "in_flight", "lost", "refused_at_entry",
                                           "unaccounted", "mean_delay", "throughput")},
-        "offered": round(totals["ticks"] * 20 * args.rate),
-        "rss_mb": {n: {"first_steady": steady[0].get(n) if steady else None,
-                       "last": steady[-1].get(n) if steady else None,
-                       "peak": max((s.get(n, 0.0) for s in samples), default=None)} for n in names},
+        # the traffic source draws on its own 20 ms clock: offered = admitted + refused
+        "offered": totals["injected"] + totals["refused_at_entry"],
+        "rss_mb": rss_summary(samples, names),
         "samples": samples,
     }
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
