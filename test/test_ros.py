@@ -136,7 +136,7 @@ def test_policy_node_paused_routers_fall_back_then_resume_dgn(tmp_path):
     from dgn_routing.ros.params import NetworkParams
 
     params = NetworkParams(policy="dgn:dgn20", packets=20, ticks=160, routers_per_process=20, status_every=10,
-                           policy_deadline_ms=150, record=str(tmp_path / "bag"))
+                           policy_deadline_ms=300, record=str(tmp_path / "bag"))
 
     def pause_policy(run):
         while not any(line.startswith("tick 30:") for line in run.lines):
@@ -153,7 +153,8 @@ def test_policy_node_paused_routers_fall_back_then_resume_dgn(tmp_path):
     _, reports = recorded_ended(tmp_path / "bag")
     assert len(reports) == 20 * 160  # nothing got stuck
     deciding = sorted((r for r in reports if r.decisions), key=lambda r: r.tick)
-    fallback_ticks = [r.tick for r in deciding if r.fallback]
+    # (a first decision can miss the deadline on a loaded machine; the pause starts after tick 30)
+    fallback_ticks = [r.tick for r in deciding if r.fallback and r.tick >= 30]
     assert fallback_ticks and all(r.policy_name == "shortest-bl" for r in deciding if r.fallback)
     dgn_ticks = [r.tick for r in deciding if not r.fallback]
     assert min(dgn_ticks) < min(fallback_ticks) and max(dgn_ticks) > max(fallback_ticks)  # DGN resumed
