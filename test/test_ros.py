@@ -397,7 +397,13 @@ def _fuzz(run, seed, count, done):
         "response": node.create_publisher(InferenceResponse, "/dgn/inference/response", RELIABLE),
         "request": node.create_publisher(InferenceRequest, "/dgn/inference/request", RELIABLE),
     }
-    time.sleep(1.0)  # discovery
+    # every subscriber that should see them is matched first (volatile topics drop messages
+    # published before a reader is matched)
+    want = {"exchange": 3, "tick": 21, "reports": 2, "response": 21, "request": 1}
+    end = time.time() + 30
+    while any(pubs[k].get_subscription_count() < n for k, n in want.items()) and time.time() < end:
+        time.sleep(0.05)
+    time.sleep(0.5)
     valid = serialize_message(RouterExchange(schema_version=SCHEMA, obs_version=1, tick=5, phase=1, sender=3))
     kinds = []
     for i in range(count):
