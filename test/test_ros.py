@@ -380,7 +380,7 @@ def _fuzz(run, seed, count, done):
     from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport
     from rclpy.serialization import serialize_message
 
-    from dgn_routing.ros.common import RELIABLE, exchange_topic
+    from dgn_routing.ros.common import ANSWERS, RELIABLE, exchange_topic
 
     while not any(line.startswith("tick 20:") for line in run.lines):
         if all(p.poll() is not None for p in run.procs.values()):
@@ -394,15 +394,17 @@ def _fuzz(run, seed, count, done):
         "exchange": node.create_publisher(RouterExchange, exchange_topic(3), RELIABLE),
         "tick": node.create_publisher(Tick, "/dgn/tick", RELIABLE),
         "reports": node.create_publisher(TickReport, "/dgn/reports", RELIABLE),
-        "response": node.create_publisher(InferenceResponse, "/dgn/inference/response", RELIABLE),
+        "response": node.create_publisher(InferenceResponse, "/dgn/inference/response", ANSWERS),
         "request": node.create_publisher(InferenceRequest, "/dgn/inference/request", RELIABLE),
     }
     # every subscriber that should see them is matched first (volatile topics drop messages
     # published before a reader is matched)
     want = {"exchange": 3, "tick": 21, "reports": 2, "response": 21, "request": 1}
-    end = time.time() + 30
+    end = time.time() + 15
     while any(pubs[k].get_subscription_count() < n for k, n in want.items()) and time.time() < end:
         time.sleep(0.05)
+    assert all(pubs[k].get_subscription_count() >= n for k, n in want.items()), \
+        {k: pubs[k].get_subscription_count() for k in want}
     time.sleep(0.5)
     valid = serialize_message(RouterExchange(schema_version=SCHEMA, obs_version=1, tick=5, phase=1, sender=3))
     kinds = []
@@ -444,12 +446,20 @@ def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
-    ticks = 300
+    ticks = 400
     params = NetworkParams(policy="dgn:dgn20", packets=30, ticks=ticks, routers_per_process=5, seed=3,
                            record=str(tmp_path / "bag"), status_every=10)
     sent: list = []
-    run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False,
-                 on_started=lambda r: _fuzz(r, seed=11, count=150, done=sent))
+    errors: list = []
+
+    def fuzz(run):
+        try:
+            _fuzz(run, seed=11, count=150, done=sent)
+        except Exception as exc:  # noqa: BLE001 - reported by the assertion below
+            errors.append(repr(exc))
+
+    run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=fuzz)
+    assert not errors, errors
     assert_clean(run)
     assert len(sent) == 150
     got, reports = recorded_ended(tmp_path / "bag")
