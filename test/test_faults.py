@@ -10,11 +10,8 @@ from dgn_routing.sim import Scenario
 from dgn_routing.topology import load_topology
 
 
-@pytest.mark.parametrize("policy", ["shortest-bl", "dgn:dgn20"])
-def test_link_cut_and_router_down_every_packet_accounted_and_routed_around(policy):
-    topo = load_topology("dgn20")
-    scenario = Scenario(packets=40)
-    # the busiest link under shortest paths, and a router of degree 3
+def busiest_link(topo):
+    """The link the most shortest paths (every source, every target) cross."""
     usage = Counter()
     for a in range(topo.n_routers):
         for b in range(topo.n_routers):
@@ -23,7 +20,14 @@ def test_link_cut_and_router_down_every_packet_accounted_and_routed_around(polic
                 k = topo.next_action[r, b] - 1
                 usage[int(topo.link_of[r, k])] += 1
                 r = int(topo.nbr_of[r, k])
-    cut = usage.most_common(1)[0][0]
+    return usage.most_common(1)[0][0]
+
+
+@pytest.mark.parametrize("policy", ["shortest-bl", "dgn:dgn20"])
+def test_link_cut_and_router_down_every_packet_accounted_and_routed_around(policy):
+    topo = load_topology("dgn20")
+    scenario = Scenario(packets=40)
+    cut = busiest_link(topo)
     # the router to kill: the busiest at tick 99 of the same run with only the cut (deterministic)
     busiest = {}
 

@@ -16,6 +16,7 @@ from dgn_routing.policies import make_policy
 from dgn_routing.sim import Scenario
 from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
+from test_faults import busiest_link
 
 SCHEMA = 2  # msg_schemas' SCHEMA_VERSION
 
@@ -491,20 +492,6 @@ def test_poisson_arrivals_bounded_by_the_slots_refusals_counted(tmp_path):
     assert t["in_flight"] <= 30
 
 
-def _busiest_link(topo):
-    from collections import Counter
-
-    usage = Counter()
-    for a in range(topo.n_routers):
-        for b in range(topo.n_routers):
-            r = a
-            while r != b:
-                k = topo.next_action[r, b] - 1
-                usage[int(topo.link_of[r, k])] += 1
-                r = int(topo.nbr_of[r, k])
-    return usage.most_common(1)[0][0]
-
-
 def test_link_cut_and_restore_live_routes_around_and_equals_the_protocol_run(tmp_path):
     from dgn_routing.analyze import read_recording
     from dgn_routing.distributed import run_lockstep
@@ -512,7 +499,7 @@ def test_link_cut_and_restore_live_routes_around_and_equals_the_protocol_run(tmp
     from dgn_routing.ros.params import NetworkParams
 
     topo = load_topology("dgn20")
-    cut = _busiest_link(topo)
+    cut = busiest_link(topo)
     a, b = (int(x) for x in topo.edges[cut])
     params = NetworkParams(policy="shortest-bl", packets=40, ticks=260, routers_per_process=20, seed=5,
                            record=str(tmp_path / "bag"), status_every=10)

@@ -167,19 +167,7 @@ class ClockNode(Node):
             done = self.reports.pop(self.tick)
             if self.died_in_tick:
                 done[-1] = self._lost_with(done)
-            ended = []
-            for rep in done.values():
-                for e in rep.ended:
-                    ended.append(int(e.slot))
-                    self.live.pop(int(e.slot), None)
-                    if e.reason == "delivered":
-                        self.delivered += 1
-                        self.delay_sum += e.delay
-                    else:
-                        self.lost += 1
-                self.fallbacks += rep.fallback
-                if rep.decisions and not rep.fallback:
-                    self.last_policy = f"{rep.policy_name} v{rep.policy_version}"
+            ended = [slot for rep in done.values() for slot in self._tally(rep)]
             t = self.tick
             if t % self.params.status_every == 0:
                 self._status(t)
@@ -211,11 +199,12 @@ class ClockNode(Node):
                 self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=self.traffic_tick,
                                       injected=[packet_msg(p) for p in packets]))
 
-    def _free_report(self, rep: TickReport) -> None:
-        """Free-running: replace ended packets at once; each router ticks on its own timer."""
+    def _tally(self, rep: TickReport) -> list[int]:
+        """Count a report into the status totals; returns the slots that ended (to refill)."""
         ended = []
         for e in rep.ended:
             ended.append(int(e.slot))
+            self.live.pop(int(e.slot), None)
             if e.reason == "delivered":
                 self.delivered += 1
                 self.delay_sum += e.delay
@@ -224,6 +213,11 @@ class ClockNode(Node):
         self.fallbacks += rep.fallback
         if rep.decisions and not rep.fallback:
             self.last_policy = f"{rep.policy_name} v{rep.policy_version}"
+        return ended
+
+    def _free_report(self, rep: TickReport) -> None:
+        """Free-running: replace ended packets at once; each router ticks on its own timer."""
+        ended = self._tally(rep)
         self.router_tick[int(rep.router)] = int(rep.tick)
         if self.poisson:
             self.free_slots.update(ended)

@@ -151,6 +151,14 @@ def _copy_params(dst: nn.Module, src: nn.Module, dst_opt: torch.optim.Optimizer 
                 dst_opt.state.pop(pd, None)
 
 
+def _member_envs(cfg: DQNConfig, scenario: Scenario, spec: ObsSpec) -> _Envs:
+    """A member's own parallel networks: its topology (or graph pool) and traffic seed."""
+    mix = parse_mix(cfg.topology)
+    fixed = None if mix else load_topology(cfg.topology)
+    pool = TopologyPool(mix[0], mix[1], spec.max_degree, cfg.seed) if mix else None
+    return _Envs(cfg, scenario, spec, fixed, pool)
+
+
 class _DQNMember:
     """One DGN learner: model, target, Adam, its own networks, random stream and replay
     (its own, or the population's shared one)."""
@@ -162,10 +170,7 @@ class _DQNMember:
         self.target = RoutingQNet(self.model.config)
         self.target.load_state_dict(self.model.state_dict())
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
-        mix = parse_mix(cfg.topology)
-        fixed = None if mix else load_topology(cfg.topology)
-        pool = TopologyPool(mix[0], mix[1], spec.max_degree, cfg.seed) if mix else None
-        self.envs = _Envs(cfg, scenario, spec, fixed, pool)
+        self.envs = _member_envs(cfg, scenario, spec)
         self.rng = np.random.default_rng([cfg.seed, 3])
         self.replay = replay
         self.prev_idx = None
@@ -262,10 +267,7 @@ class _A2CMember:
         torch.manual_seed(cfg.seed)
         self.model = AgentActorCritic(cfg.packets, spec.n_features, spec.n_actions, evo.a2c_hidden)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=evo.a2c_lr)
-        mix = parse_mix(cfg.topology)
-        fixed = None if mix else load_topology(cfg.topology)
-        pool = TopologyPool(mix[0], mix[1], spec.max_degree, cfg.seed) if mix else None
-        self.envs = _Envs(cfg, scenario, spec, fixed, pool)
+        self.envs = _member_envs(cfg, scenario, spec)
         self.rng = np.random.default_rng([cfg.seed, 3])
         self.rollout: list[tuple] = []
         self.reward = 0.0
