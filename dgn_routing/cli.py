@@ -366,8 +366,14 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from .ros.launch import launch
     from .ros.params import load_network_params
 
+    from .ros.launch import parse_routers
+
     params = load_network_params(args.config, ticks=args.ticks, policy=args.policy, record=args.record)
-    run = launch(params, duration=args.duration, workdir=Path(args.workdir) if args.workdir else None)
+    routers = parse_routers(args.routers, params.validate().n_routers) if args.routers else None
+    if args.routers_only and routers is None:
+        raise ConfigError("--routers-only needs --routers: the routers this host runs")
+    run = launch(params, duration=args.duration, workdir=Path(args.workdir) if args.workdir else None,
+                 routers=routers, routers_only=args.routers_only)
     failed = {n: p.returncode for n, p in run.procs.items() if p.returncode not in (0, -15)}
     print(f"stopped {len(run.procs)} processes; logs in {run.workdir}" + (f"; exit codes {failed}" if failed else ""))
     return 0
@@ -545,6 +551,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", help="override the file's policy")
     p.add_argument("--record", help="override the file's record folder")
     p.add_argument("--workdir", help="where logs and the effective parameters go (default: a temporary folder)")
+    p.add_argument("--routers", help="several hosts: the routers this host runs, e.g. 0-9,15 (default: all)")
+    p.add_argument("--routers-only", action="store_true",
+                   help="a worker host: start only --routers (clock, policy, recorder run on the main host)")
     p.set_defaults(func=cmd_launch)
 
     p = sub.add_parser("swap", help="swap the running network's policy live")

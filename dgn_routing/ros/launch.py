@@ -7,6 +7,11 @@ processes (``routers_per_process`` routers share one process's executor), the re
 and the clock, relays the clock's status lines, and on Ctrl-C, ``--duration`` or the end
 of the run stops every process it started (SIGTERM to each process group, SIGKILL after a
 grace period), so nothing is left behind.
+
+Several hosts: ``routers`` picks the routers this host runs, and ``routers_only`` makes
+a worker host that starts nothing but those routers (the clock, policy, recorder and
+trainer run on one main host). Discovery between hosts is ROS's (``ROS_STATIC_PEERS``
+or the subnet range, one ``ROS_DOMAIN_ID``); the README's "Several hosts" says how.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..config import ConfigError
 from .params import NetworkParams
 
 __all__ = ["Launch", "launch"]
@@ -73,15 +79,38 @@ class Launch:
             proc._log.close()  # type: ignore[attr-defined]
 
 
-def router_groups(n: int, per_process: int) -> list[list[int]]:
-    return [list(range(i, min(n, i + per_process))) for i in range(0, n, per_process)]
+def router_groups(routers: int | list[int], per_process: int) -> list[list[int]]:
+    """Routers (a count, or this host's ids in order) in groups of ``per_process``."""
+    ids = list(range(routers)) if isinstance(routers, int) else list(routers)
+    return [ids[i:i + per_process] for i in range(0, len(ids), per_process)]
+
+
+def parse_routers(spec: str, n_routers: int) -> list[int]:
+    """``"0-9,12,15-19"`` to sorted router ids, each checked against the topology."""
+    ids: set[int] = set()
+    for part in filter(None, (p.strip() for p in spec.split(","))):
+        lo, _, hi = part.partition("-")
+        try:
+            a, b = int(lo), int(hi or lo)
+        except ValueError:
+            raise ConfigError(f"routers {spec!r}: {part!r} is not an id or a range a-b") from None
+        if not 0 <= a <= b < n_routers:
+            raise ConfigError(f"routers {spec!r}: {part!r} is outside 0-{n_routers - 1}")
+        ids.update(range(a, b + 1))
+    if not ids:
+        raise ConfigError(f"routers {spec!r}: no router ids")
+    return sorted(ids)
 
 
 def launch(params: NetworkParams, duration: float | None = None, workdir: Path | None = None,
-           quiet: bool = False, on_started=None) -> Launch:
+           quiet: bool = False, on_started=None, routers: list[int] | None = None,
+           routers_only: bool = False) -> Launch:
     """Run the network until the clock's last tick, ``duration`` seconds, or Ctrl-C.
-    ``on_started(run)`` is called (in another thread) once every process is started."""
+    ``on_started(run)`` is called (in another thread) once every process is started.
+    ``routers``: the routers this host runs (default all); ``routers_only``: a worker
+    host, which runs until its routers end on the clock's stop tick."""
     topo = params.validate()
+    routers = list(range(topo.n_routers)) if routers is None else routers
     workdir = Path(workdir or tempfile.mkdtemp(prefix="dgn_launch_"))
     workdir.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("ROS_LOG_DIR", str(workdir / "ros_logs"))
@@ -89,12 +118,20 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
     run.config = params.to_yaml(workdir / "network.yaml")
     t0 = time.time()
     try:
-        if params.policy.startswith("dgn:"):
+        if params.policy.startswith("dgn:") and not routers_only:
             for i in range(params.policy_nodes):
                 run.start(f"policy_{i}", "dgn_routing.ros.policy_node", "--name", f"dgn_policy_{i}")
-        for group in router_groups(topo.n_routers, params.routers_per_process):
+        for group in router_groups(routers, params.routers_per_process):
             run.start(f"routers_{group[0]}-{group[-1]}", "dgn_routing.ros.router_node",
                       "--routers", ",".join(map(str, group)))
+        if routers_only:
+            if on_started is not None:
+                threading.Thread(target=on_started, args=(run,), daemon=True).start()
+            while any(p.poll() is None for p in run.procs.values()):
+                if duration is not None and time.time() - t0 > duration:
+                    break
+                time.sleep(0.1)
+            return run
         if params.trainer:
             run.start("trainer", "dgn_routing.ros.trainer_node", "--out",
                       str(params.trainer_out or workdir / "trainer"))
