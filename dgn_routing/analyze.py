@@ -93,7 +93,9 @@ def analyze_recording(bag: str | Path) -> dict:
         # arrivals the traffic source could not admit (poisson traffic, every slot in use): never injected
         "refused_at_entry": int(sum(f.count for f in msgs.get("/dgn/faults", []) if f.kind == "overload")),
         "link_load_mean": {str(k): round(float(np.mean(v)), 4) for k, v in sorted(link_load.items())},
-        "weights_broadcasts": [{"name": w.name, "version": int(w.version)} for w in msgs.get("/dgn/weights", [])],
+        # each distinct broadcast once (a policy node re-broadcasts the weights it accepts)
+        "weights_broadcasts": [{"name": n, "version": v} for n, v in
+                               dict.fromkeys((w.name, int(w.version)) for w in msgs.get("/dgn/weights", []))],
     }
     return {"totals": totals, "delivered": delivered, "per_tick": per_tick, "delays": delays}
 

@@ -33,8 +33,12 @@ __all__ = [
     "FORMAT",
     "CheckpointError",
     "atomic_write_bytes",
+    "atomic_write_files",
     "checkpoint_paths",
     "load_checkpoint",
+    "newest_loadable",
+    "resume_generation",
+    "save_generation",
     "checkpoint_from_bytes",
     "save_checkpoint",
     "tensors_from_bytes",
@@ -46,23 +50,36 @@ FORMAT_VERSION = 1
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    atomic_write_files({Path(path): data})
+
+
+def atomic_write_files(files: dict[Path, bytes]) -> None:
+    """Write every file to a temporary file beside it and fsync them all, then rename them
+    into place one after another and fsync the folders. A crash leaves each final name
+    either old or new, never half written; between two renames a pair can be mixed, which
+    the sidecar's hash of the weights detects (see :func:`newest_loadable`)."""
+    tmps: list[tuple[str, Path]] = []
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+        for path, data in files.items():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            tmps.append((tmp, path))
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+        for tmp, path in tmps:
+            os.replace(tmp, path)
+        for folder in {path.parent for _, path in tmps}:
+            dir_fd = os.open(folder, os.O_RDONLY)
+            try:
+                os.fsync(dir_fd)
+            finally:
+                os.close(dir_fd)
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for tmp, _ in tmps:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
         raise
 
 
@@ -80,9 +97,31 @@ def save_checkpoint(path: str | Path, model: RoutingQNet, spec: ObsSpec, meta: d
         "sha256": hashlib.sha256(data).hexdigest(),
         **meta,
     }
-    atomic_write_bytes(weights_path, data)
-    atomic_write_bytes(sidecar_path, (json.dumps(sidecar, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_files({weights_path: data,
+                        sidecar_path: (json.dumps(sidecar, indent=2, sort_keys=True) + "\n").encode()})
     return weights_path
+
+
+def newest_loadable(folder: str | Path, names: list[str], key: str = "generation"):
+    """The first of the checkpoints ``folder/<name>`` that loads and validates, trying
+    them newest first by their sidecar's ``key``: ``(path, model, spec, sidecar)``, or
+    None when there is none. What a restarted process resumes from: a process killed
+    mid-write leaves at worst its newest pair unusable (hash mismatch), and the one
+    before it is still whole. Stale temporary files of killed writes are removed."""
+    folder = Path(folder)
+    for tmp in folder.glob(".*.tmp"):
+        tmp.unlink(missing_ok=True)
+    found = []
+    for name in names:
+        try:
+            model, spec, sidecar = load_checkpoint(folder / name)
+        except CheckpointError:
+            continue
+        found.append((int(sidecar.get(key, 0)), name == names[0], folder / name, model, spec, sidecar))
+    if not found:
+        return None
+    _, _, path, model, spec, sidecar = max(found, key=lambda f: (f[0], f[1]))
+    return path, model, spec, sidecar
 
 
 def tensors_from_bytes(data: bytes, what: str = "weights") -> dict[str, torch.Tensor]:
@@ -150,3 +189,21 @@ def checkpoint_from_bytes(data: bytes, sidecar: dict[str, Any], what: str = "wei
     model.load_state_dict(tensors)
     model.eval()
     return model, spec, sidecar
+
+
+def save_generation(folder: str | Path, generation: int, model: RoutingQNet, spec: ObsSpec,
+                    meta: dict[str, Any]) -> Path:
+    """A population trainer's checkpoint of one generation: ``gen<N>`` first, then
+    ``latest``, so a kill at any moment leaves a whole pair to resume from (see
+    :func:`resume_generation`). Returns the ``latest`` weights path."""
+    meta = {**meta, "generation": generation}
+    save_checkpoint(Path(folder) / f"gen{generation}", model, spec, meta)
+    return save_checkpoint(Path(folder) / "latest", model, spec, meta)
+
+
+def resume_generation(folder: str | Path):
+    """The newest whole checkpoint of :func:`save_generation` in ``folder``
+    (``(path, model, spec, sidecar)``), or None."""
+    folder = Path(folder)
+    gens = sorted((p.stem for p in folder.glob("gen*.safetensors") if p.stem[3:].isdigit()), key=lambda n: -int(n[3:]))
+    return newest_loadable(folder, ["latest", *gens]) if folder.is_dir() else None

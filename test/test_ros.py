@@ -13,6 +13,7 @@ import pytest
 
 from conftest import REPO, run_cli
 from dgn_routing.policies import make_policy
+from dgn_routing.ros.common import LIVELINESS_LEASE_S
 from dgn_routing.sim import Scenario
 from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
@@ -44,6 +45,15 @@ def assert_clean(run):
     launcher after its grace period, is tolerated once, not as a pattern)."""
     bad = {n: p.returncode for n, p in run.procs.items() if p.returncode not in (0, -15) and n not in run.killed}
     assert not bad and len(run.killed) <= 1, (bad, run.killed)
+
+
+def wait_for_tick(run, n: int) -> bool:
+    """Wait for the clock's status line of tick ``n``; False if the run ended first."""
+    while not any(line.startswith(f"tick {n}:") for line in run.lines):
+        if run.procs["clock"].poll() is not None:
+            return False
+        time.sleep(0.02)
+    return True
 
 
 def run_network(tmp_path, name, **kw):
@@ -99,10 +109,8 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path):
     swap_result = []
 
     def swap_when_running(run):
-        while not any(line.startswith("tick 100:") for line in run.lines):
-            if all(p.poll() is not None for p in run.procs.values()):
-                return
-            time.sleep(0.05)
+        if not wait_for_tick(run, 100):
+            return
         swap_result.append(run_cli("swap", "--policy", "dgn:general", timeout=60))
 
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=swap_when_running)
@@ -140,10 +148,8 @@ def test_policy_node_paused_routers_fall_back_then_resume_dgn(tmp_path):
                            policy_deadline_ms=300, record=str(tmp_path / "bag"))
 
     def pause_policy(run):
-        while not any(line.startswith("tick 30:") for line in run.lines):
-            if all(p.poll() is not None for p in run.procs.values()):
-                return
-            time.sleep(0.02)
+        if not wait_for_tick(run, 30):
+            return
         pid = run.procs["policy_0"].pid
         os.kill(pid, signal.SIGSTOP)  # the policy node stops answering
         time.sleep(2.0)
@@ -383,10 +389,8 @@ def _fuzz(run, seed, count, done):
 
     from dgn_routing.ros.common import ANSWERS, RELIABLE, exchange_topic
 
-    while not any(line.startswith("tick 20:") for line in run.lines):
-        if all(p.poll() is not None for p in run.procs.values()):
-            return
-        time.sleep(0.02)
+    if not wait_for_tick(run, 20):
+        return
     rng = np.random.default_rng(seed)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
@@ -507,10 +511,8 @@ def test_link_cut_and_restore_live_routes_around_and_equals_the_protocol_run(tmp
 
     def faults(run):
         for when, state in ((60, "down"), (160, "up")):
-            while not any(line.startswith(f"tick {when}:") for line in run.lines):
-                if all(p.poll() is not None for p in run.procs.values()):
-                    return
-                time.sleep(0.02)
+            if not wait_for_tick(run, when):
+                return
             results.append(run_cli("fault", "link", str(a), str(b), state, timeout=60))
 
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=faults)
@@ -548,10 +550,8 @@ def test_router_killed_neighbours_notice_route_around_packets_lost_with_reason_r
 
     def kill_and_restart(run):
         def wait_tick(n):
-            while not any(line.startswith(f"tick {n}:") for line in run.lines):
-                if run.procs["clock"].poll() is not None:
-                    raise RuntimeError("the run ended early")
-                time.sleep(0.02)
+            if not wait_for_tick(run, n):
+                raise RuntimeError("the run ended early")
 
         wait_tick(80)
         proc = run.procs[f"routers_{victim}-{victim}"]
@@ -580,7 +580,8 @@ def test_router_killed_neighbours_notice_route_around_packets_lost_with_reason_r
     kinds = {m.kind: (stamp, int(m.tick)) for stamp, m in faults if m.router == victim}
     assert set(kinds) == {"router_down", "router_up"}
     noticed_s = (kinds["router_down"][0] - when["kill_ns"]) / 1e9
-    assert 0 < noticed_s < 3.0  # liveliness lease 1 s
+    assert 0 < noticed_s < LIVELINESS_LEASE_S + 2.0  # the liveliness lease, and a margin for a loaded machine
+    print(f"neighbours told {noticed_s:.2f} s after the kill")
     down, up = kinds["router_down"][1], kinds["router_up"][1]
     assert 80 <= down < up <= 400
     for t in ticks:  # no traffic from or to it while it is down
@@ -594,3 +595,79 @@ def test_router_killed_neighbours_notice_route_around_packets_lost_with_reason_r
     assert totals["injected"] == totals["delivered"] + totals["in_flight"] + sum(totals["lost"].values())
     assert totals["lost"].get("router_down", 0) > 0
     assert set(totals["lost"]) <= {"router_down", "target_down", "link_down"}
+
+
+def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_weights(tmp_path):
+    import signal
+
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+
+    params = NetworkParams(policy="dgn:dgn20", packets=40, ticks=500, routers_per_process=10, status_every=10,
+                           respawn=True, record=str(tmp_path / "bag"))
+    events = {}
+
+    def swap_then_kill(run):
+        if not wait_for_tick(run, 60):
+            return
+        events["swap"] = run_cli("swap", "--policy", "dgn:general", timeout=60)
+        if not wait_for_tick(run, 150):
+            return
+        events["killed_at"] = int(next(line for line in reversed(run.lines) if line.startswith("tick "))[5:].split(":")[0])
+        os.killpg(run.procs["policy_0"].pid, signal.SIGKILL)
+
+    run = launch(params, duration=280, workdir=tmp_path / "logs", quiet=False, on_started=swap_then_kill)
+    assert run.procs["clock"].returncode == 0  # nothing got stuck: all 500 ticks ran
+    assert "swapped to dgn:general v2" in events["swap"].stdout, events
+    assert run.respawned == {"policy_0": 1}
+    _, reports = recorded_ended(tmp_path / "bag")
+    assert len(reports) == 20 * 500
+    deciding = sorted((r for r in reports if r.decisions), key=lambda r: r.tick)
+    swapped = min(r.tick for r in deciding if r.policy_name == "dgn:general")
+    assert swapped < events["killed_at"]
+    outage = [r.tick for r in deciding if r.fallback and r.tick >= events["killed_at"]]
+    assert outage and all(r.policy_name == "shortest-bl" for r in deciding if r.fallback)
+    back = [r for r in deciding if r.tick > max(outage) and not r.fallback]
+    assert back  # DGN decisions resumed ...
+    # ... with the latest weights (restored from its state, v2), never the config's v1 again
+    assert {(r.policy_name, r.policy_version) for r in deciding if r.tick > swapped and not r.fallback} == {
+        ("dgn:general", 2)}
+    log = (tmp_path / "logs" / "policy_0.log").read_text()
+    assert "restored dgn:general v2" in log
+    # DDS still lists a SIGKILLed node until its lease ends, so the deadline is what catches it
+    assert "no policy answer within 2000 ms" in "".join(p.read_text() for p in (tmp_path / "logs").glob("routers_*.log"))
+
+
+def test_trainer_killed_respawned_resumes_from_its_last_checkpoint(tmp_path):
+    import signal
+
+    from dgn_routing.analyze import analyze_recording
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+
+    out = tmp_path / "trainer"
+    params = NetworkParams(policy="dgn:dgn20", packets=30, ticks=320, routers_per_process=20, status_every=10,
+                           trainer=True, trainer_episode_ticks=40, trainer_eval_steps=60, trainer_out=str(out),
+                           respawn=True, record=str(tmp_path / "bag"))
+
+    def kill_after_first_generation(run):  # once the policy node runs generation 1's weights
+        policy_log = tmp_path / "logs" / "policy_0.log"
+        while "swapped to trainer:gen1 v2" not in policy_log.read_text():
+            if run.procs["clock"].poll() is not None:
+                return
+            time.sleep(0.05)
+        os.killpg(run.procs["trainer"].pid, signal.SIGKILL)
+
+    run = launch(params, duration=280, workdir=tmp_path / "logs", quiet=False, on_started=kill_after_first_generation)
+    assert run.procs["clock"].returncode == 0
+    assert run.respawned == {"trainer": 1}
+    log = (tmp_path / "logs" / "trainer.log").read_text()
+    assert f"resuming from {out / 'latest'} (generation 1, version 2)" in log
+    gens = [json.loads(x) for x in (out / "generations.jsonl").read_text().splitlines()]
+    assert [g["generation"] for g in gens] == list(range(1, len(gens) + 1)) and len(gens) >= 2  # it went on
+    assert [g["version"] for g in gens] == list(range(2, 2 + len(gens)))
+    totals = analyze_recording(tmp_path / "bag")["totals"]
+    assert [w["version"] for w in totals["weights_broadcasts"]] == [g["version"] for g in gens]
+    _, reports = recorded_ended(tmp_path / "bag")
+    used = {(r.policy_name, r.policy_version) for r in reports if r.decisions and not r.fallback}
+    assert ("trainer:gen2", 3) in used  # the resumed trainer's first generation went into use

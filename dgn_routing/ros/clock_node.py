@@ -147,11 +147,14 @@ class ClockNode(Node):
             return
         if msg.tick == 0:
             self.ready.add(int(msg.router))
-            if int(msg.router) in self.down_routers and self.tick > 0:  # restarted: back from the next tick
+            if (int(msg.router) in self.down_routers and int(msg.router) not in self.pending_up
+                    and self.tick > 0):  # restarted: back from the next tick
                 self.pending_up.add(int(msg.router))  # (this tick still runs without it)
                 self.get_logger().info(f"router {msg.router} is back; it rejoins at tick {self.tick + 1}")
                 self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=self.tick + 1, kind="router_up",
                                                   router=msg.router, link=-1, reason="restarted"))
+            return
+        if int(msg.router) in self.down_routers:  # counted down (its packets lost): late words from it do not count
             return
         if self.params.mode == "free-running":
             self._free_report(msg)

@@ -47,7 +47,7 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Relia
 
 # A router's "I am alive" topic: no messages, DDS asserts liveliness for the process; a
 # subscriber learns within the lease that the process is gone (SIGKILL included).
-LIVELINESS_LEASE_S = 1.0
+LIVELINESS_LEASE_S = 2.0  # 1 s missed leases on a starved 2-core machine (a live router taken for dead)
 ALIVE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                    liveliness=LivelinessPolicy.AUTOMATIC, liveliness_lease_duration=Duration(seconds=LIVELINESS_LEASE_S))
 

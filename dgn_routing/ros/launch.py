@@ -31,6 +31,8 @@ from .params import NetworkParams
 
 __all__ = ["Launch", "launch"]
 
+MAX_RESPAWNS = 10  # a process that keeps dying (a bad checkpoint, say) is not restarted forever
+
 
 @dataclass
 class Launch:
@@ -40,9 +42,12 @@ class Launch:
     lines: list[str] = field(default_factory=list)
     exited: set = field(default_factory=set)  # ended on their own with an error while the network ran
     killed: set = field(default_factory=set)  # did not stop within the grace period: SIGKILL
+    commands: dict[str, tuple] = field(default_factory=dict)
+    respawned: dict[str, int] = field(default_factory=dict)  # name -> restarts
 
     def start(self, name: str, module: str, *args: str, echo: bool = False) -> subprocess.Popen:
-        log = open(self.workdir / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
+        self.commands[name] = (module, args, echo)
+        log = open(self.workdir / f"{name}.log", "a")  # noqa: SIM115 - closed with the process
         cmd = [sys.executable, "-m", module, "--config", str(self.config), *args]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE if echo else log, stderr=log if echo else subprocess.STDOUT,
                                 start_new_session=True, env=dict(os.environ), text=True)
@@ -51,6 +56,28 @@ class Launch:
         if echo:
             threading.Thread(target=self._relay, args=(proc,), daemon=True).start()
         return proc
+
+    def respawn(self, name: str) -> subprocess.Popen:
+        """Start a dead process again with its own command (its log goes on in the same file)."""
+        self.procs[name]._log.close()  # type: ignore[attr-defined]
+        self.respawned[name] = self.respawned.get(name, 0) + 1
+        module, args, echo = self.commands[name]
+        return self.start(name, module, *args, echo=echo)
+
+    def watch(self) -> None:
+        """A dead router, policy, trainer or recorder is a fault the network survives: say
+        so, and with ``respawn`` start it again."""
+        for n, p in list(self.procs.items()):
+            if p.poll() not in (None, 0) and n not in self.exited and n != "clock":
+                # not the recorder: a new one cannot append to the bag the dead one left
+                again = (self.params.respawn and n in self.commands and n != "recorder"
+                         and self.respawned.get(n, 0) < MAX_RESPAWNS)
+                print(f"dgn-routing launch: {n} exited with code {p.returncode}; the network goes on"
+                      + ("; restarting it" if again else "") + f" (logs in {self.workdir})", file=sys.stderr, flush=True)
+                if again:
+                    self.respawn(n)
+                else:
+                    self.exited.add(n)
 
     def _relay(self, proc: subprocess.Popen) -> None:
         for line in proc.stdout:
@@ -119,8 +146,9 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
     t0 = time.time()
     try:
         if params.policy.startswith("dgn:") and not routers_only:
-            for i in range(params.policy_nodes):
-                run.start(f"policy_{i}", "dgn_routing.ros.policy_node", "--name", f"dgn_policy_{i}")
+            for i in range(params.policy_nodes):  # its state folder: the latest weights survive a restart
+                run.start(f"policy_{i}", "dgn_routing.ros.policy_node", "--name", f"dgn_policy_{i}",
+                          "--state", str(workdir / "policy_state" / f"policy_{i}"))
         for group in router_groups(routers, params.routers_per_process):
             run.start(f"routers_{group[0]}-{group[-1]}", "dgn_routing.ros.router_node",
                       "--routers", ",".join(map(str, group)))
@@ -130,6 +158,7 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
             while any(p.poll() is None for p in run.procs.values()):
                 if duration is not None and time.time() - t0 > duration:
                     break
+                run.watch()
                 time.sleep(0.1)
             return run
         if params.trainer:
@@ -143,11 +172,7 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
         while clock.poll() is None:
             if duration is not None and time.time() - t0 > duration:
                 break
-            for n, p in run.procs.items():  # a dead router or policy node is a fault the network survives
-                if p.poll() not in (None, 0) and n not in run.exited:
-                    run.exited.add(n)
-                    print(f"dgn-routing launch: {n} exited with code {p.returncode}; the network goes on "
-                          f"(logs in {workdir})", file=sys.stderr, flush=True)
+            run.watch()
             time.sleep(0.1)
         # the routers stop on the clock's stop tick; give them a moment, then stop the rest
         end = time.time() + 3.0

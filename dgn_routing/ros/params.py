@@ -41,6 +41,7 @@ class NetworkParams:
     trainer_out: str = ""  # checkpoints (default: the launch's work folder)
     record: str = ""  # rosbag2 folder (MCAP) to write; empty: no recording
     routers_per_process: int = 1  # 1: one process per router; N: groups of N routers share a process's executor
+    respawn: bool = False  # the launcher restarts a router, policy, trainer or recorder process that dies
     status_every: int = 50  # ticks between status lines
 
     @classmethod

@@ -9,10 +9,14 @@
   observation spec and model sizes equal to the running ones; shapes; finite values) and
   logged with its version; a rejected one keeps the policy in force and says why. A swap
   happens between two batches (one executor thread), so no request is dropped or
-  answered half by one policy and half by another. A service swap is re-broadcast, so
-  every policy node follows it.
+  answered half by one policy and half by another. Every accepted swap is re-broadcast
+  (latched), so every policy node follows it, and the latest weights outlive the node
+  that first had them while any policy node (or the trainer) lives.
+- Restart: with ``--state DIR`` every accepted swap is also written there (atomically);
+  a restarted node starts from it, validated like any swap, and then takes anything newer
+  from the latched topic. So a killed policy node comes back with the latest weights.
 
-    python -m dgn_routing.ros.policy_node --config NET.yaml [--name policy_0]
+    python -m dgn_routing.ros.policy_node --config NET.yaml [--name policy_0] [--state DIR]
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import argparse
 import hashlib
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -28,7 +33,7 @@ from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse, WeightsBro
 from dgn_routing_msgs.srv import SwapPolicy
 from rclpy.node import Node
 
-from ..checkpoint import CheckpointError, checkpoint_from_bytes, checkpoint_paths
+from ..checkpoint import CheckpointError, atomic_write_files, checkpoint_from_bytes, checkpoint_paths
 from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
 from .common import ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_RESPONSE, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin, subscribe
@@ -48,7 +53,7 @@ def weights_message(checkpoint: str, version: int) -> WeightsBroadcast:
 
 
 class PolicyNode(Node):
-    def __init__(self, name: str, policy: str, topology, neighbours: int) -> None:
+    def __init__(self, name: str, policy: str, topology, neighbours: int, state: Path | None = None) -> None:
         super().__init__(name, start_parameter_services=False)
         self.topology = topology
         # what the routers send: the topology's degree; a model built for a higher degree
@@ -72,8 +77,30 @@ class PolicyNode(Node):
         self.answered = 0
         self.batches = 0
         self._flush_timer = None
+        self.state = state
+        if state is not None and (state / "swap.json").is_file():
+            self._restore(state)
         self._warm_up()
-        self.get_logger().info(f"serving {policy} (version {self.version}, sha256 {self.sha[:12]})")
+        self.get_logger().info(f"serving {self.policy_name} (version {self.version}, sha256 {self.sha[:12]})")
+
+    def _restore(self, state: Path) -> None:
+        try:
+            swap = json.loads((state / "swap.json").read_text())
+            data = (state / "weights.safetensors").read_bytes()
+            sidecar_json = (state / "weights.json").read_text()
+            name, version, sha = str(swap["name"]), int(swap["version"]), str(swap["sha256"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            self.get_logger().warning(f"not restoring {state}: {type(exc).__name__}: {exc}")
+            return
+        if self.try_swap(data, sidecar_json, sha, name, version, persist=False)[0]:
+            self.get_logger().info(f"restored {name} v{version} from {state}")
+
+    def _persist(self, data: bytes, sidecar_json: str, sha256: str, name: str, version: int) -> None:
+        if self.state is None:
+            return
+        swap = json.dumps({"name": name, "version": version, "sha256": sha256}).encode()
+        atomic_write_files({self.state / "weights.safetensors": data, self.state / "weights.json": sidecar_json.encode(),
+                            self.state / "swap.json": swap})
 
     def _warm_up(self) -> None:
         """One forward pass before the first request: PyTorch's first call is slow (measured
@@ -135,7 +162,8 @@ class PolicyNode(Node):
 
     # ------------------------------------------------------------------ swaps
 
-    def try_swap(self, data: bytes, sidecar_json: str, sha256: str, name: str, version: int) -> tuple[bool, str]:
+    def try_swap(self, data: bytes, sidecar_json: str, sha256: str, name: str, version: int,
+                 persist: bool = True) -> tuple[bool, str]:
         """Validate and swap in; (accepted, reason). The old policy stays on any problem."""
         try:
             if hashlib.sha256(data).hexdigest() != sha256:
@@ -158,6 +186,8 @@ class PolicyNode(Node):
         self.policy_name, self.version, self.sha = name, version, sha256
         self.swaps.append({"version": version, "name": name, "accepted": True, "reason": ""})
         self.get_logger().info(f"swapped to {name} v{version} (sha256 {sha256[:12]})")
+        if persist:
+            self._persist(data, sidecar_json, sha256, name, version)
         return True, f"swapped to {name} v{version}"
 
     def _on_weights(self, msg: WeightsBroadcast) -> None:
@@ -171,7 +201,8 @@ class PolicyNode(Node):
         if msg.version <= self.version:
             self.get_logger().warning(f"ignored weights {msg.name} v{msg.version}: not newer than v{self.version}")
             return
-        self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, int(msg.version))
+        if self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, int(msg.version))[0]:
+            self.weights_pub.publish(msg)  # latched here too: it outlives its first publisher
 
     def _on_swap(self, request, response):
         name = request.policy
@@ -194,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="dgn_routing policy node")
     ap.add_argument("--config", help="the network parameters file (or --ros-args --params-file FILE)")
     ap.add_argument("--name", default="dgn_policy")
+    ap.add_argument("--state", help="folder that keeps the latest accepted weights across a restart")
     args, ros_args = ap.parse_known_args(argv)
     params = load_network_params(config_from_args(args.config, ros_args))
     topo = params.validate()
@@ -202,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     torch.set_num_threads(1)
     init_ros(ros_args)
-    node = PolicyNode(args.name, params.policy, topo, params.neighbours)
+    node = PolicyNode(args.name, params.policy, topo, params.neighbours, Path(args.state) if args.state else None)
     spin([node])
     return 0
 

@@ -60,7 +60,8 @@ class RouterNode(Node):
         super().__init__(f"router_{router}", start_parameter_services=False)
         self.router, self.params, self.topology, self.spec = router, params, topology, spec
         scenario = params.scenario().with_(neighbours=spec.neighbours)
-        self.core = RouterCore(router, topology, scenario, spec, observer)
+        self._new_core = lambda: RouterCore(router, topology, scenario, spec, observer)
+        self.core = self._new_core()
         self.neighbours = list(self.core.neighbours)
         self.use_policy = params.policy.startswith("dgn:")
         self.bad = BadMessageLog(self.get_logger())
@@ -149,6 +150,8 @@ class RouterNode(Node):
             return
         if not self.free_running:
             if self.router in msg.down_routers:  # restarted, not yet taken back: stay out of step
+                if self.joined:
+                    self._start_afresh(int(msg.tick))
                 self.done_tick = max(self.done_tick, int(msg.tick))
                 return
             if not self.joined and msg.tick > self.done_tick + 1:  # (re)joining a running network
@@ -161,6 +164,22 @@ class RouterNode(Node):
             return
         self.ticks[int(msg.tick)] = msg
         self._advance()
+
+    def _start_afresh(self, tick: int) -> None:
+        """Declared down while running (its liveliness lease was missed, on a starved
+        machine say): the clock has counted its packets lost, so it drops them and rejoins
+        as a restarted router would, announcing itself, rather than stay out for good."""
+        self.get_logger().warning(f"tick {tick}: the clock counts this router as down although it runs; "
+                                  "dropping its state and rejoining")
+        if self.deadline_timer is not None:
+            self.deadline_timer.cancel()
+            self.destroy_timer(self.deadline_timer)
+            self.deadline_timer = None
+        self.core = self._new_core()
+        self.inbox, self.ticks, self.lost = {}, {}, []
+        self.waiting_for, self.pending_request, self.table, self.tick = 0, None, None, 0
+        self.joined = False
+        self.ready_timer = self.create_timer(0.2, self._announce_ready)
 
     def _on_fault(self, msg: FaultEvent) -> None:
         check_version(msg, "fault event")
@@ -264,13 +283,17 @@ class RouterNode(Node):
             elif self.waiting_for == P_RELAY:
                 self.table = self.core.local_table(got)
                 if self.use_policy and self.table.n_own > 0:
-                    self.request_id += 1
-                    self.pending_request = (self.router << 40) | self.request_id
-                    self.waiting_for = "decide"
-                    self.request_t0 = time.perf_counter()
-                    self.deadline_timer = self.create_timer(self.params.policy_deadline_ms / 1000.0, self._on_deadline)
-                    self.req_pub.publish(request_msg(self.table, self.pending_request, self.router, t))
-                    return
+                    if self.req_pub.get_subscription_count() > 0:
+                        self.request_id += 1
+                        self.pending_request = (self.router << 40) | self.request_id
+                        self.waiting_for = "decide"
+                        self.request_t0 = time.perf_counter()
+                        self.deadline_timer = self.create_timer(self.params.policy_deadline_ms / 1000.0,
+                                                                self._on_deadline)
+                        self.req_pub.publish(request_msg(self.table, self.pending_request, self.router, t))
+                        return
+                    # no policy node at all (killed, not yet back): no use waiting out the deadline
+                    self._count_fallback("no policy node is running")
                 self._send_events(self.core.fallback_actions(self.table))
             elif self.waiting_for == P_EVENTS:
                 self._publish(P_GRANTS, self.core.grants_payload(t, got))
@@ -331,6 +354,13 @@ class RouterNode(Node):
         self.last_actions = dict(zip((int(x) for x in self.table.slots[: self.table.n_own]), (int(a) for a in actions)))
         self._publish(P_EVENTS, self.core.events_payload(self.tick, self.table.slots[: self.table.n_own], actions))
 
+    def _count_fallback(self, problem: str) -> None:
+        self.fallbacks += 1
+        self.fallback = True
+        if self.fallbacks == 1 or self.fallbacks % 100 == 0:
+            self.get_logger().warning(f"tick {self.tick}: {problem}; shortest-path-with-bandwidth-limit "
+                                      f"decides ({self.fallbacks} fallbacks so far)")
+
     def _decided(self, actions, problem: str | None) -> None:
         if self.deadline_timer is not None:
             self.deadline_timer.cancel()
@@ -339,11 +369,7 @@ class RouterNode(Node):
         self.pending_request = None
         self.latency_ms = (time.perf_counter() - self.request_t0) * 1000.0
         if actions is None:
-            self.fallbacks += 1
-            self.fallback = True
-            if self.fallbacks == 1 or self.fallbacks % 100 == 0:
-                self.get_logger().warning(f"tick {self.tick}: {problem}; shortest-path-with-bandwidth-limit "
-                                          f"decides ({self.fallbacks} fallbacks so far)")
+            self._count_fallback(problem)
             actions = self.core.fallback_actions(self.table)
         self._send_events(actions)
         self._advance()

@@ -12,6 +12,10 @@ ticks each member is evaluated greedily in-process (its fitness: reward over
 evolutionary step runs, the best member is checkpointed and broadcast on ``/dgn/weights``
 with the next version, and the policy nodes swap it in.
 
+Restarted (killed, or ``respawn``), it resumes from its newest whole checkpoint: the
+weights, generation and broadcast version; the replay buffer starts empty and refills
+from the routers' transitions.
+
     python -m dgn_routing.ros.trainer_node --config NET.yaml [--out FOLDER]
 """
 
@@ -28,7 +32,7 @@ import torch
 from dgn_routing_msgs.msg import Transition, WeightsBroadcast
 from rclpy.node import Node
 
-from ..checkpoint import checkpoint_paths, save_checkpoint
+from ..checkpoint import checkpoint_paths, resume_generation, save_generation
 from ..learned import QNetPolicy, load_policy
 from ..models import RoutingQNet
 from ..observation import ObsSpec, embed
@@ -58,13 +62,20 @@ class TrainerNode(Node):
         out.mkdir(parents=True, exist_ok=True)
         self.net_spec = ObsSpec.for_topology(topology, neighbours=params.neighbours)
         base = load_policy(params.policy[4:], topology)
-        self.generation = 0
-        if (out / "latest.safetensors").is_file():  # a restarted trainer resumes from its last checkpoint
-            resumed = load_policy(str(out / "latest"), topology)
-            if resumed.spec == base.spec and resumed.model.config == base.model.config:
-                base = resumed
-                self.generation = int(resumed.sidecar.get("generation", 0))
-                self.get_logger().info(f"resuming from {out / 'latest'} (generation {self.generation})")
+        self.generation, self.version = 0, 1
+        # a restarted trainer resumes from its newest whole checkpoint (latest, or the
+        # generation before it when it was killed between the two files of a write)
+        resumed = resume_generation(out)
+        if resumed is not None:
+            path, model, spec, sidecar = resumed
+            if spec == base.spec and model.config == base.model.config:
+                base = QNetPolicy(model, spec, path.name, sidecar)
+                self.generation = int(sidecar.get("generation", 0))
+                self.version = int(sidecar.get("version", 1))
+                self.get_logger().info(f"resuming from {path} (generation {self.generation}, version {self.version}); "
+                                       "the replay buffer starts empty")
+            else:
+                self.get_logger().warning(f"not resuming from {path}: another model or observation spec")
         self.spec = base.spec
         self.cfg = config_from(packets=params.packets, minibatch=8, learning_starts=20, eps_start=0.0)
         self.members = []
@@ -80,7 +91,7 @@ class TrainerNode(Node):
         self.pending: dict[int, dict[int, Transition]] = {}
         self.prev_idx = None
         self.last_tick = 0
-        self.version = 1
+        self.started_at_tick: int | None = None
         self.losses: list[float] = []
         self.generation_due = False
         self.updates = 0
@@ -104,6 +115,8 @@ class TrainerNode(Node):
         except BadMessage as exc:
             self.bad.drop(msg.router, TOPIC_TRANSITIONS, str(exc))
             return
+        if self.started_at_tick is None:  # started (or restarted) mid-run: record from here
+            self.started_at_tick = self.last_tick = int(msg.tick) - 1
         self.pending.setdefault(int(msg.tick), {})[int(msg.router)] = msg
         n = self.topology.n_routers
         while True:
@@ -182,11 +195,11 @@ class TrainerNode(Node):
         self.version += 1
         name = f"trainer:gen{self.generation}"
         meta = {"algo": "evo-shared (online, ROS trainer)", "generation": self.generation, "tick": self.last_tick,
+                "version": self.version,
                 "fitness": rewards, "topology": self.topology.name,
                 "scenario": {"packets": self.params.packets, "arrival": self.params.arrival,
                              "neighbours": self.params.neighbours}}
-        path = save_checkpoint(self.out / "latest", best.model, self.spec, meta)
-        save_checkpoint(self.out / f"gen{self.generation}", best.model, self.spec, meta)
+        path = save_generation(self.out, self.generation, best.model, self.spec, meta)
         weights, sidecar = checkpoint_paths(path)
         data = weights.read_bytes()
         self.pub.publish(WeightsBroadcast(schema_version=SCHEMA_VERSION, version=self.version, name=name,
