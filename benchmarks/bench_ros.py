@@ -97,7 +97,7 @@ def proc_stats(pid: int) -> dict:
     return {"cpu_s": cpu, "peak_rss_mb": rss}
 
 
-def publish_weights(version: int, result: dict) -> None:
+def publish_weights(version: int, result: dict, checkpoint: str = "dgn20") -> None:
     import rclpy
     from rclpy.node import Node
 
@@ -112,7 +112,7 @@ def publish_weights(version: int, result: dict) -> None:
     end = time.time() + 10
     while pub.get_subscription_count() < 1 and time.time() < end:
         time.sleep(0.05)
-    msg = weights_message("dgn20", version)
+    msg = weights_message(checkpoint, version)
     result["published_ns"] = time.time_ns()
     pub.publish(msg)
     time.sleep(1.0)
@@ -120,15 +120,19 @@ def publish_weights(version: int, result: dict) -> None:
     rclpy.try_shutdown()
 
 
-def one_run(group: int, seconds: float, work: Path) -> dict:
+def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", packets: int = 40,
+            policy: str = "dgn:dgn20", swap_to: str | None = "dgn20") -> dict:
+    """One free-running network (1 ms timers: as fast as the protocol allows) for
+    ``seconds``; ``swap_to``: a checkpoint broadcast half way (None: no swap)."""
     from rosbags.rosbag2 import Reader
 
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
     from dgn_routing.ros.recorder_node import typestore
 
-    bag = work / f"bag_{group}"
-    params = NetworkParams(policy="dgn:dgn20", packets=40, mode="free-running", tick_period_ms=1.0,
+    tag = f"{Path(topology).stem}_{group}"
+    bag = work / f"bag_{tag}"
+    params = NetworkParams(topology=topology, policy=policy, packets=packets, mode="free-running", tick_period_ms=1.0,
                            routers_per_process=group, record=str(bag), status_every=50,
                            policy_deadline_ms=500.0)
     stats: dict[str, dict] = {}
@@ -144,14 +148,14 @@ def one_run(group: int, seconds: float, work: Path) -> dict:
                         stats[name] = {**proc_stats(p.pid), "wall_s": time.time() - t0}
                     except OSError:
                         pass
-            if not swapped and any(line.startswith("tick ") and int(line.split(":")[0].split()[1]) >= 50
-                                   for line in list(run.lines)):
+            if swap_to and not swapped and any(line.startswith("tick ") and int(line.split(":")[0].split()[1]) >= 50
+                                               for line in list(run.lines)):
                 swapped = True
-                threading.Thread(target=publish_weights, args=(77, swap), daemon=True).start()
+                threading.Thread(target=publish_weights, args=(77, swap, swap_to), daemon=True).start()
             time.sleep(0.5)
 
     # the recording starts when every router is connected; rates are over the recorded span
-    launch(params, duration=seconds + 15, workdir=work / f"logs_{group}", quiet=False, on_started=watch)
+    launch(params, duration=seconds + 15, workdir=work / f"logs_{tag}", quiet=False, on_started=watch)
     store = typestore()
     reports, first_new = [], None
     with Reader(bag) as reader:
@@ -173,6 +177,7 @@ def one_run(group: int, seconds: float, work: Path) -> dict:
     procs = {name: {"cores_used": round(s["cpu_s"] / max(s["wall_s"], 1e-9), 3),
                     "peak_rss_mb": round(s["peak_rss_mb"], 1)} for name, s in stats.items()}
     return {
+        "topology": topology, "routers": int(params.load_topology().n_routers), "packets": packets, "policy": policy,
         "routers_per_process": group,
         "processes": len(procs),
         "recorded_span_s": round(span, 1),
