@@ -121,18 +121,19 @@ def publish_weights(version: int, result: dict, checkpoint: str = "dgn20") -> No
 
 
 def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", packets: int = 40,
-            policy: str = "dgn:dgn20", swap_to: str | None = "dgn20") -> dict:
-    """One free-running network (1 ms timers: as fast as the protocol allows) for
-    ``seconds``; ``swap_to``: a checkpoint broadcast half way (None: no swap)."""
+            policy: str = "dgn:dgn20", swap_to: str | None = "dgn20", mode: str = "free-running") -> dict:
+    """One network for ``seconds``, free-running (1 ms timers: as fast as the protocol
+    allows) or lockstep (the clock's next tick as soon as every router reported);
+    ``swap_to``: a checkpoint broadcast half way (None: no swap)."""
     from rosbags.rosbag2 import Reader
 
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
     from dgn_routing.ros.recorder_node import typestore
 
-    tag = f"{Path(topology).stem}_{group}"
+    tag = f"{Path(topology).stem}_{group}_{mode}"
     bag = work / f"bag_{tag}"
-    params = NetworkParams(topology=topology, policy=policy, packets=packets, mode="free-running", tick_period_ms=1.0,
+    params = NetworkParams(topology=topology, policy=policy, packets=packets, mode=mode, tick_period_ms=1.0,
                            routers_per_process=group, record=str(bag), status_every=50,
                            policy_deadline_ms=500.0)
     stats: dict[str, dict] = {}
@@ -178,6 +179,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
                     "peak_rss_mb": round(s["peak_rss_mb"], 1)} for name, s in stats.items()}
     return {
         "topology": topology, "routers": int(params.load_topology().n_routers), "packets": packets, "policy": policy,
+        "mode": mode,
         "routers_per_process": group,
         "processes": len(procs),
         "recorded_span_s": round(span, 1),

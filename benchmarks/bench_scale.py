@@ -1,11 +1,14 @@
 """The ROS runtime at scale (issue 6): Topology Zoo networks up to Cogentco (197 routers)
 on this 2-core machine, routers grouped into a few processes.
 
-For each network (largest connected part; 2 packets per router; free-running with 1 ms
-timers, as fast as the protocol allows; DGN decisions from one policy node; recorder on)
-one run of ``--seconds``: packet-hops/s, ticks/s, decision latency p50/p99 (a router's
-request to its actions, from the tick reports), fallbacks, CPU and peak RSS per process.
-Then the largest network whose decision p99 stays under 100 ms.
+For each network (largest connected part; 2 packets per router; DGN decisions from one
+policy node; recorder on) and each mode, one run of ``--seconds``: packet-hops/s, ticks/s,
+decision latency p50/p99 (a router's request to its actions, from the tick reports),
+fallbacks, CPU and peak RSS per process. Modes: free-running with 1 ms timers (every
+router ticks as fast as it can: the saturated case) and lockstep (the clock sends the next
+tick as soon as every router reported: all requests of a tick arrive together and are
+answered in one batch). Then, per mode, the largest network whose decision p99 stays
+under 100 ms.
 
 The DGN needs an observation spec for the networks' largest degree (Cogentco: 9), which
 the shipped ``dgn:general`` (degree 6) does not have, so the benchmark first trains one
@@ -45,6 +48,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--processes", type=int, default=4, help="router processes per network")
     ap.add_argument("--networks", default=",".join(NETWORKS))
+    ap.add_argument("--modes", default="free-running,lockstep")
     ap.add_argument("--out", default="benchmarks/results/scale.json")
     args = ap.parse_args()
     os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 50))
@@ -59,23 +63,28 @@ def main() -> int:
                    check=True, capture_output=True, env=dict(os.environ, PYTHONPATH=str(REPO)))
     policy = f"dgn:{work / 'general9' / 'best'}"
     runs = []
-    for name in args.networks.split(","):
-        topology = name if name == "dgn20" else str(ZOO / f"{name}.graphml")
-        n = load_topology(topology, largest_component=True).n_routers
-        r = one_run(math.ceil(n / args.processes), args.seconds, work, topology=topology, packets=2 * n,
-                    policy=policy, swap_to=None)
-        r["topology"] = name
-        print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
-        runs.append(r)
-    under = [r for r in runs if r["decision_latency_ms"]["p99"] < TARGET_P99_MS]
+    for mode in args.modes.split(","):
+        for name in args.networks.split(","):
+            topology = name if name == "dgn20" else str(ZOO / f"{name}.graphml")
+            n = load_topology(topology, largest_component=True).n_routers
+            r = one_run(math.ceil(n / args.processes), args.seconds, work, topology=topology, packets=2 * n,
+                        policy=policy, swap_to=None, mode=mode)
+            r["topology"] = name
+            print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
+            runs.append(r)
+    largest = {}
+    for mode in args.modes.split(","):
+        under = [r for r in runs if r["mode"] == mode and r["decision_latency_ms"]["p99"] < TARGET_P99_MS]
+        largest[mode] = max(under, key=lambda r: r["routers"])["topology"] if under else None
     result = {
         "command": f"python benchmarks/bench_scale.py --seconds {args.seconds:g} --processes {args.processes}"
-                   + (f" --networks {args.networks}" if args.networks != ",".join(NETWORKS) else ""),
-        "setup": f"Topology Zoo networks (largest connected part), 2 packets per router, free-running (1 ms timers), "
-                 f"routers in {args.processes} processes, one policy node, recorder on; 2-core machine",
+                   + (f" --networks {args.networks}" if args.networks != ",".join(NETWORKS) else "")
+                   + (f" --modes {args.modes}" if args.modes != "free-running,lockstep" else ""),
+        "setup": f"Topology Zoo networks (largest connected part), 2 packets per router, free-running (1 ms timers) "
+                 f"and lockstep, routers in {args.processes} processes, one policy node, recorder on; 2-core machine",
         "policy_trained_with": "dgn-routing train " + " ".join(train_args) + " --out RUN (then RUN/best)",
         "target_decision_p99_ms": TARGET_P99_MS,
-        "largest_network_under_target": max(under, key=lambda r: r["routers"])["topology"] if under else None,
+        "largest_network_under_target": largest,
         "runs": runs,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -399,12 +399,12 @@ def _fuzz(run, seed, count, done):
         "exchange": node.create_publisher(RouterExchange, exchange_topic(3), RELIABLE),
         "tick": node.create_publisher(Tick, "/dgn/tick", RELIABLE),
         "reports": node.create_publisher(TickReport, "/dgn/reports", RELIABLE),
-        "response": node.create_publisher(InferenceResponse, "/dgn/inference/response", ANSWERS),
+        "response": node.create_publisher(InferenceResponse, "/dgn/router_3/actions", ANSWERS),
         "request": node.create_publisher(InferenceRequest, "/dgn/inference/request", RELIABLE),
     }
     # every subscriber that should see them is matched first (volatile topics drop messages
     # published before a reader is matched)
-    want = {"exchange": 3, "tick": 21, "reports": 2, "response": 21, "request": 1}
+    want = {"exchange": 3, "tick": 21, "reports": 2, "response": 2, "request": 1}
     end = time.time() + 15
     while any(pubs[k].get_subscription_count() < n for k, n in want.items()) and time.time() < end:
         time.sleep(0.05)
@@ -477,7 +477,7 @@ def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
     droppers = {int(line.split("[router_")[1].split("]")[0]) for line in routers.splitlines()
                 if "dropped a bad message on /dgn/router_3/exchange" in line}
     assert droppers == topo_nbrs  # every neighbour of router 3 (and only they) saw and dropped them
-    assert "dropped a bad message on /dgn/tick" in routers and "/dgn/inference/response" in routers
+    assert "dropped a bad message on /dgn/tick" in routers and "on /dgn/router_3/actions" in routers
     assert "dropped a bad message on /dgn/inference/request" in logs["policy_0.log"]
     assert "dropped a bad message on /dgn/reports" in logs["clock.log"]
 

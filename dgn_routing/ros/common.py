@@ -13,14 +13,13 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "TOPIC_RESPONSE", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
+__all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "exchange_topic", "RELIABLE", "LATCHED", "spin", "BadMessageLog",
            "init_ros", "ANSWERS", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
 TOPIC_REQUEST = "/dgn/inference/request"
-TOPIC_RESPONSE = "/dgn/inference/response"
 TOPIC_WEIGHTS = "/dgn/weights"
 TOPIC_FAULTS = "/dgn/faults"
 TOPIC_FAULT_REQUEST = "/dgn/fault_request"
@@ -30,6 +29,12 @@ SERVICE_SWAP = "/dgn/swap_policy"
 
 def exchange_topic(router: int) -> str:
     return f"/dgn/router_{router}/exchange"
+
+
+def response_topic(router: int) -> str:
+    """A router's policy answers: its own topic, so a router decodes only its own (one
+    shared topic made every router decode every router's answers: n^2 a tick)."""
+    return f"/dgn/router_{router}/actions"
 
 
 # Lockstep messages must not be lost or dropped by a shallow history: reliable, deep.

@@ -36,7 +36,7 @@ from rclpy.node import Node
 from ..checkpoint import CheckpointError, atomic_write_files, checkpoint_from_bytes, checkpoint_paths
 from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
-from .common import ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_RESPONSE, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin, subscribe
+from .common import ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_WEIGHTS, response_topic, BadMessageLog, init_ros, spin, subscribe
 from .convert import SCHEMA_VERSION, BadMessage, check_version, request_table
 from .params import config_from_args, guarded, load_network_params
 
@@ -68,7 +68,9 @@ class PolicyNode(Node):
         self.version = 1
         self.bad = BadMessageLog(self.get_logger())
         self.queue: list[InferenceRequest] = []
-        self.pub = self.create_publisher(InferenceResponse, TOPIC_RESPONSE, ANSWERS)
+        # one answers topic per router (created now: matched before the first request)
+        self.pubs = [self.create_publisher(InferenceResponse, response_topic(r), ANSWERS)
+                     for r in range(topology.n_routers)]
         subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad)
         self.weights_pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
         subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad)
@@ -155,8 +157,11 @@ class PolicyNode(Node):
             self._respond(msg, actions[i, : t.n_own].tobytes())
 
     def _respond(self, msg: InferenceRequest, actions: bytes, error: str = "") -> None:
+        router = getattr(msg, "router", -1)
+        if not 0 <= router < len(self.pubs):  # no such router: nobody to answer (counted as bad already)
+            return
         self.answered += 1
-        self.pub.publish(InferenceResponse(schema_version=SCHEMA_VERSION, request_id=msg.request_id, router=msg.router,
+        self.pubs[router].publish(InferenceResponse(schema_version=SCHEMA_VERSION, request_id=msg.request_id, router=msg.router,
                                            tick=msg.tick, actions=actions, policy_name=self.policy_name,
                                            policy_version=self.version, policy_sha256=self.sha, error=error))
 

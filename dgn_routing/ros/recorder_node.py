@@ -21,7 +21,7 @@ from .common import (
     RELIABLE,
     TOPIC_FAULTS,
     TOPIC_REPORTS,
-    TOPIC_RESPONSE,
+    response_topic,
     TOPIC_TICK,
     TOPIC_WEIGHTS,
     init_ros,
@@ -29,12 +29,16 @@ from .common import (
 )
 from .params import config_from_args, guarded, load_network_params
 
-__all__ = ["RecorderNode", "DEFAULT_TOPICS", "typestore", "main"]
+__all__ = ["RecorderNode", "DEFAULT_TOPICS", "default_topics", "typestore", "main"]
 
 DEFAULT_TOPICS = {
-    TOPIC_TICK: "Tick", TOPIC_REPORTS: "TickReport", TOPIC_RESPONSE: "InferenceResponse",
-    TOPIC_WEIGHTS: "WeightsBroadcast", TOPIC_FAULTS: "FaultEvent",
+    TOPIC_TICK: "Tick", TOPIC_REPORTS: "TickReport", TOPIC_WEIGHTS: "WeightsBroadcast", TOPIC_FAULTS: "FaultEvent",
 }
+
+
+def default_topics(n_routers: int) -> dict[str, str]:
+    """The default topics and every router's policy answers."""
+    return {**DEFAULT_TOPICS, **{response_topic(r): "InferenceResponse" for r in range(n_routers)}}
 
 
 def msg_dir() -> Path:
@@ -76,7 +80,7 @@ class RecorderNode(Node):
         for topic, name in topics.items():
             self.connections[topic] = self.writer.add_connection(topic, f"dgn_routing_msgs/msg/{name}",
                                                                  typestore=self.store)
-            qos = LATCHED if topic == TOPIC_WEIGHTS else ANSWERS if topic == TOPIC_RESPONSE else RELIABLE
+            qos = LATCHED if topic == TOPIC_WEIGHTS else ANSWERS if name == "InferenceResponse" else RELIABLE
             self.create_subscription(getattr(msgs, name), topic, self._callback(topic), qos, raw=True)
 
     def _callback(self, topic: str):
@@ -104,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         print("no --out and no record in the config", file=sys.stderr)
         return 2
     init_ros(ros_args)
-    node = RecorderNode(out, DEFAULT_TOPICS)
+    node = RecorderNode(out, default_topics(params.validate().n_routers))
     try:
         spin([node], until=lambda: False)
     finally:

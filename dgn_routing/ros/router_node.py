@@ -30,7 +30,7 @@ from .common import (
     TOPIC_FAULTS,
     TOPIC_REPORTS,
     TOPIC_REQUEST,
-    TOPIC_RESPONSE,
+    response_topic,
     TOPIC_TICK,
     TOPIC_TRANSITIONS,
     BadMessageLog,
@@ -77,7 +77,7 @@ class RouterNode(Node):
         self.joined = False
         if self.use_policy:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
-            subscribe(self, InferenceResponse, TOPIC_RESPONSE, self._on_response, ANSWERS, self.bad)
+            subscribe(self, InferenceResponse, response_topic(router), self._on_response, ANSWERS, self.bad)
         if params.trainer:
             self.transition_pub = self.create_publisher(Transition, TOPIC_TRANSITIONS, RELIABLE)
         self.inbox: dict[tuple[int, int], dict[int, dict]] = {}
@@ -119,7 +119,7 @@ class RouterNode(Node):
         if self.params.trainer and self.transition_pub.get_subscription_count() < 1:
             return False
         if self.use_policy and (self.req_pub.get_subscription_count() < self.params.policy_nodes
-                                or self.count_publishers(TOPIC_RESPONSE) < self.params.policy_nodes):
+                                or self.count_publishers(response_topic(self.router)) < self.params.policy_nodes):
             return False
         return True
 
