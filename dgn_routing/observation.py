@@ -178,11 +178,11 @@ def _neighbourhoods_bitmask(node: np.ndarray, topology: Topology, k: int) -> tup
     bucket[:-1] = lo.astype(np.uint64) | (hi.astype(np.uint64) << np.uint64(32))
     bucket[-1] = 0  # padding router: empty
     rows = np.where(topology.closed_nbhd >= 0, np.arange(b)[:, None, None] * r + topology.closed_nbhd, b * r)
-    gathered = bucket[rows]  # (B, R, 1 + D)
+    gathered = np.take(bucket, rows)  # (B, R, 1 + D)
     near = gathered[:, :, 0].copy()
     for j in range(1, gathered.shape[2]):
         near |= gathered[:, :, j]
-    m = near.reshape(-1)[key].reshape(b, p) & ~_BIT[:p][None, :]
+    m = np.take(near, key).reshape(b, p) & ~_BIT[:p][None, :]
     found = []
     for _ in range(k):  # k lowest set bits, one per pass
         low = m & (~m + np.uint64(1))
@@ -252,15 +252,14 @@ class Observer:
         n_links = self.topology.n_links
         load_ext = np.concatenate([sim.load, np.zeros((b, 1))], axis=1)
         # load leaving each link in the coming step: packets one step from the end, and ghosts
-        ending = sim.remaining == 1
-        eb, ep = np.nonzero(ending)
-        releasing = np.bincount(eb * (n_links + 1) + sim.link[eb, ep], weights=sim.size[eb, ep],
+        ending = np.flatnonzero(sim.remaining == 1)
+        releasing = np.bincount((ending // p) * (n_links + 1) + np.take(sim.link, ending), weights=np.take(sim.size, ending),
                                 minlength=b * (n_links + 1)).astype(np.float64, copy=False).reshape(b, n_links + 1)
         releasing[:, :n_links] += sim.ghost_release(sim.t + 1)
         flat_node = (np.arange(b)[:, None] * r + node).reshape(-1)
         # per router first (B, R, Dt), then one row per packet
-        slot_load = np.take(load_ext[:, self._link_of].reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
-        slot_rel = np.take(releasing[:, self._link_of].reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
+        slot_load = np.take(np.take(load_ext, self._link_of, axis=1).reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
+        slot_rel = np.take(np.take(releasing, self._link_of, axis=1).reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
         dt = slot_load.shape[2]
         end = OWN_FEATURES + SLOT_FEATURES * dt
         feats[:, :, OWN_FEATURES + 1 : end : SLOT_FEATURES] = slot_load * (1.0 / self.capacity)
@@ -268,8 +267,8 @@ class Observer:
         nb, nb_mask = neighbourhoods(node, self.topology, self.spec.neighbours)
         if dt < self.spec.max_degree:
             slot_load = np.pad(slot_load, ((0, 0), (0, 0), (0, self.spec.max_degree - dt)))
-        degree = self.topology.degree[node]
-        action_mask = self._allowed[node]  # stay, then one action per (usable) link
+        degree = np.take(self.topology.degree, node)
+        action_mask = np.take(self._allowed, node, axis=0)  # stay, then one action per (usable) link
         return Observation(feats, nb, nb_mask, action_mask, node, target, in_transit, sim.size, slot_load, degree)
 
 

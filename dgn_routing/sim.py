@@ -143,8 +143,11 @@ class BatchedRoutingSim:
         self.batch = int(batch)
         self.seed = seed
         self._lengths = topology.lengths
-        self._link_of = topology.link_of
-        self._nbr_of = topology.nbr_of
+        # flat (router * max_degree + slot) tables: np.take on flat indices is several times
+        # faster than NumPy's fancy indexing with two index arrays
+        self._max_degree = topology.link_of.shape[1]
+        self._link_of = np.ascontiguousarray(topology.link_of).reshape(-1)
+        self._nbr_of = np.ascontiguousarray(topology.nbr_of).reshape(-1)
         self._degree = topology.degree
         # Ring of ghost releases, indexed by (release step) % ring: a packet credited at
         # dispatch or dropped on a link leaves its load there until its transit would end.
@@ -181,21 +184,22 @@ class BatchedRoutingSim:
 
     def _inject(self, slots: np.ndarray) -> None:
         """Fill the slots with new packets born now (one draw per slot, in (b, p) order)."""
-        bi, pi = np.nonzero(slots)  # row-major, so draws go in (b, p) order
-        n = bi.size
+        flat = np.flatnonzero(slots)  # row-major, so draws go in (b, p) order
+        n = flat.size
         if n == 0:
             return
         r = self.topology.n_routers
-        self.node[bi, pi] = self.rng.integers(0, r, n)
-        self.target[bi, pi] = self.rng.integers(0, r, n)
-        self.size[bi, pi] = self.rng.random(n)
-        self.born[bi, pi] = self.t
-        self.remaining[bi, pi] = 0
-        self.link[bi, pi] = -1
-        self.hops[bi, pi] = 0
+        bi = flat // slots.shape[1]
+        np.put(self.node, flat, self.rng.integers(0, r, n))
+        np.put(self.target, flat, self.rng.integers(0, r, n))
+        np.put(self.size, flat, self.rng.random(n))
+        np.put(self.born, flat, self.t)
+        np.put(self.remaining, flat, 0)
+        np.put(self.link, flat, -1)
+        np.put(self.hops, flat, 0)
         # serial numbers: the k-th packet ever injected into network b has id k
         per_net = np.bincount(bi, minlength=self.batch)
-        self.packet_id[bi, pi] = self.injected[bi] + np.arange(n) - (np.cumsum(per_net) - per_net)[bi]
+        np.put(self.packet_id, flat, self.injected[bi] + np.arange(n) - (np.cumsum(per_net) - per_net)[bi])
         self.injected += per_net
 
     def ghost_release(self, step: int) -> np.ndarray:
@@ -268,33 +272,34 @@ class BatchedRoutingSim:
 
         # 2. decisions of packets that were at a router when the step began
         acting = ~moving & ~delivered & (actions > 0)
-        ci, cp = np.nonzero(acting)
-        a = actions[ci, cp] - 1
-        here = self.node[ci, cp]
-        bad = a >= self._degree[here]
+        claimer = np.flatnonzero(acting)  # (network * P + packet), row-major: index order
+        ci = claimer // p
+        a = np.take(actions, claimer) - 1
+        here = np.take(self.node, claimer)
+        bad = a >= np.take(self._degree, here)
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
             raise ValueError(
-                f"action {int(a[k]) + 1} for packet {int(cp[k])} of network {int(ci[k])} at router "
+                f"action {int(a[k]) + 1} for packet {int(claimer[k] % p)} of network {int(ci[k])} at router "
                 f"{int(here[k])}, which has {int(self._degree[here[k]])} links"
             )
-        claim_links = self._link_of[here, a]
-        ok = self._settle(arrived, acting, ci, cp, claim_links)
+        slot = here * self._max_degree + a
+        claim_links = np.take(self._link_of, slot)
+        ok = self._settle(arrived, acting, ci, claimer, claim_links)
         self.link[arrived] = -1
 
         # admitted packets enter their links; refused ones stay and are penalised
-        ab, ap, al = ci[ok], cp[ok], claim_links[ok]
-        length = self._lengths[al]
-        self.node[ab, ap] = self._nbr_of[here[ok], a[ok]]
-        self.remaining[ab, ap] = length
-        self.link[ab, ap] = al
-        self.hops[ab, ap] += 1
+        admitted, al = claimer[ok], claim_links[ok]
+        np.put(self.node, admitted, np.take(self._nbr_of, slot[ok]))
+        np.put(self.remaining, admitted, np.take(self._lengths, al))
+        np.put(self.link, admitted, al)
+        self.hops.reshape(-1)[admitted] += 1  # (a packet claims at most once)
         blocked = np.zeros((b, p), bool)
-        blocked[ci[~ok], cp[~ok]] = True
+        np.put(blocked, claimer[~ok], True)
         self.stats.attempts += np.bincount(ci, minlength=b)
         if sc.arrival == "dispatch":
-            last = self.node[ab, ap] == self.target[ab, ap]
-            delivered[ab[last], ap[last]] = True
+            last = np.take(self.node, admitted) == np.take(self.target, admitted)
+            np.put(delivered, admitted[last], True)
 
         rewards[blocked] = sc.reward_blocked
         rewards[delivered] = sc.reward_delivered
@@ -323,18 +328,19 @@ class BatchedRoutingSim:
         # 4. replacement; a finished packet still on a link leaves its load there as a
         # ghost until its transit would have ended
         done = delivered | dropped
-        gb, gp = np.nonzero(done & (self.remaining > 0))
-        if gb.size:
-            release = (t + self.remaining[gb, gp]) % self._ring
-            gl = self.link[gb, gp]
-            np.add.at(self._ghost_load, (release, gb, gl), self.size[gb, gp])
+        ghosts = np.flatnonzero(done & (self.remaining > 0))
+        if ghosts.size:
+            gb = ghosts // p
+            release = (t + np.take(self.remaining, ghosts)) % self._ring
+            gl = np.take(self.link, ghosts)
+            np.add.at(self._ghost_load, (release, gb, gl), np.take(self.size, ghosts))
             np.add.at(self._ghost_count, (release, gb, gl), 1)
         self.remaining[done] = 0
         self._inject(done)
         return StepResult(rewards, delivered, dropped, blocked, delays)
 
     def _settle(
-        self, arrived: np.ndarray, acting: np.ndarray, ci: np.ndarray, cp: np.ndarray, claim_links: np.ndarray
+        self, arrived: np.ndarray, acting: np.ndarray, ci: np.ndarray, claimer: np.ndarray, claim_links: np.ndarray
     ) -> np.ndarray:
         """Apply this step's link events exactly as the original's single loop over packets
         in index order would: an arriving packet releases its link when its turn comes, so
@@ -349,12 +355,12 @@ class BatchedRoutingSim:
         n_links = self.topology.n_links
         b, p = arrived.shape
         event_link = np.where(arrived, self.link, -1)
-        event_link[ci, cp] = claim_links
-        ei, ep = np.nonzero(event_link >= 0)  # row-major: per network in index order
-        sizes = self.size[ei, ep]
-        is_claim = acting[ei, ep]
+        np.put(event_link, claimer, claim_links)
+        events = np.flatnonzero(event_link >= 0)  # row-major: per network in index order
+        sizes = np.take(self.size, events)
+        is_claim = np.take(acting, events)
         delta = np.where(is_claim, sizes, -sizes)
-        group = ei * n_links + event_link[ei, ep]
+        group = (events // p) * n_links + np.take(event_link, events)
         flat_load = self.load.reshape(-1)
         flat_count = self.count.reshape(-1)
         size_total = b * n_links
@@ -390,5 +396,5 @@ class BatchedRoutingSim:
         flat_count += np.bincount(group[ok & is_claim], minlength=size_total)
         flat_count -= np.bincount(group[~is_claim], minlength=size_total)
         flat_load[flat_count == 0] = 0.0  # no float residue on an empty link
-        # claims in (ci, cp) order are the same row-major order as the events' claims
+        # claims in claimer order are the same row-major order as the events' claims
         return ok[is_claim]
