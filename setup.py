@@ -25,7 +25,7 @@ setup(
     ],
     python_requires=">=3.11",
     install_requires=[
-        "numpy>=1.26",
+        "numpy>=2.0",  # np.bitwise_count
         "networkx>=3.2",
         "pyyaml>=6.0",
         "matplotlib>=3.8",

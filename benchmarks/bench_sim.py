@@ -29,7 +29,7 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/sim.json")
     ap.add_argument("--min-seconds", type=float, default=1.0)
     ap.add_argument("--packets", default="20,40,60")
-    ap.add_argument("--batches", default="1,4,16,64,256,1024")
+    ap.add_argument("--batches", default="1,4,16,64,128,256,512,1024")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the best of each is kept")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):

@@ -190,8 +190,8 @@ def _neighbourhoods_bitmask(node: np.ndarray, topology: Topology, k: int) -> tup
         m ^= low
     lows = np.stack(found, axis=2)
     mask = lows != 0
-    # a power of two 2**i as float64 has exponent field 1023 + i: read i from the bits
-    nb = (lows.astype(np.float64).view(np.int64) >> 52) - 1023
+    # the index i of a power of two 2**i: the set bits of 2**i - 1 (NumPy's popcount)
+    nb = np.bitwise_count(lows - np.uint64(1)).astype(np.int64)
     nb[~mask] = 0
     return nb, mask
 
