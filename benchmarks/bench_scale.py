@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_ros import one_run  # noqa: E402
 
 ZOO = REPO.parent / "shared" / "topologies" / "topology-zoo"
-NETWORKS = ["dgn20", "BeyondTheNetwork", "Interoute", "GtsCe", "Cogentco"]  # 20, 53, 110, 149, 197 routers
+NETWORKS = ["dgn20", "Arpanet19728", "Geant2010", "BeyondTheNetwork", "Interoute", "GtsCe", "Cogentco"]  # 20..197 routers
 TARGET_P99_MS = 100.0
 
 
