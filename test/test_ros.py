@@ -667,7 +667,9 @@ def test_trainer_killed_respawned_resumes_from_its_last_checkpoint(tmp_path):
     assert [g["generation"] for g in gens] == list(range(1, len(gens) + 1)) and len(gens) >= 2  # it went on
     assert [g["version"] for g in gens] == list(range(2, 2 + len(gens)))
     totals = analyze_recording(tmp_path / "bag")["totals"]
-    assert [w["version"] for w in totals["weights_broadcasts"]] == [g["version"] for g in gens]
+    recorded = [w["version"] for w in totals["weights_broadcasts"]]
+    # (a generation due on the last tick may be broadcast after the recorder has stopped)
+    assert recorded == [g["version"] for g in gens][: len(recorded)] and len(recorded) >= len(gens) - 1
     _, reports = recorded_ended(tmp_path / "bag")
     used = {(r.policy_name, r.policy_version) for r in reports if r.decisions and not r.fallback}
     assert ("trainer:gen2", 3) in used  # the resumed trainer's first generation went into use
