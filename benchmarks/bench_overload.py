@@ -15,14 +15,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_ros import isolated_ros_workdir  # noqa: E402
 
 
 def rss_mb(pid: int) -> float:
@@ -54,10 +55,7 @@ def main() -> int:
     ap.add_argument("--packets", type=int, default=60)
     ap.add_argument("--out", default="benchmarks/results/overload.json")
     args = ap.parse_args()
-    os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 50))
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    work = Path(tempfile.mkdtemp(prefix="bench_overload_"))
-    os.environ.setdefault("ROS_LOG_DIR", str(work / "ros_logs"))
+    work = isolated_ros_workdir("bench_overload_", 100)
     from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams

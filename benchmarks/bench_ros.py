@@ -84,6 +84,17 @@ def round_trip_floor(count: int = 300) -> dict:
             "count": int(t.size)}
 
 
+def isolated_ros_workdir(prefix: str, domain_base: int) -> Path:
+    """A temporary work folder, and ROS settings (unless given) so that parallel runs never
+    hear each other: a domain id from ``domain_base`` and the pid, discovery on this host
+    only, logs in the work folder."""
+    os.environ.setdefault("ROS_DOMAIN_ID", str(domain_base + os.getpid() % 50))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    work = Path(tempfile.mkdtemp(prefix=prefix))
+    os.environ.setdefault("ROS_LOG_DIR", str(work / "ros_logs"))
+    return work
+
+
 def proc_stats(pid: int) -> dict:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
@@ -201,10 +212,7 @@ def main() -> int:
     ap.add_argument("--groups", default="1,5,20")
     ap.add_argument("--out", default="benchmarks/results/ros.json")
     args = ap.parse_args()
-    os.environ.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 50))
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    work = Path(tempfile.mkdtemp(prefix="bench_ros_"))
-    os.environ.setdefault("ROS_LOG_DIR", str(work / "ros_logs"))
+    work = isolated_ros_workdir("bench_ros_", 150)
     floor = round_trip_floor()
     print("raw rclpy round trip:", floor, flush=True)
     runs = []

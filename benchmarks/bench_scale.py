@@ -29,14 +29,13 @@ import math
 import os
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_ros import one_run  # noqa: E402
+from bench_ros import isolated_ros_workdir, one_run  # noqa: E402
 
 ZOO = REPO.parent / "shared" / "topologies" / "topology-zoo"
 NETWORKS = ["dgn20", "Arpanet19728", "Geant2010", "BeyondTheNetwork", "Interoute", "GtsCe", "Cogentco"]  # 20..197 routers
@@ -51,10 +50,7 @@ def main() -> int:
     ap.add_argument("--modes", default="free-running,lockstep")
     ap.add_argument("--out", default="benchmarks/results/scale.json")
     args = ap.parse_args()
-    os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 50))
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    work = Path(tempfile.mkdtemp(prefix="bench_scale_"))
-    os.environ.setdefault("ROS_LOG_DIR", str(work / "ros_logs"))
+    work = isolated_ros_workdir("bench_scale_", 100)
     from dgn_routing.topology import load_topology
 
     train_args = ["--algo", "dgn", "--topology", "mix:12-60", "--max-degree", "9", "--packets", "60", "--slot-head",

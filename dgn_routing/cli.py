@@ -366,14 +366,9 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from .ros.launch import launch
     from .ros.params import load_network_params
 
-    from .ros.launch import parse_routers
-
     params = load_network_params(args.config, ticks=args.ticks, policy=args.policy, record=args.record)
-    routers = parse_routers(args.routers, params.validate().n_routers) if args.routers else None
-    if args.routers_only and routers is None:
-        raise ConfigError("--routers-only needs --routers: the routers this host runs")
     run = launch(params, duration=args.duration, workdir=Path(args.workdir) if args.workdir else None,
-                 routers=routers, routers_only=args.routers_only)
+                 routers=args.routers, routers_only=args.routers_only)
     failed = {n: p.returncode for n, p in run.procs.items() if p.returncode not in (0, -15)}
     print(f"stopped {len(run.procs)} processes; logs in {run.workdir}" + (f"; exit codes {failed}" if failed else ""))
     return 0

@@ -79,6 +79,17 @@ class Launch:
                 else:
                     self.exited.add(n)
 
+    def wait(self, running, on_started, duration: float | None, t0: float) -> None:
+        """Call ``on_started(self)`` in a thread, then watch the processes while
+        ``running()`` and ``duration`` seconds since ``t0`` have not passed."""
+        if on_started is not None:
+            threading.Thread(target=on_started, args=(self,), daemon=True).start()
+        while running():
+            if duration is not None and time.time() - t0 > duration:
+                break
+            self.watch()
+            time.sleep(0.1)
+
     def _relay(self, proc: subprocess.Popen) -> None:
         for line in proc.stdout:
             self.lines.append(line.rstrip())
@@ -130,14 +141,16 @@ def parse_routers(spec: str, n_routers: int) -> list[int]:
 
 
 def launch(params: NetworkParams, duration: float | None = None, workdir: Path | None = None,
-           quiet: bool = False, on_started=None, routers: list[int] | None = None,
+           quiet: bool = False, on_started=None, routers: str | None = None,
            routers_only: bool = False) -> Launch:
     """Run the network until the clock's last tick, ``duration`` seconds, or Ctrl-C.
     ``on_started(run)`` is called (in another thread) once every process is started.
-    ``routers``: the routers this host runs (default all); ``routers_only``: a worker
-    host, which runs until its routers end on the clock's stop tick."""
+    ``routers``: the routers this host runs, e.g. ``"0-9,15"`` (default all);
+    ``routers_only``: a worker host, which runs until its routers end on the clock's stop tick."""
     topo = params.validate()
-    routers = list(range(topo.n_routers)) if routers is None else routers
+    if routers_only and routers is None:
+        raise ConfigError("--routers-only needs --routers: the routers this host runs")
+    routers = list(range(topo.n_routers)) if routers is None else parse_routers(routers, topo.n_routers)
     workdir = Path(workdir or tempfile.mkdtemp(prefix="dgn_launch_"))
     workdir.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("ROS_LOG_DIR", str(workdir / "ros_logs"))
@@ -152,14 +165,8 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
         for group in router_groups(routers, params.routers_per_process):
             run.start(f"routers_{group[0]}-{group[-1]}", "dgn_routing.ros.router_node",
                       "--routers", ",".join(map(str, group)))
-        if routers_only:
-            if on_started is not None:
-                threading.Thread(target=on_started, args=(run,), daemon=True).start()
-            while any(p.poll() is None for p in run.procs.values()):
-                if duration is not None and time.time() - t0 > duration:
-                    break
-                run.watch()
-                time.sleep(0.1)
+        if routers_only:  # a worker host: until its routers end on the stop tick
+            run.wait(lambda: any(p.poll() is None for p in run.procs.values()), on_started, duration, t0)
             return run
         if params.trainer:
             run.start("trainer", "dgn_routing.ros.trainer_node", "--out",
@@ -167,13 +174,7 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
         if params.record:
             run.start("recorder", "dgn_routing.ros.recorder_node", "--out", str(params.record))
         clock = run.start("clock", "dgn_routing.ros.clock_node", echo=not quiet)
-        if on_started is not None:
-            threading.Thread(target=on_started, args=(run,), daemon=True).start()
-        while clock.poll() is None:
-            if duration is not None and time.time() - t0 > duration:
-                break
-            run.watch()
-            time.sleep(0.1)
+        run.wait(lambda: clock.poll() is None, on_started, duration, t0)
         # the routers stop on the clock's stop tick; give them a moment, then stop the rest
         end = time.time() + 3.0
         while time.time() < end and any(p.poll() is None for n, p in run.procs.items() if n.startswith("routers")):

@@ -171,10 +171,7 @@ class RouterNode(Node):
         as a restarted router would, announcing itself, rather than stay out for good."""
         self.get_logger().warning(f"tick {tick}: the clock counts this router as down although it runs; "
                                   "dropping its state and rejoining")
-        if self.deadline_timer is not None:
-            self.deadline_timer.cancel()
-            self.destroy_timer(self.deadline_timer)
-            self.deadline_timer = None
+        self._cancel_deadline()
         self.core = self._new_core()
         self.inbox, self.ticks, self.lost = {}, {}, []
         self.waiting_for, self.pending_request, self.table, self.tick = 0, None, None, 0
@@ -361,11 +358,14 @@ class RouterNode(Node):
             self.get_logger().warning(f"tick {self.tick}: {problem}; shortest-path-with-bandwidth-limit "
                                       f"decides ({self.fallbacks} fallbacks so far)")
 
-    def _decided(self, actions, problem: str | None) -> None:
+    def _cancel_deadline(self) -> None:
         if self.deadline_timer is not None:
             self.deadline_timer.cancel()
             self.destroy_timer(self.deadline_timer)
             self.deadline_timer = None
+
+    def _decided(self, actions, problem: str | None) -> None:
+        self._cancel_deadline()
         self.pending_request = None
         self.latency_ms = (time.perf_counter() - self.request_t0) * 1000.0
         if actions is None:
