@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -200,17 +201,21 @@ class TrainerNode(Node):
                 "scenario": {"packets": self.params.packets, "arrival": self.params.arrival,
                              "neighbours": self.params.neighbours}}
         path = save_generation(self.out, self.generation, best.model, self.spec, meta)
-        weights, sidecar = checkpoint_paths(path)
-        data = weights.read_bytes()
-        self.pub.publish(WeightsBroadcast(schema_version=SCHEMA_VERSION, version=self.version, name=name,
-                                          sha256=hashlib.sha256(data).hexdigest(), sidecar_json=sidecar.read_text(),
-                                          safetensors=data))
+        # logged before it is broadcast: a kill right after the broadcast must not leave a
+        # generation in use that its log never recorded
         entry = {"generation": self.generation, "tick": self.last_tick, "version": self.version, **g.as_dict(),
                  "td_loss": float(np.mean(self.losses)) if self.losses else None, "replay_records": self.replay.size,
                  "updates_per_member": self.updates, "skipped_ticks": self.gaps}
         self.losses = []
         with self.log_path.open("a") as f:
             f.write(json.dumps(entry) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        weights, sidecar = checkpoint_paths(path)
+        data = weights.read_bytes()
+        self.pub.publish(WeightsBroadcast(schema_version=SCHEMA_VERSION, version=self.version, name=name,
+                                          sha256=hashlib.sha256(data).hexdigest(), sidecar_json=sidecar.read_text(),
+                                          safetensors=data))
         self.get_logger().info(f"generation {self.generation} at tick {self.last_tick}: best member {g.best}, "
                                f"broadcast as {name} v{self.version}")
 
