@@ -52,8 +52,11 @@ def test_sigkill_during_checkpoint_writes_always_leaves_a_whole_checkpoint(tmp_p
         time.sleep(float(rng.uniform(0.0, 0.3)))
         proc.send_signal(signal.SIGKILL)
         rest, _ = proc.communicate()
-        lines = [saved, *(line.split() for line in rest.splitlines())]
-        finished = max(int(x[1]) for x in lines if x and x[0] == "saved")
+        # Only whole lines count: the kill can land inside a print, leaving "saved" or
+        # "saved 1" of "saved 12" in the pipe without its newline.
+        whole = rest.split("\n")[:-1]
+        lines = [saved, *(line.split() for line in whole)]
+        finished = max(int(x[1]) for x in lines if len(x) == 2 and x[0] == "saved")
         path, model, spec, sidecar = resume_generation(out)  # validated: hash, shapes, finite
         assert finished <= int(sidecar["generation"]) <= finished + 1
         load_checkpoint(path)
