@@ -47,6 +47,11 @@ def assert_clean(run):
     assert not bad and len(run.killed) <= 1, (bad, run.killed)
 
 
+# Runs that a test acts on while they go (a swap, a kill, a fault, fuzzing) are paced: a
+# network of in-process routers can finish a few hundred ticks before a CLI call starts.
+PACE_MS = 40.0
+
+
 def wait_for_tick(run, n: int) -> bool:
     """Wait for the clock's status line of tick ``n``; False if the run ended first."""
     while not any(line.startswith(f"tick {n}:") for line in run.lines):
@@ -104,7 +109,8 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
-    params = NetworkParams(policy="dgn:dgn20", packets=40, ticks=400, routers_per_process=10,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+                           policy="dgn:dgn20", packets=40, ticks=400, routers_per_process=10,
                            record=str(tmp_path / "bag"), status_every=20)
     swap_result = []
 
@@ -144,7 +150,8 @@ def test_policy_node_paused_routers_fall_back_then_resume_dgn(tmp_path):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
-    params = NetworkParams(policy="dgn:dgn20", packets=20, ticks=160, routers_per_process=20, status_every=10,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+                           policy="dgn:dgn20", packets=20, ticks=160, routers_per_process=20, status_every=10,
                            policy_deadline_ms=300, record=str(tmp_path / "bag"))
 
     def pause_policy(run):
@@ -349,8 +356,8 @@ def _random_table(rng, spec):
 def test_trainer_learns_online_from_transitions_and_the_policy_node_swaps_its_weights(tmp_path):
     from dgn_routing.checkpoint import load_checkpoint
 
-    bag = run_network(tmp_path, "tr", policy="dgn:dgn20", routers_per_process=20, packets=30, ticks=200,
-                      trainer=True, trainer_episode_ticks=30, trainer_eval_steps=100,
+    bag = run_network(tmp_path, "tr", lockstep_tick_ms=PACE_MS, policy="dgn:dgn20", routers_per_process=20,
+                      packets=30, ticks=200, trainer=True, trainer_episode_ticks=30, trainer_eval_steps=100,
                       trainer_out=str(tmp_path / "trainer"))
     gens = [json.loads(x) for x in (tmp_path / "trainer" / "generations.jsonl").read_text().splitlines()]
     assert len(gens) >= 2
@@ -452,7 +459,8 @@ def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
     from dgn_routing.ros.params import NetworkParams
 
     ticks = 400
-    params = NetworkParams(policy="dgn:dgn20", packets=30, ticks=ticks, routers_per_process=5, seed=3,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+                           policy="dgn:dgn20", packets=30, ticks=ticks, routers_per_process=5, seed=3,
                            record=str(tmp_path / "bag"), status_every=10)
     sent: list = []
     errors: list = []
@@ -505,7 +513,8 @@ def test_link_cut_and_restore_live_routes_around_and_equals_the_protocol_run(tmp
     topo = load_topology("dgn20")
     cut = busiest_link(topo)
     a, b = (int(x) for x in topo.edges[cut])
-    params = NetworkParams(policy="shortest-bl", packets=40, ticks=260, routers_per_process=20, seed=5,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+                           policy="shortest-bl", packets=40, ticks=260, routers_per_process=20, seed=5,
                            record=str(tmp_path / "bag"), status_every=10)
     results = []
 
@@ -603,7 +612,8 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
-    params = NetworkParams(policy="dgn:dgn20", packets=40, ticks=500, routers_per_process=10, status_every=10,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+                           policy="dgn:dgn20", packets=40, ticks=500, routers_per_process=10, status_every=10,
                            respawn=True, record=str(tmp_path / "bag"))
     events = {}
 
@@ -646,7 +656,8 @@ def test_trainer_killed_respawned_resumes_from_its_last_checkpoint(tmp_path):
     from dgn_routing.ros.params import NetworkParams
 
     out = tmp_path / "trainer"
-    params = NetworkParams(policy="dgn:dgn20", packets=30, ticks=320, routers_per_process=20, status_every=10,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+                           policy="dgn:dgn20", packets=30, ticks=320, routers_per_process=20, status_every=10,
                            trainer=True, trainer_episode_ticks=40, trainer_eval_steps=60, trainer_out=str(out),
                            respawn=True, record=str(tmp_path / "bag"))
 

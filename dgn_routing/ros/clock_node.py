@@ -3,8 +3,10 @@
 It waits until every router says it is connected (a tick-0 report), sends tick 1 with the
 initial packets, and sends tick t + 1 once every router has reported tick t, with the
 replacements of the packets that ended in t drawn by :class:`TrafficSource` (the
-simulator's seeded draws in its order). It prints a status line every ``status_every``
-ticks and ends the run after ``ticks`` ticks (a stop tick), or on Ctrl-C.
+simulator's seeded draws in its order), and no sooner than ``lockstep_tick_ms`` after
+tick t started (a paced run, for watching it or acting on it live). It prints a status
+line every ``status_every`` ticks and ends the run after ``ticks`` ticks (a stop tick),
+or on Ctrl-C.
 
     python -m dgn_routing.ros.clock_node --config NET.yaml
 """
@@ -68,6 +70,8 @@ class ClockNode(Node):
         self.live: dict[int, object] = {}  # slot -> Packet msg of every packet in the network
         self.died_in_tick: set[int] = set()
         self.pending_up: set[int] = set()
+        self.paced = None  # (tick, packets, timer): lockstep_tick_ms holds the next tick back
+        self.tick_sent_at = 0.0
         if self.poisson and params.mode == "free-running":
             self.create_timer(params.tick_period_ms / 1000.0, self._free_poisson)
         self.create_timer(0.5, self._maybe_start)
@@ -132,6 +136,7 @@ class ClockNode(Node):
         self.down_routers -= self.pending_up
         self.pending_up = set()
         self.tick = t
+        self.tick_sent_at = time.perf_counter()
         for p in packets:
             self.live[p.slot] = p
         self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t, injected=[packet_msg(p) for p in packets],
@@ -163,7 +168,7 @@ class ClockNode(Node):
         self._complete_ticks()
 
     def _complete_ticks(self) -> None:
-        while not self.finished:
+        while not self.finished and self.paced is None:
             got = self.reports.get(self.tick, {})
             if not all(r in got for r in range(self.n) if r not in self.down_routers):
                 return
@@ -179,7 +184,20 @@ class ClockNode(Node):
                 self._status(t)
                 self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t + 1, stop=True))
                 return
-            self._send(t + 1, self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t, self._alive()))
+            packets = self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t, self._alive())
+            wait_s = self.params.lockstep_tick_ms / 1000.0 - (time.perf_counter() - self.tick_sent_at)
+            if wait_s > 0:  # a paced run: the next tick when its time comes
+                self.paced = (t + 1, packets, self.create_timer(wait_s, self._send_paced))
+                return
+            self._send(t + 1, packets)
+
+    def _send_paced(self) -> None:
+        t, packets, timer = self.paced
+        timer.cancel()
+        self.destroy_timer(timer)
+        self.paced = None
+        self._send(t, packets)
+        self._complete_ticks()
 
     def _arrivals(self, ended: list[int], t: int):
         """Poisson traffic: ended slots become free; arrivals beyond the free slots are

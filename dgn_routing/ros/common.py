@@ -81,8 +81,9 @@ def make_executor():
         return SingleThreadedExecutor()
 
 
-def spin(nodes, until=lambda: False, timeout: float = 0.05) -> None:
-    """Drive the nodes until ``until()`` or shutdown (Ctrl-C, SIGTERM)."""
+def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None) -> None:
+    """Drive the nodes until ``until()`` or shutdown (Ctrl-C, SIGTERM); ``after_callback()``
+    runs after each executor step (the routers' in-process deliveries)."""
     from rclpy._rclpy_pybind11 import RCLError
 
     ex = make_executor()
@@ -91,6 +92,8 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05) -> None:
     try:
         while rclpy.ok() and not until():
             ex.spin_once(timeout_sec=timeout)
+            if after_callback is not None:
+                after_callback()
     except (KeyboardInterrupt, ExternalShutdownException, RCLError):
         pass
     finally:

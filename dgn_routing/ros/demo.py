@@ -47,8 +47,10 @@ def run_demo(ticks: int, out: Path, routers_per_process: int = 5) -> str:
         shutil.rmtree(out)
     out.mkdir(parents=True)
     os.environ.setdefault("ROS_LOG_DIR", str(out / "ros_logs"))
+    # paced (30 ms a tick at least): the run takes long enough to watch, and the live swap
+    # (a CLI call, a second or two) lands near the same tick on a fast or a slow machine
     base = NetworkParams(packets=60, ticks=ticks, routers_per_process=routers_per_process,
-                         status_every=max(1, ticks // 20))
+                         status_every=max(1, ticks // 20), lockstep_tick_ms=30.0)
     swapped: list[str] = []
 
     def swap_half_way(run) -> None:

@@ -29,6 +29,7 @@ class NetworkParams:
     traffic: str = "replacement"  # replacement: an ended packet is replaced at once (the scenario's); poisson
     arrival_rate: float = 0.1  # poisson: new packets per router per tick; at most `packets` in the network
     tick_period_ms: float = 20.0  # free-running: each router's timer
+    lockstep_tick_ms: float = 0.0  # lockstep: at least this long between tick starts (0: as soon as all reported)
     policy: str = "dgn:dgn20"  # shortest-bl, or dgn:<name or checkpoint> served by the policy node
     policy_deadline_ms: float = 2000.0  # no answer in time: shortest-path-with-bandwidth-limit, said in the report
     policy_nodes: int = 1
@@ -67,6 +68,8 @@ class NetworkParams:
             raise ConfigError(f"traffic {self.traffic!r}: choose replacement or poisson")
         if self.arrival_rate < 0:
             raise ConfigError(f"arrival_rate must be >= 0, got {self.arrival_rate}")
+        if self.lockstep_tick_ms < 0:
+            raise ConfigError(f"lockstep_tick_ms must be >= 0, got {self.lockstep_tick_ms}")
         if self.policy_deadline_ms <= 0 or self.tick_period_ms <= 0:
             raise ConfigError("policy_deadline_ms and tick_period_ms must be > 0")
         self.scenario()

@@ -16,6 +16,8 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections import deque
+from dataclasses import replace
 
 import numpy as np
 from dgn_routing_msgs.msg import FaultEvent, InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport, Transition
@@ -43,7 +45,7 @@ from .common import (
 from .convert import BadMessage, check_version, exchange_msg, exchange_payload, packet_state, report_msg, request_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
-__all__ = ["RouterNode", "main"]
+__all__ = ["LocalExchange", "RouterNode", "main"]
 
 P_LINKS, P_OBS, P_RELAY, P_EVENTS, P_GRANTS, P_FORWARD = range(1, 7)
 assert len(PHASES) == 6
@@ -55,19 +57,63 @@ def network_spec(params: NetworkParams, topology) -> ObsSpec:
     return ObsSpec.for_topology(topology, neighbours=params.neighbours)
 
 
+class LocalExchange:
+    """Intra-process delivery between routers of one process (what rclcpp calls
+    intra-process communication, which rclpy lacks): a router hands its exchange payload to
+    a neighbour in the same process directly, and publishes on its DDS topic only while a
+    subscriber outside the process is matched (a neighbour in another process or on another
+    host, a recorder). The payload is what the neighbour would decode from the message, so
+    the rules see the same values either way.
+
+    Deliveries are queued and run by :meth:`drain` from the spin loop, after the callback
+    that made them, so a router's tick is never re-entered from inside itself."""
+
+    def __init__(self, routers) -> None:
+        self.routers = set(int(r) for r in routers)
+        self.nodes: dict[int, "RouterNode"] = {}
+        self.queue: deque = deque()
+        self.delivered = 0
+
+    def post(self, to: int, tick: int, phase: int, sender: int, payload: dict) -> None:
+        self.queue.append((to, tick, phase, sender, payload))
+
+    def drain(self) -> None:
+        while self.queue:
+            to, tick, phase, sender, payload = self.queue.popleft()
+            node = self.nodes.get(to)
+            if node is not None:
+                self.delivered += 1
+                node._on_local_exchange(tick, phase, sender, payload)
+
+
+def local_payload(phase: int, payload: dict) -> dict:
+    """The sender's payload as the receiver decodes it from the message (see
+    :func:`convert.exchange_payload`); forwarded packets are copies, as off the wire."""
+    if phase != P_FORWARD:
+        return payload
+    return {"packets": [(int(to), replace(p)) for p, to in zip(payload["packets"], payload["packet_to"])],
+            "ghosts": payload["ghosts"]}
+
+
 class RouterNode(Node):
-    def __init__(self, router: int, params: NetworkParams, topology, spec: ObsSpec, observer: Observer) -> None:
+    def __init__(self, router: int, params: NetworkParams, topology, spec: ObsSpec, observer: Observer,
+                 local: LocalExchange | None = None) -> None:
         super().__init__(f"router_{router}", start_parameter_services=False)
         self.router, self.params, self.topology, self.spec = router, params, topology, spec
         scenario = params.scenario().with_(neighbours=spec.neighbours)
         self._new_core = lambda: RouterCore(router, topology, scenario, spec, observer)
         self.core = self._new_core()
         self.neighbours = list(self.core.neighbours)
+        self.local = local if local is not None else LocalExchange([router])
+        self.local.nodes[router] = self
+        # neighbours in this process get payloads handed over; only the others are DDS peers
+        self.local_neighbours = [n for n in self.neighbours if n in self.local.routers]
+        self.remote_neighbours = [n for n in self.neighbours if n not in self.local.routers]
         self.use_policy = params.policy.startswith("dgn:")
         self.bad = BadMessageLog(self.get_logger())
         self.pub = self.create_publisher(RouterExchange, exchange_topic(router), RELIABLE)
         self.subs = [subscribe(self, RouterExchange, exchange_topic(n), self._on_exchange, RELIABLE, self.bad)
-                     for n in self.neighbours]
+                     for n in self.remote_neighbours]
         subscribe(self, Tick, TOPIC_TICK, self._on_tick, RELIABLE, self.bad)
         self.report_pub = self.create_publisher(TickReport, TOPIC_REPORTS, RELIABLE)
         from std_msgs.msg import Empty
@@ -108,8 +154,8 @@ class RouterNode(Node):
     # ------------------------------------------------------------------ readiness
 
     def matched(self) -> bool:
-        """Every neighbour's exchange topic, the clock, and the policy are connected."""
-        if self.pub.get_subscription_count() < len(self.neighbours):
+        """Every neighbour in another process, the clock, and the policy are connected."""
+        if self.pub.get_subscription_count() < len(self.remote_neighbours):
             return False
         if any(s.get_publisher_count() < 1 for s in self.subs):
             return False
@@ -215,9 +261,18 @@ class RouterNode(Node):
         except Exception as exc:  # noqa: BLE001 - a message must never take the node down
             self.bad.drop(sender, "exchange", f"{type(exc).__name__}: {exc}")
             return
-        if msg.tick <= self.done_tick:
+        self._received(int(msg.tick), int(msg.phase), sender, payload)
+
+    def _on_local_exchange(self, tick: int, phase: int, sender: int, payload: dict) -> None:
+        try:
+            self._received(tick, phase, sender, payload)
+        except Exception as exc:  # noqa: BLE001 - as a subscription's guard does for DDS messages
+            self.bad.drop(sender, "exchange (in-process)", f"{type(exc).__name__}: {exc}")
+
+    def _received(self, tick: int, phase: int, sender: int, payload: dict) -> None:
+        if tick <= self.done_tick:
             return  # a duplicate of a finished tick
-        self.inbox.setdefault((int(msg.tick), int(msg.phase)), {})[sender] = payload
+        self.inbox.setdefault((tick, phase), {})[sender] = payload
         self._advance()
 
     def _on_response(self, msg: InferenceResponse) -> None:
@@ -249,7 +304,12 @@ class RouterNode(Node):
         return None
 
     def _publish(self, phase: int, payload: dict) -> None:
-        self.pub.publish(exchange_msg(phase, self.tick, self.router, payload))
+        if self.local_neighbours:
+            local = local_payload(phase, payload)
+            for n in self.local_neighbours:
+                self.local.post(n, self.tick, phase, self.router, local)
+        if self.pub.get_subscription_count() > 0:  # a neighbour elsewhere, or a recorder of exchanges
+            self.pub.publish(exchange_msg(phase, self.tick, self.router, payload))
         self.waiting_for = phase
 
     def _advance(self) -> None:
@@ -391,8 +451,9 @@ def main(argv: list[str] | None = None) -> int:
     spec = network_spec(params, topo)
     observer = Observer(topo, spec, params.scenario().capacity, spec.neighbours)
     init_ros(ros_args)
-    nodes = [RouterNode(r, params, topo, spec, observer) for r in ids]
-    spin(nodes, until=lambda: all(n.stopped for n in nodes))
+    local = LocalExchange(ids)
+    nodes = [RouterNode(r, params, topo, spec, observer, local) for r in ids]
+    spin(nodes, until=lambda: all(n.stopped for n in nodes), after_callback=local.drain)
     return 0
 
 
