@@ -12,7 +12,7 @@ For routers grouped 1, 5 and 20 to a process, one run each (same traffic seed, p
 - CPU (cores used) and peak RSS of every process;
 - the floor: raw rclpy round trips between two processes in the same run.
 
-    python benchmarks/bench_ros.py [--seconds 20] [--groups 1,5,20]
+    python benchmarks/bench_ros.py [--seconds 20] [--groups 1,5,20] [--packets 40] [--out FILE]
 
 Writes benchmarks/results/ros.json.
 """
@@ -210,6 +210,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--groups", default="1,5,20")
+    ap.add_argument("--packets", type=int, default=40)
     ap.add_argument("--out", default="benchmarks/results/ros.json")
     args = ap.parse_args()
     work = isolated_ros_workdir("bench_ros_", 150)
@@ -217,12 +218,13 @@ def main() -> int:
     print("raw rclpy round trip:", floor, flush=True)
     runs = []
     for g in [int(x) for x in args.groups.split(",")]:
-        r = one_run(g, args.seconds, work)
+        r = one_run(g, args.seconds, work, packets=args.packets)
         print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
         runs.append(r)
     result = {
-        "command": f"python benchmarks/bench_ros.py --seconds {args.seconds:g} --groups {args.groups}",
-        "setup": "dgn20, 20 routers, 40 packets, free-running (1 ms timers: as fast as the protocol allows), "
+        "command": f"python benchmarks/bench_ros.py --seconds {args.seconds:g} --groups {args.groups}"
+                   + (f" --packets {args.packets} --out {args.out}" if args.packets != 40 else ""),
+        "setup": f"dgn20, 20 routers, {args.packets} packets, free-running (1 ms timers: as fast as the protocol allows), "
                  "policy dgn:dgn20 on one policy node, recorder on; 2-core machine",
         "targets": {"packet_hops_per_s": 2000, "decision_p99_ms": 20, "swap_ms": 500},
         "raw_rclpy_round_trip_two_processes": floor,

@@ -19,7 +19,7 @@ from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
 from test_faults import busiest_link
 
-SCHEMA = 2  # msg_schemas' SCHEMA_VERSION
+SCHEMA = 3  # msg_schemas' SCHEMA_VERSION
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -326,26 +326,36 @@ def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones
         spec = ObsSpec.for_topology(topo, neighbours=3)
         rng = np.random.default_rng(0)
         table = _random_table(rng, spec)
-        node._on_request(request_msg(table, 7, 3, 1))
-        bad = InferenceRequest(schema_version=SCHEMA, obs_version=1, request_id=8, n_rows=2, n_own=1, n_features=5,
-                               n_neighbours=3, n_actions=4)
+        other = _random_table(rng, spec, rows=7)
+        node._on_request(request_msg([(3, table)], 7, 3, 1))
+        node._on_request(request_msg([(5, other), (9, table)], 9, 5, 1))  # two routers of one process
+        bad = InferenceRequest(schema_version=SCHEMA, obs_version=1, request_id=8, routers=[1], rows=[2], own=[1],
+                               n_features=5, n_neighbours=3, n_actions=4)
         node._on_request(bad)
+        out_of_table = request_msg([(3, table)], 10, 3, 1)
+        out_of_table.neighbours[0] = table.features.shape[0]  # a row beyond the router's own table
+        node._on_request(out_of_table)
         node._flush()
         got = dict((rid, (a, e)) for rid, a, e in answers)
         policy = make_policy("dgn:dgn20", topo)
-        expected = policy.act(table.observation(3, topo), None)[0, : table.n_own].astype(np.uint8).tobytes()
-        assert got[7] == (expected, "")
+
+        def expected(t, r):
+            return policy.act(t.observation(r, topo), None)[0, : t.n_own].astype(np.uint8).tobytes()
+
+        assert got[7] == (expected(table, 3), "")
+        assert got[9] == (expected(other, 5) + expected(table, 9), "")  # each router's actions, in order
         assert got[8][0] == b"" and "does not match" in got[8][1]
-        assert node.bad.total == 1
+        assert got[10][0] == b"" and "out of its table's range" in got[10][1]
+        assert node.bad.total == 2
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
 
 
-def _random_table(rng, spec):
+def _random_table(rng, spec, rows: int = 9):
     from dgn_routing.distributed import LocalTable
 
-    n = 9
+    n = rows
     feats = rng.random((n, spec.n_features)).astype(np.float32)
     nb = rng.integers(0, n, (n, spec.neighbours))
     mask = rng.random((n, spec.neighbours)) < 0.7
@@ -406,7 +416,8 @@ def _fuzz(run, seed, count, done):
         "exchange": node.create_publisher(RouterExchange, exchange_topic(3), RELIABLE),
         "tick": node.create_publisher(Tick, "/dgn/tick", RELIABLE),
         "reports": node.create_publisher(TickReport, "/dgn/reports", RELIABLE),
-        "response": node.create_publisher(InferenceResponse, "/dgn/router_3/actions", ANSWERS),
+        # router 3's process (routers 0-4) takes its answers on its leader's (router 0's) topic
+        "response": node.create_publisher(InferenceResponse, "/dgn/router_0/actions", ANSWERS),
         "request": node.create_publisher(InferenceRequest, "/dgn/inference/request", RELIABLE),
     }
     # every subscriber that should see them is matched first (volatile topics drop messages
@@ -442,9 +453,9 @@ def _fuzz(run, seed, count, done):
                     "tick": serialize_message(Tick(schema_version=9, tick=10**6)),
                     "reports": serialize_message(TickReport(schema_version=SCHEMA, router=999, tick=10**6)),
                     "response": serialize_message(InferenceResponse(schema_version=SCHEMA, request_id=2**60, router=999)),
-                    "request": serialize_message(InferenceRequest(schema_version=SCHEMA, obs_version=1, n_rows=3, n_own=9,
-                                                                  n_features=24, n_neighbours=3, n_actions=4,
-                                                                  features=[float("inf")] * 5))}[topic]
+                    "request": serialize_message(InferenceRequest(schema_version=SCHEMA, obs_version=1, routers=[2],
+                                                                  rows=[3], own=[9], n_features=24, n_neighbours=3,
+                                                                  n_actions=4, features=[float("inf")] * 5))}[topic]
         pubs[topic].publish(data)
         kinds.append((topic, kind))
         time.sleep(0.005)
@@ -485,7 +496,8 @@ def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
     droppers = {int(line.split("[router_")[1].split("]")[0]) for line in routers.splitlines()
                 if "dropped a bad message on /dgn/router_3/exchange" in line}
     assert droppers == topo_nbrs  # every neighbour of router 3 (and only they) saw and dropped them
-    assert "dropped a bad message on /dgn/tick" in routers and "on /dgn/router_3/actions" in routers
+    # (all three are in other processes: one in router 3's own would get its payloads handed over)
+    assert "dropped a bad message on /dgn/tick" in routers and "on /dgn/router_0/actions" in routers
     assert "dropped a bad message on /dgn/inference/request" in logs["policy_0.log"]
     assert "dropped a bad message on /dgn/reports" in logs["clock.log"]
 

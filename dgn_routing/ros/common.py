@@ -62,10 +62,15 @@ def alive_topic(router: int) -> str:
     return f"/dgn/router_{router}/alive"
 
 
+_TERMINATED: list[bool] = []  # set by SIGTERM; the spin loop ends at its next turn
+
+
 def init_ros(argv: list[str] | None = None) -> None:
     rclpy.init(args=argv)
-    # SIGTERM from the launcher: the same clean path as Ctrl-C
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    # SIGTERM from the launcher: the spin loop ends at its next turn and the node closes
+    # cleanly (shutting rclpy down inside the handler, mid-callback, once left a recorder
+    # hanging until the launcher's SIGKILL, its bag never finished)
+    signal.signal(signal.SIGTERM, lambda *_: _TERMINATED.append(True))
 
 
 def make_executor():
@@ -81,19 +86,27 @@ def make_executor():
         return SingleThreadedExecutor()
 
 
-def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None) -> None:
+def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None, activity=None) -> None:
     """Drive the nodes until ``until()`` or shutdown (Ctrl-C, SIGTERM); ``after_callback()``
-    runs after each executor step (the routers' in-process deliveries)."""
+    runs after each executor step (the routers' in-process deliveries). ``activity()``
+    (a count of messages handled, for the recorder): after SIGTERM, go on while it still
+    grows (up to 3 s), so what was already sent is not lost at the stop."""
     from rclpy._rclpy_pybind11 import RCLError
 
     ex = make_executor()
     for n in nodes:
         ex.add_node(n)
     try:
-        while rclpy.ok() and not until():
+        while rclpy.ok() and not _TERMINATED and not until():
             ex.spin_once(timeout_sec=timeout)
             if after_callback is not None:
                 after_callback()
+        if _TERMINATED and activity is not None:
+            last, quiet_since, end = activity(), time.time(), time.time() + 3.0
+            while rclpy.ok() and time.time() < end and time.time() - quiet_since < 0.3:
+                ex.spin_once(timeout_sec=0.05)
+                if activity() != last:
+                    last, quiet_since = activity(), time.time()
     except (KeyboardInterrupt, ExternalShutdownException, RCLError):
         pass
     finally:

@@ -7,6 +7,7 @@ nodes count, log once per sender, and drop such a message.
 
 from __future__ import annotations
 
+import array
 import math
 
 import numpy as np
@@ -27,7 +28,7 @@ from ..distributed import Ended, LocalTable, PacketState
 from ..observation import OBS_VERSION
 
 __all__ = ["BadMessage", "SCHEMA_VERSION", "exchange_msg", "exchange_payload", "packet_msg", "packet_state",
-           "request_msg", "request_table", "report_msg", "check_version"]
+           "request_msg", "request_tables", "report_msg", "check_version"]
 
 SCHEMA_VERSION = RouterExchange.SCHEMA_VERSION
 
@@ -130,38 +131,71 @@ def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets:
     raise BadMessage(f"exchange from router {msg.sender}: unknown phase {ph}")
 
 
-def request_msg(table: LocalTable, request_id: int, router: int, tick: int) -> InferenceRequest:
-    n, f = table.features.shape
-    k = table.neighbours.shape[1]
-    nb = np.where(table.neighbour_mask, table.neighbours, -1).astype(np.int32)
+def _array(typecode: str, values: np.ndarray) -> array.array:
+    """A numpy array as the array.array a message field holds, copied as bytes (the
+    generated constructors copy element by element: measured as the request's main cost)."""
+    return array.array(typecode, np.ascontiguousarray(values, _DTYPES[typecode]).tobytes())
+
+
+_DTYPES = {"f": np.float32, "i": np.int32, "H": np.uint16, "B": np.uint8}
+
+
+def request_msg(tables: list[tuple[int, LocalTable]], request_id: int, reply_to: int, tick: int) -> InferenceRequest:
+    """One request for the tables of several routers (``(router, table)`` pairs)."""
+    f = tables[0][1].features.shape[1]
+    k = tables[0][1].neighbours.shape[1]
+    a = tables[0][1].action_mask.shape[1]
+    cat = np.concatenate
     return InferenceRequest(
-        schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, request_id=request_id, router=router, tick=tick,
-        n_rows=n, n_own=table.n_own, n_features=f, n_neighbours=k, n_actions=table.action_mask.shape[1],
-        features=table.features.reshape(-1), neighbours=nb.reshape(-1),
-        action_mask=table.action_mask.reshape(-1).astype(np.uint8).tobytes(), slots=table.slots.astype(np.uint16),
+        schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, request_id=request_id, router=reply_to, tick=tick,
+        routers=_array("H", np.array([r for r, _ in tables])),
+        rows=_array("H", np.array([t.features.shape[0] for _, t in tables])),
+        own=_array("H", np.array([t.n_own for _, t in tables])),
+        n_features=f, n_neighbours=k, n_actions=a,
+        features=_array("f", cat([t.features.reshape(-1) for _, t in tables])),
+        neighbours=_array("i", cat([np.where(t.neighbour_mask, t.neighbours, -1).reshape(-1) for _, t in tables])),
+        action_mask=cat([t.action_mask.reshape(-1) for _, t in tables]).astype(np.uint8).tobytes(),
+        slots=_array("H", cat([t.slots for _, t in tables])),
     )
 
 
-def request_table(msg: InferenceRequest, n_features: int, k: int, n_actions: int) -> LocalTable:
-    """Decode and validate an inference request against the policy's observation spec."""
+def request_tables(msg: InferenceRequest, n_features: int, k: int, n_actions: int,
+                   n_routers: int) -> list[tuple[int, LocalTable]]:
+    """Decode and validate an inference request against the policy's observation spec:
+    each router's table, in the request's order."""
     check_version(msg, f"inference request {msg.request_id}")
     if msg.obs_version != OBS_VERSION:
         raise BadMessage(f"request {msg.request_id}: observation spec version {msg.obs_version}, policy has {OBS_VERSION}")
-    n = msg.n_rows
     if (msg.n_features, msg.n_neighbours, msg.n_actions) != (n_features, k, n_actions):
         raise BadMessage(f"request {msg.request_id}: shape (F={msg.n_features}, K={msg.n_neighbours}, "
                          f"A={msg.n_actions}) does not match the policy's ({n_features}, {k}, {n_actions})")
+    routers = np.asarray(msg.routers, np.int64)
+    rows = np.asarray(msg.rows, np.int64)
+    own = np.asarray(msg.own, np.int64)
+    if not (len(routers) == len(rows) == len(own)) or len(routers) == 0:
+        raise BadMessage(f"request {msg.request_id}: {len(routers)} routers, {len(rows)} row counts, "
+                         f"{len(own)} own counts (need one of each per router, at least one)")
+    if (routers >= n_routers).any() or (own > rows).any():
+        raise BadMessage(f"request {msg.request_id}: router id out of range or more own rows than rows")
+    n = int(rows.sum())
     feats = np.asarray(msg.features, np.float32)
     nb = np.asarray(msg.neighbours, np.int64)
     am = np.frombuffer(bytes(msg.action_mask), np.uint8)
     if feats.size != n * n_features or nb.size != n * k or am.size != n * n_actions or len(msg.slots) != n:
-        raise BadMessage(f"request {msg.request_id}: array lengths do not match n_rows={n}")
-    if msg.n_own > n or not np.isfinite(feats).all() or (nb >= n).any() or (nb < -1).any():
-        raise BadMessage(f"request {msg.request_id}: non-finite features or neighbour index out of range")
-    nb = nb.reshape(n, k)
-    mask = nb >= 0
-    return LocalTable(feats.reshape(n, n_features), np.where(mask, nb, 0), mask, am.reshape(n, n_actions) > 0,
-                      np.asarray(msg.slots, np.int64), int(msg.n_own), np.zeros(int(msg.n_own), np.int64))
+        raise BadMessage(f"request {msg.request_id}: array lengths do not match {n} rows")
+    if not np.isfinite(feats).all():
+        raise BadMessage(f"request {msg.request_id}: non-finite features")
+    feats, nb, am = feats.reshape(n, n_features), nb.reshape(n, k), am.reshape(n, n_actions) > 0
+    slots = np.asarray(msg.slots, np.int64)
+    tables = []
+    for r, lo, hi, n_own in zip(routers, np.cumsum(rows) - rows, np.cumsum(rows), own):
+        t_nb = nb[lo:hi]
+        if (t_nb >= hi - lo).any() or (t_nb < -1).any():
+            raise BadMessage(f"request {msg.request_id}: router {r}: neighbour index out of its table's range")
+        mask = t_nb >= 0
+        tables.append((int(r), LocalTable(feats[lo:hi], np.where(mask, t_nb, 0), mask, am[lo:hi], slots[lo:hi],
+                                          int(n_own), np.zeros(int(n_own), np.int64))))
+    return tables
 
 
 def report_msg(tick: int, router: int, ended: list[Ended], blocked: list[int], decisions: int, policy_name: str,

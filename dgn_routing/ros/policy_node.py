@@ -1,8 +1,9 @@
 """Policy node: DGN inference for routers' local neighbourhood requests, live weight swaps.
 
-- Requests arriving together are answered from one batched forward pass (padded to the
-  largest table; padding rows are masked out of every neighbourhood). The node keeps no
-  state between requests, so several instances give identical answers.
+- Requests arriving together (each with one or more routers' tables) are answered from
+  one forward pass over all their tables joined as one network (each row attends only to
+  its own table's rows, so nothing mixes and nothing is padded). The node keeps no state
+  between requests, so several instances give identical answers.
 - Weights: a :class:`WeightsBroadcast` on ``/dgn/weights`` (reliable, transient-local:
   a node that starts late gets the latest) or a ``/dgn/swap_policy`` service call with a
   checkpoint name. Each swap is validated (safetensors only, never pickle; content hash;
@@ -37,7 +38,7 @@ from ..checkpoint import CheckpointError, atomic_write_files, checkpoint_from_by
 from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
 from .common import ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_WEIGHTS, response_topic, BadMessageLog, init_ros, spin, subscribe
-from .convert import SCHEMA_VERSION, BadMessage, check_version, request_table
+from .convert import SCHEMA_VERSION, BadMessage, check_version, request_tables
 from .params import config_from_args, guarded, load_network_params
 
 __all__ = ["PolicyNode", "main", "weights_message"]
@@ -126,35 +127,39 @@ class PolicyNode(Node):
         self._flush_timer = None
         batch, self.queue = self.queue, []
         spec, model_spec = self.request_spec, self.policy.spec
-        tables = []
+        requests = []  # (msg, its routers' tables)
         for msg in batch:
             try:
-                tables.append((msg, request_table(msg, spec.n_features, spec.neighbours, spec.n_actions)))
+                requests.append((msg, [t for _, t in request_tables(msg, spec.n_features, spec.neighbours,
+                                                                    spec.n_actions, self.topology.n_routers)]))
             except BadMessage as exc:
                 self.bad.drop(getattr(msg, "router", "?"), TOPIC_REQUEST, str(exc))
                 self._respond(msg, b"", error=str(exc))
             except Exception as exc:  # noqa: BLE001 - a request must never take the node down
                 self.bad.drop(getattr(msg, "router", "?"), TOPIC_REQUEST, f"{type(exc).__name__}: {exc}")
                 self._respond(msg, b"", error=f"undecodable request ({type(exc).__name__})")
+        tables = [t for _, ts in requests for t in ts]
         if not tables:
             return
-        n = max(t.features.shape[0] for _, t in tables)
-        b = len(tables)
-        feats = np.zeros((b, n, spec.n_features), np.float32)
-        nbrs = np.zeros((b, n, spec.neighbours), np.int64)
-        nmask = np.zeros((b, n, spec.neighbours), bool)
-        amask = np.zeros((b, n, spec.n_actions), bool)
-        for i, (_, t) in enumerate(tables):
-            r = t.features.shape[0]
-            feats[i, :r], nbrs[i, :r], nmask[i, :r], amask[i, :r] = t.features, t.neighbours, t.neighbour_mask, t.action_mask
+        # every table as one network of all their rows (neighbour indices shifted to each
+        # table's place): the same attention as table by table, with no padding rows
+        sizes = [t.features.shape[0] for t in tables]
+        starts = np.cumsum(sizes) - sizes
+        feats = np.concatenate([t.features for t in tables])[None]
+        nbrs = np.concatenate([t.neighbours + s0 for t, s0 in zip(tables, starts)])[None]
+        nmask = np.concatenate([t.neighbour_mask for t in tables])[None]
+        amask = np.concatenate([t.action_mask for t in tables])[None]
         feats, amask = embed(feats, amask, spec, model_spec)
         with torch.no_grad():
             q, _ = self.policy.model(torch.from_numpy(feats), torch.from_numpy(nbrs), torch.from_numpy(nmask),
                                      torch.from_numpy(amask))
-        actions = q.argmax(-1).numpy().astype(np.uint8)
+        actions = q[0].argmax(-1).numpy().astype(np.uint8)
         self.batches += 1
-        for i, (msg, t) in enumerate(tables):
-            self._respond(msg, actions[i, : t.n_own].tobytes())
+        own = [actions[s0: s0 + t.n_own].tobytes() for t, s0 in zip(tables, starts)]
+        i = 0
+        for msg, ts in requests:  # a request's answer: its routers' own packets' actions, in its order
+            self._respond(msg, b"".join(own[i: i + len(ts)]))
+            i += len(ts)
 
     def _respond(self, msg: InferenceRequest, actions: bytes, error: str = "") -> None:
         router = getattr(msg, "router", -1)

@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     init_ros(ros_args)
     node = RecorderNode(out, default_topics(params.validate().n_routers))
     try:
-        spin([node], until=lambda: False)
+        spin([node], until=lambda: False, activity=lambda: node.count)
     finally:
         node.close()
     return 0

@@ -2,11 +2,13 @@
 
 It publishes one :class:`RouterExchange` per phase of a tick on its own topic and
 subscribes to its graph neighbours' topics (nothing else about the network reaches it:
-the topology file is configuration, the state is local). A phase's output is computed
-as soon as every neighbour's message for the phase before it is in; the lockstep clock
-only starts ticks. Decisions: an :class:`InferenceRequest` with the two-hop local table
-to the policy node(s); no answer within ``policy_deadline_ms``: shortest path with
-bandwidth limit, reported as a fallback.
+the topology file is configuration, the state is local); a neighbour in the same process
+gets the payload handed over instead (:class:`LocalExchange`). A phase's output is
+computed as soon as every neighbour's message for the phase before it is in; the
+lockstep clock only starts ticks. Decisions: an :class:`InferenceRequest` with the
+two-hop local table to the policy node(s), one for all the process's routers that are
+ready; no answer within ``policy_deadline_ms``: shortest path with bandwidth limit,
+reported as a fallback.
 
     python -m dgn_routing.ros.router_node --config NET.yaml --routers 0,1,2
 """
@@ -66,24 +68,39 @@ class LocalExchange:
     the rules see the same values either way.
 
     Deliveries are queued and run by :meth:`drain` from the spin loop, after the callback
-    that made them, so a router's tick is never re-entered from inside itself."""
+    that made them, so a router's tick is never re-entered from inside itself.
+
+    Decisions go the same way: the routers ready to decide when the deliveries have run
+    out ask the policy node in one request, sent by the process's lowest router (the
+    leader), which receives the one answer and hands each router its actions."""
 
     def __init__(self, routers) -> None:
         self.routers = set(int(r) for r in routers)
+        self.leader = min(self.routers)
         self.nodes: dict[int, "RouterNode"] = {}
         self.queue: deque = deque()
+        self.asking: list = []  # (router, LocalTable) waiting for the next request
         self.delivered = 0
 
     def post(self, to: int, tick: int, phase: int, sender: int, payload: dict) -> None:
         self.queue.append((to, tick, phase, sender, payload))
 
+    def ask(self, router: int, table) -> None:
+        self.asking.append((router, table))
+
     def drain(self) -> None:
-        while self.queue:
-            to, tick, phase, sender, payload = self.queue.popleft()
-            node = self.nodes.get(to)
-            if node is not None:
-                self.delivered += 1
-                node._on_local_exchange(tick, phase, sender, payload)
+        while True:
+            while self.queue:
+                to, tick, phase, sender, payload = self.queue.popleft()
+                node = self.nodes.get(to)
+                if node is not None:
+                    self.delivered += 1
+                    node._on_local_exchange(tick, phase, sender, payload)
+            leader = self.nodes[self.leader]
+            if not self.asking or leader.asked:  # one request in flight: the rest wait for its answer
+                return
+            batch, self.asking = self.asking, []
+            leader._send_request(batch)
 
 
 def local_payload(phase: int, payload: dict) -> dict:
@@ -114,15 +131,24 @@ class RouterNode(Node):
         self.pub = self.create_publisher(RouterExchange, exchange_topic(router), RELIABLE)
         self.subs = [subscribe(self, RouterExchange, exchange_topic(n), self._on_exchange, RELIABLE, self.bad)
                      for n in self.remote_neighbours]
-        subscribe(self, Tick, TOPIC_TICK, self._on_tick, RELIABLE, self.bad)
+        if router == self.local.leader:  # decoded once, for every router of the process
+            subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad)
+        else:  # matched all the same: the clock starts once every router's reader is
+            self.create_subscription(Tick, TOPIC_TICK, lambda raw: None, RELIABLE, raw=True)
         self.report_pub = self.create_publisher(TickReport, TOPIC_REPORTS, RELIABLE)
         from std_msgs.msg import Empty
 
         self.alive_pub = self.create_publisher(Empty, alive_topic(router), ALIVE)  # liveliness only
         subscribe(self, FaultEvent, TOPIC_FAULTS, self._on_fault, RELIABLE, self.bad)
         self.joined = False
-        if self.use_policy:
+        self.is_leader = router == self.local.leader
+        self.asked: dict[int, tuple[list, object]] = {}  # leader: request id -> (routers, deadline timer)
+        if self.use_policy and self.is_leader:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
+            # one request in flight per process (see LocalExchange.drain), so its topic never
+            # holds two answers at once: the EventsExecutor here now and then leaves a message
+            # that arrived right behind another unread until a third comes (measured, bursts on
+            # one topic: about 1 in 300), which held a process's routers to the deadline
             subscribe(self, InferenceResponse, response_topic(router), self._on_response, ANSWERS, self.bad)
         if params.trainer:
             self.transition_pub = self.create_publisher(Transition, TOPIC_TRANSITIONS, RELIABLE)
@@ -135,7 +161,6 @@ class RouterNode(Node):
         self.request_id = 0
         self.pending_request = None
         self.table = None
-        self.deadline_timer = None
         self.request_t0 = 0.0
         self.free_running = params.mode == "free-running"
         self.tick_started = 0.0
@@ -164,10 +189,14 @@ class RouterNode(Node):
             return False
         if self.params.trainer and self.transition_pub.get_subscription_count() < 1:
             return False
-        if self.use_policy and (self.req_pub.get_subscription_count() < self.params.policy_nodes
-                                or self.count_publishers(response_topic(self.router)) < self.params.policy_nodes):
+        if self.use_policy and not self.local.nodes[self.local.leader].policy_matched():
             return False
         return True
+
+    def policy_matched(self) -> bool:
+        """(The leader) the policy nodes take this process's requests and answer them."""
+        return (self.req_pub.get_subscription_count() >= self.params.policy_nodes
+                and self.count_publishers(response_topic(self.router)) >= self.params.policy_nodes)
 
     def _announce_ready(self) -> None:
         # tick 0 reports say "ready"; the clock starts when every router has sent one
@@ -178,6 +207,13 @@ class RouterNode(Node):
             self.report_pub.publish(TickReport(schema_version=RouterExchange.SCHEMA_VERSION, tick=0, router=self.router))
 
     # ------------------------------------------------------------------ inputs
+
+    def _on_tick_for_process(self, msg: Tick) -> None:
+        for node in self.local.nodes.values():
+            try:
+                node._on_tick(msg)
+            except Exception as exc:  # noqa: BLE001 - as a subscription's guard would
+                node.bad.drop("clock", TOPIC_TICK, f"{type(exc).__name__}: {exc}")
 
     def _on_tick(self, msg: Tick) -> None:
         try:
@@ -217,7 +253,6 @@ class RouterNode(Node):
         as a restarted router would, announcing itself, rather than stay out for good."""
         self.get_logger().warning(f"tick {tick}: the clock counts this router as down although it runs; "
                                   "dropping its state and rejoining")
-        self._cancel_deadline()
         self.core = self._new_core()
         self.inbox, self.ticks, self.lost = {}, {}, []
         self.waiting_for, self.pending_request, self.table, self.tick = 0, None, None, 0
@@ -275,24 +310,57 @@ class RouterNode(Node):
         self.inbox.setdefault((tick, phase), {})[sender] = payload
         self._advance()
 
-    def _on_response(self, msg: InferenceResponse) -> None:
-        if self.pending_request is None or msg.request_id != self.pending_request or msg.router != self.router:
-            return
-        n_own = self.table.n_own
-        if msg.error or len(msg.actions) != n_own:
-            self._decided(None, msg.error or f"{len(msg.actions)} actions for {n_own} packets")
-            return
-        actions = np.frombuffer(bytes(msg.actions), np.uint8).astype(np.int64)
-        deg = len(self.core.links)
-        if (actions > deg).any():
-            self._decided(None, f"action beyond the router's {deg} links")
-            return
-        self.last_policy = (msg.policy_name, int(msg.policy_version))
-        self._decided(actions, None)
+    # ------------------------------------------------------------------ decisions (the leader)
 
-    def _on_deadline(self) -> None:
-        if self.pending_request is not None:
-            self._decided(None, f"no policy answer within {self.params.policy_deadline_ms:.0f} ms")
+    def _send_request(self, batch: list) -> None:
+        """One request for the process's routers that are ready to decide."""
+        nodes = [self.local.nodes[r] for r, _ in batch]
+        if self.req_pub.get_subscription_count() == 0:
+            # no policy node at all (killed, not yet back): no use waiting out the deadline
+            for node in nodes:
+                node._decided(None, "no policy node is running")
+            return
+        self.request_id += 1
+        rid = (self.router << 40) | self.request_id
+        t0 = time.perf_counter()
+        for node in nodes:
+            node.pending_request, node.request_t0 = rid, t0
+        timer = self.create_timer(self.params.policy_deadline_ms / 1000.0, lambda: self._on_deadline(rid))
+        self.asked[rid] = ([(r, table.n_own) for r, table in batch], timer)
+        self.req_pub.publish(request_msg(batch, rid, self.router, nodes[0].tick))
+
+    def _answered(self, rid: int) -> list | None:
+        """The routers a request was for (its deadline cancelled); None: not ours, or done."""
+        entry = self.asked.pop(rid, None)
+        if entry is None:
+            return None
+        routers, timer = entry
+        timer.cancel()
+        self.destroy_timer(timer)
+        return routers
+
+    def _on_response(self, msg: InferenceResponse) -> None:
+        if msg.router != self.router:
+            return
+        routers = self._answered(msg.request_id)
+        if routers is None:
+            return  # stale (answered already, or past its deadline)
+        n_own = sum(n for _, n in routers)
+        problem = msg.error or (f"{len(msg.actions)} actions for {n_own} packets" if len(msg.actions) != n_own else None)
+        actions = np.frombuffer(bytes(msg.actions), np.uint8).astype(np.int64) if problem is None else None
+        i = 0
+        for r, n in routers:
+            node = self.local.nodes[r]
+            if node.pending_request == msg.request_id:
+                node._decided(None if actions is None else actions[i:i + n], problem,
+                              (msg.policy_name, int(msg.policy_version)))
+            i += n
+
+    def _on_deadline(self, rid: int) -> None:
+        for r, _ in self._answered(rid) or []:
+            node = self.local.nodes[r]
+            if node.pending_request == rid:
+                node._decided(None, f"no policy answer within {self.params.policy_deadline_ms:.0f} ms")
 
     # ------------------------------------------------------------------ the tick
 
@@ -340,17 +408,9 @@ class RouterNode(Node):
             elif self.waiting_for == P_RELAY:
                 self.table = self.core.local_table(got)
                 if self.use_policy and self.table.n_own > 0:
-                    if self.req_pub.get_subscription_count() > 0:
-                        self.request_id += 1
-                        self.pending_request = (self.router << 40) | self.request_id
-                        self.waiting_for = "decide"
-                        self.request_t0 = time.perf_counter()
-                        self.deadline_timer = self.create_timer(self.params.policy_deadline_ms / 1000.0,
-                                                                self._on_deadline)
-                        self.req_pub.publish(request_msg(self.table, self.pending_request, self.router, t))
-                        return
-                    # no policy node at all (killed, not yet back): no use waiting out the deadline
-                    self._count_fallback("no policy node is running")
+                    self.waiting_for = "decide"
+                    self.local.ask(self.router, self.table)  # asked with the process's others
+                    return
                 self._send_events(self.core.fallback_actions(self.table))
             elif self.waiting_for == P_EVENTS:
                 self._publish(P_GRANTS, self.core.grants_payload(t, got))
@@ -418,19 +478,16 @@ class RouterNode(Node):
             self.get_logger().warning(f"tick {self.tick}: {problem}; shortest-path-with-bandwidth-limit "
                                       f"decides ({self.fallbacks} fallbacks so far)")
 
-    def _cancel_deadline(self) -> None:
-        if self.deadline_timer is not None:
-            self.deadline_timer.cancel()
-            self.destroy_timer(self.deadline_timer)
-            self.deadline_timer = None
-
-    def _decided(self, actions, problem: str | None) -> None:
-        self._cancel_deadline()
+    def _decided(self, actions, problem: str | None, policy: tuple[str, int] | None = None) -> None:
         self.pending_request = None
         self.latency_ms = (time.perf_counter() - self.request_t0) * 1000.0
+        if actions is not None and (actions > len(self.core.links)).any():
+            actions, problem = None, f"action beyond the router's {len(self.core.links)} links"
         if actions is None:
             self._count_fallback(problem)
             actions = self.core.fallback_actions(self.table)
+        else:
+            self.last_policy = policy
         self._send_events(actions)
         self._advance()
 

@@ -1,5 +1,6 @@
-# Actions for a request's own packets (0 = stay, k = send on the router's k-th link).
-uint16 SCHEMA_VERSION=2
+# Actions for a request's own packets (0 = stay, k = send on the router's k-th link):
+# own[0] actions of the request's routers[0], then own[1] of routers[1], ...
+uint16 SCHEMA_VERSION=3
 uint16 schema_version
 uint64 request_id
 uint16 router
@@ -8,4 +9,4 @@ uint8[] actions
 string policy_name
 uint32 policy_version
 string policy_sha256
-string error             # non-empty: no actions, the router falls back
+string error             # non-empty: no actions, the routers fall back
