@@ -92,25 +92,47 @@ class AttentionRelation(nn.Module):
         self.out = nn.Linear(hidden, hidden)
 
     def forward(self, h, neighbours, mask):
-        n, p, d = h.shape
         # project every packet once, then gather its neighbourhood's keys and values
         # (the same maths as projecting the gathered rows, 1 + K times cheaper)
         kv = torch.relu(torch.cat([self.k(h), self.v(h)], dim=-1))
         rows, full_mask = gather_neighbourhood(kv, neighbours, mask)  # (N,P,1+K,2D)
-        v = rows[..., d:].reshape(n, p, -1, self.heads, self.dh)
+        out, weights = self._attend(h, rows, full_mask)
+        return out, weights.permute(0, 1, 3, 2)  # attention (N,P,H,1+K)
+
+    def forward_rows(self, h, neighbours, mask, rows):
+        """The output for the packets ``rows`` only, of one network: ``h`` (P, D) and
+        ``neighbours``/``mask`` (P, K); keys and values only where those rows look."""
+        idx, full_mask = neighbourhood_rows(neighbours, mask, rows)
+        need = torch.unique(idx[full_mask])
+        kv = h.new_zeros(h.shape[0], 2 * h.shape[1])
+        kv[need] = torch.relu(torch.cat([self.k(h[need]), self.v(h[need])], dim=-1))
+        return self._attend(h[rows], kv[idx], full_mask)[0]
+
+    def _attend(self, h, rows, full_mask):
+        """Queries ``h`` (..., D) over their neighbourhoods' keys|values ``rows``
+        (..., 1+K, 2D); returns the layer output and the weights (..., 1+K, H)."""
+        lead, d = h.shape[:-1], h.shape[-1]
+        v = rows[..., d:].reshape(*lead, -1, self.heads, self.dh)
         if self.mean_kernel:
-            w = full_mask.float() / full_mask.float().sum(dim=2, keepdim=True)
-            weights = w.unsqueeze(-1).expand(n, p, w.shape[2], self.heads)  # (N,P,1+K,H)
+            w = full_mask.float() / full_mask.float().sum(dim=-1, keepdim=True)
+            weights = w.unsqueeze(-1).expand(*lead, w.shape[-1], self.heads)
         else:
-            q = torch.relu(self.q(h)).view(n, p, 1, self.heads, self.dh)
-            k = rows[..., :d].reshape(n, p, -1, self.heads, self.dh)
-            scores = (q * k).sum(-1) / math.sqrt(self.dh)  # (N,P,1+K,H)
+            q = torch.relu(self.q(h)).view(*lead, 1, self.heads, self.dh)
+            k = rows[..., :d].reshape(*lead, -1, self.heads, self.dh)
+            scores = (q * k).sum(-1) / math.sqrt(self.dh)  # (...,1+K,H)
             scores = scores.masked_fill(~full_mask.unsqueeze(-1), float("-inf"))
-            weights = torch.softmax(scores, dim=2)
+            weights = torch.softmax(scores, dim=-2)
         # the weighted sum over the neighbourhood (1 + K terms): a broadcast product and a
         # sum, about 3x faster on CPU than einsum's batched tiny matrix products
-        mixed = (weights.unsqueeze(-1) * v).sum(2).reshape(n, p, d)
-        return torch.relu(self.out(mixed)), weights.permute(0, 1, 3, 2)  # attention (N,P,H,1+K)
+        mixed = (weights.unsqueeze(-1) * v).sum(-3).reshape(*lead, d)
+        return torch.relu(self.out(mixed)), weights
+
+
+def neighbourhood_rows(neighbours: torch.Tensor, mask: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """For the packets ``rows`` of one network: their neighbourhood's row indices, itself
+    first (R, 1+K), and its mask."""
+    idx = torch.cat([rows[:, None], neighbours[rows]], dim=1)
+    return idx, torch.cat([torch.ones(len(rows), 1, dtype=torch.bool), mask[rows]], dim=1)
 
 
 class CommRelation(nn.Module):
@@ -123,9 +145,16 @@ class CommRelation(nn.Module):
 
     def forward(self, h, neighbours, mask):
         rows, full_mask = gather_neighbourhood(h, neighbours, mask)
-        others = full_mask[:, :, 1:].float()
-        comm = (rows[:, :, 1:] * others.unsqueeze(-1)).sum(2) / others.sum(2, keepdim=True).clamp(min=1.0)
-        return torch.relu(self.h(h) + self.c(comm)), None
+        return self._combine(h, rows, full_mask), None
+
+    def forward_rows(self, h, neighbours, mask, rows):
+        idx, full_mask = neighbourhood_rows(neighbours, mask, rows)
+        return self._combine(h[rows], h[idx], full_mask)
+
+    def _combine(self, h, rows, full_mask):
+        others = full_mask[..., 1:].float()
+        comm = (rows[..., 1:, :] * others.unsqueeze(-1)).sum(-2) / others.sum(-1, keepdim=True).clamp(min=1.0)
+        return torch.relu(self.h(h) + self.c(comm))
 
 
 class SlotQHead(nn.Module):
@@ -172,6 +201,30 @@ class RoutingQNet(nn.Module):
             self.q_head = SlotQHead(head_in, c.hidden, c.n_actions - 1, SLOT_FEATURES_IN)
         else:
             self.q_head = nn.Linear(head_in, c.n_actions)
+
+    def q_rows(self, features, neighbours, neighbour_mask, action_mask, rows):
+        """Q of the packets ``rows`` of one network (features (P, F), neighbours and mask
+        (P, K), action mask (P, A)): the same values as ``forward``'s rows, computing each
+        layer only where a later one looks (layer 2 at ``rows``, layer 1 at them and their
+        neighbours), as a policy node needs for a router's own packets."""
+        queried = [rows]
+        for _ in range(len(self.relations) - 1):
+            r = queried[0]
+            queried.insert(0, torch.unique(torch.cat([r, neighbours[r][neighbour_mask[r]]])))
+        h = self.encoder(features)
+        outputs = [h[rows]]
+        for layer, at in zip(self.relations, queried):
+            out = layer.forward_rows(h, neighbours, neighbour_mask, at)
+            h = h.new_zeros(h.shape[0], out.shape[-1])
+            h[at] = out
+            outputs.append(h[rows])
+        z = torch.cat(outputs, dim=-1) if self.config.kind in ("dgn", "dgn-m") else outputs[-1]
+        action_mask = action_mask[rows]
+        if not self.config.allow_stay:
+            action_mask = action_mask.clone()
+            action_mask[..., 0] = False
+        q = self.q_head(z, features[rows]) if self.config.slot_head else self.q_head(z)
+        return q.masked_fill(~action_mask, MASKED_Q)
 
     def submodules(self) -> dict[str, nn.Module]:
         """Named parts (encoder, each relation layer, Q head): the units of evolution's

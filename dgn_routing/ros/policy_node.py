@@ -150,12 +150,15 @@ class PolicyNode(Node):
         nmask = np.concatenate([t.neighbour_mask for t in tables])[None]
         amask = np.concatenate([t.action_mask for t in tables])[None]
         feats, amask = embed(feats, amask, spec, model_spec)
+        # Q only where it is asked for (the routers' own packets): the other rows are context
+        rows = np.concatenate([np.arange(s0, s0 + t.n_own) for t, s0 in zip(tables, starts)])
         with torch.no_grad():
-            q, _ = self.policy.model(torch.from_numpy(feats), torch.from_numpy(nbrs), torch.from_numpy(nmask),
-                                     torch.from_numpy(amask))
-        actions = q[0].argmax(-1).numpy().astype(np.uint8)
+            q = self.policy.model.q_rows(torch.from_numpy(feats[0]), torch.from_numpy(nbrs[0]),
+                                         torch.from_numpy(nmask[0]), torch.from_numpy(amask[0]), torch.from_numpy(rows))
+        actions = q.argmax(-1).numpy().astype(np.uint8)
         self.batches += 1
-        own = [actions[s0: s0 + t.n_own].tobytes() for t, s0 in zip(tables, starts)]
+        ends = np.cumsum([t.n_own for t in tables])
+        own = [actions[e - t.n_own: e].tobytes() for t, e in zip(tables, ends)]
         i = 0
         for msg, ts in requests:  # a request's answer: its routers' own packets' actions, in its order
             self._respond(msg, b"".join(own[i: i + len(ts)]))
