@@ -174,12 +174,12 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
         for conn, stamp, raw in reader.messages():
             if conn.topic != "/dgn/reports":
                 continue
-            m = store.deserialize_cdr(raw, conn.msgtype)
-            if m.tick == 0:
-                continue
-            reports.append((stamp, m))
-            if first_new is None and m.policy_version == 77 and m.decisions:
-                first_new = stamp
+            for m in store.deserialize_cdr(raw, conn.msgtype).reports:  # a process's reports, together
+                if m.tick == 0:
+                    continue
+                reports.append((stamp, m))
+                if first_new is None and m.policy_version == 77 and m.decisions:
+                    first_new = stamp
     stamps = np.array([s for s, _ in reports], np.int64)
     span = (stamps.max() - stamps.min()) / 1e9
     hops = sum(e.hops for _, m in reports for e in m.ended)

@@ -39,6 +39,9 @@ def read_recording(bag: str | Path) -> dict[str, list]:
             if getattr(msg, "schema_version", None) != getattr(msg, "SCHEMA_VERSION", None):  # not ours to read
                 out["undecodable"].append(conn.topic)
                 continue
+            if conn.msgtype.endswith("/TickReports"):  # a process's reports, sent together: one each
+                out[conn.topic].extend(r for r in msg.reports if r.schema_version == r.SCHEMA_VERSION)
+                continue
             out[conn.topic].append(msg)
     return out
 

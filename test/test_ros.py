@@ -188,8 +188,11 @@ def test_recording_reads_back_with_another_reader_mcap_ros2(tmp_path):
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for schema, channel, _message, msg in reader.iter_decoded_messages(topics=["/dgn/tick", "/dgn/reports"]):
             schemas.add((channel.topic, schema.name))
-            (ticks if channel.topic == "/dgn/tick" else reports).append(msg)
-    assert schemas == {("/dgn/tick", "dgn_routing_msgs/msg/Tick"), ("/dgn/reports", "dgn_routing_msgs/msg/TickReport")}
+            if channel.topic == "/dgn/tick":
+                ticks.append(msg)
+            else:  # a process's reports, sent together
+                reports.extend(msg.reports)
+    assert schemas == {("/dgn/tick", "dgn_routing_msgs/msg/Tick"), ("/dgn/reports", "dgn_routing_msgs/msg/TickReports")}
     assert [m.tick for m in ticks][:3] == [1, 2, 3] and max(m.tick for m in ticks) == 31  # 30 ticks, then stop
     got, _ = recorded_ended(bag)
     delivered_mcap = sorted((int(e.tick), int(e.slot), int(e.pid), int(e.delay))
@@ -401,7 +404,7 @@ def test_free_running_routers_on_their_own_timers_route_and_account_for_every_pa
 def _fuzz(run, seed, count, done):
     """Publish ``count`` bad messages (seeded) on the topics the nodes subscribe to."""
     import rclpy
-    from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport
+    from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport, TickReports
     from rclpy.serialization import serialize_message
 
     from dgn_routing.ros.common import ANSWERS, RELIABLE, exchange_topic
@@ -415,7 +418,7 @@ def _fuzz(run, seed, count, done):
     pubs = {
         "exchange": node.create_publisher(RouterExchange, exchange_topic(3), RELIABLE),
         "tick": node.create_publisher(Tick, "/dgn/tick", RELIABLE),
-        "reports": node.create_publisher(TickReport, "/dgn/reports", RELIABLE),
+        "reports": node.create_publisher(TickReports, "/dgn/reports", RELIABLE),
         # router 3's process (routers 0-4) takes its answers on its leader's (router 0's) topic
         "response": node.create_publisher(InferenceResponse, "/dgn/router_0/actions", ANSWERS),
         "request": node.create_publisher(InferenceRequest, "/dgn/inference/request", RELIABLE),
@@ -441,7 +444,7 @@ def _fuzz(run, seed, count, done):
         elif kind == 2:  # wrong schema version
             data = {"exchange": serialize_message(RouterExchange(schema_version=9, sender=3, tick=10**6)),
                     "tick": serialize_message(Tick(schema_version=9, tick=10**6)),
-                    "reports": serialize_message(TickReport(schema_version=9, router=1, tick=10**6)),
+                    "reports": serialize_message(TickReports(schema_version=9)),
                     "response": serialize_message(InferenceResponse(schema_version=9, request_id=1)),
                     "request": serialize_message(InferenceRequest(schema_version=9))}[topic]
         else:  # NaN and out-of-range values
@@ -451,7 +454,8 @@ def _fuzz(run, seed, count, done):
                         schema_version=SCHEMA, obs_version=1, sender=3, tick=10**6, phase=2,
                         rows=[ObservationRow(slot=60000, features=[float("nan")] * 24, neighbours=[-7, 0, 0])])),
                     "tick": serialize_message(Tick(schema_version=9, tick=10**6)),
-                    "reports": serialize_message(TickReport(schema_version=SCHEMA, router=999, tick=10**6)),
+                    "reports": serialize_message(TickReports(schema_version=SCHEMA, reports=[
+                        TickReport(schema_version=SCHEMA, router=999, tick=10**6)])),
                     "response": serialize_message(InferenceResponse(schema_version=SCHEMA, request_id=2**60, router=999)),
                     "request": serialize_message(InferenceRequest(schema_version=SCHEMA, obs_version=1, routers=[2],
                                                                   rows=[3], own=[9], n_features=24, n_neighbours=3,
@@ -594,8 +598,8 @@ def test_router_killed_neighbours_notice_route_around_packets_lost_with_reason_r
             msg = store.deserialize_cdr(raw, conn.msgtype)
             if conn.topic == "/dgn/faults":
                 faults.append((stamp, msg))
-            elif conn.topic == "/dgn/reports" and msg.tick > 0:
-                reports.append(msg)
+            elif conn.topic == "/dgn/reports":
+                reports.extend(r for r in msg.reports if r.tick > 0)
             elif conn.topic == "/dgn/tick" and not msg.stop:
                 ticks.append(msg)
     kinds = {m.kind: (stamp, int(m.tick)) for stamp, m in faults if m.router == victim}

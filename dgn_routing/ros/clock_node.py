@@ -17,7 +17,7 @@ import argparse
 import sys
 import time
 
-from dgn_routing_msgs.msg import FaultEvent, Tick, TickReport
+from dgn_routing_msgs.msg import FaultEvent, Tick, TickReport, TickReports
 from rclpy.node import Node
 
 from ..distributed import TrafficSource
@@ -36,9 +36,9 @@ class ClockNode(Node):
         self.n = topology.n_routers
         self.traffic = TrafficSource(topology, params.scenario(), params.seed)
         self.pub = self.create_publisher(Tick, TOPIC_TICK, RELIABLE)
-        self.pub_reports = self.create_publisher(TickReport, TOPIC_REPORTS, RELIABLE)
+        self.pub_reports = self.create_publisher(TickReports, TOPIC_REPORTS, RELIABLE)
         self.bad = BadMessageLog(self.get_logger())
-        subscribe(self, TickReport, TOPIC_REPORTS, self._on_report, RELIABLE, self.bad)
+        subscribe(self, TickReports, TOPIC_REPORTS, self._on_reports, RELIABLE, self.bad)
         self.ready: set[int] = set()
         self.reports: dict[int, dict[int, TickReport]] = {}
         self.tick = 0
@@ -99,7 +99,7 @@ class ClockNode(Node):
                 for slot, p in sorted(self.live.items()) if slot not in held and slot not in ended]
         self.died_in_tick = set()
         rep = report_msg(self.tick, dead, lost, [], 0, "", 0, False, 0.0)
-        self.pub_reports.publish(rep)  # so the recording has it
+        self.pub_reports.publish(TickReports(schema_version=SCHEMA_VERSION, reports=[rep]))  # so the recording has it
         self.get_logger().warning(f"tick {self.tick}: {len(lost)} packets lost with router(s) that died")
         return rep
 
@@ -141,6 +141,16 @@ class ClockNode(Node):
             self.live[p.slot] = p
         self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t, injected=[packet_msg(p) for p in packets],
                               down_links=sorted(self.down_links), down_routers=sorted(self.down_routers)))
+
+    def _on_reports(self, msg: TickReports) -> None:
+        """A process's reports: each counts as its router's own."""
+        try:
+            check_version(msg, "tick reports")
+        except BadMessage as exc:
+            self.bad.drop("?", TOPIC_REPORTS, str(exc))
+            return
+        for rep in msg.reports:
+            self._on_report(rep)
 
     def _on_report(self, msg: TickReport) -> None:
         try:

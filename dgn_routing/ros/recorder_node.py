@@ -32,7 +32,7 @@ from .params import config_from_args, guarded, load_network_params
 __all__ = ["RecorderNode", "DEFAULT_TOPICS", "default_topics", "typestore", "main"]
 
 DEFAULT_TOPICS = {
-    TOPIC_TICK: "Tick", TOPIC_REPORTS: "TickReport", TOPIC_WEIGHTS: "WeightsBroadcast", TOPIC_FAULTS: "FaultEvent",
+    TOPIC_TICK: "Tick", TOPIC_REPORTS: "TickReports", TOPIC_WEIGHTS: "WeightsBroadcast", TOPIC_FAULTS: "FaultEvent",
 }
 
 

@@ -22,7 +22,8 @@ from collections import deque
 from dataclasses import replace
 
 import numpy as np
-from dgn_routing_msgs.msg import FaultEvent, InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport, Transition
+from dgn_routing_msgs.msg import (FaultEvent, InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport,
+                                  TickReports, Transition)
 from rclpy.node import Node
 
 from ..distributed import PHASES, RouterCore
@@ -70,6 +71,7 @@ class LocalExchange:
     Deliveries are queued and run by :meth:`drain` from the spin loop, after the callback
     that made them, so a router's tick is never re-entered from inside itself.
 
+    Tick reports go out together too, one :class:`TickReports` when the work runs out.
     Decisions go the same way: the routers ready to decide when the deliveries have run
     out ask the policy node in one request, sent by the process's lowest router (the
     leader), which receives the one answer and hands each router its actions."""
@@ -80,6 +82,7 @@ class LocalExchange:
         self.nodes: dict[int, "RouterNode"] = {}
         self.queue: deque = deque()
         self.asking: list = []  # (router, LocalTable) waiting for the next request
+        self.reports: list = []  # TickReport of the routers, sent together when the work runs out
         self.delivered = 0
 
     def post(self, to: int, tick: int, phase: int, sender: int, payload: dict) -> None:
@@ -87,6 +90,9 @@ class LocalExchange:
 
     def ask(self, router: int, table) -> None:
         self.asking.append((router, table))
+
+    def report(self, msg: TickReport) -> None:
+        self.reports.append(msg)
 
     def drain(self) -> None:
         while True:
@@ -98,6 +104,9 @@ class LocalExchange:
                     node._on_local_exchange(tick, phase, sender, payload)
             leader = self.nodes[self.leader]
             if not self.asking or leader.asked:  # one request in flight: the rest wait for its answer
+                if self.reports:
+                    batch, self.reports = self.reports, []
+                    leader.report_pub.publish(TickReports(schema_version=RouterExchange.SCHEMA_VERSION, reports=batch))
                 return
             batch, self.asking = self.asking, []
             leader._send_request(batch)
@@ -135,7 +144,8 @@ class RouterNode(Node):
             subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad)
         else:  # matched all the same: the clock starts once every router's reader is
             self.create_subscription(Tick, TOPIC_TICK, lambda raw: None, RELIABLE, raw=True)
-        self.report_pub = self.create_publisher(TickReport, TOPIC_REPORTS, RELIABLE)
+        if router == self.local.leader:  # the process's reports go out together (LocalExchange.drain)
+            self.report_pub = self.create_publisher(TickReports, TOPIC_REPORTS, RELIABLE)
         from std_msgs.msg import Empty
 
         self.alive_pub = self.create_publisher(Empty, alive_topic(router), ALIVE)  # liveliness only
@@ -185,7 +195,8 @@ class RouterNode(Node):
         if any(s.get_publisher_count() < 1 for s in self.subs):
             return False
         listeners = 1 + (1 if self.params.record else 0)  # the clock, and the recorder: it must miss nothing
-        if self.count_publishers(TOPIC_TICK) < 1 or self.report_pub.get_subscription_count() < listeners:
+        reports = self.local.nodes[self.local.leader].report_pub
+        if self.count_publishers(TOPIC_TICK) < 1 or reports.get_subscription_count() < listeners:
             return False
         if self.params.trainer and self.transition_pub.get_subscription_count() < 1:
             return False
@@ -204,7 +215,7 @@ class RouterNode(Node):
             self.ready_timer.cancel()
             return
         if self.matched():
-            self.report_pub.publish(TickReport(schema_version=RouterExchange.SCHEMA_VERSION, tick=0, router=self.router))
+            self.local.report(TickReport(schema_version=RouterExchange.SCHEMA_VERSION, tick=0, router=self.router))
 
     # ------------------------------------------------------------------ inputs
 
@@ -442,9 +453,9 @@ class RouterNode(Node):
                     del self.inbox[key]
                 # the report comes once the tick is complete: what it holds now is exact
                 name, version = self.last_policy if self.use_policy and not self.fallback else ("shortest-bl", 0)
-                self.report_pub.publish(report_msg(t, self.router, self.ended, self.step_info["blocked"],
-                                                   self.table.n_own, name, version, self.fallback, self.latency_ms,
-                                                   self.core.load, list(self.core.packets)))
+                self.local.report(report_msg(t, self.router, self.ended, self.step_info["blocked"],
+                                             self.table.n_own, name, version, self.fallback, self.latency_ms,
+                                             self.core.load, list(self.core.packets)))
                 self.done_tick = t
                 self.waiting_for = 0
                 if (self.free_running and self.started and not self.stopped and t not in self.ticks
