@@ -157,7 +157,9 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
             for name, p in run.procs.items():
                 if p.poll() is None:
                     try:
-                        stats[name] = {**proc_stats(p.pid), "wall_s": time.time() - t0}
+                        now = proc_stats(p.pid)  # a process that just ended reads as RSS 0: keep the peak
+                        now["peak_rss_mb"] = max(now["peak_rss_mb"], stats.get(name, {}).get("peak_rss_mb", 0))
+                        stats[name] = {**now, "wall_s": time.time() - t0}
                     except OSError:
                         pass
             if swap_to and not swapped and any(line.startswith("tick ") and int(line.split(":")[0].split()[1]) >= 50
