@@ -239,6 +239,37 @@ def _policy_node():
     return PolicyNode("test_policy_node", "dgn:dgn20", load_topology("dgn20"), 3)
 
 
+def test_take_waiting_hands_unread_messages_to_the_callback_without_the_executor():
+    # the fallback for a message the EventsExecutor leaves unread (router_node._unstick)
+    import rclpy
+    from dgn_routing_msgs.msg import Tick
+
+    from dgn_routing.ros.common import RELIABLE, BadMessageLog, subscribe, take_waiting
+
+    if not rclpy.ok():
+        rclpy.init()
+    node = rclpy.create_node("take_waiting_test")
+    try:
+        got = []
+        sub = subscribe(node, Tick, "/test/take_waiting", lambda m: got.append(int(m.tick)), RELIABLE,
+                        BadMessageLog(node.get_logger()))
+        pub = node.create_publisher(Tick, "/test/take_waiting", RELIABLE)
+        end = time.time() + 10
+        while pub.get_subscription_count() < 1 and time.time() < end:
+            time.sleep(0.05)
+        for t in (4, 5, 6):
+            pub.publish(Tick(schema_version=SCHEMA, tick=t))
+        end = time.time() + 5
+        while len(got) < 3 and time.time() < end:  # no executor spins here: only take_waiting reads
+            take_waiting(sub)
+            time.sleep(0.05)
+        assert got == [4, 5, 6]  # each once, in order
+        assert take_waiting(sub) == 0  # nothing left
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
 def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy():
     import rclpy
     import torch

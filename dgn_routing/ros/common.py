@@ -15,7 +15,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "exchange_topic", "RELIABLE", "LATCHED", "spin", "BadMessageLog",
-           "init_ros", "ANSWERS", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S"]
+           "init_ros", "ANSWERS", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S", "take_waiting"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
@@ -150,6 +150,22 @@ def now_ms() -> float:
 def log_dir_ok() -> None:
     if not os.environ.get("ROS_LOG_DIR") and not os.environ.get("HOME"):
         sys.stderr.write("set ROS_LOG_DIR (or HOME): rclpy needs a writable log folder\n")
+
+
+def take_waiting(sub, limit: int = 64) -> int:
+    """Hand the messages waiting in ``sub`` to its callback without the executor; returns
+    how many. The EventsExecutor here now and then leaves a message that arrived right
+    behind another unread until the next one comes (measured: about 1 burst in 300 on one
+    topic); a node that has waited too long for a message takes what is there itself."""
+    n = 0
+    while n < limit:
+        with sub.handle:
+            taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        if taken is None:
+            break
+        sub.callback(taken[0])
+        n += 1
+    return n
 
 
 def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog):

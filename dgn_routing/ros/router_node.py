@@ -44,6 +44,7 @@ from .common import (
     subscribe,
     init_ros,
     spin,
+    take_waiting,
 )
 from .convert import BadMessage, check_version, exchange_msg, exchange_payload, packet_state, report_msg, request_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
@@ -140,8 +141,9 @@ class RouterNode(Node):
         self.pub = self.create_publisher(RouterExchange, exchange_topic(router), RELIABLE)
         self.subs = [subscribe(self, RouterExchange, exchange_topic(n), self._on_exchange, RELIABLE, self.bad)
                      for n in self.remote_neighbours]
+        self.polled = list(self.subs)  # what _unstick takes from when nothing moves
         if router == self.local.leader:  # decoded once, for every router of the process
-            subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad)
+            self.polled.append(subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad))
         else:  # matched all the same: the clock starts once every router's reader is
             self.create_subscription(Tick, TOPIC_TICK, lambda raw: None, RELIABLE, raw=True)
         if router == self.local.leader:  # the process's reports go out together (LocalExchange.drain)
@@ -159,7 +161,8 @@ class RouterNode(Node):
             # holds two answers at once: the EventsExecutor here now and then leaves a message
             # that arrived right behind another unread until a third comes (measured, bursts on
             # one topic: about 1 in 300), which held a process's routers to the deadline
-            subscribe(self, InferenceResponse, response_topic(router), self._on_response, ANSWERS, self.bad)
+            self.polled.append(subscribe(self, InferenceResponse, response_topic(router), self._on_response, ANSWERS,
+                                         self.bad))
         if params.trainer:
             self.transition_pub = self.create_publisher(Transition, TOPIC_TRANSITIONS, RELIABLE)
         self.inbox: dict[tuple[int, int], dict[int, dict]] = {}
@@ -182,6 +185,9 @@ class RouterNode(Node):
             self.create_timer(max(params.tick_period_ms, 20.0) / 1000.0, self._on_timer)
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
         self.ready = False
+        self.last_progress = time.perf_counter()
+        self.unstuck = 0
+        self.create_timer(0.25, self._unstick)
         self.last_policy = ("shortest-bl", 0)
         self.fallbacks = 0
         self.lost: list = []
@@ -218,6 +224,17 @@ class RouterNode(Node):
             self.local.report(TickReport(schema_version=RouterExchange.SCHEMA_VERSION, tick=0, router=self.router))
 
     # ------------------------------------------------------------------ inputs
+
+    def _unstick(self) -> None:
+        """Nothing has moved for 0.25 s: take any message the executor left unread (see
+        common.take_waiting), and say so once, so a log shows whether it ever happens."""
+        if time.perf_counter() - self.last_progress < 0.25:
+            return
+        taken = sum(take_waiting(sub) for sub in self.polled)
+        if taken:
+            self.unstuck += taken
+            if self.unstuck == taken:
+                self.get_logger().warning(f"tick {self.tick}: took {taken} message(s) the executor had left unread")
 
     def _on_tick_for_process(self, msg: Tick) -> None:
         for node in self.local.nodes.values():
@@ -390,6 +407,7 @@ class RouterNode(Node):
         if self.pub.get_subscription_count() > 0:  # a neighbour elsewhere, or a recorder of exchanges
             self.pub.publish(exchange_msg(phase, self.tick, self.router, payload))
         self.waiting_for = phase
+        self.last_progress = time.perf_counter()
 
     def _advance(self) -> None:
         while True:
