@@ -218,12 +218,15 @@ class RoutingQNet(nn.Module):
             h = h.new_zeros(h.shape[0], out.shape[-1])
             h[at] = out
             outputs.append(h[rows])
+        return self._q(outputs, features[rows], action_mask[rows])
+
+    def _q(self, outputs: list, features, action_mask):
+        """The Q head on the layer outputs (DGN: their concatenation; else the last), masked."""
         z = torch.cat(outputs, dim=-1) if self.config.kind in ("dgn", "dgn-m") else outputs[-1]
-        action_mask = action_mask[rows]
-        if not self.config.allow_stay:
+        if not self.config.allow_stay:  # every router has a link, so one action always remains
             action_mask = action_mask.clone()
             action_mask[..., 0] = False
-        q = self.q_head(z, features[rows]) if self.config.slot_head else self.q_head(z)
+        q = self.q_head(z, features) if self.config.slot_head else self.q_head(z)
         return q.masked_fill(~action_mask, MASKED_Q)
 
     def submodules(self) -> dict[str, nn.Module]:
@@ -236,9 +239,6 @@ class RoutingQNet(nn.Module):
         return parts
 
     def forward(self, features, neighbours, neighbour_mask, action_mask, return_hidden: bool = False):
-        if not self.config.allow_stay:  # every router has a link, so one action always remains
-            action_mask = action_mask.clone()
-            action_mask[..., 0] = False
         h = self.encoder(features)
         outputs, attentions = [h], []
         for layer in self.relations:
@@ -246,11 +246,7 @@ class RoutingQNet(nn.Module):
             outputs.append(h)
             if attn is not None:
                 attentions.append(attn)
-        if self.config.kind in ("dgn", "dgn-m"):
-            z = torch.cat(outputs, dim=-1)
-        else:
-            z = h
-        q = (self.q_head(z, features) if self.config.slot_head else self.q_head(z)).masked_fill(~action_mask, MASKED_Q)
+        q = self._q(outputs, features, action_mask)
         if return_hidden:
             return q, attentions, outputs
         return q, attentions

@@ -42,8 +42,8 @@ RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=R
                       durability=DurabilityPolicy.VOLATILE)
 # Policy answers: a router knows the policy node's writer exists, not that the writer has
 # matched the router's reader yet; a transient-local history lets a response published in
-# that moment still arrive (stale ones carry other request ids and are ignored). One topic
-# per router with at most one request in flight: a short history is enough.
+# that moment still arrive (stale ones carry other request ids and are ignored). A process's
+# answers come on its lowest router's topic, one request in flight: a short history is enough.
 ANSWERS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=8, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # The latest weights for late joiners.

@@ -142,18 +142,17 @@ class RouterNode(Node):
         self.subs = [subscribe(self, RouterExchange, exchange_topic(n), self._on_exchange, RELIABLE, self.bad)
                      for n in self.remote_neighbours]
         self.polled = list(self.subs)  # what _unstick takes from when nothing moves
-        if router == self.local.leader:  # decoded once, for every router of the process
+        self.is_leader = router == self.local.leader
+        if self.is_leader:  # the Tick decoded once for every router of the process; its reports sent together
             self.polled.append(subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad))
+            self.report_pub = self.create_publisher(TickReports, TOPIC_REPORTS, RELIABLE)
         else:  # matched all the same: the clock starts once every router's reader is
             self.create_subscription(Tick, TOPIC_TICK, lambda raw: None, RELIABLE, raw=True)
-        if router == self.local.leader:  # the process's reports go out together (LocalExchange.drain)
-            self.report_pub = self.create_publisher(TickReports, TOPIC_REPORTS, RELIABLE)
         from std_msgs.msg import Empty
 
         self.alive_pub = self.create_publisher(Empty, alive_topic(router), ALIVE)  # liveliness only
         subscribe(self, FaultEvent, TOPIC_FAULTS, self._on_fault, RELIABLE, self.bad)
         self.joined = False
-        self.is_leader = router == self.local.leader
         self.asked: dict[int, tuple[list, object]] = {}  # leader: request id -> (routers, deadline timer)
         if self.use_policy and self.is_leader:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)

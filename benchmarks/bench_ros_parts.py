@@ -1,0 +1,147 @@
+"""Where a ROS tick's time goes (issue 5), measured piece by piece on this machine:
+
+- the six-phase protocol's rules for all routers in one process, no ROS
+  (``distributed.run_lockstep``): ms per tick;
+- the rows a policy node sees per tick (every router's local table) and one forward pass
+  over them: the full ``forward`` and ``q_rows`` (the own packets only);
+- the EventsExecutor quirk: bursts of answers published to another process; a burst is
+  late when its messages arrive more than 20 ms apart (one left unread until the next
+  burst came).
+
+    python benchmarks/bench_ros_parts.py [--bursts 300]
+
+Writes benchmarks/results/ros_parts.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+PUBLISHER = r"""
+import random, sys, time
+import rclpy
+from dgn_routing_msgs.msg import InferenceResponse
+from dgn_routing.ros.common import ANSWERS
+rclpy.init()
+node = rclpy.create_node("burst_pub")
+pub = node.create_publisher(InferenceResponse, "/bench/burst", ANSWERS)
+end = time.time() + 20
+while pub.get_subscription_count() < 1 and time.time() < end:
+    time.sleep(0.05)
+time.sleep(1)
+size, bursts = int(sys.argv[1]), int(sys.argv[2])
+random.seed(0)
+for i in range(bursts):
+    for j in range(size):
+        pub.publish(InferenceResponse(request_id=i * 100 + j))
+        time.sleep(random.random() * 0.001)
+    time.sleep(0.03)
+time.sleep(3)
+"""
+
+
+def protocol_and_forward(ticks: int = 100) -> dict:
+    import numpy as np
+    import torch
+
+    from dgn_routing.distributed import run_lockstep
+    from dgn_routing.learned import load_policy
+    from dgn_routing.sim import Scenario
+    from dgn_routing.topology import load_topology
+
+    torch.set_num_threads(1)
+    topo = load_topology("dgn20")
+    t0 = time.perf_counter()
+    run_lockstep(topo, Scenario(packets=40), lambda r, t: None, ticks, seed=1)
+    protocol_ms = (time.perf_counter() - t0) / ticks * 1000
+    sizes: dict[int, list] = {}
+    run_lockstep(topo, Scenario(packets=40), lambda r, t: sizes.setdefault(r, []).append(t) and None, ticks, seed=1)
+    # one tick's tables, as a policy node joins them (tick 50: the network is loaded)
+    tables = [v[50] for v in sizes.values() if len(v) > 50]
+    starts = np.cumsum([t.features.shape[0] for t in tables]) - [t.features.shape[0] for t in tables]
+    f = torch.from_numpy(np.concatenate([t.features for t in tables]))
+    nb = torch.from_numpy(np.concatenate([t.neighbours + s for t, s in zip(tables, starts)]))
+    m = torch.from_numpy(np.concatenate([t.neighbour_mask for t in tables]))
+    a = torch.from_numpy(np.concatenate([t.action_mask for t in tables]))
+    rows = torch.from_numpy(np.concatenate([np.arange(s, s + t.n_own) for t, s in zip(tables, starts)]))
+    model = load_policy("dgn20", topo).model
+
+    def timed(fn, n=300):
+        with torch.no_grad():
+            for _ in range(20):
+                fn()
+            t = time.perf_counter()
+            for _ in range(n):
+                fn()
+        return (time.perf_counter() - t) / n * 1000
+
+    return {
+        "protocol_ms_per_tick_20_routers_40_packets": round(protocol_ms, 2),
+        "rows_per_tick": int(f.shape[0]), "own_rows_per_tick": int(rows.shape[0]),
+        "forward_ms": round(timed(lambda: model(f[None], nb[None], m[None], a[None])), 2),
+        "q_rows_ms": round(timed(lambda: model.q_rows(f, nb, m, a, rows)), 2),
+    }
+
+
+def executor_bursts(size: int, bursts: int) -> dict:
+    import rclpy
+    from dgn_routing_msgs.msg import InferenceResponse
+    from rclpy.serialization import deserialize_message
+
+    from dgn_routing.ros.common import ANSWERS, make_executor
+
+    pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, str(size), str(bursts)],
+                           env=dict(os.environ, PYTHONPATH=str(REPO)))
+    rclpy.init()
+    node = rclpy.create_node("burst_sub")
+    got: dict[int, float] = {}
+
+    def on_raw(raw: bytes) -> None:
+        got[deserialize_message(raw, InferenceResponse).request_id] = time.perf_counter()
+        t = time.perf_counter()
+        while time.perf_counter() - t < 0.0005:  # busy, as a router's callback is
+            pass
+
+    node.create_subscription(InferenceResponse, "/bench/burst", on_raw, ANSWERS, raw=True)
+    ex = make_executor()
+    ex.add_node(node)
+    while pub.poll() is None:
+        ex.spin_once(timeout_sec=0.05)
+    ex.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown()
+    late = []
+    for i in range(bursts):
+        ts = [got.get(i * 100 + j) for j in range(size)]
+        if None in ts or max(ts) - min(ts) > 0.02:
+            late.append(i)
+    return {"burst_size": size, "bursts": bursts, "received": len(got), "sent": size * bursts,
+            "late_bursts": len(late)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bursts", type=int, default=300)
+    ap.add_argument("--out", default="benchmarks/results/ros_parts.json")
+    args = ap.parse_args()
+    from bench_ros import isolated_ros_workdir  # noqa: E402 - the benchmarks' ROS isolation
+
+    isolated_ros_workdir("bench_ros_parts_", 170)
+    result = {"command": "python benchmarks/bench_ros_parts.py" + (f" --bursts {args.bursts}" if args.bursts != 300 else ""),
+              **protocol_and_forward(), "executor": executor_bursts(9, args.bursts)}
+    print(json.dumps(result, indent=2))
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
