@@ -75,8 +75,8 @@ def analyze_recording(bag: str | Path) -> dict:
     unknown_ended = sum(1 for e in ended if int(e.pid) not in injected)
     link_load: dict[int, list[float]] = defaultdict(list)
     for r in reports:
-        for ls in r.links:
-            link_load[int(ls.link)].append(float(ls.load))
+        for link, load in zip(r.links, r.loads):
+            link_load[int(link)].append(float(load))
     totals = {
         "ticks": int(last_tick),
         "injected": len(injected),

@@ -19,7 +19,7 @@ from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
 from test_faults import busiest_link
 
-SCHEMA = 3  # msg_schemas' SCHEMA_VERSION
+SCHEMA = 4  # msg_schemas' SCHEMA_VERSION
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -369,7 +369,7 @@ def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones
         out_of_table = request_msg([(3, table)], 10, 3, 1)
         out_of_table.neighbours[0] = table.features.shape[0]  # a row beyond the router's own table
         node._on_request(out_of_table)
-        node._flush()
+        node.flush()
         got = dict((rid, (a, e)) for rid, a, e in answers)
         policy = make_policy("dgn:dgn20", topo)
 
@@ -579,7 +579,7 @@ def test_link_cut_and_restore_live_routes_around_and_equals_the_protocol_run(tmp
     down, up = events["link_down"], events["link_up"]
     assert 60 < down < up <= 260
     got, reports = recorded_ended(tmp_path / "bag")
-    arbiter_loads = {(int(r.tick)): ls.load for r in reports for ls in r.links if ls.link == cut}
+    arbiter_loads = {(int(r.tick)): float(load) for r in reports for link, load in zip(r.links, r.loads) if link == cut}
     assert all(arbiter_loads[t] == 0.0 for t in range(down, up))  # nothing crossed it while cut
     assert any(arbiter_loads[t] > 0 for t in range(up, 261))  # and it carries traffic again
     # the same faults at the same ticks in the in-process protocol: the same deliveries and losses

@@ -53,6 +53,7 @@ class ClockNode(Node):
         self.next_status = params.status_every
         self.poisson = params.traffic == "poisson"
         self.free_slots = set(range(params.packets)) if self.poisson else set()
+        self.refill: list[tuple[int, int]] = []  # free-running: (slot, tick) ended in a batch of reports
         self.refused = 0
         self.fault_pub = self.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
         self.down_links: set[int] = set()
@@ -149,8 +150,14 @@ class ClockNode(Node):
         except BadMessage as exc:
             self.bad.drop("?", TOPIC_REPORTS, str(exc))
             return
+        self.refill = []
         for rep in msg.reports:
             self._on_report(rep)
+        if self.refill:  # one Tick for the whole batch: the routers' process decodes one message, not one per router
+            slots, tick = [s for s, _ in self.refill], max(t for _, t in self.refill)
+            self.refill = []
+            self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=tick,
+                                  injected=[packet_msg(p) for p in self.traffic.draw(slots, tick)]))
 
     def _on_report(self, msg: TickReport) -> None:
         try:
@@ -252,9 +259,8 @@ class ClockNode(Node):
         self.router_tick[int(rep.router)] = int(rep.tick)
         if self.poisson:
             self.free_slots.update(ended)
-        elif ended:
-            self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=int(rep.tick),
-                                  injected=[packet_msg(p) for p in self.traffic.draw(ended, int(rep.tick))]))
+        else:
+            self.refill.extend((s, int(rep.tick)) for s in ended)  # sent by _on_reports
         low = min(self.router_tick.values()) if len(self.router_tick) == self.n else 0
         if low >= self.next_status:
             self.next_status += self.params.status_every

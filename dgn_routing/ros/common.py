@@ -86,11 +86,12 @@ def make_executor():
         return SingleThreadedExecutor()
 
 
-def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None, activity=None) -> None:
+def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None, activity=None, on_exit=None) -> None:
     """Drive the nodes until ``until()`` or shutdown (Ctrl-C, SIGTERM); ``after_callback()``
     runs after each executor step (the routers' in-process deliveries). ``activity()``
     (a count of messages handled, for the recorder): after SIGTERM, go on while it still
-    grows (up to 3 s), so what was already sent is not lost at the stop."""
+    grows (up to 3 s), so what was already sent is not lost at the stop. ``on_exit()`` runs
+    last, before the nodes go, while the context is still up."""
     from rclpy._rclpy_pybind11 import RCLError
 
     ex = make_executor()
@@ -110,6 +111,11 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
     except (KeyboardInterrupt, ExternalShutdownException, RCLError):
         pass
     finally:
+        if on_exit is not None and rclpy.ok():
+            try:
+                on_exit()
+            except Exception:  # noqa: BLE001 - the context may have gone meanwhile (Ctrl-C)
+                pass
         for n in nodes:
             try:
                 ex.remove_node(n)

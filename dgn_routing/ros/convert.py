@@ -207,6 +207,7 @@ def report_msg(tick: int, router: int, ended: list[Ended], blocked: list[int], d
                         delay=e.delay, hops=e.hops, reason=e.reason, router=e.router) for e in ended],
         blocked=blocked, decisions=decisions, policy_name=policy_name, policy_version=policy_version,
         fallback=fallback, latency_ms=float(latency_ms),
-        links=[LinkState(link=lk, load=float(ld)) for lk, ld in sorted((links or {}).items())],
+        links=_array("i", np.array(sorted(links or {}), np.int32)),
+        loads=_array("f", np.array([links[lk] for lk in sorted(links or {})], np.float32)),
         holding=sorted(holding or []),
     )

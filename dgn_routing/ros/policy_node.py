@@ -1,6 +1,7 @@
 """Policy node: DGN inference for routers' local neighbourhood requests, live weight swaps.
 
-- Requests arriving together (each with one or more routers' tables) are answered from
+- Requests that have arrived when a callback ends (each with one or more routers' tables,
+  the ones still in the subscription taken too) are answered from
   one forward pass over all their tables joined as one network (each row attends only to
   its own table's rows, so nothing mixes and nothing is padded). The node keeps no state
   between requests, so several instances give identical answers.
@@ -37,7 +38,8 @@ from rclpy.node import Node
 from ..checkpoint import CheckpointError, atomic_write_files, checkpoint_from_bytes, checkpoint_paths
 from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
-from .common import ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_WEIGHTS, response_topic, BadMessageLog, init_ros, spin, subscribe
+from .common import (ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_WEIGHTS, BadMessageLog, init_ros,
+                     response_topic, spin, subscribe, take_waiting)
 from .convert import SCHEMA_VERSION, BadMessage, check_version, request_tables
 from .params import config_from_args, guarded, load_network_params
 
@@ -72,14 +74,13 @@ class PolicyNode(Node):
         # one answers topic per router (created now: matched before the first request)
         self.pubs = [self.create_publisher(InferenceResponse, response_topic(r), ANSWERS)
                      for r in range(topology.n_routers)]
-        subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad)
+        self.request_sub = subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad)
         self.weights_pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
         subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad)
         self.create_service(SwapPolicy, SERVICE_SWAP, self._on_swap)
         self.swaps: list[dict] = []  # every swap tried: version, name, accepted, reason
         self.answered = 0
         self.batches = 0
-        self._flush_timer = None
         self.state = state
         if state is not None and (state / "swap.json").is_file():
             self._restore(state)
@@ -118,13 +119,15 @@ class PolicyNode(Node):
 
     def _on_request(self, msg: InferenceRequest) -> None:
         self.queue.append(msg)
-        if self._flush_timer is None:  # answer everything that arrived together in one batch
-            self._flush_timer = self.create_timer(0.0005, self._flush)
 
-    def _flush(self) -> None:
-        self._flush_timer.cancel()
-        self.destroy_timer(self._flush_timer)
-        self._flush_timer = None
+    def flush(self) -> None:
+        """(After each executor step) answer every request that has arrived, in one batch:
+        the ones still waiting in the subscription are taken first, so requests that came
+        together share a forward pass, and none waits for a timer (a 0.5 ms flush timer
+        cost about 1 ms a request here)."""
+        if not self.queue:
+            return
+        take_waiting(self.request_sub)
         batch, self.queue = self.queue, []
         spec, model_spec = self.request_spec, self.policy.spec
         requests = []  # (msg, its routers' tables)
@@ -152,7 +155,7 @@ class PolicyNode(Node):
         feats, amask = embed(feats, amask, spec, model_spec)
         # Q only where it is asked for (the routers' own packets): the other rows are context
         rows = np.concatenate([np.arange(s0, s0 + t.n_own) for t, s0 in zip(tables, starts)])
-        with torch.no_grad():
+        with torch.inference_mode():
             q = self.policy.model.q_rows(torch.from_numpy(feats[0]), torch.from_numpy(nbrs[0]),
                                          torch.from_numpy(nmask[0]), torch.from_numpy(amask[0]), torch.from_numpy(rows))
         actions = q.argmax(-1).numpy().astype(np.uint8)
@@ -248,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     init_ros(ros_args)
     node = PolicyNode(args.name, params.policy, topo, params.neighbours, Path(args.state) if args.state else None)
-    spin([node])
+    spin([node], after_callback=node.flush)
     return 0
 
 

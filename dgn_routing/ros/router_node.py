@@ -142,6 +142,7 @@ class RouterNode(Node):
         self.subs = [subscribe(self, RouterExchange, exchange_topic(n), self._on_exchange, RELIABLE, self.bad)
                      for n in self.remote_neighbours]
         self.polled = list(self.subs)  # what _unstick takes from when nothing moves
+        self.listeners = False  # a subscriber to our exchanges besides the remote neighbours (see _unstick)
         self.is_leader = router == self.local.leader
         if self.is_leader:  # the Tick decoded once for every router of the process; its reports sent together
             self.polled.append(subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad))
@@ -153,7 +154,7 @@ class RouterNode(Node):
         self.alive_pub = self.create_publisher(Empty, alive_topic(router), ALIVE)  # liveliness only
         subscribe(self, FaultEvent, TOPIC_FAULTS, self._on_fault, RELIABLE, self.bad)
         self.joined = False
-        self.asked: dict[int, tuple[list, object]] = {}  # leader: request id -> (routers, deadline timer)
+        self.asked: dict[int, tuple[list, float]] = {}  # leader: request id -> ([(router, own packets)], sent at)
         if self.use_policy and self.is_leader:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
             # one request in flight per process (see LocalExchange.drain), so its topic never
@@ -178,15 +179,19 @@ class RouterNode(Node):
         self.tick_started = 0.0
         self.started = False
         self.injections: list = []  # free-running: packets for this router, added at its next tick
-        if self.free_running:
-            # a tick that ends late starts the next at once; the timer starts one that ended early
-            # (and the first), and never wakes a process more often than every 20 ms
-            self.create_timer(max(params.tick_period_ms, 20.0) / 1000.0, self._on_timer)
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
         self.ready = False
         self.last_progress = time.perf_counter()
         self.unstuck = 0
-        self.create_timer(0.25, self._unstick)
+        if self.is_leader:  # one timer of each kind per process, run for every router of it
+            if self.free_running:
+                # a tick that ends late starts the next at once; the timer starts one that ended
+                # early (and the first), and never wakes a process more often than every 20 ms
+                self.create_timer(max(params.tick_period_ms, 20.0) / 1000.0, self._for_process(RouterNode._on_timer))
+            self.create_timer(0.25, self._for_process(RouterNode._unstick))
+            if self.use_policy:  # requests past their deadline, looked for every tenth of it (one
+                # timer per process: creating and destroying one per request cost more than the rules)
+                self.create_timer(params.policy_deadline_ms / 10000.0, self._on_deadline)
         self.last_policy = ("shortest-bl", 0)
         self.fallbacks = 0
         self.lost: list = []
@@ -195,6 +200,7 @@ class RouterNode(Node):
 
     def matched(self) -> bool:
         """Every neighbour in another process, the clock, and the policy are connected."""
+        self.listeners = self.pub.get_subscription_count() > len(self.remote_neighbours)
         if self.pub.get_subscription_count() < len(self.remote_neighbours):
             return False
         if any(s.get_publisher_count() < 1 for s in self.subs):
@@ -224,9 +230,19 @@ class RouterNode(Node):
 
     # ------------------------------------------------------------------ inputs
 
+    def _for_process(self, method):
+        def run_all() -> None:
+            for node in self.local.nodes.values():
+                method(node)
+        return run_all
+
     def _unstick(self) -> None:
         """Nothing has moved for 0.25 s: take any message the executor left unread (see
-        common.take_waiting), and say so once, so a log shows whether it ever happens."""
+        common.take_waiting), and say so once, so a log shows whether it ever happens.
+        (Every 0.25 s.) Also looks again whether anything outside the process listens to
+        this router's exchanges (a recorder, say): asked once a publish, it cost more than
+        the message it saved."""
+        self.listeners = self.pub.get_subscription_count() > len(self.remote_neighbours)
         if time.perf_counter() - self.last_progress < 0.25:
             return
         taken = sum(take_waiting(sub) for sub in self.polled)
@@ -334,8 +350,14 @@ class RouterNode(Node):
     def _received(self, tick: int, phase: int, sender: int, payload: dict) -> None:
         if tick <= self.done_tick:
             return  # a duplicate of a finished tick
-        self.inbox.setdefault((tick, phase), {})[sender] = payload
-        self._advance()
+        box = self.inbox.get((tick, phase))
+        if box is None:
+            box = self.inbox[(tick, phase)] = {}
+        box[sender] = payload
+        # only the phase waited for can move the tick on (a later one's messages are looked at
+        # when it is reached): most messages need no look at all
+        if tick == self.tick and phase == self.waiting_for and len(box) >= len(self.core.live_neighbours):
+            self._advance()
 
     # ------------------------------------------------------------------ decisions (the leader)
 
@@ -352,19 +374,13 @@ class RouterNode(Node):
         t0 = time.perf_counter()
         for node in nodes:
             node.pending_request, node.request_t0 = rid, t0
-        timer = self.create_timer(self.params.policy_deadline_ms / 1000.0, lambda: self._on_deadline(rid))
-        self.asked[rid] = ([(r, table.n_own) for r, table in batch], timer)
+        self.asked[rid] = ([(r, table.n_own) for r, table in batch], t0)
         self.req_pub.publish(request_msg(batch, rid, self.router, nodes[0].tick))
 
     def _answered(self, rid: int) -> list | None:
-        """The routers a request was for (its deadline cancelled); None: not ours, or done."""
+        """The routers a request was for, no longer waited for; None: not ours, or done."""
         entry = self.asked.pop(rid, None)
-        if entry is None:
-            return None
-        routers, timer = entry
-        timer.cancel()
-        self.destroy_timer(timer)
-        return routers
+        return None if entry is None else entry[0]
 
     def _on_response(self, msg: InferenceResponse) -> None:
         if msg.router != self.router:
@@ -383,11 +399,13 @@ class RouterNode(Node):
                               (msg.policy_name, int(msg.policy_version)))
             i += n
 
-    def _on_deadline(self, rid: int) -> None:
-        for r, _ in self._answered(rid) or []:
-            node = self.local.nodes[r]
-            if node.pending_request == rid:
-                node._decided(None, f"no policy answer within {self.params.policy_deadline_ms:.0f} ms")
+    def _on_deadline(self) -> None:
+        now = time.perf_counter()
+        for rid in [rid for rid, (_, t0) in self.asked.items() if (now - t0) * 1000.0 >= self.params.policy_deadline_ms]:
+            for r, _ in self._answered(rid) or []:
+                node = self.local.nodes[r]
+                if node.pending_request == rid:
+                    node._decided(None, f"no policy answer within {self.params.policy_deadline_ms:.0f} ms")
 
     # ------------------------------------------------------------------ the tick
 
@@ -403,7 +421,7 @@ class RouterNode(Node):
             local = local_payload(phase, payload)
             for n in self.local_neighbours:
                 self.local.post(n, self.tick, phase, self.router, local)
-        if self.pub.get_subscription_count() > 0:  # a neighbour elsewhere, or a recorder of exchanges
+        if self.remote_neighbours or self.listeners:  # a neighbour elsewhere, or a recorder of exchanges
             self.pub.publish(exchange_msg(phase, self.tick, self.router, payload))
         self.waiting_for = phase
         self.last_progress = time.perf_counter()
@@ -538,7 +556,14 @@ def main(argv: list[str] | None = None) -> int:
     init_ros(ros_args)
     local = LocalExchange(ids)
     nodes = [RouterNode(r, params, topo, spec, observer, local) for r in ids]
-    spin(nodes, until=lambda: all(n.stopped for n in nodes), after_callback=local.drain)
+    from rclpy.duration import Duration
+
+    # the last reports reached the clock (it sent the stop), maybe not yet a slower recorder:
+    # a reliable writer that goes away first takes them with it (seen: a test's bag short of
+    # two routers' last reports)
+    reports = local.nodes[local.leader].report_pub
+    spin(nodes, until=lambda: all(n.stopped for n in nodes), after_callback=local.drain,
+         on_exit=lambda: reports.wait_for_all_acked(Duration(seconds=2.0)))
     return 0
 
 

@@ -225,7 +225,10 @@ def train(
     max_degree = cfg.max_degree or (6 if mix else fixed.max_degree)
     pool = TopologyPool(mix[0], mix[1], max_degree, cfg.seed) if mix else None
     eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
-    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours)
+    if cfg.router_ids and (mix or eval_topo.n_routers != fixed.n_routers):
+        raise ValueError("router_ids needs one fixed topology (it one-hot encodes that topology's routers)")
+    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours,
+                   router_ids=eval_topo.n_routers if cfg.router_ids else 0)
     spec.check(eval_topo, cfg.neighbours)
     scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
 

@@ -1,5 +1,5 @@
 # What a router did in a tick: packets that ended there, blocked claims, the policy used.
-uint16 SCHEMA_VERSION=3
+uint16 SCHEMA_VERSION=4
 uint16 schema_version
 uint32 tick
 uint16 router
@@ -11,4 +11,5 @@ uint32 policy_version
 bool fallback            # shortest-path-with-bandwidth-limit was used (no policy answer in time)
 float64 latency_ms       # request to actions
 uint16[] holding         # slots of the packets this router holds after the tick (at it or heading to it)
-LinkState[] links        # the links this router arbitrates, after the tick (load; ghost_release unused)
+int32[] links            # the links this router arbitrates, after the tick
+float32[] loads          # their loads (sizes on them, both directions), as links (arrays: v4, was LinkState[])
