@@ -311,8 +311,17 @@ def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy():
             "spec": variant(sidecar_json=json.dumps(narrow)),
             "schema": variant(schema_version=99),
         }
+        from rclpy.serialization import serialize_message
+
+        from dgn_routing.ros.common import TOPIC_WEIGHTS
+
+        weights_sub = next(s for s in node.subscriptions if s.topic_name == TOPIC_WEIGHTS)
+
+        def deliver(msg):  # as off the wire: the subscription's guard, then the callback
+            weights_sub.callback(serialize_message(msg))
+
         for label, msg in cases.items():
-            node._on_weights(msg)
+            deliver(msg)
             assert node.version == 1 and node.policy_name == "dgn:dgn20", label
         reasons = [s["reason"] for s in node.swaps]
         assert len(reasons) == 5  # the wrong schema version is dropped before validation
@@ -322,7 +331,8 @@ def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy():
         assert not executed  # the pickle payload never ran
         after = node.policy.model.state_dict()
         assert all(torch.equal(before[k], after[k]) for k in before)
-        node._on_weights(good)
+        deliver(good)
+        assert node.bad.total == 1  # the wrong schema version, counted
         assert node.version == 5 and node.policy_name == "dgn:general" and node.swaps[-1]["accepted"]
     finally:
         node.destroy_node()

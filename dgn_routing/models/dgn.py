@@ -103,9 +103,12 @@ class AttentionRelation(nn.Module):
         """The output for the packets ``rows`` only, of one network: ``h`` (P, D) and
         ``neighbours``/``mask`` (P, K); keys and values only where those rows look."""
         idx, full_mask = neighbourhood_rows(neighbours, mask, rows)
-        need = torch.unique(idx[full_mask])
-        kv = h.new_zeros(h.shape[0], 2 * h.shape[1])
-        kv[need] = torch.relu(torch.cat([self.k(h[need]), self.v(h[need])], dim=-1))
+        need = rows_set(idx[full_mask], h.shape[0])
+        if len(need) * 4 >= h.shape[0] * 3:  # nearly every row: one pass over all, no gather and scatter
+            kv = torch.relu(torch.cat([self.k(h), self.v(h)], dim=-1))
+        else:
+            kv = h.new_zeros(h.shape[0], 2 * h.shape[1])
+            kv[need] = torch.relu(torch.cat([self.k(h[need]), self.v(h[need])], dim=-1))
         return self._attend(h[rows], kv[idx], full_mask)[0]
 
     def _attend(self, h, rows, full_mask):
@@ -126,6 +129,14 @@ class AttentionRelation(nn.Module):
         # sum, about 3x faster on CPU than einsum's batched tiny matrix products
         mixed = (weights.unsqueeze(-1) * v).sum(-3).reshape(*lead, d)
         return torch.relu(self.out(mixed)), weights
+
+
+def rows_set(rows: torch.Tensor, n: int) -> torch.Tensor:
+    """The distinct values of ``rows`` (indices below ``n``), ascending: what torch.unique
+    gives, through a mark per row instead of a sort."""
+    marked = torch.zeros(n, dtype=torch.bool)
+    marked[rows] = True
+    return marked.nonzero().squeeze(1)
 
 
 def neighbourhood_rows(neighbours: torch.Tensor, mask: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -210,7 +221,7 @@ class RoutingQNet(nn.Module):
         queried = [rows]
         for _ in range(len(self.relations) - 1):
             r = queried[0]
-            queried.insert(0, torch.unique(torch.cat([r, neighbours[r][neighbour_mask[r]]])))
+            queried.insert(0, rows_set(torch.cat([r, neighbours[r][neighbour_mask[r]]]), features.shape[0]))
         h = self.encoder(features)
         outputs = [h[rows]]
         for layer, at in zip(self.relations, queried):

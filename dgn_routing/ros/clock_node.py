@@ -106,7 +106,6 @@ class ClockNode(Node):
 
     def _on_fault_request(self, msg: FaultEvent) -> None:
         """``link_down``/``link_up`` (link id): from the next tick on, for every router alike."""
-        check_version(msg, "fault request")
         if msg.kind in ("link_down", "link_up"):
             if not 0 <= msg.link < self.topology.n_links:
                 raise BadMessage(f"fault request: link {msg.link} is not in the topology")
@@ -145,11 +144,6 @@ class ClockNode(Node):
 
     def _on_reports(self, msg: TickReports) -> None:
         """A process's reports: each counts as its router's own."""
-        try:
-            check_version(msg, "tick reports")
-        except BadMessage as exc:
-            self.bad.drop("?", TOPIC_REPORTS, str(exc))
-            return
         self.refill = []
         for rep in msg.reports:
             self._on_report(rep)

@@ -174,11 +174,18 @@ def take_waiting(sub, limit: int = 64) -> int:
     return n
 
 
-def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog):
+def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog, sender=None, versioned: bool = True):
     """A subscription that never lets a bad message take the node down: it takes the raw
-    bytes, decodes them itself (a payload that does not decode is counted and dropped) and
-    runs ``callback`` under a guard (an exception there is counted against the message)."""
+    bytes, decodes them itself (a payload that does not decode is counted and dropped),
+    drops a message of another schema version (unless ``versioned`` is False: the callback
+    checks, to answer it), and runs ``callback`` under a guard (a
+    ``BadMessage`` or any other exception there is counted against the message). The
+    sender named in the log is ``sender``, else the message's ``sender`` or ``router``."""
     from rclpy.serialization import deserialize_message
+
+    from .convert import BadMessage, check_version
+
+    what = f"{msg_type.__name__} on {topic}"
 
     def on_raw(raw: bytes) -> None:
         try:
@@ -188,8 +195,12 @@ def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog):
                                              f"({type(exc).__name__})")
             return
         try:
+            if versioned:
+                check_version(msg, what)
             callback(msg)
+        except BadMessage as exc:
+            bad.drop(sender or getattr(msg, "sender", getattr(msg, "router", "?")), topic, str(exc))
         except Exception as exc:  # noqa: BLE001
-            bad.drop(getattr(msg, "sender", getattr(msg, "router", "?")), topic, f"{type(exc).__name__}: {exc}")
+            bad.drop(sender or getattr(msg, "sender", getattr(msg, "router", "?")), topic, f"{type(exc).__name__}: {exc}")
 
     return node.create_subscription(msg_type, topic, on_raw, qos, raw=True)

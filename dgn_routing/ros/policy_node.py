@@ -40,7 +40,7 @@ from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
 from .common import (ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_WEIGHTS, BadMessageLog, init_ros,
                      response_topic, spin, subscribe, take_waiting)
-from .convert import SCHEMA_VERSION, BadMessage, check_version, request_tables
+from .convert import SCHEMA_VERSION, BadMessage, request_tables
 from .params import config_from_args, guarded, load_network_params
 
 __all__ = ["PolicyNode", "main", "weights_message"]
@@ -74,9 +74,11 @@ class PolicyNode(Node):
         # one answers topic per router (created now: matched before the first request)
         self.pubs = [self.create_publisher(InferenceResponse, response_topic(r), ANSWERS)
                      for r in range(topology.n_routers)]
-        self.request_sub = subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad)
+        self.request_sub = subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad,
+                                     versioned=False)  # request_tables checks, and the answer says why
         self.weights_pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
-        subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad)
+        subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad,
+                  sender=lambda m: m.name)
         self.create_service(SwapPolicy, SERVICE_SWAP, self._on_swap)
         self.swaps: list[dict] = []  # every swap tried: version, name, accepted, reason
         self.answered = 0
@@ -207,11 +209,6 @@ class PolicyNode(Node):
         return True, f"swapped to {name} v{version}"
 
     def _on_weights(self, msg: WeightsBroadcast) -> None:
-        try:
-            check_version(msg, "weights broadcast")
-        except BadMessage as exc:
-            self.bad.drop(msg.name, TOPIC_WEIGHTS, str(exc))
-            return
         if msg.version <= self.version and msg.sha256 == self.sha:
             return  # our own broadcast, or one we already run
         if msg.version <= self.version:

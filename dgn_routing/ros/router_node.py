@@ -46,7 +46,7 @@ from .common import (
     spin,
     take_waiting,
 )
-from .convert import BadMessage, check_version, exchange_msg, exchange_payload, packet_state, report_msg, request_msg
+from .convert import BadMessage, exchange_msg, exchange_payload, packet_state, report_msg, request_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
 __all__ = ["LocalExchange", "RouterNode", "main"]
@@ -139,13 +139,15 @@ class RouterNode(Node):
         self.use_policy = params.policy.startswith("dgn:")
         self.bad = BadMessageLog(self.get_logger())
         self.pub = self.create_publisher(RouterExchange, exchange_topic(router), RELIABLE)
-        self.subs = [subscribe(self, RouterExchange, exchange_topic(n), self._on_exchange, RELIABLE, self.bad)
+        self.subs = [subscribe(self, RouterExchange, exchange_topic(n), self._on_exchange, RELIABLE, self.bad,
+                               versioned=False)  # exchange_payload checks
                      for n in self.remote_neighbours]
         self.polled = list(self.subs)  # what _unstick takes from when nothing moves
         self.listeners = False  # a subscriber to our exchanges besides the remote neighbours (see _unstick)
         self.is_leader = router == self.local.leader
         if self.is_leader:  # the Tick decoded once for every router of the process; its reports sent together
-            self.polled.append(subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad))
+            self.polled.append(subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad,
+                                         sender="clock"))
             self.report_pub = self.create_publisher(TickReports, TOPIC_REPORTS, RELIABLE)
         else:  # matched all the same: the clock starts once every router's reader is
             self.create_subscription(Tick, TOPIC_TICK, lambda raw: None, RELIABLE, raw=True)
@@ -259,11 +261,6 @@ class RouterNode(Node):
                 node.bad.drop("clock", TOPIC_TICK, f"{type(exc).__name__}: {exc}")
 
     def _on_tick(self, msg: Tick) -> None:
-        try:
-            check_version(msg, "tick")
-        except BadMessage as exc:
-            self.bad.drop("clock", TOPIC_TICK, str(exc))
-            return
         if msg.stop:
             self.stopped = True
             return
@@ -303,7 +300,6 @@ class RouterNode(Node):
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
 
     def _on_fault(self, msg: FaultEvent) -> None:
-        check_version(msg, "fault event")
         if msg.kind == "router_down" and msg.router in self.core.live_neighbours:
             self.get_logger().warning(f"neighbour {msg.router} is down ({msg.reason}); routing around it")
             self.core.neighbour_down(int(msg.router))

@@ -42,7 +42,7 @@ from ..rollout import run_policy
 from ..train.dqn import _update, config_from, soft_update
 from ..train.evolution import _copy_params, select
 from .common import LATCHED, RELIABLE, TOPIC_TRANSITIONS, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin, subscribe
-from .convert import SCHEMA_VERSION, BadMessage, check_version
+from .convert import SCHEMA_VERSION, BadMessage
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
 __all__ = ["TrainerNode", "main"]
@@ -107,15 +107,10 @@ class TrainerNode(Node):
         self.version = max(self.version, int(msg.version))  # ours go out as the next version
 
     def _on_transition(self, msg: Transition) -> None:
-        try:
-            check_version(msg, "transition")
-            if msg.router >= self.topology.n_routers or msg.n_features != self.net_spec.n_features:
-                raise BadMessage(f"router {msg.router} / {msg.n_features} features do not fit the network")
-            if len(msg.slots) != msg.n_rows or len(msg.features) != msg.n_rows * msg.n_features:
-                raise BadMessage("array lengths do not match n_rows")
-        except BadMessage as exc:
-            self.bad.drop(msg.router, TOPIC_TRANSITIONS, str(exc))
-            return
+        if msg.router >= self.topology.n_routers or msg.n_features != self.net_spec.n_features:
+            raise BadMessage(f"router {msg.router} / {msg.n_features} features do not fit the network")  # (dropped)
+        if len(msg.slots) != msg.n_rows or len(msg.features) != msg.n_rows * msg.n_features:
+            raise BadMessage("array lengths do not match n_rows")
         if self.started_at_tick is None:  # started (or restarted) mid-run: record from here
             self.started_at_tick = self.last_tick = int(msg.tick) - 1
         self.pending.setdefault(int(msg.tick), {})[int(msg.router)] = msg
