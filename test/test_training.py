@@ -110,3 +110,20 @@ def test_guide_actions_are_shortest_path_with_wait():
     got = _guide_actions(o.features, spec)
     assert np.array_equal(got, expected)
     assert (got == 0).any() and (got > 0).any()
+
+
+def test_router_ids_train_a_topology_tied_model_that_routes(tmp_path):
+    from dgn_routing.policies import make_policy
+    from dgn_routing.rollout import run_policy
+    from dgn_routing.sim import Scenario
+    from dgn_routing.topology import load_topology
+
+    r = train(tiny(router_ids=True, steps=60), tmp_path / "ids", progress=False)
+    _, spec, _ = load_checkpoint(r.final_checkpoint)
+    assert spec.router_ids == 20 and spec.n_features == 24 + 2 * 20  # one-hot current and target router
+    topo = load_topology("dgn20")
+    pol = make_policy(f"dgn:{r.final_checkpoint}", topo)  # (60 steps: it runs, it has not learned much)
+    acc = run_policy(topo, Scenario(packets=10), pol, 200, 20, 1, 5, spec=pol.spec).accounting
+    assert acc["injected"] == acc["delivered"] + acc["dropped"] + acc["in_flight"] and acc["delivered"] > 0
+    with pytest.raises(ValueError, match="router_ids needs one fixed topology"):
+        train(tiny(router_ids=True, topology="mix:8-14", max_degree=6), tmp_path / "mix", progress=False)
