@@ -380,6 +380,10 @@ def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones
         out_of_table.neighbours[0] = table.features.shape[0]  # a row beyond the router's own table
         node._on_request(out_of_table)
         node.flush()
+        from dataclasses import replace
+
+        node._on_request(request_msg([(4, replace(table, n_own=0))], 11, 4, 1))  # nothing asked: an empty answer
+        node.flush()
         got = dict((rid, (a, e)) for rid, a, e in answers)
         policy = make_policy("dgn:dgn20", topo)
 
@@ -390,6 +394,7 @@ def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones
         assert got[9] == (expected(other, 5) + expected(table, 9), "")  # each router's actions, in order
         assert got[8][0] == b"" and "does not match" in got[8][1]
         assert got[10][0] == b"" and "out of its table's range" in got[10][1]
+        assert got[11] == (b"", "")
         assert node.bad.total == 2
     finally:
         node.destroy_node()

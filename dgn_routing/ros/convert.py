@@ -8,6 +8,7 @@ nodes count, log once per sender, and drop such a message.
 from __future__ import annotations
 
 import array
+from dataclasses import dataclass
 import math
 
 import numpy as np
@@ -28,7 +29,7 @@ from ..distributed import Ended, LocalTable, PacketState
 from ..observation import OBS_VERSION
 
 __all__ = ["BadMessage", "SCHEMA_VERSION", "exchange_msg", "exchange_payload", "packet_msg", "packet_state",
-           "request_msg", "request_tables", "report_msg", "check_version"]
+           "request_msg", "RequestRows", "request_rows", "report_msg", "check_version"]
 
 SCHEMA_VERSION = RouterExchange.SCHEMA_VERSION
 
@@ -159,10 +160,21 @@ def request_msg(tables: list[tuple[int, LocalTable]], request_id: int, reply_to:
     )
 
 
-def request_tables(msg: InferenceRequest, n_features: int, k: int, n_actions: int,
-                   n_routers: int) -> list[tuple[int, LocalTable]]:
-    """Decode and validate an inference request against the policy's observation spec:
-    each router's table, in the request's order."""
+@dataclass
+class RequestRows:
+    """An inference request's tables as the arrays they came in: every table's rows in
+    order, each table's own packets first (what the policy node joins requests from)."""
+
+    features: np.ndarray  # (n, F) float32
+    neighbours: np.ndarray  # (n, K) int64: row index within its own table, -1 where absent
+    action_mask: np.ndarray  # (n, A) bool
+    rows: np.ndarray  # (T,) rows of each table
+    own: np.ndarray  # (T,) own packets of each table
+
+
+def request_rows(msg: InferenceRequest, n_features: int, k: int, n_actions: int, n_routers: int) -> RequestRows:
+    """Decode and validate an inference request against the policy's observation spec
+    (BadMessage naming the problem)."""
     check_version(msg, f"inference request {msg.request_id}")
     if msg.obs_version != OBS_VERSION:
         raise BadMessage(f"request {msg.request_id}: observation spec version {msg.obs_version}, policy has {OBS_VERSION}")
@@ -185,17 +197,12 @@ def request_tables(msg: InferenceRequest, n_features: int, k: int, n_actions: in
         raise BadMessage(f"request {msg.request_id}: array lengths do not match {n} rows")
     if not np.isfinite(feats).all():
         raise BadMessage(f"request {msg.request_id}: non-finite features")
-    feats, nb, am = feats.reshape(n, n_features), nb.reshape(n, k), am.reshape(n, n_actions) > 0
-    slots = np.asarray(msg.slots, np.int64)
-    tables = []
-    for r, lo, hi, n_own in zip(routers, np.cumsum(rows) - rows, np.cumsum(rows), own):
-        t_nb = nb[lo:hi]
-        if (t_nb >= hi - lo).any() or (t_nb < -1).any():
-            raise BadMessage(f"request {msg.request_id}: router {r}: neighbour index out of its table's range")
-        mask = t_nb >= 0
-        tables.append((int(r), LocalTable(feats[lo:hi], np.where(mask, t_nb, 0), mask, am[lo:hi], slots[lo:hi],
-                                          int(n_own), np.zeros(int(n_own), np.int64))))
-    return tables
+    nb = nb.reshape(n, k)
+    bad = ((nb >= np.repeat(rows, rows)[:, None]) | (nb < -1)).any(axis=1)
+    if bad.any():
+        table = int(np.searchsorted(np.cumsum(rows), int(np.argmax(bad)), side="right"))
+        raise BadMessage(f"request {msg.request_id}: router {routers[table]}: neighbour index out of its table's range")
+    return RequestRows(feats.reshape(n, n_features), nb, am.reshape(n, n_actions) > 0, rows, own)
 
 
 def report_msg(tick: int, router: int, ended: list[Ended], blocked: list[int], decisions: int, policy_name: str,

@@ -40,7 +40,7 @@ from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
 from .common import (ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_WEIGHTS, BadMessageLog, init_ros,
                      response_topic, spin, subscribe, take_waiting)
-from .convert import SCHEMA_VERSION, BadMessage, request_tables
+from .convert import SCHEMA_VERSION, BadMessage, request_rows
 from .params import config_from_args, guarded, load_network_params
 
 __all__ = ["PolicyNode", "main", "weights_message"]
@@ -75,7 +75,7 @@ class PolicyNode(Node):
         self.pubs = [self.create_publisher(InferenceResponse, response_topic(r), ANSWERS)
                      for r in range(topology.n_routers)]
         self.request_sub = subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad,
-                                     versioned=False)  # request_tables checks, and the answer says why
+                                     versioned=False)  # request_rows checks, and the answer says why
         self.weights_pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
         subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad,
                   sender=lambda m: m.name)
@@ -132,42 +132,55 @@ class PolicyNode(Node):
         take_waiting(self.request_sub)
         batch, self.queue = self.queue, []
         spec, model_spec = self.request_spec, self.policy.spec
-        requests = []  # (msg, its routers' tables)
+        requests = []  # (msg, its tables' rows)
         for msg in batch:
             try:
-                requests.append((msg, [t for _, t in request_tables(msg, spec.n_features, spec.neighbours,
-                                                                    spec.n_actions, self.topology.n_routers)]))
+                requests.append((msg, request_rows(msg, spec.n_features, spec.neighbours, spec.n_actions,
+                                                   self.topology.n_routers)))
             except BadMessage as exc:
                 self.bad.drop(getattr(msg, "router", "?"), TOPIC_REQUEST, str(exc))
                 self._respond(msg, b"", error=str(exc))
             except Exception as exc:  # noqa: BLE001 - a request must never take the node down
                 self.bad.drop(getattr(msg, "router", "?"), TOPIC_REQUEST, f"{type(exc).__name__}: {exc}")
                 self._respond(msg, b"", error=f"undecodable request ({type(exc).__name__})")
-        tables = [t for _, ts in requests for t in ts]
-        if not tables:
+        if not requests:
             return
         # every table as one network of all their rows (neighbour indices shifted to each
         # table's place): the same attention as table by table, with no padding rows
-        sizes = [t.features.shape[0] for t in tables]
+        sizes = np.concatenate([r.rows for _, r in requests])
         starts = np.cumsum(sizes) - sizes
-        feats = np.concatenate([t.features for t in tables])[None]
-        nbrs = np.concatenate([t.neighbours + s0 for t, s0 in zip(tables, starts)])[None]
-        nmask = np.concatenate([t.neighbour_mask for t in tables])[None]
-        amask = np.concatenate([t.action_mask for t in tables])[None]
-        feats, amask = embed(feats, amask, spec, model_spec)
-        # Q only where it is asked for (the routers' own packets): the other rows are context
-        rows = np.concatenate([np.arange(s0, s0 + t.n_own) for t, s0 in zip(tables, starts)])
-        with torch.inference_mode():
-            q = self.policy.model.q_rows(torch.from_numpy(feats[0]), torch.from_numpy(nbrs[0]),
-                                         torch.from_numpy(nmask[0]), torch.from_numpy(amask[0]), torch.from_numpy(rows))
-        actions = q.argmax(-1).numpy().astype(np.uint8)
+        local = np.concatenate([r.neighbours for _, r in requests])
+        nmask = local >= 0
+        nbrs = np.where(nmask, local + np.repeat(starts, sizes)[:, None], 0)
+        feats, amask = embed(np.concatenate([r.features for _, r in requests])[None],
+                             np.concatenate([r.action_mask for _, r in requests])[None], spec, model_spec)
+        # Q only where it is asked for (the routers' own packets, each table's first rows):
+        # the other rows are context
+        own = np.concatenate([r.own for _, r in requests])
+        ends = np.cumsum(own)
+        rows = np.arange(int(ends[-1])) + np.repeat(starts - (ends - own), own)
+        try:  # (run from the spin loop, not a guarded callback: nothing may escape)
+            actions = self._actions(feats[0], nbrs, nmask, amask[0], rows)
+        except Exception as exc:  # noqa: BLE001 - answered as an error: the routers fall back at once
+            self.get_logger().error(f"forward pass failed: {type(exc).__name__}: {exc}")
+            for msg, _ in requests:
+                self._respond(msg, b"", error=f"forward pass failed ({type(exc).__name__})")
+            return
         self.batches += 1
-        ends = np.cumsum([t.n_own for t in tables])
-        own = [actions[e - t.n_own: e].tobytes() for t, e in zip(tables, ends)]
         i = 0
-        for msg, ts in requests:  # a request's answer: its routers' own packets' actions, in its order
-            self._respond(msg, b"".join(own[i: i + len(ts)]))
-            i += len(ts)
+        for msg, r in requests:  # a request's answer: its routers' own packets' actions, in its order
+            n = int(r.own.sum())
+            self._respond(msg, actions[i: i + n].tobytes())
+            i += n
+
+    def _actions(self, features, neighbours, neighbour_mask, action_mask, rows) -> np.ndarray:
+        """Greedy actions of the packets ``rows`` of one joined network."""
+        if len(rows) == 0:  # no own packet asked about (a router sends none; a stranger might)
+            return np.zeros(0, np.uint8)
+        with torch.inference_mode():
+            q = self.policy.model.q_rows(*(torch.from_numpy(x) for x in (features, neighbours, neighbour_mask,
+                                                                         action_mask, rows)))
+        return q.argmax(-1).numpy().astype(np.uint8)
 
     def _respond(self, msg: InferenceRequest, actions: bytes, error: str = "") -> None:
         router = getattr(msg, "router", -1)
