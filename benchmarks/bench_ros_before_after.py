@@ -1,0 +1,78 @@
+"""This tree's ROS runtime against an older one, side by side on this machine (issue 5).
+
+Runs ``benchmarks/bench_ros.py`` (20 routers per process) from each tree in turn, ``--pairs``
+times, so both see the same machine drift; each tree runs with its own Python environment
+(its message package is built for its schema version). Writes the runs and the medians.
+
+    git worktree add /tmp/old <commit>; cp -a <venv> /tmp/venv_old
+    (cd /tmp/old && PYTHONPATH=. /tmp/venv_old/bin/python -m dgn_routing.cli build-interfaces)
+    python benchmarks/bench_ros_before_after.py --old-repo /tmp/old --old-python /tmp/venv_old/bin/python \
+        [--pairs 3] [--packets 40] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def one_run(repo: Path, python: str, packets: int, seconds: int) -> dict:
+    with tempfile.TemporaryDirectory(prefix="bench_ab_") as tmp:
+        out = Path(tmp) / "ros.json"
+        env = dict(os.environ, PYTHONPATH=str(repo), PATH=f"{Path(python).parent}:{os.environ.get('PATH', '')}")
+        subprocess.run([python, "benchmarks/bench_ros.py", "--seconds", str(seconds), "--groups", "20",
+                        "--packets", str(packets), "--out", str(out)], cwd=repo, env=env, check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+        run = json.loads(out.read_text())["runs"][-1]
+    return {k: run[k] for k in ("ticks_per_s", "packet_hops_per_s", "decision_latency_ms", "fallback_reports")}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--old-repo", required=True)
+    ap.add_argument("--old-python", required=True)
+    ap.add_argument("--pairs", type=int, default=3)
+    ap.add_argument("--packets", type=int, default=40)
+    ap.add_argument("--seconds", type=int, default=10)
+    ap.add_argument("--out", default="benchmarks/results/ros_before_after.json")
+    args = ap.parse_args()
+    old_repo = Path(args.old_repo).resolve()
+    old_rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=old_repo, capture_output=True,
+                             text=True).stdout.strip()
+    new_rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                             text=True).stdout.strip()
+    runs: dict[str, list] = {"old": [], "new": []}
+    for i in range(args.pairs):
+        runs["old"].append(one_run(old_repo, args.old_python, args.packets, args.seconds))
+        runs["new"].append(one_run(REPO, sys.executable, args.packets, args.seconds))
+        print(f"pair {i + 1}: old {runs['old'][-1]['ticks_per_s']} ticks/s, new {runs['new'][-1]['ticks_per_s']}",
+              file=sys.stderr)
+
+    def median(side: str, key: str, sub: str | None = None) -> float:
+        return round(statistics.median(r[key][sub] if sub else r[key] for r in runs[side]), 2)
+
+    summary = {side: {"ticks_per_s": median(side, "ticks_per_s"), "packet_hops_per_s": median(side, "packet_hops_per_s"),
+                      "decision_p50_ms": median(side, "decision_latency_ms", "p50"),
+                      "decision_p99_ms": median(side, "decision_latency_ms", "p99")} for side in runs}
+    result = {
+        "command": f"python benchmarks/bench_ros_before_after.py --old-repo OLD --old-python PY --pairs {args.pairs} "
+                   f"--packets {args.packets}",
+        "setup": f"bench_ros.py --seconds {args.seconds} --groups 20 --packets {args.packets} from each tree in turn",
+        "old": old_rev, "new": new_rev, "runs": runs, "median": summary,
+        "ratio_packet_hops": round(summary["new"]["packet_hops_per_s"] / summary["old"]["packet_hops_per_s"], 2),
+    }
+    print(json.dumps(result["median"], indent=2))
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
