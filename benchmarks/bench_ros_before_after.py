@@ -27,10 +27,13 @@ REPO = Path(__file__).resolve().parents[1]
 def one_run(repo: Path, python: str, packets: int, seconds: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_ab_") as tmp:
         out = Path(tmp) / "ros.json"
-        env = dict(os.environ, PYTHONPATH=str(repo), PATH=f"{Path(python).parent}:{os.environ.get('PATH', '')}")
+        # the ROS wheels' start-up sets LD_LIBRARY_PATH to its own environment once per
+        # process tree: inherited, it lent the old tree the new schema's message libraries
+        env = {k: v for k, v in os.environ.items() if k not in ("LD_LIBRARY_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE")}
+        env.update(PYTHONPATH=str(repo), PATH=f"{Path(python).parent}:/usr/local/bin:/usr/bin:/bin")
         subprocess.run([python, "benchmarks/bench_ros.py", "--seconds", str(seconds), "--groups", "20",
                         "--packets", str(packets), "--out", str(out)], cwd=repo, env=env, check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=600)
         run = json.loads(out.read_text())["runs"][-1]
     return {k: run[k] for k in ("ticks_per_s", "packet_hops_per_s", "decision_latency_ms", "fallback_reports")}
 
