@@ -108,7 +108,11 @@ def proc_stats(pid: int) -> dict:
     return {"cpu_s": cpu, "peak_rss_mb": rss}
 
 
-def publish_weights(version: int, result: dict, checkpoint: str = "dgn20") -> None:
+def publish_weights(version: int, result: dict, checkpoint: str, go: threading.Event, done: threading.Event) -> None:
+    """Broadcast ``checkpoint`` as ``version`` at ``go`` (once a policy node is matched), and
+    keep the publisher until ``done``. Started with the network, so discovery is over when
+    the swap is due (started then, with 23 busy processes it never matched in the run), and
+    ended with it (a late one was taken up by the next run's policy node)."""
     import rclpy
     from rclpy.node import Node
 
@@ -120,13 +124,13 @@ def publish_weights(version: int, result: dict, checkpoint: str = "dgn20") -> No
     from dgn_routing_msgs.msg import WeightsBroadcast
 
     pub = node.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
-    end = time.time() + 10
-    while pub.get_subscription_count() < 1 and time.time() < end:
-        time.sleep(0.05)
-    msg = weights_message(checkpoint, version)
-    result["published_ns"] = time.time_ns()
-    pub.publish(msg)
-    time.sleep(1.0)
+    while not (go.is_set() and pub.get_subscription_count() >= 1) and not done.is_set():
+        time.sleep(0.01)
+    if not done.is_set():
+        msg = weights_message(checkpoint, version)
+        result["published_ns"] = time.time_ns()
+        pub.publish(msg)
+        done.wait()
     node.destroy_node()
     rclpy.try_shutdown()
 
@@ -149,6 +153,12 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
                            policy_deadline_ms=500.0)
     stats: dict[str, dict] = {}
     swap: dict = {}
+    version = 70 + group  # each run its own: nothing of another run's swap can be counted
+    swap_go, swap_done = threading.Event(), threading.Event()
+    swapper = [threading.Thread(target=publish_weights, args=(version, swap, swap_to, swap_go, swap_done), daemon=True)
+               for _ in range(1 if swap_to else 0)]
+    for t in swapper:
+        t.start()
 
     def watch(run):
         t0 = time.time()
@@ -165,11 +175,14 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
             if swap_to and not swapped and any(line.startswith("tick ") and int(line.split(":")[0].split()[1]) >= 50
                                                for line in list(run.lines)):
                 swapped = True
-                threading.Thread(target=publish_weights, args=(77, swap, swap_to), daemon=True).start()
+                swap_go.set()
             time.sleep(0.5)
 
     # the recording starts when every router is connected; rates are over the recorded span
     launch(params, duration=seconds + 15, workdir=work / f"logs_{tag}", quiet=False, on_started=watch)
+    swap_done.set()
+    for t in swapper:
+        t.join()
     store = typestore()
     reports, first_new = [], None
     with Reader(bag) as reader:
@@ -180,7 +193,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
                 if m.tick == 0:
                     continue
                 reports.append((stamp, m))
-                if first_new is None and m.policy_version == 77 and m.decisions:
+                if first_new is None and m.policy_version == version and m.decisions:
                     first_new = stamp
     stamps = np.array([s for s, _ in reports], np.int64)
     span = (stamps.max() - stamps.min()) / 1e9

@@ -1,13 +1,13 @@
 """This tree's ROS runtime against an older one, side by side on this machine (issue 5).
 
-Runs ``benchmarks/bench_ros.py`` (20 routers per process) from each tree in turn, ``--pairs``
-times, so both see the same machine drift; each tree runs with its own Python environment
+Runs ``benchmarks/bench_ros.py`` (``--group`` routers per process, default 20) from each tree
+in turn, ``--pairs`` times, so both see the same machine drift; each tree runs with its own Python environment
 (its message package is built for its schema version). Writes the runs and the medians.
 
     git worktree add /tmp/old <commit>; cp -a <venv> /tmp/venv_old
     (cd /tmp/old && PYTHONPATH=. /tmp/venv_old/bin/python -m dgn_routing.cli build-interfaces)
     python benchmarks/bench_ros_before_after.py --old-repo /tmp/old --old-python /tmp/venv_old/bin/python \
-        [--pairs 3] [--packets 40] [--out FILE]
+        [--pairs 3] [--packets 40] [--group 20] [--out FILE]
 """
 
 from __future__ import annotations
@@ -24,18 +24,19 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def one_run(repo: Path, python: str, packets: int, seconds: int) -> dict:
+def one_run(repo: Path, python: str, packets: int, seconds: int, group: int = 20) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_ab_") as tmp:
         out = Path(tmp) / "ros.json"
         # the ROS wheels' start-up sets LD_LIBRARY_PATH to its own environment once per
         # process tree: inherited, it lent the old tree the new schema's message libraries
         env = {k: v for k, v in os.environ.items() if k not in ("LD_LIBRARY_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE")}
         env.update(PYTHONPATH=str(repo), PATH=f"{Path(python).parent}:/usr/local/bin:/usr/bin:/bin")
-        subprocess.run([python, "benchmarks/bench_ros.py", "--seconds", str(seconds), "--groups", "20",
+        subprocess.run([python, "benchmarks/bench_ros.py", "--seconds", str(seconds), "--groups", str(group),
                         "--packets", str(packets), "--out", str(out)], cwd=repo, env=env, check=True,
                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=600)
         run = json.loads(out.read_text())["runs"][-1]
-    return {k: run[k] for k in ("ticks_per_s", "packet_hops_per_s", "decision_latency_ms", "fallback_reports")}
+    return {k: run[k] for k in ("ticks_per_s", "packet_hops_per_s", "decision_latency_ms", "swap_latency_ms",
+                                "fallback_reports")}
 
 
 def main() -> int:
@@ -45,6 +46,7 @@ def main() -> int:
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--packets", type=int, default=40)
     ap.add_argument("--seconds", type=int, default=10)
+    ap.add_argument("--group", type=int, default=20, help="routers per process")
     ap.add_argument("--out", default="benchmarks/results/ros_before_after.json")
     args = ap.parse_args()
     old_repo = Path(args.old_repo).resolve()
@@ -54,8 +56,8 @@ def main() -> int:
                              text=True).stdout.strip()
     runs: dict[str, list] = {"old": [], "new": []}
     for i in range(args.pairs):
-        runs["old"].append(one_run(old_repo, args.old_python, args.packets, args.seconds))
-        runs["new"].append(one_run(REPO, sys.executable, args.packets, args.seconds))
+        runs["old"].append(one_run(old_repo, args.old_python, args.packets, args.seconds, args.group))
+        runs["new"].append(one_run(REPO, sys.executable, args.packets, args.seconds, args.group))
         print(f"pair {i + 1}: old {runs['old'][-1]['ticks_per_s']} ticks/s, new {runs['new'][-1]['ticks_per_s']}",
               file=sys.stderr)
 
@@ -67,8 +69,9 @@ def main() -> int:
                       "decision_p99_ms": median(side, "decision_latency_ms", "p99")} for side in runs}
     result = {
         "command": f"python benchmarks/bench_ros_before_after.py --old-repo OLD --old-python PY --pairs {args.pairs} "
-                   f"--packets {args.packets}",
-        "setup": f"bench_ros.py --seconds {args.seconds} --groups 20 --packets {args.packets} from each tree in turn",
+                   f"--packets {args.packets} --group {args.group}",
+        "setup": f"bench_ros.py --seconds {args.seconds} --groups {args.group} --packets {args.packets} from each tree "
+                 "in turn",
         "old": old_rev, "new": new_rev, "runs": runs, "median": summary,
         "ratio_packet_hops": round(summary["new"]["packet_hops_per_s"] / summary["old"]["packet_hops_per_s"], 2),
     }

@@ -22,11 +22,10 @@ from collections import deque
 from dataclasses import replace
 
 import numpy as np
-from dgn_routing_msgs.msg import (FaultEvent, InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReport,
-                                  TickReports, Transition)
+from dgn_routing_msgs.msg import (FaultEvent, InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReports, Transition)
 from rclpy.node import Node
 
-from ..distributed import PHASES, RouterCore
+from ..distributed import PHASES, LocalTable, RouterCore
 from ..observation import Observer, ObsSpec
 from .common import (
     ALIVE,
@@ -83,7 +82,7 @@ class LocalExchange:
         self.nodes: dict[int, "RouterNode"] = {}
         self.queue: deque = deque()
         self.asking: list = []  # (router, LocalTable) waiting for the next request
-        self.reports: list = []  # TickReport of the routers, sent together when the work runs out
+        self.reports: list = []  # report_msg arguments of the routers, sent together when the work runs out
         self.delivered = 0
 
     def post(self, to: int, tick: int, phase: int, sender: int, payload: dict) -> None:
@@ -92,8 +91,10 @@ class LocalExchange:
     def ask(self, router: int, table) -> None:
         self.asking.append((router, table))
 
-    def report(self, msg: TickReport) -> None:
-        self.reports.append(msg)
+    def report(self, *args) -> None:
+        """A router's report (``report_msg``'s arguments, values taken now), built when the
+        reports go out: after the process's request, while the policy node computes."""
+        self.reports.append(args)
 
     def drain(self) -> None:
         while True:
@@ -106,7 +107,7 @@ class LocalExchange:
             leader = self.nodes[self.leader]
             if not self.asking or leader.asked:  # one request in flight: the rest wait for its answer
                 if self.reports:
-                    batch, self.reports = self.reports, []
+                    batch, self.reports = [report_msg(*args) for args in self.reports], []
                     leader.report_pub.publish(TickReports(schema_version=RouterExchange.SCHEMA_VERSION, reports=batch))
                 return
             batch, self.asking = self.asking, []
@@ -159,6 +160,7 @@ class RouterNode(Node):
         self.asked: dict[int, tuple[list, float]] = {}  # leader: request id -> ([(router, own packets)], sent at)
         if self.use_policy and self.is_leader:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
+            self.probe_id, self.probe_sent, self.probe_answered = router << 40, -1.0, False  # see policy_matched
             # one request in flight per process (see LocalExchange.drain), so its topic never
             # holds two answers at once: the EventsExecutor here now and then leaves a message
             # that arrived right behind another unread until a third comes (measured, bursts on
@@ -218,9 +220,24 @@ class RouterNode(Node):
         return True
 
     def policy_matched(self) -> bool:
-        """(The leader) the policy nodes take this process's requests and answer them."""
-        return (self.req_pub.get_subscription_count() >= self.params.policy_nodes
-                and self.count_publishers(response_topic(self.router)) >= self.params.policy_nodes)
+        """(The leader) the policy nodes take this process's requests, and their answers reach
+        it: matched both ways as seen from here, and a probe (a request that asks about no
+        packet) answered. Seen from here is not enough: a policy node's writer may not have
+        matched our reader from its side yet, and answers sent then came after the deadline
+        (seen with 23 processes starting at once: one process's first two requests)."""
+        if not (self.req_pub.get_subscription_count() >= self.params.policy_nodes
+                and self.count_publishers(response_topic(self.router)) >= self.params.policy_nodes):
+            return False
+        if self.probe_answered:
+            return True
+        now = time.perf_counter()
+        if now - self.probe_sent >= 0.2:
+            self.probe_sent = now
+            empty = LocalTable(np.zeros((0, self.spec.n_features), np.float32), np.zeros((0, self.spec.neighbours), np.int64),
+                               np.zeros((0, self.spec.neighbours), bool), np.zeros((0, self.spec.n_actions), bool),
+                               np.zeros(0, np.int64), 0, np.zeros(0, np.int64))
+            self.req_pub.publish(request_msg([(self.router, empty)], self.probe_id, self.router, 0))
+        return False
 
     def _announce_ready(self) -> None:
         # tick 0 reports say "ready"; the clock starts when every router has sent one
@@ -228,7 +245,7 @@ class RouterNode(Node):
             self.ready_timer.cancel()
             return
         if self.matched():
-            self.local.report(TickReport(schema_version=RouterExchange.SCHEMA_VERSION, tick=0, router=self.router))
+            self.local.report(0, self.router, [], [], 0, "", 0, False, 0.0)
 
     # ------------------------------------------------------------------ inputs
 
@@ -381,6 +398,9 @@ class RouterNode(Node):
     def _on_response(self, msg: InferenceResponse) -> None:
         if msg.router != self.router:
             return
+        if msg.request_id == self.probe_id:
+            self.probe_answered = True
+            return
         routers = self._answered(msg.request_id)
         if routers is None:
             return  # stale (answered already, or past its deadline)
@@ -484,9 +504,8 @@ class RouterNode(Node):
                     del self.inbox[key]
                 # the report comes once the tick is complete: what it holds now is exact
                 name, version = self.last_policy if self.use_policy and not self.fallback else ("shortest-bl", 0)
-                self.local.report(report_msg(t, self.router, self.ended, self.step_info["blocked"],
-                                             self.table.n_own, name, version, self.fallback, self.latency_ms,
-                                             self.core.load, list(self.core.packets)))
+                self.local.report(t, self.router, self.ended, self.step_info["blocked"], self.table.n_own, name,
+                                  version, self.fallback, self.latency_ms, dict(self.core.load), list(self.core.packets))
                 self.done_tick = t
                 self.waiting_for = 0
                 if (self.free_running and self.started and not self.stopped and t not in self.ticks
