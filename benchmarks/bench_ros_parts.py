@@ -4,6 +4,7 @@
   (``distributed.run_lockstep``): ms per tick;
 - the rows a policy node sees per tick (every router's local table) and one forward pass
   over them: the full ``forward`` and ``q_rows`` (the own packets only);
+- a policy node's round trip for one tick's request (all 20 routers' tables), alone;
 - the EventsExecutor quirk: bursts of answers published to another process; a burst is
   late when its messages arrive more than 20 ms apart (one left unread until the next
   burst came).
@@ -20,6 +21,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -92,6 +94,62 @@ def protocol_and_forward(ticks: int = 100) -> dict:
     }
 
 
+def policy_round_trip(count: int = 400) -> dict:
+    """One tick's request (every router's table, as one process sends it) to a real policy
+    node process and back, ``count`` times in a row; nothing else runs. The first 50 are
+    left out (warm-up)."""
+    import numpy as np
+    import rclpy
+    from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse
+
+    from dgn_routing.distributed import run_lockstep
+    from dgn_routing.ros.common import ANSWERS, RELIABLE, TOPIC_REQUEST, make_executor, response_topic
+    from dgn_routing.ros.convert import request_msg
+    from dgn_routing.sim import Scenario
+    from dgn_routing.topology import load_topology
+
+    tables: dict[int, list] = {}
+    run_lockstep(load_topology("dgn20"), Scenario(packets=40), lambda r, t: tables.setdefault(r, []).append(t) and None,
+                 60, seed=1)
+    batch = [(r, v[50]) for r, v in sorted(tables.items()) if len(v) > 50]
+    cfg = Path(tempfile.mkdtemp(prefix="bench_policy_rt_")) / "network.yaml"
+    cfg.write_text('dgn_routing:\n  ros__parameters:\n    topology: dgn20\n    packets: 40\n    policy: "dgn:dgn20"\n')
+    policy = subprocess.Popen([sys.executable, "-m", "dgn_routing.ros.policy_node", "--config", str(cfg)],
+                              env=dict(os.environ, PYTHONPATH=str(REPO)), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    rclpy.init()
+    node = rclpy.create_node("bench_policy_client")
+    pub = node.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
+    got: list[float] = []
+    node.create_subscription(InferenceResponse, response_topic(0), lambda m: got.append(time.perf_counter()), ANSWERS)
+    ex = make_executor()
+    ex.add_node(node)
+    end = time.time() + 60
+    while (pub.get_subscription_count() < 1 or node.count_publishers(response_topic(0)) < 1) and time.time() < end:
+        ex.spin_once(timeout_sec=0.05)
+    time.sleep(1.0)
+    lat = []
+    try:
+        for i in range(count):
+            msg = request_msg(batch, i + 1, 0, 1)
+            n = len(got)
+            t0 = time.perf_counter()
+            pub.publish(msg)
+            while len(got) == n and time.perf_counter() - t0 < 2.0:
+                ex.spin_once(timeout_sec=0.1)
+            lat.append((got[-1] - t0) * 1000 if len(got) > n else float("nan"))
+    finally:
+        policy.terminate()
+        policy.wait()
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    lat = np.array(lat[50:])
+    return {"rows": int(sum(t.features.shape[0] for _, t in batch)), "own_rows": int(sum(t.n_own for _, t in batch)),
+            "p50_ms": round(float(np.nanpercentile(lat, 50)), 2), "p99_ms": round(float(np.nanpercentile(lat, 99)), 2),
+            "unanswered": int(np.isnan(lat).sum()), "count": int(lat.size)}
+
+
 def executor_bursts(size: int, bursts: int) -> dict:
     import rclpy
     from dgn_routing_msgs.msg import InferenceResponse
@@ -137,7 +195,8 @@ def main() -> int:
 
     isolated_ros_workdir("bench_ros_parts_", 170)
     result = {"command": "python benchmarks/bench_ros_parts.py" + (f" --bursts {args.bursts}" if args.bursts != 300 else ""),
-              **protocol_and_forward(), "executor": executor_bursts(9, args.bursts)}
+              **protocol_and_forward(), "policy_round_trip": policy_round_trip(),
+              "executor": executor_bursts(9, args.bursts)}
     print(json.dumps(result, indent=2))
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     return 0
