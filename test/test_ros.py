@@ -333,6 +333,7 @@ def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy():
         assert all(torch.equal(before[k], after[k]) for k in before)
         deliver(good)
         assert node.bad.total == 1  # the wrong schema version, counted
+        assert node.bad._seen == {("dgn:general", TOPIC_WEIGHTS)}  # and logged as from the broadcast's name
         assert node.version == 5 and node.policy_name == "dgn:general" and node.swaps[-1]["accepted"]
     finally:
         node.destroy_node()

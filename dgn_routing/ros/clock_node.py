@@ -149,7 +149,6 @@ class ClockNode(Node):
             self._on_report(rep)
         if self.refill:  # one Tick for the whole batch: the routers' process decodes one message, not one per router
             slots, tick = [s for s, _ in self.refill], max(t for _, t in self.refill)
-            self.refill = []
             self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=tick,
                                   injected=[packet_msg(p) for p in self.traffic.draw(slots, tick)]))
 

@@ -180,7 +180,8 @@ def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog, sen
     drops a message of another schema version (unless ``versioned`` is False: the callback
     checks, to answer it), and runs ``callback`` under a guard (a
     ``BadMessage`` or any other exception there is counted against the message). The
-    sender named in the log is ``sender``, else the message's ``sender`` or ``router``."""
+    sender named in the log is ``sender`` (a name, or a function of the message), else the
+    message's ``sender`` or ``router``."""
     from rclpy.serialization import deserialize_message
 
     from .convert import BadMessage, check_version
@@ -198,9 +199,11 @@ def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog, sen
             if versioned:
                 check_version(msg, what)
             callback(msg)
-        except BadMessage as exc:
-            bad.drop(sender or getattr(msg, "sender", getattr(msg, "router", "?")), topic, str(exc))
-        except Exception as exc:  # noqa: BLE001
-            bad.drop(sender or getattr(msg, "sender", getattr(msg, "router", "?")), topic, f"{type(exc).__name__}: {exc}")
+        except Exception as exc:  # noqa: BLE001 - BadMessage says what is wrong; anything else is named by type
+            if callable(sender):
+                who = sender(msg)
+            else:
+                who = sender or getattr(msg, "sender", getattr(msg, "router", "?"))
+            bad.drop(who, topic, str(exc) if isinstance(exc, BadMessage) else f"{type(exc).__name__}: {exc}")
 
     return node.create_subscription(msg_type, topic, on_raw, qos, raw=True)

@@ -208,13 +208,14 @@ def request_rows(msg: InferenceRequest, n_features: int, k: int, n_actions: int,
 def report_msg(tick: int, router: int, ended: list[Ended], blocked: list[int], decisions: int, policy_name: str,
                policy_version: int, fallback: bool, latency_ms: float, links: dict[int, float] | None = None,
                holding: list[int] | None = None) -> TickReport:
+    link_ids = sorted(links or {})
     return TickReport(
         schema_version=SCHEMA_VERSION, tick=tick, router=router,
         ended=[Delivery(pid=e.pid, slot=e.slot, source=e.source, target=e.target, injected_at=e.born, tick=e.tick,
                         delay=e.delay, hops=e.hops, reason=e.reason, router=e.router) for e in ended],
         blocked=blocked, decisions=decisions, policy_name=policy_name, policy_version=policy_version,
         fallback=fallback, latency_ms=float(latency_ms),
-        links=_array("i", np.array(sorted(links or {}), np.int32)),
-        loads=_array("f", np.array([links[lk] for lk in sorted(links or {})], np.float32)),
+        links=_array("i", np.array(link_ids, np.int32)),
+        loads=_array("f", np.array([links[lk] for lk in link_ids], np.float32)),
         holding=sorted(holding or []),
     )

@@ -204,8 +204,7 @@ class RouterNode(Node):
 
     def matched(self) -> bool:
         """Every neighbour in another process, the clock, and the policy are connected."""
-        self.listeners = self.pub.get_subscription_count() > len(self.remote_neighbours)
-        if self.pub.get_subscription_count() < len(self.remote_neighbours):
+        if self._exchange_readers() < len(self.remote_neighbours):
             return False
         if any(s.get_publisher_count() < 1 for s in self.subs):
             return False
@@ -249,6 +248,13 @@ class RouterNode(Node):
 
     # ------------------------------------------------------------------ inputs
 
+    def _exchange_readers(self) -> int:
+        """Readers of this router's exchanges; sets ``listeners``: any beyond the remote
+        neighbours (a recorder, say), for whom _publish goes on DDS too."""
+        readers = self.pub.get_subscription_count()
+        self.listeners = readers > len(self.remote_neighbours)
+        return readers
+
     def _for_process(self, method):
         def run_all() -> None:
             for node in self.local.nodes.values():
@@ -261,7 +267,7 @@ class RouterNode(Node):
         (Every 0.25 s.) Also looks again whether anything outside the process listens to
         this router's exchanges (a recorder, say): asked once a publish, it cost more than
         the message it saved."""
-        self.listeners = self.pub.get_subscription_count() > len(self.remote_neighbours)
+        self._exchange_readers()
         if time.perf_counter() - self.last_progress < 0.25:
             return
         taken = sum(take_waiting(sub) for sub in self.polled)
