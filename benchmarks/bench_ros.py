@@ -136,24 +136,26 @@ def publish_weights(version: int, result: dict, checkpoint: str, go: threading.E
 
 
 def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", packets: int = 40,
-            policy: str = "dgn:dgn20", swap_to: str | None = "dgn20", mode: str = "free-running") -> dict:
+            policy: str = "dgn:dgn20", swap_to: str | None = "dgn20", mode: str = "free-running",
+            colocated: bool = False) -> dict:
     """One network for ``seconds``, free-running (1 ms timers: as fast as the protocol
     allows) or lockstep (the clock's next tick as soon as every router reported);
-    ``swap_to``: a checkpoint broadcast half way (None: no swap)."""
+    ``swap_to``: a checkpoint broadcast half way (None: no swap); ``colocated``: each router
+    process runs its own policy node, called directly (``policy_colocated``)."""
     from rosbags.rosbag2 import Reader
 
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
     from dgn_routing.ros.recorder_node import typestore
 
-    tag = f"{Path(topology).stem}_{group}_{mode}"
+    tag = f"{Path(topology).stem}_{group}{'c' if colocated else ''}_{mode}"
     bag = work / f"bag_{tag}"
     params = NetworkParams(topology=topology, policy=policy, packets=packets, mode=mode, tick_period_ms=1.0,
                            routers_per_process=group, record=str(bag), status_every=50,
-                           policy_deadline_ms=500.0)
+                           policy_deadline_ms=500.0, policy_colocated=colocated)
     stats: dict[str, dict] = {}
     swap: dict = {}
-    version = 70 + group  # each run its own: nothing of another run's swap can be counted
+    version = 70 + group + 100 * colocated  # each run its own: nothing of another run's swap can be counted
     swap_go, swap_done = threading.Event(), threading.Event()
     swapper = [threading.Thread(target=publish_weights, args=(version, swap, swap_to, swap_go, swap_done), daemon=True)
                for _ in range(1 if swap_to else 0)]
@@ -207,6 +209,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
         "topology": topology, "routers": int(params.load_topology().n_routers), "packets": packets, "policy": policy,
         "mode": mode,
         "routers_per_process": group,
+        "policy_colocated": colocated,
         "processes": len(procs),
         "recorded_span_s": round(span, 1),
         "ticks": int(ticks), "ticks_per_s": round(ticks / span, 1),
@@ -224,7 +227,8 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--groups", default="1,5,20")
+    ap.add_argument("--groups", default="1,5,20,10c,20c",
+                    help="routers per process; a trailing c: each process with its own policy node (policy_colocated)")
     ap.add_argument("--packets", type=int, default=40)
     ap.add_argument("--out", default="benchmarks/results/ros.json")
     args = ap.parse_args()
@@ -232,15 +236,16 @@ def main() -> int:
     floor = round_trip_floor()
     print("raw rclpy round trip:", floor, flush=True)
     runs = []
-    for g in [int(x) for x in args.groups.split(",")]:
-        r = one_run(g, args.seconds, work, packets=args.packets)
+    for g in args.groups.split(","):
+        r = one_run(int(g.rstrip("c")), args.seconds, work, packets=args.packets, colocated=g.endswith("c"))
         print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
         runs.append(r)
     result = {
         "command": f"python benchmarks/bench_ros.py --seconds {args.seconds:g} --groups {args.groups}"
                    + (f" --packets {args.packets} --out {args.out}" if args.packets != 40 else ""),
         "setup": f"dgn20, 20 routers, {args.packets} packets, free-running (1 ms timers: as fast as the protocol allows), "
-                 "policy dgn:dgn20 on one policy node, recorder on; 2-core machine",
+                 "policy dgn:dgn20 on one policy node (groups with c: one in each router process, called "
+                 "directly), recorder on; 2-core machine",
         "targets": {"packet_hops_per_s": 2000, "decision_p99_ms": 20, "swap_ms": 500},
         "raw_rclpy_round_trip_two_processes": floor,
         "runs": runs,

@@ -3,7 +3,8 @@
 - the six-phase protocol's rules for all routers in one process, no ROS
   (``distributed.run_lockstep``): ms per tick;
 - the rows a policy node sees per tick (every router's local table) and one forward pass
-  over them: the full ``forward`` and ``q_rows`` (the own packets only);
+  over them: the full ``forward``, ``q_rows`` (the own packets only), and the NumPy
+  ``q_rows`` the policy nodes run;
 - a policy node's round trip for one tick's request (all 20 routers' tables), alone;
 - the EventsExecutor quirk: bursts of answers published to another process; a burst is
   late when its messages arrive more than 20 ms apart (one left unread until the next
@@ -75,7 +76,9 @@ def protocol_and_forward(ticks: int = 100) -> dict:
     m = torch.from_numpy(np.concatenate([t.neighbour_mask for t in tables]))
     a = torch.from_numpy(np.concatenate([t.action_mask for t in tables]))
     rows = torch.from_numpy(np.concatenate([np.arange(s, s + t.n_own) for t, s in zip(tables, starts)]))
-    model = load_policy("dgn20", topo).model
+    policy = load_policy("dgn20", topo)
+    model, fast = policy.model, policy.numpy_net
+    arrays = [x.numpy() for x in (f, nb, m, a, rows)]
 
     def timed(fn, n=300):
         with torch.no_grad():
@@ -91,6 +94,8 @@ def protocol_and_forward(ticks: int = 100) -> dict:
         "rows_per_tick": int(f.shape[0]), "own_rows_per_tick": int(rows.shape[0]),
         "forward_ms": round(timed(lambda: model(f[None], nb[None], m[None], a[None])), 2),
         "q_rows_ms": round(timed(lambda: model.q_rows(f, nb, m, a, rows)), 2),
+        # what the policy nodes run: the same values in NumPy (dgn_routing.models.inference)
+        "numpy_q_rows_ms": round(timed(lambda: fast.q_rows(*arrays)), 2),
     }
 
 

@@ -6,7 +6,7 @@
 """
 
 from __future__ import annotations
-
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -14,6 +14,7 @@ import torch
 from .checkpoint import load_checkpoint
 from .shipped import SHIPPED_DIR, CheckpointError, resolve_checkpoint, shipped_checkpoints  # noqa: F401
 from .models import RoutingQNet
+from .models.inference import NumpyQNet
 from .observation import Observation, ObsSpec
 from .topology import Topology
 
@@ -41,6 +42,11 @@ class QNetPolicy:
 
     def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray:
         return q_values(self.model, obs).argmax(dim=-1).numpy()
+
+    @cached_property
+    def numpy_net(self) -> NumpyQNet:
+        """The model's weights as NumPy inference (what the policy nodes run; taken once)."""
+        return NumpyQNet(self.model)
 
 
 def load_policy(name: str, topology: Topology) -> QNetPolicy:

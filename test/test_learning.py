@@ -63,6 +63,13 @@ def test_q_rows_equals_the_full_forward_at_those_rows(kind, slot_head, layers):
     assert part.shape == (5, spec.n_actions)
     assert torch.allclose(part, full[0, rows], atol=1e-5)
     assert torch.equal(part.argmax(-1), full[0, rows].argmax(-1))
+    # and the NumPy inference the policy nodes run, on the same weights
+    from dgn_routing.models.inference import NumpyQNet
+
+    fast = NumpyQNet(model).q_rows(f[0].numpy(), nb[0].numpy(), m[0].numpy(), am[0].numpy(), rows.numpy())
+    assert fast.dtype == np.float32 and fast.shape == (5, spec.n_actions)
+    assert np.allclose(fast, full[0, rows].numpy(), atol=1e-5)
+    assert (fast.argmax(-1) == full[0, rows].argmax(-1).numpy()).all()
 
 
 def test_dgn_is_equivariant_to_packet_order():

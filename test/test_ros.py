@@ -84,15 +84,16 @@ def recorded_ended(bag):
     return ended, reports
 
 
-@pytest.mark.parametrize("policy,per_process,packets,policy_nodes", [
-    ("shortest-bl", 1, 40, 1),  # one process per router: 20 router processes
-    ("dgn:dgn20", 5, 40, 2),  # routers grouped, DGN from two policy nodes (both answer; they must agree)
+@pytest.mark.parametrize("policy,per_process,packets,policy_nodes,colocated", [
+    ("shortest-bl", 1, 40, 1, False),  # one process per router: 20 router processes
+    ("dgn:dgn20", 5, 40, 2, False),  # routers grouped, DGN from two policy nodes (both answer; they must agree)
+    ("dgn:dgn20", 10, 40, 1, True),  # two processes, each with its own policy node called directly
 ])
 def test_lockstep_network_delivers_exactly_what_the_simulator_delivers(tmp_path, policy, per_process, packets,
-                                                                       policy_nodes):
+                                                                       policy_nodes, colocated):
     ticks = 150
     bag = run_network(tmp_path, "net", policy=policy, routers_per_process=per_process, packets=packets, ticks=ticks,
-                      seed=7, policy_nodes=policy_nodes)
+                      seed=7, policy_nodes=policy_nodes, policy_colocated=colocated)
     got, reports = recorded_ended(bag)
     topo = load_topology("dgn20")
     pol = make_policy(policy, topo)
@@ -472,7 +473,9 @@ def _fuzz(run, seed, count, done):
     }
     # every subscriber that should see them is matched first (volatile topics drop messages
     # published before a reader is matched)
-    want = {"exchange": 3, "tick": 21, "reports": 2, "response": 2, "request": 1}
+    # (the clock's ticks: each process's leader and the recorder; the other routers' readers
+    # go once the network runs)
+    want = {"exchange": 3, "tick": 5, "reports": 2, "response": 2, "request": 1}
     end = time.time() + 15
     while any(pubs[k].get_subscription_count() < n for k, n in want.items()) and time.time() < end:
         time.sleep(0.05)

@@ -88,7 +88,9 @@ def make_executor():
 
 def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None, activity=None, on_exit=None) -> None:
     """Drive the nodes until ``until()`` or shutdown (Ctrl-C, SIGTERM); ``after_callback()``
-    runs after each executor step (the routers' in-process deliveries). ``activity()``
+    runs after each executor step (the routers' in-process deliveries); when it returns
+    True it has work left, and the next step only polls the executor (no wait) before it
+    is called again. ``activity()``
     (a count of messages handled, for the recorder): after SIGTERM, go on while it still
     grows (up to 3 s), so what was already sent is not lost at the stop. ``on_exit()`` runs
     last, before the nodes go, while the context is still up."""
@@ -98,10 +100,11 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
     for n in nodes:
         ex.add_node(n)
     try:
+        more = False
         while rclpy.ok() and not _TERMINATED and not until():
-            ex.spin_once(timeout_sec=timeout)
+            ex.spin_once(timeout_sec=0.0 if more else timeout)
             if after_callback is not None:
-                after_callback()
+                more = bool(after_callback())
         if _TERMINATED and activity is not None:
             last, quiet_since, end = activity(), time.time(), time.time() + 3.0
             while rclpy.ok() and time.time() < end and time.time() - quiet_since < 0.3:

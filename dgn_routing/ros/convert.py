@@ -29,7 +29,7 @@ from ..distributed import Ended, LocalTable, PacketState
 from ..observation import OBS_VERSION
 
 __all__ = ["BadMessage", "SCHEMA_VERSION", "exchange_msg", "exchange_payload", "packet_msg", "packet_state",
-           "request_msg", "RequestRows", "request_rows", "report_msg", "check_version"]
+           "request_msg", "RequestRows", "request_rows", "table_rows", "report_msg", "check_version"]
 
 SCHEMA_VERSION = RouterExchange.SCHEMA_VERSION
 
@@ -143,20 +143,15 @@ _DTYPES = {"f": np.float32, "i": np.int32, "H": np.uint16, "B": np.uint8}
 
 def request_msg(tables: list[tuple[int, LocalTable]], request_id: int, reply_to: int, tick: int) -> InferenceRequest:
     """One request for the tables of several routers (``(router, table)`` pairs)."""
-    f = tables[0][1].features.shape[1]
-    k = tables[0][1].neighbours.shape[1]
-    a = tables[0][1].action_mask.shape[1]
-    cat = np.concatenate
+    r = table_rows(tables)
     return InferenceRequest(
         schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, request_id=request_id, router=reply_to, tick=tick,
-        routers=_array("H", np.array([r for r, _ in tables])),
-        rows=_array("H", np.array([t.features.shape[0] for _, t in tables])),
-        own=_array("H", np.array([t.n_own for _, t in tables])),
-        n_features=f, n_neighbours=k, n_actions=a,
-        features=_array("f", cat([t.features.reshape(-1) for _, t in tables])),
-        neighbours=_array("i", cat([np.where(t.neighbour_mask, t.neighbours, -1).reshape(-1) for _, t in tables])),
-        action_mask=cat([t.action_mask.reshape(-1) for _, t in tables]).astype(np.uint8).tobytes(),
-        slots=_array("H", cat([t.slots for _, t in tables])),
+        routers=_array("H", np.array([router for router, _ in tables])),
+        rows=_array("H", r.rows), own=_array("H", r.own),
+        n_features=r.features.shape[1], n_neighbours=r.neighbours.shape[1], n_actions=r.action_mask.shape[1],
+        features=_array("f", r.features.reshape(-1)), neighbours=_array("i", r.neighbours.reshape(-1)),
+        action_mask=r.action_mask.reshape(-1).astype(np.uint8).tobytes(),
+        slots=_array("H", np.concatenate([t.slots for _, t in tables])),
     )
 
 
@@ -170,6 +165,17 @@ class RequestRows:
     action_mask: np.ndarray  # (n, A) bool
     rows: np.ndarray  # (T,) rows of each table
     own: np.ndarray  # (T,) own packets of each table
+
+
+def table_rows(tables: list[tuple[int, LocalTable]]) -> RequestRows:
+    """Several routers' tables as the arrays a request carries (what :func:`request_rows`
+    decodes): how a policy in the routers' own process is asked, with no message between."""
+    cat = np.concatenate
+    return RequestRows(cat([t.features for _, t in tables]),
+                       cat([np.where(t.neighbour_mask, t.neighbours, -1) for _, t in tables]),
+                       cat([t.action_mask for _, t in tables]),
+                       np.array([t.features.shape[0] for _, t in tables], np.int64),
+                       np.array([t.n_own for _, t in tables], np.int64))
 
 
 def request_rows(msg: InferenceRequest, n_features: int, k: int, n_actions: int, n_routers: int) -> RequestRows:

@@ -158,7 +158,7 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
     run.config = params.to_yaml(workdir / "network.yaml")
     t0 = time.time()
     try:
-        if params.policy.startswith("dgn:") and not routers_only:
+        if params.policy.startswith("dgn:") and not routers_only and not params.policy_colocated:
             for i in range(params.policy_nodes):  # its state folder: the latest weights survive a restart
                 run.start(f"policy_{i}", "dgn_routing.ros.policy_node", "--name", f"dgn_policy_{i}",
                           "--state", str(workdir / "policy_state" / f"policy_{i}"))

@@ -33,6 +33,10 @@ class NetworkParams:
     policy: str = "dgn:dgn20"  # shortest-bl, or dgn:<name or checkpoint> served by the policy node
     policy_deadline_ms: float = 2000.0  # no answer in time: shortest-path-with-bandwidth-limit, said in the report
     policy_nodes: int = 1
+    # true: every router process runs its own policy node and its routers ask it by a direct
+    # call (ROS 2 composition, as rclcpp's intra-process: no request over DDS); its weights
+    # topic and swap service are as any policy node's; no separate policy_nodes start
+    policy_colocated: bool = False
     trainer: bool = False  # a trainer node learns online from the routers' transitions
     trainer_population: int = 2  # members trained on the one shared buffer (evo-shared)
     trainer_episode_ticks: int = 100  # an episode of the continuing task, in ticks

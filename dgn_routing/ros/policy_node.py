@@ -40,7 +40,7 @@ from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
 from .common import (ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_WEIGHTS, BadMessageLog, init_ros,
                      response_topic, spin, subscribe, take_waiting)
-from .convert import SCHEMA_VERSION, BadMessage, request_rows
+from .convert import SCHEMA_VERSION, BadMessage, RequestRows, request_rows
 from .params import config_from_args, guarded, load_network_params
 
 __all__ = ["PolicyNode", "main", "weights_message"]
@@ -56,7 +56,11 @@ def weights_message(checkpoint: str, version: int) -> WeightsBroadcast:
 
 
 class PolicyNode(Node):
-    def __init__(self, name: str, policy: str, topology, neighbours: int, state: Path | None = None) -> None:
+    def __init__(self, name: str, policy: str, topology, neighbours: int, state: Path | None = None,
+                 serve_requests: bool = True) -> None:
+        """``serve_requests=False``: a policy in the routers' own process (``policy_colocated``),
+        asked by direct calls of :meth:`actions_for`: no request topic, no answer topics; its
+        weights and swap service are those of any policy node."""
         super().__init__(name, start_parameter_services=False)
         self.topology = topology
         # what the routers send: the topology's degree; a model built for a higher degree
@@ -71,11 +75,12 @@ class PolicyNode(Node):
         self.version = 1
         self.bad = BadMessageLog(self.get_logger())
         self.queue: list[InferenceRequest] = []
-        # one answers topic per router (created now: matched before the first request)
-        self.pubs = [self.create_publisher(InferenceResponse, response_topic(r), ANSWERS)
-                     for r in range(topology.n_routers)]
-        self.request_sub = subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad,
-                                     versioned=False)  # request_rows checks, and the answer says why
+        self.pubs: list = []
+        if serve_requests:  # one answers topic per router (created now: matched before the first request)
+            self.pubs = [self.create_publisher(InferenceResponse, response_topic(r), ANSWERS)
+                         for r in range(topology.n_routers)]
+            self.request_sub = subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad,
+                                         versioned=False)  # request_rows checks, and the answer says why
         self.weights_pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
         subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad,
                   sender=lambda m: m.name)
@@ -109,13 +114,12 @@ class PolicyNode(Node):
                             self.state / "swap.json": swap})
 
     def _warm_up(self) -> None:
-        """One forward pass before the first request: PyTorch's first call is slow (measured
-        over 200 ms), which would make the routers' first decisions miss the deadline."""
+        """One forward pass before the first request: the first call is slow (torch's first
+        product: measured over 200 ms), which would make the routers' first decisions miss
+        the deadline."""
         spec = self.policy.spec
-        with torch.no_grad():
-            self.policy.model(torch.zeros(1, 8, spec.n_features), torch.zeros(1, 8, spec.neighbours, dtype=torch.long),
-                              torch.zeros(1, 8, spec.neighbours, dtype=torch.bool),
-                              torch.ones(1, 8, spec.n_actions, dtype=torch.bool))
+        self._actions(np.zeros((8, spec.n_features), np.float32), np.zeros((8, spec.neighbours), np.int64),
+                      np.zeros((8, spec.neighbours), bool), np.ones((8, spec.n_actions), bool), np.arange(8))
 
     # ------------------------------------------------------------------ inference
 
@@ -145,42 +149,45 @@ class PolicyNode(Node):
                 self._respond(msg, b"", error=f"undecodable request ({type(exc).__name__})")
         if not requests:
             return
-        # every table as one network of all their rows (neighbour indices shifted to each
-        # table's place): the same attention as table by table, with no padding rows
-        sizes = np.concatenate([r.rows for _, r in requests])
-        starts = np.cumsum(sizes) - sizes
-        local = np.concatenate([r.neighbours for _, r in requests])
-        nmask = local >= 0
-        nbrs = np.where(nmask, local + np.repeat(starts, sizes)[:, None], 0)
-        feats, amask = embed(np.concatenate([r.features for _, r in requests])[None],
-                             np.concatenate([r.action_mask for _, r in requests])[None], spec, model_spec)
-        # Q only where it is asked for (the routers' own packets, each table's first rows):
-        # the other rows are context
-        own = np.concatenate([r.own for _, r in requests])
-        ends = np.cumsum(own)
-        rows = np.arange(int(ends[-1])) + np.repeat(starts - (ends - own), own)
         try:  # (run from the spin loop, not a guarded callback: nothing may escape)
-            actions = self._actions(feats[0], nbrs, nmask, amask[0], rows)
+            answers = self.actions_for([r for _, r in requests])
         except Exception as exc:  # noqa: BLE001 - answered as an error: the routers fall back at once
             self.get_logger().error(f"forward pass failed: {type(exc).__name__}: {exc}")
             for msg, _ in requests:
                 self._respond(msg, b"", error=f"forward pass failed ({type(exc).__name__})")
             return
+        for (msg, _), actions in zip(requests, answers):  # its routers' own packets' actions, in its order
+            self._respond(msg, actions.tobytes())
+
+    def actions_for(self, requests: list[RequestRows]) -> list[np.ndarray]:
+        """Greedy actions (uint8) of each request's own packets, from one forward pass over
+        all their tables joined as one network (neighbour indices shifted to each table's
+        place): the same attention as table by table, with no padding rows. Raises if the
+        forward pass fails."""
+        spec, model_spec = self.request_spec, self.policy.spec
+        sizes = np.concatenate([r.rows for r in requests])
+        starts = np.cumsum(sizes) - sizes
+        local = np.concatenate([r.neighbours for r in requests])
+        nmask = local >= 0
+        nbrs = np.where(nmask, local + np.repeat(starts, sizes)[:, None], 0)
+        feats, amask = embed(np.concatenate([r.features for r in requests])[None],
+                             np.concatenate([r.action_mask for r in requests])[None], spec, model_spec)
+        # Q only where it is asked for (the routers' own packets, each table's first rows):
+        # the other rows are context
+        own = np.concatenate([r.own for r in requests])
+        ends = np.cumsum(own)
+        rows = np.arange(int(ends[-1])) + np.repeat(starts - (ends - own), own)
+        actions = self._actions(feats[0], nbrs, nmask, amask[0], rows)
         self.batches += 1
-        i = 0
-        for msg, r in requests:  # a request's answer: its routers' own packets' actions, in its order
-            n = int(r.own.sum())
-            self._respond(msg, actions[i: i + n].tobytes())
-            i += n
+        bounds = np.cumsum([int(r.own.sum()) for r in requests])[:-1]
+        return np.split(actions, bounds)
 
     def _actions(self, features, neighbours, neighbour_mask, action_mask, rows) -> np.ndarray:
         """Greedy actions of the packets ``rows`` of one joined network."""
         if len(rows) == 0:  # no own packet asked about (a router sends none; a stranger might)
             return np.zeros(0, np.uint8)
-        with torch.inference_mode():
-            q = self.policy.model.q_rows(*(torch.from_numpy(x) for x in (features, neighbours, neighbour_mask,
-                                                                         action_mask, rows)))
-        return q.argmax(-1).numpy().astype(np.uint8)
+        q = self.policy.numpy_net.q_rows(features, neighbours, neighbour_mask, action_mask, rows)
+        return q.argmax(-1).astype(np.uint8)
 
     def _respond(self, msg: InferenceRequest, actions: bytes, error: str = "") -> None:
         router = getattr(msg, "router", -1)
@@ -213,7 +220,9 @@ class PolicyNode(Node):
             self.get_logger().warning(f"rejected weights {name} v{version}: {reason}; keeping {self.policy_name} "
                                       f"v{self.version}")
             return False, reason
-        self.policy = QNetPolicy(model, spec, name, sidecar)
+        policy = QNetPolicy(model, spec, name, sidecar)
+        _ = policy.numpy_net  # taken now: the first request after the swap does not wait for it
+        self.policy = policy
         self.policy_name, self.version, self.sha = name, version, sha256
         self.swaps.append({"version": version, "name": name, "accepted": True, "reason": ""})
         self.get_logger().info(f"swapped to {name} v{version} (sha256 {sha256[:12]})")

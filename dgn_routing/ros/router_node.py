@@ -45,7 +45,7 @@ from .common import (
     spin,
     take_waiting,
 )
-from .convert import BadMessage, exchange_msg, exchange_payload, packet_state, report_msg, request_msg
+from .convert import BadMessage, exchange_msg, exchange_payload, packet_state, report_msg, request_msg, table_rows
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
 __all__ = ["LocalExchange", "RouterNode", "main"]
@@ -84,6 +84,8 @@ class LocalExchange:
         self.asking: list = []  # (router, LocalTable) waiting for the next request
         self.reports: list = []  # report_msg arguments of the routers, sent together when the work runs out
         self.delivered = 0
+        self.policy = None  # policy_colocated: the process's own PolicyNode, asked by a direct call
+        self.starting: list = []  # free-running routers late for their next tick: started at the next drain
 
     def post(self, to: int, tick: int, phase: int, sender: int, payload: dict) -> None:
         self.queue.append((to, tick, phase, sender, payload))
@@ -96,7 +98,23 @@ class LocalExchange:
         reports go out: after the process's request, while the policy node computes."""
         self.reports.append(args)
 
-    def drain(self) -> None:
+    def drain(self) -> bool:
+        """Run the queued deliveries, and the decisions when they run out; True: work is
+        left for the next call, which comes after a turn of the executor (no wait).
+
+        Free-running routers that end a tick late start the next one here, at the next
+        call: so the executor gets a turn between two ticks (a request's answer, the
+        clock's injections, a swap) even when no router waits for anything (a network
+        emptied of packets once ran its ticks in one call for good). A co-located policy
+        decides once a call, for every router that asked by the time the deliveries ran out."""
+        starting, self.starting = self.starting, []
+        if starting:  # the clock's injections for these ticks, should the executor not have run them yet
+            take_waiting(self.nodes[self.leader].tick_sub)
+        for node in starting:
+            if node.waiting_for == 0 and not node.stopped:  # (the timer may have started it meanwhile)
+                node._start_free_tick()
+        decided = False
+        leader = self.nodes[self.leader]
         while True:
             while self.queue:
                 to, tick, phase, sender, payload = self.queue.popleft()
@@ -104,14 +122,16 @@ class LocalExchange:
                 if node is not None:
                     self.delivered += 1
                     node._on_local_exchange(tick, phase, sender, payload)
-            leader = self.nodes[self.leader]
-            if not self.asking or leader.asked:  # one request in flight: the rest wait for its answer
-                if self.reports:
-                    batch, self.reports = [report_msg(*args) for args in self.reports], []
-                    leader.report_pub.publish(TickReports(schema_version=RouterExchange.SCHEMA_VERSION, reports=batch))
-                return
+            # one request in flight (or one co-located decision a call): the rest wait
+            if not self.asking or leader.asked or decided:
+                break
             batch, self.asking = self.asking, []
+            decided = self.policy is not None
             leader._send_request(batch)
+        if self.reports:
+            batch, self.reports = [report_msg(*args) for args in self.reports], []
+            leader.report_pub.publish(TickReports(schema_version=RouterExchange.SCHEMA_VERSION, reports=batch))
+        return bool(self.starting) or (decided and bool(self.asking))
 
 
 def local_payload(phase: int, payload: dict) -> dict:
@@ -147,18 +167,21 @@ class RouterNode(Node):
         self.listeners = False  # a subscriber to our exchanges besides the remote neighbours (see _unstick)
         self.is_leader = router == self.local.leader
         if self.is_leader:  # the Tick decoded once for every router of the process; its reports sent together
-            self.polled.append(subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad,
-                                         sender="clock"))
+            self.tick_sub = subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad,
+                                      sender="clock")
+            self.polled.append(self.tick_sub)
             self.report_pub = self.create_publisher(TickReports, TOPIC_REPORTS, RELIABLE)
-        else:  # matched all the same: the clock starts once every router's reader is
-            self.create_subscription(Tick, TOPIC_TICK, lambda raw: None, RELIABLE, raw=True)
+        else:  # matched all the same: the clock starts once every router's reader is (dropped once
+            # running: each would be one more executor event for every Tick, and the EventsExecutor
+            # runs one event a step, so 19 of them had held a process's injections back)
+            self.placeholder = self.create_subscription(Tick, TOPIC_TICK, lambda raw: None, RELIABLE, raw=True)
         from std_msgs.msg import Empty
 
         self.alive_pub = self.create_publisher(Empty, alive_topic(router), ALIVE)  # liveliness only
         subscribe(self, FaultEvent, TOPIC_FAULTS, self._on_fault, RELIABLE, self.bad)
         self.joined = False
         self.asked: dict[int, tuple[list, float]] = {}  # leader: request id -> ([(router, own packets)], sent at)
-        if self.use_policy and self.is_leader:
+        if self.use_policy and self.is_leader and local.policy is None:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
             self.probe_id, self.probe_sent, self.probe_answered = router << 40, -1.0, False  # see policy_matched
             # one request in flight per process (see LocalExchange.drain), so its topic never
@@ -214,7 +237,7 @@ class RouterNode(Node):
             return False
         if self.params.trainer and self.transition_pub.get_subscription_count() < 1:
             return False
-        if self.use_policy and not self.local.nodes[self.local.leader].policy_matched():
+        if self.use_policy and self.local.policy is None and not self.local.nodes[self.local.leader].policy_matched():
             return False
         return True
 
@@ -278,6 +301,9 @@ class RouterNode(Node):
 
     def _on_tick_for_process(self, msg: Tick) -> None:
         for node in self.local.nodes.values():
+            if getattr(node, "placeholder", None) is not None:  # the network runs: see __init__
+                node.destroy_subscription(node.placeholder)
+                node.placeholder = None
             try:
                 node._on_tick(msg)
             except Exception as exc:  # noqa: BLE001 - as a subscription's guard would
@@ -383,6 +409,9 @@ class RouterNode(Node):
     def _send_request(self, batch: list) -> None:
         """One request for the process's routers that are ready to decide."""
         nodes = [self.local.nodes[r] for r, _ in batch]
+        if self.local.policy is not None:
+            self._decide_colocated(batch, nodes)
+            return
         if self.req_pub.get_subscription_count() == 0:
             # no policy node at all (killed, not yet back): no use waiting out the deadline
             for node in nodes:
@@ -395,6 +424,25 @@ class RouterNode(Node):
             node.pending_request, node.request_t0 = rid, t0
         self.asked[rid] = ([(r, table.n_own) for r, table in batch], t0)
         self.req_pub.publish(request_msg(batch, rid, self.router, nodes[0].tick))
+
+    def _decide_colocated(self, batch: list, nodes: list) -> None:
+        """The process's own policy node decides, called directly: the same joined forward
+        pass as over DDS, with no request message, no answer message, and no deadline."""
+        policy = self.local.policy
+        t0 = time.perf_counter()
+        for node in nodes:
+            node.request_t0 = t0
+        try:
+            actions = policy.actions_for([table_rows(batch)])[0].astype(np.int64)
+        except Exception as exc:  # noqa: BLE001 - as a failed answer: the routers fall back
+            policy.get_logger().error(f"forward pass failed: {type(exc).__name__}: {exc}")
+            for node in nodes:
+                node._decided(None, f"forward pass failed ({type(exc).__name__})")
+            return
+        i = 0
+        for node, (_, table) in zip(nodes, batch):
+            node._decided(actions[i:i + table.n_own], None, (policy.policy_name, policy.version))
+            i += table.n_own
 
     def _answered(self, rid: int) -> list | None:
         """The routers a request was for, no longer waited for; None: not ours, or done."""
@@ -516,7 +564,7 @@ class RouterNode(Node):
                 self.waiting_for = 0
                 if (self.free_running and self.started and not self.stopped and t not in self.ticks
                         and (time.perf_counter() - self.tick_started) * 1000.0 >= self.params.tick_period_ms):
-                    self._start_free_tick()  # late already: no need to wait for the timer
+                    self.local.starting.append(self)  # late already: no need to wait for the timer
                     return
 
     def _publish_transition(self, t: int, rewards: dict[int, float], done: set[int]) -> None:
@@ -576,6 +624,16 @@ def main(argv: list[str] | None = None) -> int:
     observer = Observer(topo, spec, params.scenario().capacity, spec.neighbours)
     init_ros(ros_args)
     local = LocalExchange(ids)
+    extra = []
+    if params.policy_colocated and params.policy.startswith("dgn:"):
+        import torch
+
+        from .policy_node import PolicyNode
+
+        torch.set_num_threads(1)  # the other core is for the other processes
+        local.policy = PolicyNode(f"dgn_policy_r{local.leader}", params.policy, topo, params.neighbours,
+                                  serve_requests=False)
+        extra = [local.policy]
     nodes = [RouterNode(r, params, topo, spec, observer, local) for r in ids]
     from rclpy.duration import Duration
 
@@ -583,7 +641,7 @@ def main(argv: list[str] | None = None) -> int:
     # a reliable writer that goes away first takes them with it (seen: a test's bag short of
     # two routers' last reports)
     reports = local.nodes[local.leader].report_pub
-    spin(nodes, until=lambda: all(n.stopped for n in nodes), after_callback=local.drain,
+    spin(nodes + extra, until=lambda: all(n.stopped for n in nodes), after_callback=local.drain,
          on_exit=lambda: reports.wait_for_all_acked(Duration(seconds=2.0)))
     return 0
 
