@@ -137,25 +137,25 @@ def publish_weights(version: int, result: dict, checkpoint: str, go: threading.E
 
 def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", packets: int = 40,
             policy: str = "dgn:dgn20", swap_to: str | None = "dgn20", mode: str = "free-running",
-            colocated: bool = False) -> dict:
+            colocated: bool = False, version: int = 70) -> dict:
     """One network for ``seconds``, free-running (1 ms timers: as fast as the protocol
     allows) or lockstep (the clock's next tick as soon as every router reported);
     ``swap_to``: a checkpoint broadcast half way (None: no swap); ``colocated``: each router
-    process runs its own policy node, called directly (``policy_colocated``)."""
+    process runs its own policy node, called directly (``policy_colocated``); ``version``: the
+    swap's, each run its own, so nothing of another run's swap can be counted."""
     from rosbags.rosbag2 import Reader
 
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
     from dgn_routing.ros.recorder_node import typestore
 
-    tag = f"{Path(topology).stem}_{group}{'c' if colocated else ''}_{mode}"
+    tag = f"{Path(topology).stem}_{group}{'c' if colocated else ''}_{mode}_v{version}"
     bag = work / f"bag_{tag}"
     params = NetworkParams(topology=topology, policy=policy, packets=packets, mode=mode, tick_period_ms=1.0,
                            routers_per_process=group, record=str(bag), status_every=50,
                            policy_deadline_ms=500.0, policy_colocated=colocated)
     stats: dict[str, dict] = {}
     swap: dict = {}
-    version = 70 + group + 100 * colocated  # each run its own: nothing of another run's swap can be counted
     swap_go, swap_done = threading.Event(), threading.Event()
     swapper = [threading.Thread(target=publish_weights, args=(version, swap, swap_to, swap_go, swap_done), daemon=True)
                for _ in range(1 if swap_to else 0)]
@@ -236,10 +236,21 @@ def main() -> int:
     floor = round_trip_floor()
     print("raw rclpy round trip:", floor, flush=True)
     runs = []
-    for g in args.groups.split(","):
-        r = one_run(int(g.rstrip("c")), args.seconds, work, packets=args.packets, colocated=g.endswith("c"))
+    for i, g in enumerate(args.groups.split(",")):  # a group named twice runs twice (medians below)
+        r = one_run(int(g.rstrip("c")), args.seconds, work, packets=args.packets, colocated=g.endswith("c"),
+                    version=70 + i)
         print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
         runs.append(r)
+    medians = {}
+    for g in dict.fromkeys(args.groups.split(",")):
+        same = [r for r in runs if f"{r['routers_per_process']}{'c' if r['policy_colocated'] else ''}" == g]
+        if len(same) > 1:
+            med = lambda f: round(float(np.median([f(r) for r in same])), 2)  # noqa: E731
+            medians[g] = {"runs": len(same), "packet_hops_per_s": med(lambda r: r["packet_hops_per_s"]),
+                          "ticks_per_s": med(lambda r: r["ticks_per_s"]),
+                          "decision_p50_ms": med(lambda r: r["decision_latency_ms"]["p50"]),
+                          "decision_p99_ms": med(lambda r: r["decision_latency_ms"]["p99"]),
+                          "swap_latency_ms": med(lambda r: r["swap_latency_ms"] or float("nan"))}
     result = {
         "command": f"python benchmarks/bench_ros.py --seconds {args.seconds:g} --groups {args.groups}"
                    + (f" --packets {args.packets} --out {args.out}" if args.packets != 40 else ""),
@@ -250,6 +261,8 @@ def main() -> int:
         "raw_rclpy_round_trip_two_processes": floor,
         "runs": runs,
     }
+    if medians:
+        result["medians"] = medians
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     return 0

@@ -5,6 +5,7 @@
 - the rows a policy node sees per tick (every router's local table) and one forward pass
   over them: the full ``forward``, ``q_rows`` (the own packets only), and the NumPy
   ``q_rows`` the policy nodes run;
+- the NumPy inference's actions against the torch forward's, over many ticks;
 - a policy node's round trip for one tick's request (all 20 routers' tables), alone;
 - the EventsExecutor quirk: bursts of answers published to another process; a burst is
   late when its messages arrive more than 20 ms apart (one left unread until the next
@@ -97,6 +98,42 @@ def protocol_and_forward(ticks: int = 100) -> dict:
         # what the policy nodes run: the same values in NumPy (dgn_routing.models.inference)
         "numpy_q_rows_ms": round(timed(lambda: fast.q_rows(*arrays)), 2),
     }
+
+
+def inference_agreement(ticks: int = 400) -> dict:
+    """The NumPy inference the policy nodes run against the in-process torch forward: every
+    router's decisions over ``ticks`` ticks of the protocol at 40 and at 60 packets, for both
+    shipped policies; the actions that differ are counted."""
+    import numpy as np
+    import torch
+
+    from dgn_routing.distributed import run_lockstep
+    from dgn_routing.learned import load_policy
+    from dgn_routing.observation import ObsSpec, embed
+    from dgn_routing.sim import Scenario
+    from dgn_routing.topology import load_topology
+
+    topo = load_topology("dgn20")
+    spec = ObsSpec.for_topology(topo, neighbours=3)
+    out = {}
+    for name in ("dgn20", "general"):
+        policy = load_policy(name, topo)
+        count = {"decisions": 0, "different": 0}
+
+        def decide(router, t):
+            f, am = embed(t.features, t.action_mask, spec, policy.spec)
+            with torch.no_grad():
+                q, _ = policy.model(*(torch.from_numpy(x[None]) for x in (f, t.neighbours, t.neighbour_mask, am)))
+            torch_actions = q[0, : t.n_own].argmax(-1).numpy()
+            numpy_actions = policy.numpy_net.q_rows(f, t.neighbours, t.neighbour_mask, am, np.arange(t.n_own)).argmax(-1)
+            count["decisions"] += t.n_own
+            count["different"] += int((torch_actions != numpy_actions).sum())
+            return torch_actions
+
+        for packets in (40, 60):
+            run_lockstep(topo, Scenario(packets=packets), decide, ticks, seed=3)
+        out[f"dgn:{name}"] = count
+    return out
 
 
 def policy_round_trip(count: int = 400) -> dict:
@@ -200,7 +237,8 @@ def main() -> int:
 
     isolated_ros_workdir("bench_ros_parts_", 170)
     result = {"command": "python benchmarks/bench_ros_parts.py" + (f" --bursts {args.bursts}" if args.bursts != 300 else ""),
-              **protocol_and_forward(), "policy_round_trip": policy_round_trip(),
+              **protocol_and_forward(), "numpy_vs_torch_actions": inference_agreement(),
+              "policy_round_trip": policy_round_trip(),
               "executor": executor_bursts(9, args.bursts)}
     print(json.dumps(result, indent=2))
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")

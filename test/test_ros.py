@@ -105,14 +105,15 @@ def test_lockstep_network_delivers_exactly_what_the_simulator_delivers(tmp_path,
         assert {r.policy_name for r in reports if r.decisions} == {"dgn:dgn20"}
 
 
-def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path):
+@pytest.mark.parametrize("per_process,colocated", [(10, False), (20, True)])  # policy node apart / in the routers' process
+def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_process, colocated):
     from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
     params = NetworkParams(lockstep_tick_ms=PACE_MS,
-                           policy="dgn:dgn20", packets=40, ticks=400, routers_per_process=10,
-                           record=str(tmp_path / "bag"), status_every=20)
+                           policy="dgn:dgn20", packets=40, ticks=400, routers_per_process=per_process,
+                           policy_colocated=colocated, record=str(tmp_path / "bag"), status_every=20)
     swap_result = []
 
     def swap_when_running(run):
@@ -432,16 +433,20 @@ def test_trainer_learns_online_from_transitions_and_the_policy_node_swaps_its_we
     assert ("dgn:dgn20", 1) in used and ("trainer:gen1", 2) in used
 
 
-def test_free_running_routers_on_their_own_timers_route_and_account_for_every_packet(tmp_path):
+@pytest.mark.parametrize("config", ["dgn20_free.yaml", "dgn20_free_fast.yaml"])  # 20 ms timers / chained, co-located
+def test_free_running_routers_on_their_own_timers_route_and_account_for_every_packet(tmp_path, config):
     from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import load_network_params
 
-    params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
+    params = load_network_params(REPO / "config" / config, record=str(tmp_path / "bag"))
     run = launch(params, duration=12, workdir=tmp_path / "logs", quiet=True)
     assert_clean(run)
     t = analyze_recording(tmp_path / "bag")["totals"]
     assert t["ticks"] > 20 and t["delivered"] > 40 and t["unaccounted"] == 0
+    # the injections keep up, so the network stays loaded (about 3 a tick at 40 packets; a
+    # process that fell behind the clock's ticks once ran nearly empty at 0.1-0.2 a tick)
+    assert t["throughput"] > 2.0, t["throughput"]
     assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
     assert t["in_flight"] <= params.packets  # replacement traffic: never more than P in the network
     by = t["decisions_by_policy"]  # DGN decides; under load a late answer may fall back (and says so)

@@ -3,8 +3,10 @@
 - Requests that have arrived when a callback ends (each with one or more routers' tables,
   the ones still in the subscription taken too) are answered from
   one forward pass over all their tables joined as one network (each row attends only to
-  its own table's rows, so nothing mixes and nothing is padded). The node keeps no state
-  between requests, so several instances give identical answers.
+  its own table's rows, so nothing mixes and nothing is padded), run in NumPy on the
+  weights copied out (:mod:`dgn_routing.models.inference`: torch's values, less per-operation
+  overhead). The node keeps no state between requests, so several instances give identical
+  answers. With ``policy_colocated`` a router process holds one and calls :meth:`actions_for`.
 - Weights: a :class:`WeightsBroadcast` on ``/dgn/weights`` (reliable, transient-local:
   a node that starts late gets the latest) or a ``/dgn/swap_policy`` service call with a
   checkpoint name. Each swap is validated (safetensors only, never pickle; content hash;

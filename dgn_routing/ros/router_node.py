@@ -8,7 +8,8 @@ computed as soon as every neighbour's message for the phase before it is in; the
 lockstep clock only starts ticks. Decisions: an :class:`InferenceRequest` with the
 two-hop local table to the policy node(s), one for all the process's routers that are
 ready; no answer within ``policy_deadline_ms``: shortest path with bandwidth limit,
-reported as a fallback.
+reported as a fallback. With ``policy_colocated`` the process runs its own policy node and
+calls it directly instead (no request message, no deadline).
 
     python -m dgn_routing.ros.router_node --config NET.yaml --routers 0,1,2
 """
