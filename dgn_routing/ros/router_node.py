@@ -208,7 +208,6 @@ class RouterNode(Node):
         self.started = False
         self.injections: list = []  # free-running: packets for this router, added at its next tick
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
-        self.ready = False
         self.last_progress = time.perf_counter()
         self.unstuck = 0
         if self.is_leader:  # one timer of each kind per process, run for every router of it
