@@ -6,6 +6,7 @@
 """
 
 from __future__ import annotations
+
 from functools import cached_property
 
 import numpy as np
