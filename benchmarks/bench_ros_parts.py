@@ -3,8 +3,8 @@
 - the six-phase protocol's rules for all routers in one process, no ROS
   (``distributed.run_lockstep``): ms per tick;
 - the rows a policy node sees per tick (every router's local table) and one forward pass
-  over them: the full ``forward``, ``q_rows`` (the own packets only), and the NumPy
-  ``q_rows`` the policy nodes run;
+  over them: the full torch ``forward``, and the NumPy ``q_rows`` (the own packets only)
+  the policy nodes run;
 - the NumPy inference's actions against the torch forward's, over many ticks;
 - a policy node's round trip for one tick's request (all 20 routers' tables), alone;
 - the EventsExecutor quirk: bursts of answers published to another process; a burst is
@@ -94,7 +94,6 @@ def protocol_and_forward(ticks: int = 100) -> dict:
         "protocol_ms_per_tick_20_routers_40_packets": round(protocol_ms, 2),
         "rows_per_tick": int(f.shape[0]), "own_rows_per_tick": int(rows.shape[0]),
         "forward_ms": round(timed(lambda: model(f[None], nb[None], m[None], a[None])), 2),
-        "q_rows_ms": round(timed(lambda: model.q_rows(f, nb, m, a, rows)), 2),
         # what the policy nodes run: the same values in NumPy (dgn_routing.models.inference)
         "numpy_q_rows_ms": round(timed(lambda: fast.q_rows(*arrays)), 2),
     }

@@ -50,8 +50,11 @@ def test_models_mask_actions_and_handle_variable_degree(kind):
 
 @pytest.mark.parametrize("kind,slot_head,layers", [("dgn", False, 2), ("dgn", True, 2), ("dgn-m", False, 2),
                                                   ("commnet", False, 2), ("dqn", False, 2), ("dgn", False, 3)])
-def test_q_rows_equals_the_full_forward_at_those_rows(kind, slot_head, layers):
-    # the policy node computes only its requests' own packets; it must give what forward gives
+def test_numpy_inference_equals_the_full_forward_at_those_rows(kind, slot_head, layers):
+    # the policy nodes compute only their requests' own packets, in NumPy; it must give what
+    # the torch forward gives at those rows
+    from dgn_routing.models.inference import NumpyQNet
+
     spec, (f, nb, m, am), _ = batch_obs(packets=40, batch=1)
     torch.manual_seed(1)
     model = RoutingQNet(ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=32,
@@ -59,13 +62,6 @@ def test_q_rows_equals_the_full_forward_at_those_rows(kind, slot_head, layers):
     rows = torch.tensor([3, 0, 17, 39, 21])
     with torch.no_grad():
         full, _ = model(f, nb, m, am)
-        part = model.q_rows(f[0], nb[0], m[0], am[0], rows)
-    assert part.shape == (5, spec.n_actions)
-    assert torch.allclose(part, full[0, rows], atol=1e-5)
-    assert torch.equal(part.argmax(-1), full[0, rows].argmax(-1))
-    # and the NumPy inference the policy nodes run, on the same weights
-    from dgn_routing.models.inference import NumpyQNet
-
     fast = NumpyQNet(model).q_rows(f[0].numpy(), nb[0].numpy(), m[0].numpy(), am[0].numpy(), rows.numpy())
     assert fast.dtype == np.float32 and fast.shape == (5, spec.n_actions)
     assert np.allclose(fast, full[0, rows].numpy(), atol=1e-5)

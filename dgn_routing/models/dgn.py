@@ -99,18 +99,6 @@ class AttentionRelation(nn.Module):
         out, weights = self._attend(h, rows, full_mask)
         return out, weights.permute(0, 1, 3, 2)  # attention (N,P,H,1+K)
 
-    def forward_rows(self, h, neighbours, mask, rows):
-        """The output for the packets ``rows`` only, of one network: ``h`` (P, D) and
-        ``neighbours``/``mask`` (P, K); keys and values only where those rows look."""
-        idx, full_mask = neighbourhood_rows(neighbours, mask, rows)
-        need = rows_set(idx[full_mask], h.shape[0])
-        if len(need) * 4 >= h.shape[0] * 3:  # nearly every row: one pass over all, no gather and scatter
-            kv = torch.relu(torch.cat([self.k(h), self.v(h)], dim=-1))
-        else:
-            kv = h.new_zeros(h.shape[0], 2 * h.shape[1])
-            kv[need] = torch.relu(torch.cat([self.k(h[need]), self.v(h[need])], dim=-1))
-        return self._attend(h[rows], kv[idx], full_mask)[0]
-
     def _attend(self, h, rows, full_mask):
         """Queries ``h`` (..., D) over their neighbourhoods' keys|values ``rows``
         (..., 1+K, 2D); returns the layer output and the weights (..., 1+K, H)."""
@@ -131,21 +119,6 @@ class AttentionRelation(nn.Module):
         return torch.relu(self.out(mixed)), weights
 
 
-def rows_set(rows: torch.Tensor, n: int) -> torch.Tensor:
-    """The distinct values of ``rows`` (indices below ``n``), ascending: what torch.unique
-    gives, through a mark per row instead of a sort."""
-    marked = torch.zeros(n, dtype=torch.bool)
-    marked[rows] = True
-    return marked.nonzero().squeeze(1)
-
-
-def neighbourhood_rows(neighbours: torch.Tensor, mask: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """For the packets ``rows`` of one network: their neighbourhood's row indices, itself
-    first (R, 1+K), and its mask."""
-    idx = torch.cat([rows[:, None], neighbours[rows]], dim=1)
-    return idx, torch.cat([torch.ones(len(rows), 1, dtype=torch.bool), mask[rows]], dim=1)
-
-
 class CommRelation(nn.Module):
     """CommNet step: own state plus the mean of the neighbours' states (self excluded)."""
 
@@ -157,10 +130,6 @@ class CommRelation(nn.Module):
     def forward(self, h, neighbours, mask):
         rows, full_mask = gather_neighbourhood(h, neighbours, mask)
         return self._combine(h, rows, full_mask), None
-
-    def forward_rows(self, h, neighbours, mask, rows):
-        idx, full_mask = neighbourhood_rows(neighbours, mask, rows)
-        return self._combine(h[rows], h[idx], full_mask)
 
     def _combine(self, h, rows, full_mask):
         others = full_mask[..., 1:].float()
@@ -212,24 +181,6 @@ class RoutingQNet(nn.Module):
             self.q_head = SlotQHead(head_in, c.hidden, c.n_actions - 1, SLOT_FEATURES_IN)
         else:
             self.q_head = nn.Linear(head_in, c.n_actions)
-
-    def q_rows(self, features, neighbours, neighbour_mask, action_mask, rows):
-        """Q of the packets ``rows`` of one network (features (P, F), neighbours and mask
-        (P, K), action mask (P, A)): the same values as ``forward``'s rows, computing each
-        layer only where a later one looks (layer 2 at ``rows``, layer 1 at them and their
-        neighbours), as a policy node needs for a router's own packets."""
-        queried = [rows]
-        for _ in range(len(self.relations) - 1):
-            r = queried[0]
-            queried.insert(0, rows_set(torch.cat([r, neighbours[r][neighbour_mask[r]]]), features.shape[0]))
-        h = self.encoder(features)
-        outputs = [h[rows]]
-        for layer, at in zip(self.relations, queried):
-            out = layer.forward_rows(h, neighbours, neighbour_mask, at)
-            h = h.new_zeros(h.shape[0], out.shape[-1])
-            h[at] = out
-            outputs.append(h[rows])
-        return self._q(outputs, features[rows], action_mask[rows])
 
     def _q(self, outputs: list, features, action_mask):
         """The Q head on the layer outputs (DGN: their concatenation; else the last), masked."""

@@ -1,14 +1,15 @@
 """Greedy-action inference of a :class:`RoutingQNet` in NumPy, for the policy nodes.
 
-The same maths as ``RoutingQNet.q_rows`` (what a policy node computes for a router's own
-packets), on the weights copied out once: at a few hundred rows a step the torch version
-spends most of its time in per-operation overhead (measured in
-``benchmarks/bench_ros_parts.py``: ``q_rows_ms`` against ``numpy_q_rows_ms``). Keys and
-values are one fused matrix product per layer, and every layer is computed only at the
-rows a later one looks at (the encoder too, which the torch version runs on every row).
+A policy node needs Q only for the routers' own packets, the first rows of each table: this
+computes ``RoutingQNet.forward``'s values at chosen rows, each layer only at the rows a later
+one looks at (the last layer at those rows, each one before also at their neighbours, the
+encoder where the first layer looks), on the weights copied out once. At a few hundred rows
+a step torch spends most of its time in per-operation overhead (``forward_ms`` against
+``numpy_q_rows_ms`` in ``benchmarks/bench_ros_parts.py``). Keys and values are one fused
+matrix product per layer.
 
-Float32 throughout; the values match torch's to rounding (a test holds them to 1e-5 for
-every model kind), so the greedy actions are the same.
+Float32 throughout; the values match the torch forward's to rounding (a test holds them to
+1e-5 for every model kind), so the greedy actions are the same.
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ class NumpyQNet:
                action_mask: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """Q (R, A) of the packets ``rows`` of one network: ``features`` (P, F) float32,
         ``neighbours``/``neighbour_mask`` (P, K), ``action_mask`` (P, A); the values of
-        ``RoutingQNet.q_rows``."""
+        ``RoutingQNet.forward`` at those rows."""
         p = features.shape[0]
         rows = np.asarray(rows, np.int64)
         if len(rows) == 0:

@@ -167,6 +167,7 @@ class RouterNode(Node):
         self.polled = list(self.subs)  # what _unstick takes from when nothing moves
         self.listeners = False  # a subscriber to our exchanges besides the remote neighbours (see _unstick)
         self.is_leader = router == self.local.leader
+        self.placeholder = None
         if self.is_leader:  # the Tick decoded once for every router of the process; its reports sent together
             self.tick_sub = subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad,
                                       sender="clock")
@@ -216,7 +217,7 @@ class RouterNode(Node):
                 # early (and the first), and never wakes a process more often than every 20 ms
                 self.create_timer(max(params.tick_period_ms, 20.0) / 1000.0, self._for_process(RouterNode._on_timer))
             self.create_timer(0.25, self._for_process(RouterNode._unstick))
-            if self.use_policy:  # requests past their deadline, looked for every tenth of it (one
+            if self.use_policy and self.local.policy is None:  # requests past their deadline, every tenth of it (one
                 # timer per process: creating and destroying one per request cost more than the rules)
                 self.create_timer(params.policy_deadline_ms / 10000.0, self._on_deadline)
         self.last_policy = ("shortest-bl", 0)
@@ -301,7 +302,7 @@ class RouterNode(Node):
 
     def _on_tick_for_process(self, msg: Tick) -> None:
         for node in self.local.nodes.values():
-            if getattr(node, "placeholder", None) is not None:  # the network runs: see __init__
+            if node.placeholder is not None:  # the network runs: see __init__
                 node.destroy_subscription(node.placeholder)
                 node.placeholder = None
             try:
