@@ -147,7 +147,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
 
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
-    from dgn_routing.ros.recorder_node import typestore
+    from dgn_routing.bag import typestore
 
     tag = f"{Path(topology).stem}_{group}{'c' if colocated else ''}_{mode}_v{version}"
     bag = work / f"bag_{tag}"

@@ -35,8 +35,13 @@ def one_run(repo: Path, python: str, packets: int, seconds: int, group: int = 20
                         "--packets", str(packets), "--out", str(out)], cwd=repo, env=env, check=True,
                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=600)
         run = json.loads(out.read_text())["runs"][-1]
-    return {k: run[k] for k in ("ticks_per_s", "packet_hops_per_s", "decision_latency_ms", "swap_latency_ms",
-                                "fallback_reports")}
+    got = {k: run[k] for k in ("ticks_per_s", "packet_hops_per_s", "decision_latency_ms", "swap_latency_ms",
+                               "fallback_reports")}
+    # the recorder's CPU: cores it used, and CPU ms per network tick (the two trees tick at different rates)
+    recorder = run["per_process"].get("recorder", {}).get("cores_used")
+    got["recorder_cores"] = recorder
+    got["recorder_cpu_ms_per_tick"] = round(1000 * recorder / run["ticks_per_s"], 3) if recorder else None
+    return got
 
 
 def main() -> int:
@@ -66,7 +71,9 @@ def main() -> int:
 
     summary = {side: {"ticks_per_s": median(side, "ticks_per_s"), "packet_hops_per_s": median(side, "packet_hops_per_s"),
                       "decision_p50_ms": median(side, "decision_latency_ms", "p50"),
-                      "decision_p99_ms": median(side, "decision_latency_ms", "p99")} for side in runs}
+                      "decision_p99_ms": median(side, "decision_latency_ms", "p99"),
+                      "recorder_cores": median(side, "recorder_cores"),
+                      "recorder_cpu_ms_per_tick": median(side, "recorder_cpu_ms_per_tick")} for side in runs}
     result = {
         "command": f"python benchmarks/bench_ros_before_after.py --old-repo OLD --old-python PY --pairs {args.pairs} "
                    f"--packets {args.packets} --group {args.group}",

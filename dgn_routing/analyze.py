@@ -1,10 +1,13 @@
 """``dgn-routing analyze <bag>``: what a recorded run did, from the recording alone.
 
-Reads a rosbag2 folder (MCAP) with ``rosbags`` (no ROS install needed): the clock's ticks
+Reads a rosbag2 folder (MCAP, :mod:`dgn_routing.bag`: no ROS install needed, every
+complete chunk of a file whose recorder died included): the clock's ticks
 (every injected packet), the routers' tick reports (every ended packet with its delay and
 reason, blocked claims, the policy and version of each decision, fallbacks, decision
 latency) and the policy responses/weights. Totals: ``injected = delivered + in_flight +
-lost`` (by reason). Writes a markdown report and PNG plots with ``--out``.
+lost`` (by reason); for a partial record (a recorder that died, or was restarted) the
+recorded tick range, its gaps, and the packets whose end fell into one. Writes a markdown
+report and PNG plots with ``--out``.
 """
 
 from __future__ import annotations
@@ -18,36 +21,87 @@ import numpy as np
 __all__ = ["read_recording", "analyze_recording", "write_analysis"]
 
 
-def read_recording(bag: str | Path) -> dict[str, list]:
-    """Decoded messages by topic name (the recorder's topics), in recording order."""
-    from rosbags.rosbag2 import Reader
-
-    from .ros.recorder_node import typestore
+def read_recording(bag: str | Path, files: list | None = None) -> dict[str, list]:
+    """Decoded messages by topic name (the recorder's topics), in recording order: every
+    complete message of every file of the folder, one that breaks off included
+    (:func:`dgn_routing.bag.read_messages`). ``files``, if given, gets one entry per file:
+    its :class:`~dgn_routing.bag.FileCoverage` and, per router, the first and last tick it
+    reported there with their stamps."""
+    from .bag import read_messages, typestore
 
     bag = Path(bag)
-    if not (bag / "metadata.yaml").is_file():
-        raise ValueError(f"{bag}: not a rosbag2 folder (no metadata.yaml)")
+    if not bag.is_dir():
+        raise ValueError(f"{bag}: no such recording folder")
     store = typestore()
     out: dict[str, list] = defaultdict(list)
-    with Reader(bag) as reader:
-        for conn, _stamp, raw in reader.messages():
-            try:
-                msg = store.deserialize_cdr(raw, conn.msgtype)
-            except Exception:  # noqa: BLE001 - the recorder keeps whatever was on the wire
-                out["undecodable"].append(conn.topic)
-                continue
-            if getattr(msg, "schema_version", None) != getattr(msg, "SCHEMA_VERSION", None):  # not ours to read
-                out["undecodable"].append(conn.topic)
-                continue
-            if conn.msgtype.endswith("/TickReports"):  # a process's reports, sent together: one each
-                out[conn.topic].extend(r for r in msg.reports if r.schema_version == r.SCHEMA_VERSION)
-                continue
-            out[conn.topic].append(msg)
+    coverage: list = []
+    spans: dict[int, dict] = defaultdict(dict)  # file -> router -> [first tick, its stamp, last tick, its stamp]
+    for i, topic, msgtype, stamp, raw in read_messages(bag, coverage):
+        try:
+            msg = store.deserialize_cdr(raw, msgtype)
+        except Exception:  # noqa: BLE001 - the recorder keeps whatever was on the wire
+            out["undecodable"].append(topic)
+            continue
+        if getattr(msg, "schema_version", None) != getattr(msg, "SCHEMA_VERSION", None):  # not ours to read
+            out["undecodable"].append(topic)
+            continue
+        if msgtype.endswith("/TickReports"):  # a process's reports, sent together: one each
+            ours = [r for r in msg.reports if r.schema_version == r.SCHEMA_VERSION]
+            out[topic].extend(ours)
+            for r in ours:
+                if r.tick > 0:
+                    span = spans[i].setdefault(int(r.router), [int(r.tick), stamp, 0, 0])
+                    span[2:] = [int(r.tick), stamp]
+            continue
+        out[topic].append(msg)
+    if files is not None:
+        for i, cov in enumerate(coverage):
+            files.append({"file": Path(cov.path).name, "complete": cov.complete, "messages": cov.messages,
+                          "problem": cov.problem, "routers": spans.get(i, {})})
     return out
 
 
-def analyze_recording(bag: str | Path) -> dict:
-    msgs = read_recording(bag)
+def record_extent(files: list[dict], stop_recorded: bool) -> dict:
+    """What the recording covers: its tick range, the gaps between its files (a recorder
+    that died and was started again: from the first router's last report before it to
+    the last router's first report after, since a new recorder hears each process only
+    once DDS has matched it), whether it is partial and why."""
+    spans = [f["routers"] for f in files if f["routers"]]
+    gaps = []
+    for a, b in zip(spans, spans[1:]):  # each later file is a restarted recorder: a gap in time
+        missed = [min(s[2] for s in a.values()) + 1, max(s[0] for s in b.values()) - 1]
+        gaps.append({"ticks": missed if missed[0] <= missed[1] else None,  # (free-running routers' ticks overlap)
+                     "seconds": round((max(s[1] for s in b.values()) - min(s[3] for s in a.values())) / 1e9, 3)})
+    why = [f"{f['file']} {f['problem']}" for f in files if not f["complete"]]
+    if gaps:
+        why.append("the recorder was restarted: no whole record of " + ", ".join(
+            (f"ticks {g['ticks'][0]}-{g['ticks'][1]}" if g["ticks"] else "a moment") + f" ({g['seconds']} s)"
+            for g in gaps))
+    if not stop_recorded:
+        why.append("the record stops before the run's last tick (no stop tick recorded)")
+    ticks = [min(s[0] for s in spans[0].values()), max(s[2] for sp in spans for s in sp.values())] if spans else \
+        [None, None]
+    return {"partial": bool(why), "why": why, "gaps": gaps, "ticks": ticks,
+            "files": [{k: v for k, v in f.items() if k != "routers"} for f in files]}
+
+
+def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
+    """Totals of a recorded run. A recording whose recorder died (a file that breaks off,
+    no metadata) is read to its last complete chunk, and with ``repair`` rebuilt in place
+    as ``dgn-routing reindex`` does; ``totals["record"]`` says what it covers."""
+    from .bag import needs_reindex, reindex
+
+    files: list[dict] = []
+    msgs = read_recording(bag, files)
+    repaired = ""
+    if repair and needs_reindex(Path(bag), [f["complete"] for f in files]):
+        try:
+            reindex(Path(bag))
+            repaired = "rebuilt in place (metadata, files that broke off)"
+        except (OSError, ValueError) as exc:
+            repaired = f"read as it is, not rebuilt: {exc}"
+    record = record_extent(files, any(m.stop for m in msgs.get("/dgn/tick", [])))
+    record["repaired"] = repaired
     ticks = [m for m in msgs.get("/dgn/tick", []) if not m.stop]
     n = max((r.router for r in msgs.get("/dgn/reports", [])), default=-1)
     # reports from routers that reported tick 0 (connected) are the network's; anything else on the topic is not
@@ -55,6 +109,14 @@ def analyze_recording(bag: str | Path) -> dict:
     reports = [m for m in msgs.get("/dgn/reports", []) if m.tick > 0 and int(m.router) in routers]
     injected = {int(p.pid): p for m in ticks for p in m.injected}
     ended = [e for r in reports for e in r.ended]
+    ended_pids = {int(e.pid) for e in ended}
+    # a recorded packet with no recorded end whose slot a later packet took ended while
+    # nothing was recorded (a gap); the others were in flight when the record stopped
+    latest_in_slot: dict[int, int] = {}
+    for p in [*injected.values(), *ended]:
+        latest_in_slot[int(p.slot)] = max(latest_in_slot.get(int(p.slot), -1), int(p.pid))
+    open_pids = [pid for pid in injected if pid not in ended_pids]
+    ended_unrecorded = sum(1 for pid in open_pids if latest_in_slot[int(injected[pid].slot)] > pid)
     delivered = [e for e in ended if e.reason == "delivered"]
     lost = Counter(e.reason for e in ended if e.reason != "delivered")
     last_tick = max((r.tick for r in reports), default=0)
@@ -72,6 +134,9 @@ def analyze_recording(bag: str | Path) -> dict:
             first_of.setdefault(key, int(r.tick))
     timeline = sorted(({"policy": k, "first_tick": v} for k, v in first_of.items()), key=lambda x: x["first_tick"])
     lat = np.array([r.latency_ms for r in reports if r.decisions and not r.fallback and r.latency_ms > 0])
+    first = record["ticks"][0] or 1
+    recorded_ticks = last_tick - first + 1 - sum(g["ticks"][1] - g["ticks"][0] + 1 for g in record["gaps"] if g["ticks"]) \
+        if last_tick else 0
     unknown_ended = sum(1 for e in ended if int(e.pid) not in injected)
     link_load: dict[int, list[float]] = defaultdict(list)
     for r in reports:
@@ -82,10 +147,13 @@ def analyze_recording(bag: str | Path) -> dict:
         "injected": len(injected),
         "delivered": len(delivered),
         "lost": dict(lost),
-        "in_flight": len(injected) - len(ended),
-        "unaccounted": unknown_ended,
+        # injected + unaccounted = delivered + lost + in_flight + ended_unrecorded
+        "in_flight": len(open_pids) - ended_unrecorded,
+        "ended_unrecorded": ended_unrecorded,  # ended in a gap of the record
+        "unaccounted": unknown_ended,  # ended, injected while nothing was recorded
+        "record": record,
         "mean_delay": float(delays.mean()) if delays.size else float("nan"),
-        "throughput": len(delivered) / last_tick if last_tick else 0.0,
+        "throughput": len(delivered) / recorded_ticks if recorded_ticks else 0.0,  # per recorded tick
         "blocked": int(sum(len(r.blocked) for r in reports)),
         "fallback_decisions": int(sum(r.decisions for r in reports if r.fallback)),
         "decisions_by_policy": dict(versions),
@@ -117,6 +185,9 @@ def write_analysis(result: dict, out_stem: Path, title: str = "Recorded run") ->
         w = max(1, per_tick.size // 50)
         smooth = np.convolve(per_tick, np.ones(w) / w, mode="valid")
         axes[0].plot(np.arange(smooth.size) + w, smooth)
+        for g in t["record"]["gaps"]:
+            if g["ticks"]:
+                axes[0].axvspan(g["ticks"][0], g["ticks"][1], color="0.85", label="not recorded")
         for ev in t["policy_timeline"][1:]:
             axes[0].axvline(ev["first_tick"], color="r", ls="--", lw=1)
             axes[0].text(ev["first_tick"], axes[0].get_ylim()[1] * 0.95, ev["policy"], color="r", fontsize=7)
@@ -138,10 +209,14 @@ def write_analysis(result: dict, out_stem: Path, title: str = "Recorded run") ->
     fig.savefig(png, dpi=100)
     plt.close(fig)
     lines = [f"# {title}", "", "| quantity | value |", "|---|---|"]
-    for key in ("ticks", "injected", "delivered", "in_flight", "lost", "unaccounted", "mean_delay", "throughput",
+    for key in ("ticks", "injected", "delivered", "in_flight", "lost", "ended_unrecorded", "unaccounted", "mean_delay", "throughput",
                 "blocked", "fallback_decisions", "decision_latency_ms"):
         v = t[key]
         lines.append(f"| {key} | {v:.3f} |" if isinstance(v, float) else f"| {key} | {v} |")
+    rec = t["record"]
+    if rec["partial"]:
+        lines += ["", f"**Partial record** (ticks {rec['ticks'][0]}-{rec['ticks'][1]} recorded): "
+                  + "; ".join(rec["why"]) + (f". {rec['repaired']}." if rec["repaired"] else ".")]
     lines += ["", "Decisions by policy version:", ""] + [f"- {k}: {v}" for k, v in t["decisions_by_policy"].items()]
     lines += ["", f"![throughput and delays]({png.name})", ""]
     md = out_stem.with_suffix(".md")

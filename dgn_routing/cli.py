@@ -404,10 +404,26 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         print(json.dumps(result["totals"], indent=2))
     else:
         t = result["totals"]
+        rec = t["record"]
+        if rec["partial"]:
+            print(f"{args.bag}: partial record, ticks {rec['ticks'][0]}-{rec['ticks'][1]}: " + "; ".join(rec["why"])
+                  + (f" ({rec['repaired']})" if rec["repaired"] else ""))
         print(f"{args.bag}: {t['ticks']} ticks, injected {t['injected']}, delivered {t['delivered']}, in flight "
               f"{t['in_flight']}, lost {t['lost'] or 0}; mean delay {t['mean_delay']:.2f}, throughput "
               f"{t['throughput']:.3f}/tick; fallback decisions {t['fallback_decisions']}; policies "
               f"{t['decisions_by_policy']}")
+    return 0
+
+
+def cmd_reindex(args: argparse.Namespace) -> int:
+    from .bag import reindex
+
+    files = reindex(Path(args.bag))
+    for f in files:
+        state = "complete" if f.complete else f"rebuilt from its complete chunks: {f.problem}; the original is kept as " \
+            f"{Path(f.path).name}.broken"
+        print(f"{f.path}: {f.messages} messages, {state}")
+    print(f"wrote {Path(args.bag) / 'metadata.yaml'}")
     return 0
 
 
@@ -569,6 +585,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the totals as JSON")
     p.add_argument("--out", help="path stem for the markdown report, PNG plot and JSON")
     p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser("reindex", help="make a recording whose recorder died complete again: files rebuilt "
+                       "from their complete chunks, metadata.yaml from the files (as ros2 bag reindex)")
+    p.add_argument("bag")
+    p.set_defaults(func=cmd_reindex)
 
     p = sub.add_parser("demo", help="the main job: dgn20 as ROS processes, a live policy swap, recorded and analysed")
     p.add_argument("--ticks", type=positive_int, default=600)

@@ -621,7 +621,7 @@ def test_router_killed_neighbours_notice_route_around_packets_lost_with_reason_r
     from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
-    from dgn_routing.ros.recorder_node import typestore
+    from dgn_routing.bag import typestore
 
     victim = 9
     params = NetworkParams(policy="shortest-bl", packets=40, ticks=400, routers_per_process=1, seed=1,

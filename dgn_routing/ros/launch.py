@@ -45,8 +45,10 @@ class Launch:
     commands: dict[str, tuple] = field(default_factory=dict)
     respawned: dict[str, int] = field(default_factory=dict)  # name -> restarts
 
-    def start(self, name: str, module: str, *args: str, echo: bool = False) -> subprocess.Popen:
-        self.commands[name] = (module, args, echo)
+    def start(self, name: str, module: str, *args: str, echo: bool = False,
+              again: tuple[str, ...] = ()) -> subprocess.Popen:
+        """``again``: arguments added when the process is restarted (the recorder's ``--append``)."""
+        self.commands[name] = (module, args, echo, again)
         log = open(self.workdir / f"{name}.log", "a")  # noqa: SIM115 - closed with the process
         cmd = [sys.executable, "-m", module, "--config", str(self.config), *args]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE if echo else log, stderr=log if echo else subprocess.STDOUT,
@@ -61,23 +63,36 @@ class Launch:
         """Start a dead process again with its own command (its log goes on in the same file)."""
         self.procs[name]._log.close()  # type: ignore[attr-defined]
         self.respawned[name] = self.respawned.get(name, 0) + 1
-        module, args, echo = self.commands[name]
-        return self.start(name, module, *args, echo=echo)
+        module, args, echo, again = self.commands[name]
+        proc = self.start(name, module, *args, *again, echo=echo)
+        self.commands[name] = (module, args, echo, again)
+        return proc
 
     def watch(self) -> None:
         """A dead router, policy, trainer or recorder is a fault the network survives: say
-        so, and with ``respawn`` start it again."""
+        so, with the last line it wrote, and with ``respawn`` start it again, unless it
+        ended with status 2 (an error a restart would not mend: bad input, a recording it
+        cannot write)."""
         for n, p in list(self.procs.items()):
             if p.poll() not in (None, 0) and n not in self.exited and n != "clock":
-                # not the recorder: a new one cannot append to the bag the dead one left
-                again = (self.params.respawn and n in self.commands and n != "recorder"
+                again = (self.params.respawn and n in self.commands and p.returncode != 2
                          and self.respawned.get(n, 0) < MAX_RESPAWNS)
-                print(f"dgn-routing launch: {n} exited with code {p.returncode}; the network goes on"
-                      + ("; restarting it" if again else "") + f" (logs in {self.workdir})", file=sys.stderr, flush=True)
+                said = self.last_line(n)
+                print(f"dgn-routing launch: {n} exited with code {p.returncode}" + (f" ({said})" if said else "")
+                      + "; the network goes on" + ("; restarting it" if again else "") + f" (logs in {self.workdir})",
+                      file=sys.stderr, flush=True)
                 if again:
                     self.respawn(n)
                 else:
                     self.exited.add(n)
+
+    def last_line(self, name: str) -> str:
+        """The last line a process wrote to its log (its error, where it said one)."""
+        try:
+            lines = (self.workdir / f"{name}.log").read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return lines[-1].strip()[:300] if lines else ""
 
     def wait(self, running, on_started, duration: float | None, t0: float) -> None:
         """Call ``on_started(self)`` in a thread, then watch the processes while
@@ -151,6 +166,8 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
     if routers_only and routers is None:
         raise ConfigError("--routers-only needs --routers: the routers this host runs")
     routers = list(range(topo.n_routers)) if routers is None else parse_routers(routers, topo.n_routers)
+    if params.record and not routers_only and Path(params.record).exists():  # (a respawned recorder goes on in it)
+        raise ConfigError(f"record {params.record}: exists already (a recording is never overwritten)")
     workdir = Path(workdir or tempfile.mkdtemp(prefix="dgn_launch_"))
     workdir.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("ROS_LOG_DIR", str(workdir / "ros_logs"))
@@ -172,7 +189,7 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
             run.start("trainer", "dgn_routing.ros.trainer_node", "--out",
                       str(params.trainer_out or workdir / "trainer"))
         if params.record:
-            run.start("recorder", "dgn_routing.ros.recorder_node", "--out", str(params.record))
+            run.start("recorder", "dgn_routing.ros.recorder_node", "--out", str(params.record), again=("--append",))
         clock = run.start("clock", "dgn_routing.ros.clock_node", echo=not quiet)
         run.wait(lambda: clock.poll() is None, on_started, duration, t0)
         # the routers stop on the clock's stop tick; give them a moment, then stop the rest

@@ -1,9 +1,19 @@
-"""Recorder node: chosen topics as a rosbag2 bag (a folder with ``metadata.yaml`` and MCAP
-storage, the Jazzy default), written with ``rosbags`` from the raw CDR bytes rclpy
-delivers (nothing is decoded and re-encoded). ``ros2 bag info``/``play`` and Foxglove open
-it; the schemas are the ``.msg`` texts of ``dgn_routing_msgs``.
+"""Recorder node: chosen topics as a rosbag2 recording (a folder of MCAP files and a
+``metadata.yaml``, the Jazzy default), written from the raw CDR bytes rclpy delivers
+(nothing is decoded and re-encoded). ``ros2 bag info``/``play`` and Foxglove open it.
 
-    python -m dgn_routing.ros.recorder_node --config NET.yaml --out BAG_FOLDER
+It is built to lose little and never to hold the network up (:mod:`dgn_routing.bag`):
+
+- every ``FLUSH_S`` the open chunk is closed and handed to the operating system, so a
+  SIGKILL loses at most that much; ``dgn-routing reindex`` (or ``analyze``) then rebuilds
+  the folder from its complete chunks;
+- with ``--append`` (the launcher's respawn) a restarted recorder goes on in the same
+  folder, in the next file;
+- a write that fails (disk full, no permission, the folder gone) ends the recorder with
+  one line and exit status 2 (a restart would not help); the routers never wait for it,
+  and what was written before stays readable.
+
+    python -m dgn_routing.ros.recorder_node --config NET.yaml --out BAG_FOLDER [--append]
 """
 
 from __future__ import annotations
@@ -11,25 +21,27 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import time
 from pathlib import Path
 
 from rclpy.node import Node
 
+from ..bag import FLUSH_S, BagWriter, qos_yaml
 from .common import (
     ANSWERS,
     LATCHED,
     RELIABLE,
     TOPIC_FAULTS,
     TOPIC_REPORTS,
-    response_topic,
     TOPIC_TICK,
     TOPIC_WEIGHTS,
     init_ros,
+    response_topic,
     spin,
 )
 from .params import config_from_args, guarded, load_network_params
 
-__all__ = ["RecorderNode", "DEFAULT_TOPICS", "default_topics", "typestore", "main"]
+__all__ = ["RecorderNode", "DEFAULT_TOPICS", "default_topics", "main"]
 
 DEFAULT_TOPICS = {
     TOPIC_TICK: "Tick", TOPIC_REPORTS: "TickReports", TOPIC_WEIGHTS: "WeightsBroadcast", TOPIC_FAULTS: "FaultEvent",
@@ -41,59 +53,45 @@ def default_topics(n_routers: int) -> dict[str, str]:
     return {**DEFAULT_TOPICS, **{response_topic(r): "InferenceResponse" for r in range(n_routers)}}
 
 
-def msg_dir() -> Path:
-    import dgn_routing_msgs
-
-    here = Path(dgn_routing_msgs.__file__).resolve()
-    for parent in here.parents:
-        cand = parent / "share" / "dgn_routing_msgs" / "msg"
-        if cand.is_dir():
-            return cand
-    raise FileNotFoundError("share/dgn_routing_msgs/msg not found next to the installed package")
-
-
-def typestore():
-    """A rosbags typestore with Jazzy's standard types and ours, from the .msg texts."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    store = get_typestore(Stores.ROS2_JAZZY)
-    types = {}
-    for path in sorted(msg_dir().glob("*.msg")):
-        types.update(get_types_from_msg(path.read_text(), f"dgn_routing_msgs/msg/{path.stem}"))
-    store.register(types)
-    return store
-
-
 class RecorderNode(Node):
-    def __init__(self, out: Path, topics: dict[str, str]) -> None:
+    def __init__(self, out: Path, topics: dict[str, str], append: bool = False) -> None:
         super().__init__("dgn_recorder", start_parameter_services=False)
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
-        if out.exists():
-            raise FileExistsError(f"{out} exists: a recording is never overwritten")
-        self.store = typestore()
-        self.writer = Writer(out, version=8, storage_plugin=StoragePlugin.MCAP)
-        self.writer.open()
-        self.connections = {}
-        self.count = 0
+        self.writer = BagWriter(out, append=append)
+        self.failed: OSError | None = None  # the write error that ended the recording
         msgs = importlib.import_module("dgn_routing_msgs.msg")
         for topic, name in topics.items():
-            self.connections[topic] = self.writer.add_connection(topic, f"dgn_routing_msgs/msg/{name}",
-                                                                 typestore=self.store)
             qos = LATCHED if topic == TOPIC_WEIGHTS else ANSWERS if name == "InferenceResponse" else RELIABLE
+            self.writer.add_topic(topic, f"dgn_routing_msgs/msg/{name}",
+                                  qos_yaml(qos.depth, qos is not RELIABLE))
             self.create_subscription(getattr(msgs, name), topic, self._callback(topic), qos, raw=True)
+        self.writer.flush()  # the file's header and schemas are on disk before the first message
+        self.create_timer(FLUSH_S, self._flush)
+
+    @property
+    def count(self) -> int:
+        return self.writer.count
 
     def _callback(self, topic: str):
-        conn = self.connections[topic]
-
         def write(data: bytes) -> None:
-            self.writer.write(conn, self.get_clock().now().nanoseconds, data)
-            self.count += 1
+            if self.failed is None:
+                self._guard(lambda: self.writer.write(topic, time.time_ns(), data))
 
         return write
 
+    def _flush(self) -> None:
+        if self.failed is None:
+            self._guard(self.writer.flush)
+
+    def _guard(self, op) -> None:
+        try:
+            op()
+        except OSError as exc:
+            self.failed = exc
+            self.writer.abandon()
+
     def close(self) -> None:
-        self.writer.close()
+        if self.failed is None:
+            self._guard(self.writer.close)
 
 
 @guarded
@@ -101,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="dgn_routing recorder (rosbag2, MCAP)")
     ap.add_argument("--config", help="the network parameters file (or --ros-args --params-file FILE)")
     ap.add_argument("--out", help="bag folder (default: the config's record)")
+    ap.add_argument("--append", action="store_true",
+                    help="go on in an existing recording folder, in its next file (a restarted recorder)")
     args, ros_args = ap.parse_known_args(argv)
     params = load_network_params(config_from_args(args.config, ros_args))
     out = Path(args.out or params.record)
@@ -108,11 +108,19 @@ def main(argv: list[str] | None = None) -> int:
         print("no --out and no record in the config", file=sys.stderr)
         return 2
     init_ros(ros_args)
-    node = RecorderNode(out, default_topics(params.validate().n_routers))
     try:
-        spin([node], until=lambda: False, activity=lambda: node.count)
+        node = RecorderNode(out, default_topics(params.validate().n_routers), append=args.append)
+    except OSError as exc:  # FileExistsError included
+        print(f"recorder_node: error: cannot record to {out}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        spin([node], until=lambda: node.failed is not None, activity=lambda: node.count)
     finally:
         node.close()
+    if node.failed is not None:
+        print(f"recorder_node: error: recording to {out} stopped: {node.failed}; what was written before is "
+              f"kept (dgn-routing reindex {out} makes it a complete recording)", file=sys.stderr, flush=True)
+        return 2
     return 0
 
 
