@@ -52,11 +52,16 @@ setup(
         "ros-jazzy-ament-cmake-pytest",
         "ros-jazzy-python-cmake-module",
         "catkin_pkg",
-        # rosbag2 (MCAP) recordings without a ROS install
+        # rosbag2 (MCAP) recordings without a ROS install: rosbags for the message types,
+        # mcap (Foxglove's reference library) to write chunks that survive a crash (Writer.flush)
+        # and to read a file that breaks off up to its last complete record
         "rosbags>=0.10",
+        "mcap>=1.6",
+        # Ed25519 signatures on weights, swaps and fault requests (the wheels' Fast DDS has no SROS2)
+        "cryptography>=42",
     ],
-    # mcap + mcap-ros2-support: a second, independent reader of the recordings in the tests
-    extras_require={"test": ["pytest>=8", "mcap>=1.1", "mcap-ros2-support>=0.5"]},
+    # mcap-ros2-support: a second, independent reader of the recordings in the tests
+    extras_require={"test": ["pytest>=8", "mcap-ros2-support>=0.5"]},
     zip_safe=True,
     maintainer="dgn_routing maintainers",
     maintainer_email="maintainers@dgn-routing.dev",

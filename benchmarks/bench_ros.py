@@ -108,11 +108,13 @@ def proc_stats(pid: int) -> dict:
     return {"cpu_s": cpu, "peak_rss_mb": rss}
 
 
-def publish_weights(version: int, result: dict, checkpoint: str, go: threading.Event, done: threading.Event) -> None:
+def publish_weights(version: int, result: dict, checkpoint: str, go: threading.Event, done: threading.Event,
+                    keys: Path, network: str) -> None:
     """Broadcast ``checkpoint`` as ``version`` at ``go`` (once a policy node is matched), and
     keep the publisher until ``done``. Started with the network, so discovery is over when
     the swap is due (started then, with 23 busy processes it never matched in the run), and
-    ended with it (a late one was taken up by the next run's policy node)."""
+    ended with it (a late one was taken up by the next run's policy node). Signed with the
+    launch's trainer key (in ``keys``, there by the time the swap is due), as the trainer does."""
     import rclpy
     from rclpy.node import Node
 
@@ -127,7 +129,9 @@ def publish_weights(version: int, result: dict, checkpoint: str, go: threading.E
     while not (go.is_set() and pub.get_subscription_count() >= 1) and not done.is_set():
         time.sleep(0.01)
     if not done.is_set():
-        msg = weights_message(checkpoint, version)
+        from dgn_routing.authority import Signer
+
+        msg = weights_message(checkpoint, version, network, Signer.from_file(keys / "trainer.key"))
         result["published_ns"] = time.time_ns()
         pub.publish(msg)
         done.wait()
@@ -157,7 +161,9 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
     stats: dict[str, dict] = {}
     swap: dict = {}
     swap_go, swap_done = threading.Event(), threading.Event()
-    swapper = [threading.Thread(target=publish_weights, args=(version, swap, swap_to, swap_go, swap_done), daemon=True)
+    swapper = [threading.Thread(target=publish_weights, args=(version, swap, swap_to, swap_go, swap_done,
+                                                                       work / f"logs_{tag}" / "keys",
+                                                                       params.load_topology().name), daemon=True)
                for _ in range(1 if swap_to else 0)]
     for t in swapper:
         t.start()

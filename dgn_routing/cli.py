@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -374,10 +375,27 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return 0
 
 
+def _operator_key(args: argparse.Namespace) -> str:
+    key = args.key or os.environ.get("DGN_OPERATOR_KEY", "")
+    if not key:
+        raise UsageError("no operator key: pass --key FILE or set DGN_OPERATOR_KEY (launch prints where its keys are)")
+    return key
+
+
+def cmd_keygen(args: argparse.Namespace) -> int:
+    from .authority import keygen
+
+    for name, (private, public) in keygen(Path(args.out)).items():
+        print(f"{name}: private {private} (mode 0600), public {public}")
+    print("trust them in the network's parameters: trust_weights: [trainer.pub], trust_swaps and trust_faults: "
+          "[operator.pub]; trainer_key: trainer.key")
+    return 0
+
+
 def cmd_swap(args: argparse.Namespace) -> int:
     from .ros.swap import swap_policy
 
-    ok, message, version = swap_policy(args.policy, args.timeout)
+    ok, message, version = swap_policy(args.policy, _operator_key(args), args.timeout)
     print(f"{'swapped' if ok else 'refused'}: {message} (policy version {version})")
     return 0 if ok else 1
 
@@ -387,7 +405,7 @@ def cmd_fault(args: argparse.Namespace) -> int:
         raise UsageError(f"fault {args.what!r}: only link faults are requested this way (fault link A B down|up)")
     from .ros.swap import request_link_fault
 
-    ok, message = request_link_fault(args.a, args.b, args.state, args.topology)
+    ok, message = request_link_fault(args.a, args.b, args.state, _operator_key(args), args.topology)
     print(message)
     if not ok:
         raise UsageError(message)
@@ -570,7 +588,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("swap", help="swap the running network's policy live")
     p.add_argument("--policy", required=True, help="dgn:<shipped name or checkpoint>")
     p.add_argument("--timeout", type=float, default=10.0)
+    p.add_argument("--key", help="the operator's private key (default: $DGN_OPERATOR_KEY)")
     p.set_defaults(func=cmd_swap)
+
+    p = sub.add_parser("keygen", help="write an operator and a trainer Ed25519 key pair (private files mode 0600)")
+    p.add_argument("out", help="folder for operator.key/.pub and trainer.key/.pub")
+    p.set_defaults(func=cmd_keygen)
 
     p = sub.add_parser("fault", help="cut or restore a link of the running network: fault link A B down|up")
     p.add_argument("what", help="link")
@@ -578,6 +601,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("b", type=int)
     p.add_argument("state", help="down | up")
     p.add_argument("--topology", default="dgn20", help="the running network's topology (to find the link)")
+    p.add_argument("--key", help="the operator's private key (default: $DGN_OPERATOR_KEY)")
     p.set_defaults(func=cmd_fault)
 
     p = sub.add_parser("analyze", help="analyse a recorded run (rosbag2 folder)")

@@ -19,7 +19,7 @@ from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
 from test_faults import busiest_link
 
-SCHEMA = 4  # msg_schemas' SCHEMA_VERSION
+SCHEMA = 5  # msg_schemas' SCHEMA_VERSION
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -119,7 +119,7 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_pr
     def swap_when_running(run):
         if not wait_for_tick(run, 100):
             return
-        swap_result.append(run_cli("swap", "--policy", "dgn:general", timeout=60))
+        swap_result.append(run_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60))
 
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=swap_when_running)
     assert_clean(run)
@@ -231,14 +231,24 @@ def test_bad_launch_input_fails_before_anything_starts(tmp_path):
     assert proc.returncode == 2 and "99" in proc.stderr and "not in dgn20" in proc.stderr
 
 
-def _policy_node():
+def _keys(folder):
+    """(trust: the trainer's key for weights, the operator's for swaps; trainer signer; a stranger's signer)"""
+    from dgn_routing.authority import Signer, Trust, keygen
+
+    keys = keygen(folder / "keys")
+    stranger = keygen(folder / "stranger", names=("trainer",))
+    trust = Trust.from_files(weights=[keys["trainer"][1]], swaps=[keys["operator"][1]])
+    return trust, Signer.from_file(keys["trainer"][0]), Signer.from_file(stranger["trainer"][0])
+
+
+def _policy_node(trust=None):
     import rclpy
 
     from dgn_routing.ros.policy_node import PolicyNode
 
     if not rclpy.ok():
         rclpy.init()
-    return PolicyNode("test_policy_node", "dgn:dgn20", load_topology("dgn20"), 3)
+    return PolicyNode("test_policy_node", "dgn:dgn20", load_topology("dgn20"), 3, trust=trust)
 
 
 def test_take_waiting_hands_unread_messages_to_the_callback_without_the_executor():
@@ -272,23 +282,24 @@ def test_take_waiting_hands_unread_messages_to_the_callback_without_the_executor
         rclpy.try_shutdown()
 
 
-def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy():
+def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy(tmp_path):
     import rclpy
     import torch
     from safetensors.torch import save
 
-    from dgn_routing.ros.policy_node import weights_message
+    from dgn_routing.ros.policy_node import sign_weights, weights_message
 
-    node = _policy_node()
+    trust, trainer, stranger = _keys(tmp_path)
+    node = _policy_node(trust)
     try:
-        good = weights_message("general", 5)
+        good = weights_message("general", 5, "dgn20", trainer)
         before = {k: v.clone() for k, v in node.policy.model.state_dict().items()}
 
-        def variant(**kw):
-            msg = weights_message("general", 5)
+        def variant(**kw):  # signed by the trusted trainer: what is wrong is the content
+            msg = weights_message("general", 5, "dgn20")
             for k, v in kw.items():
                 setattr(msg, k, v)
-            return msg
+            return sign_weights(msg, trainer)
 
         sidecar = json.loads(good.sidecar_json)
         tensors = {k: v.clone() for k, v in load_tensors(bytes(good.safetensors)).items()}
@@ -302,8 +313,10 @@ def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy():
         executed = []
         pickle_bytes = pickle.dumps(_Boom(executed))
         narrow = dict(sidecar, obs_spec=dict(sidecar["obs_spec"], neighbours=5))
+        announced_wrong = variant()
+        announced_wrong.sha256 = "0" * 64  # (the signature covers the bytes' own hash, not this field)
         cases = {
-            "hash": variant(sha256="0" * 64),
+            "hash": announced_wrong,
             "nan": variant(safetensors=nan_bytes, sha256=hashlib.sha256(nan_bytes).hexdigest(),
                            sidecar_json=json.dumps(dict(sidecar, sha256=hashlib.sha256(nan_bytes).hexdigest()))),
             "shape": variant(safetensors=shape_bytes, sha256=hashlib.sha256(shape_bytes).hexdigest(),
@@ -333,10 +346,27 @@ def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy():
         assert not executed  # the pickle payload never ran
         after = node.policy.model.state_dict()
         assert all(torch.equal(before[k], after[k]) for k in before)
-        deliver(good)
         assert node.bad.total == 1  # the wrong schema version, counted
         assert node.bad._seen == {("dgn:general", TOPIC_WEIGHTS)}  # and logged as from the broadcast's name
+        assert node.rejected == 0
+        # authority: each refused before anything else, counted, the policy unchanged
+        unsigned = weights_message("general", 5, "dgn20")
+        lockout = weights_message("general", 4294967295, "dgn20")
+        forged = weights_message("general", 4294967295, "dgn20", stranger)
+        tampered = weights_message("general", 5, "dgn20", trainer)
+        tampered.name = "dgn:evil"
+        elsewhere = weights_message("general", 5, "Arpanet19728", trainer)
+        for msg in (unsigned, lockout, forged, tampered, elsewhere):
+            deliver(msg)
+            assert node.version == 1 and node.policy_name == "dgn:dgn20"
+        assert node.rejected == 5 and len(node.swaps) == 5  # none reached validation
+        assert {signer for signer, topic in node.bad._seen if topic == TOPIC_WEIGHTS} >= {"(unsigned)", stranger.key_id}
+        deliver(good)
         assert node.version == 5 and node.policy_name == "dgn:general" and node.swaps[-1]["accepted"]
+        deliver(weights_message("dgn20", 4, "dgn20", trainer))  # signed, but older: a replay is not newer
+        assert node.version == 5 and node.policy_name == "dgn:general"
+        deliver(weights_message("dgn20", 6, "dgn20", trainer))  # the next signed generation still goes in
+        assert node.version == 6 and node.policy_name == "dgn:dgn20"
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
@@ -593,7 +623,7 @@ def test_link_cut_and_restore_live_routes_around_and_equals_the_protocol_run(tmp
         for when, state in ((60, "down"), (160, "up")):
             if not wait_for_tick(run, when):
                 return
-            results.append(run_cli("fault", "link", str(a), str(b), state, timeout=60))
+            results.append(run_cli("fault", "link", str(a), str(b), state, "--key", run.params.operator_key, timeout=60))
 
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=faults)
     assert_clean(run)
@@ -691,7 +721,7 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
     def swap_then_kill(run):
         if not wait_for_tick(run, 60):
             return
-        events["swap"] = run_cli("swap", "--policy", "dgn:general", timeout=60)
+        events["swap"] = run_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60)
         if not wait_for_tick(run, 150):
             return
         events["killed_at"] = int(next(line for line in reversed(run.lines) if line.startswith("tick "))[5:].split(":")[0])

@@ -17,9 +17,10 @@ import argparse
 import sys
 import time
 
-from dgn_routing_msgs.msg import FaultEvent, Tick, TickReport, TickReports
+from dgn_routing_msgs.msg import FaultEvent, FaultRequest, Tick, TickReport, TickReports
 from rclpy.node import Node
 
+from ..authority import ReplayGuard, request_payload
 from ..distributed import TrafficSource
 from .common import ALIVE, RELIABLE, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe, alive_topic
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, report_msg
@@ -58,7 +59,8 @@ class ClockNode(Node):
         self.fault_pub = self.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
         self.down_links: set[int] = set()
         self.down_routers: set[int] = set()
-        subscribe(self, FaultEvent, TOPIC_FAULT_REQUEST, self._on_fault_request, RELIABLE, self.bad)
+        self.trust, self.replays, self.rejected = params.trust(), ReplayGuard(), 0
+        subscribe(self, FaultRequest, TOPIC_FAULT_REQUEST, self._on_fault_request, RELIABLE, self.bad)
         # liveliness of every router process: a router that vanishes is down (its neighbours
         # are told at once, mid-tick; every router applies it from the next tick)
         from rclpy.event_handler import SubscriptionEventCallbacks
@@ -104,8 +106,21 @@ class ClockNode(Node):
         self.get_logger().warning(f"tick {self.tick}: {len(lost)} packets lost with router(s) that died")
         return rep
 
-    def _on_fault_request(self, msg: FaultEvent) -> None:
-        """``link_down``/``link_up`` (link id): from the next tick on, for every router alike."""
+    def _on_fault_request(self, msg: FaultRequest) -> None:
+        """``link_down``/``link_up`` (link id): from the next tick on, for every router alike;
+        only signed by a key trusted for faults, for this network, once, near its issue time."""
+        why = self.trust.check(("faults",), msg.signer, bytes(msg.signature), request_payload(
+            msg.network, msg.kind, int(msg.link), int(msg.router), bytes(msg.nonce), int(msg.issued_ns)))
+        if not why and msg.network != self.topology.name:
+            why = f"signed for network {msg.network!r}, this is {self.topology.name!r}"
+        why = why or self.replays.check(bytes(msg.nonce), int(msg.issued_ns))
+        if why:  # counted, logged once per signer, reported; nothing changes
+            self.rejected += 1
+            self.bad.drop(msg.signer or "(unsigned)", TOPIC_FAULT_REQUEST, f"{msg.kind} link {msg.link} refused: {why}")
+            self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=self.tick + 1, kind="unauthorized",
+                                              router=msg.router, link=msg.link, count=self.rejected,
+                                              reason=f"clock: {TOPIC_FAULT_REQUEST}: {msg.kind}: {why}"))
+            return
         if msg.kind in ("link_down", "link_up"):
             if not 0 <= msg.link < self.topology.n_links:
                 raise BadMessage(f"fault request: link {msg.link} is not in the topology")

@@ -57,7 +57,8 @@ def run_demo(ticks: int, out: Path, routers_per_process: int = 5) -> str:
         while any(p.poll() is None for p in run.procs.values()):
             for line in list(run.lines):
                 if line.startswith("tick ") and int(line.split(":")[0].split()[1]) >= ticks // 3:
-                    proc = subprocess.run([sys.executable, "-m", "dgn_routing.cli", "swap", "--policy", "dgn:general"],
+                    proc = subprocess.run([sys.executable, "-m", "dgn_routing.cli", "swap", "--policy", "dgn:general",
+                                           "--key", run.params.operator_key],
                                           capture_output=True, text=True, env=dict(os.environ))
                     swapped.append((proc.stdout or proc.stderr).strip())
                     print(f"live swap: {swapped[-1]}", flush=True)

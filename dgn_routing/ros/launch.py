@@ -171,6 +171,17 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
     workdir = Path(workdir or tempfile.mkdtemp(prefix="dgn_launch_"))
     workdir.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("ROS_LOG_DIR", str(workdir / "ros_logs"))
+    if not params.keys_configured and not routers_only:  # signed end to end with no set-up step
+        from ..authority import keygen
+
+        keys = keygen(workdir / "keys")
+        operator, trainer = keys["operator"], keys["trainer"]
+        params = params.with_(trust_weights=(str(trainer[1]),), trust_swaps=(str(operator[1]),),
+                              trust_faults=(str(operator[1]),), trainer_key=str(trainer[0]),
+                              operator_key=str(operator[0]))
+        if not quiet:
+            print(f"dgn-routing launch: new keys in {workdir / 'keys'} (dgn-routing swap/fault --key "
+                  f"{operator[0]})", flush=True)
     run = Launch(params, workdir)
     run.config = params.to_yaml(workdir / "network.yaml")
     t0 = time.time()

@@ -48,10 +48,37 @@ class NetworkParams:
     routers_per_process: int = 1  # 1: one process per router; N: groups of N routers share a process's executor
     respawn: bool = False  # the launcher restarts a router, policy, trainer or recorder process that dies
     status_every: int = 50  # ticks between status lines
+    # Authority (dgn_routing.authority): the public key files (PEM, Ed25519) this network
+    # trusts for each right; all empty: `launch` makes an operator and a trainer key pair in
+    # its work folder and trusts those
+    trust_weights: tuple[str, ...] = ()  # weights broadcasts (the trainer)
+    trust_swaps: tuple[str, ...] = ()  # live swaps (`dgn-routing swap`, the operator)
+    trust_faults: tuple[str, ...] = ()  # link faults (`dgn-routing fault`, the operator)
+    trainer_key: str = ""  # the trainer's private key (with trainer: true)
+    operator_key: str = ""  # the operator's private key, for the tools the launcher itself runs (the demo's swap)
 
     @classmethod
     def keys(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
+
+    def __post_init__(self) -> None:  # a YAML list or a single file name, kept as a tuple
+        for name in ("trust_weights", "trust_swaps", "trust_faults"):
+            value = getattr(self, name)
+            if isinstance(value, str):
+                value = [value] if value else []
+            if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+                raise ConfigError(f"{name} must be a list of public key files, got {value!r}")
+            object.__setattr__(self, name, tuple(value))
+
+    def trust(self):
+        """The keys this network trusts, by right (each file loaded: AuthorityError if one is not a key)."""
+        from ..authority import Trust
+
+        return Trust.from_files(weights=self.trust_weights, swaps=self.trust_swaps, faults=self.trust_faults)
+
+    @property
+    def keys_configured(self) -> bool:
+        return bool(self.trust_weights or self.trust_swaps or self.trust_faults or self.trainer_key)
 
     def scenario(self) -> Scenario:
         return Scenario(packets=self.packets, arrival=self.arrival, ttl=self.ttl, neighbours=self.neighbours)
@@ -77,6 +104,13 @@ class NetworkParams:
         if self.policy_deadline_ms <= 0 or self.tick_period_ms <= 0:
             raise ConfigError("policy_deadline_ms and tick_period_ms must be > 0")
         self.scenario()
+        self.trust()
+        if self.trainer and self.keys_configured:  # (none configured: launch makes them)
+            if not self.trainer_key:
+                raise ConfigError("trainer: true needs trainer_key (its private key; its public key in trust_weights)")
+            from ..authority import load_private_key
+
+            load_private_key(self.trainer_key)
         topo = self.load_topology()
         if self.packets > 65535:
             raise ConfigError("packets must fit the messages' uint16 slot")
@@ -98,7 +132,8 @@ class NetworkParams:
     def to_yaml(self, path: Path, node: str = "dgn_routing") -> Path:
         import yaml
 
-        path.write_text(yaml.safe_dump({node: {"ros__parameters": asdict(self)}}, sort_keys=False))
+        values = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        path.write_text(yaml.safe_dump({node: {"ros__parameters": values}}, sort_keys=False))
         return path
 
     def with_(self, **kw) -> NetworkParams:

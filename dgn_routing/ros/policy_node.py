@@ -16,8 +16,13 @@
   answered half by one policy and half by another. Every accepted swap is re-broadcast
   (latched), so every policy node follows it, and the latest weights outlive the node
   that first had them while any policy node (or the trainer) lives.
+- Authority (:mod:`dgn_routing.authority`): a broadcast is taken only if it is signed by a
+  key the network trusts for weights (the trainer) or swaps (the operator), for this
+  network, and newer than the running version; a swap request only if the operator
+  signed its weights. The signature is checked before anything else; a rejection is
+  counted, logged once per signer and reported on ``/dgn/faults``, and nothing changes.
 - Restart: with ``--state DIR`` every accepted swap is also written there (atomically);
-  a restarted node starts from it, validated like any swap, and then takes anything newer
+  a restarted node starts from it, validated (signature included) like any swap, and then takes anything newer
   from the latched topic. So a killed policy node comes back with the latest weights.
 
     python -m dgn_routing.ros.policy_node --config NET.yaml [--name policy_0] [--state DIR]
@@ -33,14 +38,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse, WeightsBroadcast
+from dgn_routing_msgs.msg import FaultEvent, InferenceRequest, InferenceResponse, WeightsBroadcast
 from dgn_routing_msgs.srv import SwapPolicy
 from rclpy.node import Node
 
+from ..authority import Signer, Trust, weights_payload
 from ..checkpoint import CheckpointError, atomic_write_files, checkpoint_from_bytes, checkpoint_paths
 from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
-from .common import (ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_REQUEST, TOPIC_WEIGHTS, BadMessageLog, init_ros,
+from .common import (ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_FAULTS, TOPIC_REQUEST, TOPIC_WEIGHTS, BadMessageLog,
+                     init_ros,
                      response_topic, spin, subscribe, take_waiting)
 from .convert import SCHEMA_VERSION, BadMessage, RequestRows, request_rows
 from .params import config_from_args, guarded, load_network_params
@@ -48,21 +55,41 @@ from .params import config_from_args, guarded, load_network_params
 __all__ = ["PolicyNode", "main", "weights_message"]
 
 
-def weights_message(checkpoint: str, version: int) -> WeightsBroadcast:
-    """A checkpoint (shipped name or path) as a weights broadcast."""
+def weights_message(checkpoint: str, version: int, network: str = "", signer: Signer | None = None,
+                    name: str | None = None) -> WeightsBroadcast:
+    """A checkpoint (shipped name or path) as a weights broadcast for ``network``, signed by
+    ``signer`` (unsigned without one); ``name`` defaults to ``dgn:<checkpoint>``."""
     weights, sidecar = checkpoint_paths(resolve_checkpoint(checkpoint))
-    data = weights.read_bytes()
-    return WeightsBroadcast(schema_version=SCHEMA_VERSION, version=version, name=f"dgn:{checkpoint}",
-                            sha256=hashlib.sha256(data).hexdigest(), sidecar_json=sidecar.read_text(),
-                            safetensors=data)
+    msg = WeightsBroadcast(schema_version=SCHEMA_VERSION, version=version, name=name or f"dgn:{checkpoint}",
+                           sidecar_json=sidecar.read_text(), safetensors=weights.read_bytes(), network=network)
+    return sign_weights(msg, signer) if signer is not None else msg
+
+
+def sign_weights(msg: WeightsBroadcast, signer: Signer) -> WeightsBroadcast:
+    """Set the content hash, the signer and the signature over what the message says."""
+    data = bytes(msg.safetensors)
+    msg.sha256 = hashlib.sha256(data).hexdigest()
+    msg.signer = signer.key_id
+    msg.signature = signer.sign(weights_payload(msg.network, msg.name, int(msg.version), data, msg.sidecar_json))
+    return msg
+
+
+def weights_authority(msg: WeightsBroadcast, trust: Trust, rights: tuple[str, ...], network: str) -> str:
+    """'' if a key trusted for ``rights`` signed this broadcast, for this network; else why not."""
+    why = trust.check(rights, msg.signer, bytes(msg.signature),
+                      weights_payload(msg.network, msg.name, int(msg.version), bytes(msg.safetensors), msg.sidecar_json))
+    if not why and msg.network != network:
+        why = f"signed for network {msg.network!r}, this is {network!r}"
+    return why
 
 
 class PolicyNode(Node):
     def __init__(self, name: str, policy: str, topology, neighbours: int, state: Path | None = None,
-                 serve_requests: bool = True) -> None:
+                 serve_requests: bool = True, trust: Trust | None = None) -> None:
         """``serve_requests=False``: a policy in the routers' own process (``policy_colocated``),
         asked by direct calls of :meth:`actions_for`: no request topic, no answer topics; its
-        weights and swap service are those of any policy node."""
+        weights and swap service are those of any policy node. ``trust``: the keys whose
+        weights and swaps it takes (none: it takes none)."""
         super().__init__(name, start_parameter_services=False)
         self.topology = topology
         # what the routers send: the topology's degree; a model built for a higher degree
@@ -76,6 +103,9 @@ class PolicyNode(Node):
         self.sha = self.policy.sidecar.get("sha256", "")
         self.version = 1
         self.bad = BadMessageLog(self.get_logger())
+        self.trust = trust or Trust()
+        self.rejected = 0  # broadcasts and swap requests refused for their authority
+        self.fault_pub = self.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
         self.queue: list[InferenceRequest] = []
         self.pubs: list = []
         if serve_requests:  # one answers topic per router (created now: matched before the first request)
@@ -104,21 +134,29 @@ class PolicyNode(Node):
     def _restore(self, state: Path) -> None:
         try:
             swap = json.loads((state / "swap.json").read_text())
-            data = (state / "weights.safetensors").read_bytes()
-            sidecar_json = (state / "weights.json").read_text()
-            name, version, sha = str(swap["name"]), int(swap["version"]), str(swap["sha256"])
+            msg = WeightsBroadcast(schema_version=SCHEMA_VERSION, version=int(swap["version"]), name=str(swap["name"]),
+                                   sha256=str(swap["sha256"]), sidecar_json=(state / "weights.json").read_text(),
+                                   safetensors=(state / "weights.safetensors").read_bytes(),
+                                   network=str(swap["network"]), signer=str(swap["signer"]),
+                                   signature=bytes.fromhex(swap["signature"]))
         except (OSError, ValueError, KeyError, TypeError) as exc:
             self.get_logger().warning(f"not restoring {state}: {type(exc).__name__}: {exc}")
             return
-        if self.try_swap(data, sidecar_json, sha, name, version, persist=False)[0]:
+        why = weights_authority(msg, self.trust, ("weights", "swaps"), self.topology.name)
+        if why:  # a state folder is no more trusted than the wire
+            self.get_logger().warning(f"not restoring {state}: {why}")
+            return
+        name, version = msg.name, int(msg.version)
+        if self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, name, version, persist=False)[0]:
             self.get_logger().info(f"restored {name} v{version} from {state}")
 
-    def _persist(self, data: bytes, sidecar_json: str, sha256: str, name: str, version: int) -> None:
+    def _persist(self, msg: WeightsBroadcast) -> None:
         if self.state is None:
             return
-        swap = json.dumps({"name": name, "version": version, "sha256": sha256}).encode()
-        atomic_write_files({self.state / "weights.safetensors": data, self.state / "weights.json": sidecar_json.encode(),
-                            self.state / "swap.json": swap})
+        swap = json.dumps({"name": msg.name, "version": int(msg.version), "sha256": msg.sha256, "network": msg.network,
+                           "signer": msg.signer, "signature": bytes(msg.signature).hex()}).encode()
+        atomic_write_files({self.state / "weights.safetensors": bytes(msg.safetensors),
+                            self.state / "weights.json": msg.sidecar_json.encode(), self.state / "swap.json": swap})
 
     def _warm_up(self) -> None:
         """One forward pass before the first request: the first call is slow (torch's first
@@ -208,8 +246,9 @@ class PolicyNode(Node):
     # ------------------------------------------------------------------ swaps
 
     def try_swap(self, data: bytes, sidecar_json: str, sha256: str, name: str, version: int,
-                 persist: bool = True) -> tuple[bool, str]:
-        """Validate and swap in; (accepted, reason). The old policy stays on any problem."""
+                 persist: WeightsBroadcast | None = None) -> tuple[bool, str]:
+        """Validate and swap in; (accepted, reason). The old policy stays on any problem.
+        ``persist``: the (signed) message, kept in the state folder once accepted."""
         try:
             if hashlib.sha256(data).hexdigest() != sha256:
                 raise CheckpointError("content hash does not match the announced sha256")
@@ -233,29 +272,45 @@ class PolicyNode(Node):
         self.policy_name, self.version, self.sha = name, version, sha256
         self.swaps.append({"version": version, "name": name, "accepted": True, "reason": ""})
         self.get_logger().info(f"swapped to {name} v{version} (sha256 {sha256[:12]})")
-        if persist:
-            self._persist(data, sidecar_json, sha256, name, version)
+        if persist is not None:
+            self._persist(persist)
         return True, f"swapped to {name} v{version}"
 
+    def _refuse(self, msg: WeightsBroadcast, topic: str, why: str) -> str:
+        """Count, log once per signer, report on /dgn/faults; nothing else changes."""
+        self.rejected += 1
+        self.bad.drop(msg.signer or "(unsigned)", topic, f"{msg.name} v{msg.version} refused: {why}")
+        self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, kind="unauthorized", router=-1, link=-1,
+                                          reason=f"{self.get_name()}: {topic}: {msg.name} v{msg.version}: {why}",
+                                          count=self.rejected))
+        return why
+
     def _on_weights(self, msg: WeightsBroadcast) -> None:
+        why = weights_authority(msg, self.trust, ("weights", "swaps"), self.topology.name)
+        if why:
+            self._refuse(msg, TOPIC_WEIGHTS, why)
+            return
         if msg.version <= self.version and msg.sha256 == self.sha:
             return  # our own broadcast, or one we already run
-        if msg.version <= self.version:
+        if msg.version <= self.version:  # a replay, or one overtaken by a newer one
             self.get_logger().warning(f"ignored weights {msg.name} v{msg.version}: not newer than v{self.version}")
             return
-        if self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, int(msg.version))[0]:
+        if self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, int(msg.version), msg)[0]:
             self.weights_pub.publish(msg)  # latched here too: it outlives its first publisher
 
     def _on_swap(self, request, response):
-        name = request.policy
-        try:
-            if not name.startswith("dgn:"):
-                raise CheckpointError(f"{name!r}: the policy node serves dgn:<name or checkpoint>")
-            msg = weights_message(name[4:], self.version + 1)
-        except (CheckpointError, OSError) as exc:
-            response.ok, response.message, response.version = False, str(exc), self.version
+        msg = request.weights
+        response.network = self.topology.name
+        if not msg.name:  # a question: what to sign next
+            response.ok, response.message, response.version = True, "running version", self.version
             return response
-        ok, reason = self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, msg.version)
+        why = weights_authority(msg, self.trust, ("swaps",), self.topology.name)
+        if not why and msg.version <= self.version:
+            why = f"version {msg.version} is not newer than the running v{self.version}"
+        if why:
+            response.ok, response.message, response.version = False, self._refuse(msg, SERVICE_SWAP, why), self.version
+            return response
+        ok, reason = self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, int(msg.version), msg)
         if ok:
             self.weights_pub.publish(msg)  # every other policy node follows
         response.ok, response.message, response.version = ok, reason, self.version
@@ -276,7 +331,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     torch.set_num_threads(1)
     init_ros(ros_args)
-    node = PolicyNode(args.name, params.policy, topo, params.neighbours, Path(args.state) if args.state else None)
+    node = PolicyNode(args.name, params.policy, topo, params.neighbours, Path(args.state) if args.state else None,
+                      trust=params.trust())
     spin([node], after_callback=node.flush)
     return 0
 

@@ -1,23 +1,48 @@
-"""``dgn-routing swap --policy dgn:<name>``: swap the running network's policy live.
+"""The operator's tools: ``dgn-routing swap`` and ``dgn-routing fault``, signed with the
+operator's key (:mod:`dgn_routing.authority`).
 
-Calls the policy node's ``/dgn/swap_policy`` service; the node that answers validates
-the checkpoint, swaps, and re-broadcasts the weights on ``/dgn/weights`` so every other
-policy node follows.
+- ``swap --policy dgn:<name>``: asks a policy node (``/dgn/swap_policy``) for the running
+  version and the network's name, signs the checkpoint's weights as the next version for
+  that network, and sends them; the node that answers checks the signature, validates,
+  swaps and re-broadcasts them on ``/dgn/weights``, where every other policy node checks
+  the same signature and follows.
+- ``fault link A B down|up``: a signed, once-only request to the clock, valid near its
+  issue time.
 """
 
 from __future__ import annotations
 
+import os
 import time
 
 import rclpy
 from dgn_routing_msgs.srv import SwapPolicy
 
+from ..authority import Signer, request_payload
 from .common import SERVICE_SWAP
 
-__all__ = ["swap_policy"]
+__all__ = ["swap_policy", "request_link_fault", "fault_request"]
 
 
-def swap_policy(policy: str, timeout: float = 10.0) -> tuple[bool, str, int]:
+def fault_request(kind: str, link: int, network: str, signer: Signer, reason: str = ""):
+    """A signed fault request for the clock, valid once, from now."""
+    from dgn_routing_msgs.msg import FaultRequest
+
+    from .convert import SCHEMA_VERSION
+
+    nonce, issued = os.urandom(16), time.time_ns()
+    return FaultRequest(schema_version=SCHEMA_VERSION, kind=kind, router=-1, link=link, reason=reason, network=network,
+                        nonce=nonce, issued_ns=issued, signer=signer.key_id,
+                        signature=signer.sign(request_payload(network, kind, link, -1, nonce, issued)))
+
+
+def swap_policy(policy: str, key: str, timeout: float = 10.0) -> tuple[bool, str, int]:
+    from ..checkpoint import CheckpointError
+    from .policy_node import weights_message
+
+    signer = Signer.from_file(key)  # a bad key file fails here, before ROS starts
+    if not policy.startswith("dgn:"):
+        raise CheckpointError(f"{policy!r}: the policy nodes serve dgn:<name or checkpoint>")
     started = not rclpy.ok()
     if started:
         rclpy.init()
@@ -26,13 +51,21 @@ def swap_policy(policy: str, timeout: float = 10.0) -> tuple[bool, str, int]:
         client = node.create_client(SwapPolicy, SERVICE_SWAP)
         if not client.wait_for_service(timeout_sec=timeout):
             return False, f"no policy node offers {SERVICE_SWAP} (is the network running with a dgn: policy?)", 0
-        future = client.call_async(SwapPolicy.Request(policy=policy))
-        end = time.time() + timeout
-        while not future.done() and time.time() < end:
-            rclpy.spin_once(node, timeout_sec=0.05)
-        if not future.done():
+
+        def call(request):
+            future = client.call_async(request)
+            end = time.time() + timeout
+            while not future.done() and time.time() < end:
+                rclpy.spin_once(node, timeout_sec=0.05)
+            return future.result() if future.done() else None
+
+        running = call(SwapPolicy.Request())  # what to sign: the next version, for this network
+        if running is None:
             return False, f"{SERVICE_SWAP} did not answer within {timeout:.0f} s", 0
-        res = future.result()
+        msg = weights_message(policy[4:], int(running.version) + 1, running.network, signer)
+        res = call(SwapPolicy.Request(weights=msg))
+        if res is None:
+            return False, f"{SERVICE_SWAP} did not answer within {timeout:.0f} s", 0
         return bool(res.ok), res.message, int(res.version)
     finally:
         node.destroy_node()
@@ -40,14 +73,15 @@ def swap_policy(policy: str, timeout: float = 10.0) -> tuple[bool, str, int]:
             rclpy.try_shutdown()
 
 
-def request_link_fault(a: int, b: int, state: str, topology: str = "dgn20", timeout: float = 10.0) -> tuple[bool, str]:
+def request_link_fault(a: int, b: int, state: str, key: str, topology: str = "dgn20",
+                       timeout: float = 10.0) -> tuple[bool, str]:
     """Ask the clock to cut (``down``) or restore (``up``) the link between routers a and b."""
-    from dgn_routing_msgs.msg import FaultEvent
+    from dgn_routing_msgs.msg import FaultRequest
 
     from ..topology import load_topology
     from .common import RELIABLE, TOPIC_FAULT_REQUEST
-    from .convert import SCHEMA_VERSION
 
+    signer = Signer.from_file(key)
     topo = load_topology(topology, largest_component=True)
     links = [k for k, (x, y) in enumerate(topo.edges) if {int(x), int(y)} == {a, b}]
     if not links:
@@ -59,14 +93,13 @@ def request_link_fault(a: int, b: int, state: str, topology: str = "dgn20", time
         rclpy.init()
     node = rclpy.create_node("dgn_fault_client", start_parameter_services=False)
     try:
-        pub = node.create_publisher(FaultEvent, TOPIC_FAULT_REQUEST, RELIABLE)
+        pub = node.create_publisher(FaultRequest, TOPIC_FAULT_REQUEST, RELIABLE)
         end = time.time() + timeout
         while pub.get_subscription_count() < 1 and time.time() < end:
             time.sleep(0.05)
         if pub.get_subscription_count() < 1:
             return False, "no clock node is listening (is a lockstep network running?)"
-        pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, kind=f"link_{state}", router=-1, link=links[0],
-                               reason=f"dgn-routing fault link {a} {b} {state}"))
+        pub.publish(fault_request(f"link_{state}", links[0], topo.name, signer, f"dgn-routing fault link {a} {b} {state}"))
         time.sleep(0.5)  # let reliable delivery finish before the node goes
         return True, f"link {links[0]} ({a}-{b}) {state} from the next tick"
     finally:

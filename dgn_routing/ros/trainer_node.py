@@ -22,7 +22,6 @@ from the routers' transitions.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import sys
@@ -33,7 +32,8 @@ import torch
 from dgn_routing_msgs.msg import Transition, WeightsBroadcast
 from rclpy.node import Node
 
-from ..checkpoint import checkpoint_paths, resume_generation, save_generation
+from ..authority import Signer
+from ..checkpoint import resume_generation, save_generation
 from ..learned import QNetPolicy, load_policy
 from ..models import RoutingQNet
 from ..observation import ObsSpec, embed
@@ -42,7 +42,8 @@ from ..rollout import run_policy
 from ..train.dqn import _update, config_from, soft_update
 from ..train.evolution import _copy_params, select
 from .common import LATCHED, RELIABLE, TOPIC_TRANSITIONS, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin, subscribe
-from .convert import SCHEMA_VERSION, BadMessage
+from .convert import BadMessage
+from .policy_node import weights_authority, weights_message
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
 __all__ = ["TrainerNode", "main"]
@@ -98,12 +99,17 @@ class TrainerNode(Node):
         self.updates = 0
         self.gaps = 0
         self.log_path = out / "generations.jsonl"
+        self.signer = Signer.from_file(params.trainer_key)  # every broadcast is signed (dgn_routing.authority)
+        self.trust = params.trust()
         self.pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
         subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad)
         subscribe(self, Transition, TOPIC_TRANSITIONS, self._on_transition, RELIABLE, self.bad)
         self.create_timer(0.005, self._work)
 
     def _on_weights(self, msg: WeightsBroadcast) -> None:
+        why = weights_authority(msg, self.trust, ("weights", "swaps"), self.topology.name)
+        if why:  # a stranger's version must not push ours (to 2**32 - 1, say)
+            raise BadMessage(f"{msg.name} v{msg.version} refused: {why}")
         self.version = max(self.version, int(msg.version))  # ours go out as the next version
 
     def _on_transition(self, msg: Transition) -> None:
@@ -206,11 +212,7 @@ class TrainerNode(Node):
             f.write(json.dumps(entry) + "\n")
             f.flush()
             os.fsync(f.fileno())
-        weights, sidecar = checkpoint_paths(path)
-        data = weights.read_bytes()
-        self.pub.publish(WeightsBroadcast(schema_version=SCHEMA_VERSION, version=self.version, name=name,
-                                          sha256=hashlib.sha256(data).hexdigest(), sidecar_json=sidecar.read_text(),
-                                          safetensors=data))
+        self.pub.publish(weights_message(str(path), self.version, self.topology.name, self.signer, name=name))
         self.get_logger().info(f"generation {self.generation} at tick {self.last_tick}: best member {g.best}, "
                                f"broadcast as {name} v{self.version}")
 
@@ -223,6 +225,9 @@ def main(argv: list[str] | None = None) -> int:
     args, ros_args = ap.parse_known_args(argv)
     params = load_network_params(config_from_args(args.config, ros_args))
     topo = params.validate()
+    if not params.trainer_key:
+        print("trainer_node: error: no trainer_key: its broadcasts must be signed (dgn-routing keygen)", file=sys.stderr)
+        return 2
     if not params.policy.startswith("dgn:") or params.mode != "lockstep":
         print("the trainer fine-tunes a dgn: policy in lockstep mode", file=sys.stderr)
         return 2

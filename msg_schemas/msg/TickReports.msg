@@ -1,6 +1,6 @@
 # The tick reports of the routers of one process, sent together (one message a process,
 # not one a router). A report of the clock's (the packets lost with a router that died)
 # comes alone.
-uint16 SCHEMA_VERSION=4
+uint16 SCHEMA_VERSION=5
 uint16 schema_version
 TickReport[] reports
