@@ -147,7 +147,7 @@ class PolicyNode(Node):
             self.get_logger().warning(f"not restoring {state}: {why}")
             return
         name, version = msg.name, int(msg.version)
-        if self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, name, version, persist=False)[0]:
+        if self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, name, version, persist=None)[0]:
             self.get_logger().info(f"restored {name} v{version} from {state}")
 
     def _persist(self, msg: WeightsBroadcast) -> None:
