@@ -141,23 +141,24 @@ def publish_weights(version: int, result: dict, checkpoint: str, go: threading.E
 
 def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", packets: int = 40,
             policy: str = "dgn:dgn20", swap_to: str | None = "dgn20", mode: str = "free-running",
-            colocated: bool = False, version: int = 70) -> dict:
+            colocated: bool = False, version: int = 70, markers: bool = False) -> dict:
     """One network for ``seconds``, free-running (1 ms timers: as fast as the protocol
     allows) or lockstep (the clock's next tick as soon as every router reported);
     ``swap_to``: a checkpoint broadcast half way (None: no swap); ``colocated``: each router
     process runs its own policy node, called directly (``policy_colocated``); ``version``: the
-    swap's, each run its own, so nothing of another run's swap can be counted."""
+    swap's, each run its own, so nothing of another run's swap can be counted; ``markers``:
+    the live view's node on (/dgn/markers at 10 Hz)."""
     from rosbags.rosbag2 import Reader
 
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
     from dgn_routing.bag import typestore
 
-    tag = f"{Path(topology).stem}_{group}{'c' if colocated else ''}_{mode}_v{version}"
+    tag = f"{Path(topology).stem}_{group}{'c' if colocated else ''}{'m' if markers else ''}_{mode}_v{version}"
     bag = work / f"bag_{tag}"
     params = NetworkParams(topology=topology, policy=policy, packets=packets, mode=mode, tick_period_ms=1.0,
                            routers_per_process=group, record=str(bag), status_every=50,
-                           policy_deadline_ms=500.0, policy_colocated=colocated)
+                           policy_deadline_ms=500.0, policy_colocated=colocated, markers_hz=10.0 if markers else 0.0)
     stats: dict[str, dict] = {}
     swap: dict = {}
     swap_go, swap_done = threading.Event(), threading.Event()
@@ -216,6 +217,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
         "mode": mode,
         "routers_per_process": group,
         "policy_colocated": colocated,
+        "markers": markers,
         "processes": len(procs),
         "recorded_span_s": round(span, 1),
         "ticks": int(ticks), "ticks_per_s": round(ticks / span, 1),
@@ -234,7 +236,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--groups", default="1,5,20,10c,20c",
-                    help="routers per process; a trailing c: each process with its own policy node (policy_colocated)")
+                    help="routers per process; a trailing c: each process with its own policy node (policy_colocated); "
+                         "a trailing m: the markers node on (compare 20c,20cm side by side)")
     ap.add_argument("--packets", type=int, default=40)
     ap.add_argument("--out", default="benchmarks/results/ros.json")
     args = ap.parse_args()
@@ -243,13 +246,14 @@ def main() -> int:
     print("raw rclpy round trip:", floor, flush=True)
     runs = []
     for i, g in enumerate(args.groups.split(",")):  # a group named twice runs twice (medians below)
-        r = one_run(int(g.rstrip("c")), args.seconds, work, packets=args.packets, colocated=g.endswith("c"),
-                    version=70 + i)
+        r = one_run(int(g.rstrip("cm")), args.seconds, work, packets=args.packets, colocated="c" in g,
+                    version=70 + i, markers="m" in g)
         print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
         runs.append(r)
     medians = {}
     for g in dict.fromkeys(args.groups.split(",")):
-        same = [r for r in runs if f"{r['routers_per_process']}{'c' if r['policy_colocated'] else ''}" == g]
+        same = [r for r in runs if f"{r['routers_per_process']}{'c' if r['policy_colocated'] else ''}"
+                f"{'m' if r['markers'] else ''}" == g]
         if len(same) > 1:
             med = lambda f: round(float(np.median([f(r) for r in same])), 2)  # noqa: E731
             medians[g] = {"runs": len(same), "packet_hops_per_s": med(lambda r: r["packet_hops_per_s"]),
@@ -269,6 +273,9 @@ def main() -> int:
     }
     if medians:
         result["medians"] = medians
+        for g, m in medians.items():  # the live view's cost: each group against the same group without markers
+            if g.endswith("m") and g[:-1] in medians:
+                m["ticks_per_s_vs_without_markers"] = round(m["ticks_per_s"] / medians[g[:-1]]["ticks_per_s"], 3)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     return 0

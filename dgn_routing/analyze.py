@@ -168,7 +168,8 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
         "weights_broadcasts": [{"name": n, "version": v} for n, v in
                                dict.fromkeys((w.name, int(w.version)) for w in msgs.get("/dgn/weights", []))],
     }
-    return {"totals": totals, "delivered": delivered, "per_tick": per_tick, "delays": delays}
+    return {"totals": totals, "delivered": delivered, "per_tick": per_tick, "delays": delays,
+            "markers": msgs.get("/dgn/markers", [])}
 
 
 def write_analysis(result: dict, out_stem: Path, title: str = "Recorded run") -> list[Path]:
@@ -219,8 +220,13 @@ def write_analysis(result: dict, out_stem: Path, title: str = "Recorded run") ->
                   + "; ".join(rec["why"]) + (f". {rec['repaired']}." if rec["repaired"] else ".")]
     lines += ["", "Decisions by policy version:", ""] + [f"- {k}: {v}" for k, v in t["decisions_by_policy"].items()]
     lines += ["", f"![throughput and delays]({png.name})", ""]
+    from .animation import write_analysis_animation
+
+    gif = write_analysis_animation(result["markers"], out_stem.with_suffix(".gif"))
+    if gif is not None:
+        lines += [f"![the run, from its recorded /dgn/markers ({gif[1]} frames)]({gif[0].name})", ""]
     md = out_stem.with_suffix(".md")
     md.write_text("\n".join(lines) + "\n")
     js = out_stem.with_suffix(".json")
     js.write_text(json.dumps(t, indent=2) + "\n")
-    return [md, png, js]
+    return [md, png, js] + ([gif[0]] if gif is not None else [])

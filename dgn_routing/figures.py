@@ -14,32 +14,28 @@ from matplotlib.collections import LineCollection
 from .observation import observe
 from .policies import Policy
 from .rollout import policy_rng, policy_setting, policy_step
+from .scene import Scene, make_scene, packet_xy
 from .sim import BatchedRoutingSim, Scenario
 from .topology import Topology
 
-__all__ = ["draw_network", "draw_steps"]
+__all__ = ["draw_network", "draw_steps", "packet_positions", "sim_scene"]
 
 
 def packet_positions(sim: BatchedRoutingSim, network: int = 0) -> np.ndarray:
-    """Where each packet is drawn: at its router (fanned out so they do not overlap), or
-    along its link by the fraction of the transit done."""
+    """Where each packet is drawn (:func:`dgn_routing.scene.packet_xy`, as the live markers)."""
     topo = sim.topology
-    pos = topo.positions
-    node, link, rem = sim.node[network], sim.link[network], sim.remaining[network]
-    out = pos[node].astype(float).copy()
-    span = float(np.ptp(pos, axis=0).max()) or 1.0
-    at = link < 0
-    for r in np.unique(node[at]):
-        here = np.flatnonzero(at & (node == r))
-        angle = 2 * np.pi * np.arange(len(here)) / max(len(here), 1)
-        out[here] += 0.025 * span * np.stack([np.cos(angle), np.sin(angle)], axis=1)
-    moving = np.flatnonzero(~at)
-    if moving.size:
-        ends = topo.edges[link[moving]]
-        origin = np.where(ends[:, 0] == node[moving], ends[:, 1], ends[:, 0])
-        done = 1.0 - rem[moving] / topo.lengths[link[moving]]
-        out[moving] = pos[origin] + (pos[node[moving]] - pos[origin]) * done[:, None]
-    return out
+    return packet_xy(topo.positions, topo.edges, topo.lengths, sim.node[network], sim.link[network],
+                     sim.remaining[network])
+
+
+def sim_scene(sim: BatchedRoutingSim, network: int = 0, text: str = "", held_only: bool = False) -> Scene:
+    """The simulator's network at its current step as a :class:`~dgn_routing.scene.Scene`.
+    ``held_only``: as the routers report it, without the packets injected in this step (in
+    the ROS network those reach their routers with the clock's next tick)."""
+    keep = sim.born[network] < sim.t if held_only else np.ones(sim.scenario.packets, bool)
+    return make_scene(sim.topology, sim.t, np.flatnonzero(keep), sim.node[network][keep], sim.link[network][keep],
+                      sim.remaining[network][keep], sim.born[network][keep], sim.load[network],
+                      capacity=sim.scenario.capacity, text=text)
 
 
 def _advance(topology: Topology, scenario: Scenario, policy: Policy, steps: int, seed: int):

@@ -14,7 +14,7 @@ from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
-           "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "exchange_topic", "RELIABLE", "LATCHED", "spin", "BadMessageLog",
+           "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE", "LATCHED", "spin", "BadMessageLog",
            "init_ros", "ANSWERS", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S", "take_waiting"]
 
 TOPIC_TICK = "/dgn/tick"
@@ -25,6 +25,7 @@ TOPIC_FAULTS = "/dgn/faults"
 TOPIC_FAULT_REQUEST = "/dgn/fault_request"
 TOPIC_TRANSITIONS = "/dgn/transitions"
 SERVICE_SWAP = "/dgn/swap_policy"
+TOPIC_MARKERS = "/dgn/markers"  # visualization_msgs/MarkerArray for RViz and Foxglove (viz_node)
 
 
 def exchange_topic(router: int) -> str:

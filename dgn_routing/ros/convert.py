@@ -213,8 +213,10 @@ def request_rows(msg: InferenceRequest, n_features: int, k: int, n_actions: int,
 
 def report_msg(tick: int, router: int, ended: list[Ended], blocked: list[int], decisions: int, policy_name: str,
                policy_version: int, fallback: bool, latency_ms: float, links: dict[int, float] | None = None,
-               holding: list[int] | None = None) -> TickReport:
+               holding: list | None = None) -> TickReport:
+    """``holding``: the router's packets after the tick (``PacketState``), in slot order in the message."""
     link_ids = sorted(links or {})
+    held = sorted(holding or [], key=lambda p: p.slot)
     return TickReport(
         schema_version=SCHEMA_VERSION, tick=tick, router=router,
         ended=[Delivery(pid=e.pid, slot=e.slot, source=e.source, target=e.target, injected_at=e.born, tick=e.tick,
@@ -223,5 +225,8 @@ def report_msg(tick: int, router: int, ended: list[Ended], blocked: list[int], d
         fallback=fallback, latency_ms=float(latency_ms),
         links=_array("i", np.array(link_ids, np.int32)),
         loads=_array("f", np.array([links[lk] for lk in link_ids], np.float32)),
-        holding=sorted(holding or []),
+        holding=[p.slot for p in held],
+        holding_link=_array("i", np.array([p.link for p in held], np.int32)),
+        holding_remaining=[p.remaining for p in held],
+        holding_born=[p.born for p in held],
     )

@@ -199,6 +199,8 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
         if params.trainer:
             run.start("trainer", "dgn_routing.ros.trainer_node", "--out",
                       str(params.trainer_out or workdir / "trainer"))
+        if params.markers_hz > 0:  # the live view: its own process, so no router pays for it
+            run.start("viz", "dgn_routing.ros.viz_node")
         if params.record:
             run.start("recorder", "dgn_routing.ros.recorder_node", "--out", str(params.record), again=("--append",))
         clock = run.start("clock", "dgn_routing.ros.clock_node", echo=not quiet)

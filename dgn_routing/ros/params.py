@@ -48,6 +48,7 @@ class NetworkParams:
     routers_per_process: int = 1  # 1: one process per router; N: groups of N routers share a process's executor
     respawn: bool = False  # the launcher restarts a router, policy, trainer or recorder process that dies
     status_every: int = 50  # ticks between status lines
+    markers_hz: float = 10.0  # /dgn/markers (RViz, Foxglove) refreshes a second, from a node of its own; 0: none
     # Authority (dgn_routing.authority): the public key files (PEM, Ed25519) this network
     # trusts for each right; all empty: `launch` makes an operator and a trainer key pair in
     # its work folder and trusts those
@@ -99,6 +100,8 @@ class NetworkParams:
             raise ConfigError(f"traffic {self.traffic!r}: choose replacement or poisson")
         if self.arrival_rate < 0:
             raise ConfigError(f"arrival_rate must be >= 0, got {self.arrival_rate}")
+        if self.markers_hz < 0:
+            raise ConfigError(f"markers_hz must be >= 0 (0: no markers), got {self.markers_hz}")
         if self.lockstep_tick_ms < 0:
             raise ConfigError(f"lockstep_tick_ms must be >= 0, got {self.lockstep_tick_ms}")
         if self.policy_deadline_ms <= 0 or self.tick_period_ms <= 0:

@@ -32,6 +32,7 @@ from .common import (
     LATCHED,
     RELIABLE,
     TOPIC_FAULTS,
+    TOPIC_MARKERS,
     TOPIC_REPORTS,
     TOPIC_TICK,
     TOPIC_WEIGHTS,
@@ -43,14 +44,16 @@ from .params import config_from_args, guarded, load_network_params
 
 __all__ = ["RecorderNode", "DEFAULT_TOPICS", "default_topics", "main"]
 
-DEFAULT_TOPICS = {
-    TOPIC_TICK: "Tick", TOPIC_REPORTS: "TickReports", TOPIC_WEIGHTS: "WeightsBroadcast", TOPIC_FAULTS: "FaultEvent",
+DEFAULT_TOPICS = {  # topic -> message type
+    TOPIC_TICK: "dgn_routing_msgs/msg/Tick", TOPIC_REPORTS: "dgn_routing_msgs/msg/TickReports",
+    TOPIC_WEIGHTS: "dgn_routing_msgs/msg/WeightsBroadcast", TOPIC_FAULTS: "dgn_routing_msgs/msg/FaultEvent",
+    TOPIC_MARKERS: "visualization_msgs/msg/MarkerArray",
 }
 
 
 def default_topics(n_routers: int) -> dict[str, str]:
     """The default topics and every router's policy answers."""
-    return {**DEFAULT_TOPICS, **{response_topic(r): "InferenceResponse" for r in range(n_routers)}}
+    return {**DEFAULT_TOPICS, **{response_topic(r): "dgn_routing_msgs/msg/InferenceResponse" for r in range(n_routers)}}
 
 
 class RecorderNode(Node):
@@ -58,12 +61,12 @@ class RecorderNode(Node):
         super().__init__("dgn_recorder", start_parameter_services=False)
         self.writer = BagWriter(out, append=append)
         self.failed: OSError | None = None  # the write error that ended the recording
-        msgs = importlib.import_module("dgn_routing_msgs.msg")
-        for topic, name in topics.items():
+        for topic, msgtype in topics.items():
+            package, _, name = msgtype.split("/")
             qos = LATCHED if topic == TOPIC_WEIGHTS else ANSWERS if name == "InferenceResponse" else RELIABLE
-            self.writer.add_topic(topic, f"dgn_routing_msgs/msg/{name}",
-                                  qos_yaml(qos.depth, qos is not RELIABLE))
-            self.create_subscription(getattr(msgs, name), topic, self._callback(topic), qos, raw=True)
+            self.writer.add_topic(topic, msgtype, qos_yaml(qos.depth, qos is not RELIABLE))
+            msg_class = getattr(importlib.import_module(f"{package}.msg"), name)
+            self.create_subscription(msg_class, topic, self._callback(topic), qos, raw=True)
         self.writer.flush()  # the file's header and schemas are on disk before the first message
         self.create_timer(FLUSH_S, self._flush)
 

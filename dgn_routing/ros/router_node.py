@@ -560,7 +560,7 @@ class RouterNode(Node):
                 # the report comes once the tick is complete: what it holds now is exact
                 name, version = self.last_policy if self.use_policy and not self.fallback else ("shortest-bl", 0)
                 self.local.report(t, self.router, self.ended, self.step_info["blocked"], self.table.n_own, name,
-                                  version, self.fallback, self.latency_ms, dict(self.core.load), list(self.core.packets))
+                                  version, self.fallback, self.latency_ms, dict(self.core.load), list(self.core.packets.values()))
                 self.done_tick = t
                 self.waiting_for = 0
                 if (self.free_running and self.started and not self.stopped and t not in self.ticks

@@ -11,5 +11,8 @@ uint32 policy_version
 bool fallback            # shortest-path-with-bandwidth-limit was used (no policy answer in time)
 float64 latency_ms       # request to actions
 uint16[] holding         # slots of the packets this router holds after the tick (at it or heading to it)
+int32[] holding_link     # ... the link each is in transit on (-1: at the router), as holding
+uint16[] holding_remaining  # ... its transit ticks left
+uint32[] holding_born    # ... the tick it was injected
 int32[] links            # the links this router arbitrates, after the tick
 float32[] loads          # their loads (sizes on them, both directions), as links (arrays: v4, was LinkState[])
