@@ -49,40 +49,34 @@ def _raw(public_key) -> bytes:
     return public_key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
 
 
-def load_private_key(path: str | Path):
+def _load_key(path: str | Path, private: bool):
+    """An Ed25519 key from a PEM file, or AuthorityError naming the file and the problem."""
     from cryptography.hazmat.primitives import serialization
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
     path = Path(path)
+    what, kind = ("key file", "private key") if private else ("trusted key", "public key")
     try:
         data = path.read_bytes()
     except OSError as exc:
-        raise AuthorityError(f"key file {path}: {exc.strerror or exc}") from None
+        raise AuthorityError(f"{what} {path}: {exc.strerror or exc}") from None
     try:
-        key = serialization.load_pem_private_key(data, password=None)
+        key = serialization.load_pem_private_key(data, password=None) if private else \
+            serialization.load_pem_public_key(data)
     except (ValueError, TypeError) as exc:
-        raise AuthorityError(f"key file {path}: not a PEM private key without a password ({exc})") from None
-    if not isinstance(key, Ed25519PrivateKey):
-        raise AuthorityError(f"key file {path}: a {type(key).__name__.lstrip('_')}, not an Ed25519 private key")
+        raise AuthorityError(f"{what} {path}: not a PEM {kind}{' without a password' if private else ''} "
+                             f"({exc})") from None
+    if not isinstance(key, Ed25519PrivateKey if private else Ed25519PublicKey):
+        raise AuthorityError(f"{what} {path}: a {type(key).__name__.lstrip('_')}, not an Ed25519 {kind}")
     return key
+
+
+def load_private_key(path: str | Path):
+    return _load_key(path, private=True)
 
 
 def load_public_key(path: str | Path):
-    from cryptography.hazmat.primitives import serialization
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
-
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise AuthorityError(f"trusted key {path}: {exc.strerror or exc}") from None
-    try:
-        key = serialization.load_pem_public_key(data)
-    except (ValueError, TypeError) as exc:
-        raise AuthorityError(f"trusted key {path}: not a PEM public key ({exc})") from None
-    if not isinstance(key, Ed25519PublicKey):
-        raise AuthorityError(f"trusted key {path}: a {type(key).__name__.lstrip('_')}, not an Ed25519 public key")
-    return key
+    return _load_key(path, private=False)
 
 
 def keygen(folder: str | Path, names: tuple[str, ...] = ("operator", "trainer")) -> dict[str, tuple[Path, Path]]:
