@@ -11,3 +11,4 @@ dgn_routing:
     policy: "dgn:general"
     routers_per_process: 10
     status_every: 100
+    respawn: true  # the launcher restarts a router, policy, trainer or recorder process that dies

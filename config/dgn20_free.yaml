@@ -13,3 +13,4 @@ dgn_routing:
     policy_deadline_ms: 200.0
     routers_per_process: 5
     status_every: 100
+    respawn: true  # the launcher restarts a router, policy, trainer or recorder process that dies

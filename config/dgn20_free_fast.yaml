@@ -15,3 +15,4 @@ dgn_routing:
     policy_colocated: true
     routers_per_process: 20
     status_every: 1000
+    respawn: true  # the launcher restarts a router, policy, trainer or recorder process that dies

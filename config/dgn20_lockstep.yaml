@@ -16,5 +16,5 @@ dgn_routing:
     trainer: false
     record: ""
     routers_per_process: 5
-    respawn: false  # true: the launcher restarts a router, policy node or trainer process that dies
+    respawn: true  # the launcher restarts a router, policy, trainer or recorder process that dies
     status_every: 100

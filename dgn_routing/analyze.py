@@ -123,7 +123,6 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
     delays = np.array([e.delay for e in delivered], float)
     per_tick = np.bincount([e.tick for e in delivered], minlength=last_tick + 1)[1:] if last_tick else np.zeros(0)
     versions = Counter()
-    timeline = []
     for r in reports:
         if r.decisions:
             versions[f"{r.policy_name} v{r.policy_version}" + (" (fallback)" if r.fallback else "")] += r.decisions
@@ -132,12 +131,14 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
         if r.decisions and not r.fallback:
             key = f"{r.policy_name} v{r.policy_version}"
             first_of.setdefault(key, int(r.tick))
-    timeline = sorted(({"policy": k, "first_tick": v} for k, v in first_of.items()), key=lambda x: x["first_tick"])
+    policy_timeline = sorted(({"policy": k, "first_tick": v} for k, v in first_of.items()),
+                             key=lambda x: x["first_tick"])
     lat = np.array([r.latency_ms for r in reports if r.decisions and not r.fallback and r.latency_ms > 0])
     first = record["ticks"][0] or 1
     recorded_ticks = last_tick - first + 1 - sum(g["ticks"][1] - g["ticks"][0] + 1 for g in record["gaps"] if g["ticks"]) \
         if last_tick else 0
     unknown_ended = sum(1 for e in ended if int(e.pid) not in injected)
+    timeline = _timeline(ended, msgs.get("/dgn/faults", []), last_tick)
     link_load: dict[int, list[float]] = defaultdict(list)
     for r in reports:
         for link, load in zip(r.links, r.loads):
@@ -157,7 +158,8 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
         "blocked": int(sum(len(r.blocked) for r in reports)),
         "fallback_decisions": int(sum(r.decisions for r in reports if r.fallback)),
         "decisions_by_policy": dict(versions),
-        "policy_timeline": timeline,
+        "policy_timeline": policy_timeline,
+        "timeline": timeline,
         "decision_latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                                 "p99": float(np.percentile(lat, 99)) if lat.size else None},
         "undecodable_messages": len(msgs.get("undecodable", [])),
@@ -170,6 +172,26 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
     }
     return {"totals": totals, "delivered": delivered, "per_tick": per_tick, "delays": delays,
             "markers": msgs.get("/dgn/markers", [])}
+
+
+def _timeline(ended: list, faults: list, last_tick: int) -> dict:
+    """Deliveries and losses by reason per window of ticks (about 50 windows in a run), and
+    every fault event with its tick: whether and when a network recovered, at a glance."""
+    window = max(1, -(-last_tick // 50)) if last_tick else 1
+    rows: dict[int, dict] = {}
+    for start in range(1, last_tick + 1, window):
+        rows[start] = {"tick": start, "delivered": 0, "lost": {}}
+    for e in ended:
+        row = rows.get(1 + (int(e.tick) - 1) // window * window)
+        if row is None:
+            continue
+        if e.reason == "delivered":
+            row["delivered"] += 1
+        else:
+            row["lost"][e.reason] = row["lost"].get(e.reason, 0) + 1
+    events = [{"tick": int(f.tick), "kind": f.kind, "router": int(f.router), "link": int(f.link), "reason": f.reason}
+              for f in faults if f.kind != "overload"]
+    return {"window": window, "windows": list(rows.values()), "faults": events}
 
 
 def write_analysis(result: dict, out_stem: Path, title: str = "Recorded run") -> list[Path]:
@@ -189,6 +211,11 @@ def write_analysis(result: dict, out_stem: Path, title: str = "Recorded run") ->
         for g in t["record"]["gaps"]:
             if g["ticks"]:
                 axes[0].axvspan(g["ticks"][0], g["ticks"][1], color="0.85", label="not recorded")
+        for ev in t["timeline"]["faults"]:
+            if ev["kind"] in ("router_down", "router_up", "link_down", "link_up"):
+                axes[0].axvline(ev["tick"], color="k" if ev["kind"].endswith("down") else "g", ls=":", lw=1)
+                axes[0].text(ev["tick"], axes[0].get_ylim()[1] * 0.85,
+                             f"{ev['kind']} {ev['router'] if ev['router'] >= 0 else ev['link']}", fontsize=6)
         for ev in t["policy_timeline"][1:]:
             axes[0].axvline(ev["first_tick"], color="r", ls="--", lw=1)
             axes[0].text(ev["first_tick"], axes[0].get_ylim()[1] * 0.95, ev["policy"], color="r", fontsize=7)

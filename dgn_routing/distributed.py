@@ -140,6 +140,7 @@ class RouterCore:
         self.live_neighbours = list(self.neighbours)
         self.down_links: set[int] = set()  # links of this router that carry no packets now
         self._faults: tuple[frozenset, frozenset] = (frozenset(), frozenset())
+        self._fault_ghosts: list[tuple[int, int, int, float]] = []  # lost on live links at a fault: see apply_faults
         self._observers: dict = {}
         self.t = 0
         self._own_rows: dict = {}
@@ -174,8 +175,9 @@ class RouterCore:
         same set with the tick). A link is down when cut or when its far router is down: it
         carries no packets, reads as absent in observations and action masks, and shortest
         paths avoid it. Returns this router's packets the change loses: in transit on a link
-        that went down (``link_down``, ``router_down`` when its far end died) and heading for
-        a router that is down (``target_down``)."""
+        that went down (``link_down``, ``router_down`` when its far end died), heading for
+        a router that is down (``target_down``), and heading for a router that live routers
+        and links no longer connect to this one (``unreachable``)."""
         key = (frozenset(down_links), frozenset(down_routers))
         if key == self._faults:
             return []
@@ -186,8 +188,10 @@ class RouterCore:
             self._observers[key] = Observer(topo, self.spec, self.scenario.capacity, self.scenario.neighbours,
                                             usable=None if usable.all() or not (down_links or down_routers) else usable)
         self.observer = self._observers[key]
+        self._fault_ghosts: list[tuple[int, int, int, float]] = []
         self.live_neighbours = [n for n in self.neighbours if n not in down_routers]
         self.down_links = {lk for lk, n in zip(self.links, self.neighbours) if lk in down_links or n in down_routers}
+        part = topo.components(down_links, down_routers)
         lost = []
         for slot in sorted(self.packets):
             p = self.packets[slot]
@@ -196,9 +200,16 @@ class RouterCore:
                 reason = "router_down" if self.far[p.link] in down_routers else "link_down"
             elif p.target in down_routers:
                 reason = "target_down"
+            elif part[p.target] != part[self.router]:  # cut off from its target: it would wait for ever
+                reason = "unreachable"
             if reason:
                 lost.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, reason, self.router))
                 del self.packets[slot]
+                if p.remaining > 0 and p.link not in self.down_links:
+                    # lost on a live link: its load leaves when its transit would have (a ghost,
+                    # sent to the arbiter with this tick's forward); it used to stay for good and
+                    # shut big packets out of the link
+                    self._fault_ghosts.append((p.slot, p.link, t + p.remaining, p.size))
         for lk in self.arbitrated:  # nothing is on a down link any more
             if lk in self.down_links:
                 self.load[lk], self.count[lk] = 0.0, 0
@@ -456,14 +467,14 @@ class RouterCore:
                 if slot not in delivered_slots and t - p.born >= sc.ttl:
                     dropped.append(p)
                     ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, "ttl", self.router))
-        for p in self._delivered + dropped:
-            if p.remaining > 0:  # its load stays on the link until the transit would have ended
-                ghost = (p.slot, p.link, t + p.remaining, p.size)
-                arbiter = min(self.router, self.far[p.link])
-                if arbiter == self.router:
-                    own_ghosts.append(ghost)
-                else:
-                    ghosts[self.far[p.link]].append(ghost)
+        lost_on_links = [(p.slot, p.link, t + p.remaining, p.size) for p in self._delivered + dropped if p.remaining > 0]
+        for ghost in lost_on_links + self._fault_ghosts:  # its load stays on the link until the transit would end
+            link = ghost[1]
+            if min(self.router, self.far[link]) == self.router:  # arbiter: the lower-id end
+                own_ghosts.append(ghost)
+            else:
+                ghosts[self.far[link]].append(ghost)
+        self._fault_ghosts = []
         gone = {p.slot for p in self._delivered} | {p.slot for p in dropped}
         for n in moved:
             moved[n] = [p for p in moved[n] if p.slot not in gone]
@@ -497,20 +508,26 @@ class TrafficSource:
         self.rng = np.random.default_rng(seed)
         self.injected = 0
 
-    def draw(self, slots: list[int], t: int, alive: list[int] | None = None) -> list[PacketState]:
-        """New packets for ``slots``; with ``alive`` (routers up), sources and targets among those."""
+    def draw(self, slots: list[int], t: int, parts: np.ndarray | None = None) -> list[PacketState]:
+        """New packets for ``slots``, in slot order: a source, then a target, then a size per
+        packet, each array drawn at once. With ``parts`` (``Topology.components`` of the
+        network's faults) the source is uniform over the live routers and the target uniform
+        over the live routers of the source's part, so no packet starts at a dead router or
+        for one it cannot reach; with no fault (one part, all up) the draws are the
+        simulator's exactly."""
         slots = sorted(slots)
         n = len(slots)
         if n == 0:
             return []
         r = self.topology.n_routers
-        if alive is None or len(alive) == r:
+        if parts is None or (parts == 0).all():
             node = self.rng.integers(0, r, n)
             target = self.rng.integers(0, r, n)
         else:
-            pool = np.asarray(sorted(alive))
+            pool = np.flatnonzero(parts >= 0)
             node = pool[self.rng.integers(0, pool.size, n)]
-            target = pool[self.rng.integers(0, pool.size, n)]
+            members = [np.flatnonzero(parts == parts[s]) for s in node]
+            target = np.array([m[i] for m, i in zip(members, self.rng.integers(0, [m.size for m in members]))])
         size = self.rng.random(n)
         out = [PacketState(s, self.injected + i, int(node[i]), int(target[i]), float(size[i]), t)
                for i, s in enumerate(slots)]
@@ -520,17 +537,27 @@ class TrafficSource:
     def initial(self) -> list[PacketState]:
         return self.draw(list(range(self.scenario.packets)), 0)
 
-    def poisson(self, free_slots: list[int], t: int, rate: float) -> tuple[list[PacketState], int]:
+    def poisson(self, free_slots: list[int], t: int, rate: float,
+                parts: np.ndarray | None = None) -> tuple[list[PacketState], int]:
         """Poisson arrivals: ``rate`` new packets per router per tick on average (a count per
         router, in router order, then a target and size per packet). Each takes the lowest free
-        slot; with none free an arrival is refused (returned as the count refused)."""
+        slot; with none free an arrival is refused (returned as the count refused). With
+        ``parts``: a dead router has no arrivals (its count is drawn and ignored), and a
+        target is drawn among the live routers of the source's part."""
         r = self.topology.n_routers
         counts = self.rng.poisson(rate, r)
+        faulty = parts is not None and not (parts == 0).all()
         free = sorted(free_slots)
         out, refused = [], 0
         for router in range(r):
+            if faulty and parts[router] < 0:
+                continue
+            members = np.flatnonzero(parts == parts[router]) if faulty else None
             for _ in range(int(counts[router])):
-                target, size = int(self.rng.integers(0, r)), float(self.rng.random())
+                if faulty:
+                    target, size = int(members[self.rng.integers(0, members.size)]), float(self.rng.random())
+                else:
+                    target, size = int(self.rng.integers(0, r)), float(self.rng.random())
                 if not free:
                     refused += 1
                     continue
@@ -591,7 +618,8 @@ def run_lockstep(topology: Topology, scenario: Scenario, decide, ticks: int, see
         events = {}
         for r in live:
             table = r.local_table({n: relay[n] for n in nbrs[r.router]})
-            actions = decide(r.router, table)
+            # nothing to decide with no own packet (as a ROS router asks nothing then)
+            actions = decide(r.router, table) if table.n_own else np.zeros(0, np.int64)
             if actions is None:
                 actions = r.fallback_actions(table)
             events[r.router] = r.events_payload(t, table.slots[: table.n_own], actions)
@@ -604,8 +632,8 @@ def run_lockstep(topology: Topology, scenario: Scenario, decide, ticks: int, see
             r.receive_forward({n: forwards[n][r.router] for n in nbrs[r.router]})
         ended.sort(key=lambda e: e.slot)
         result.ended.extend(ended)
-        alive = None if not down_routers else [r for r in range(topology.n_routers) if r not in down_routers]
-        deliver(traffic.draw([e.slot for e in ended], t, alive))
+        parts = topology.components(down_links, down_routers) if down_links or down_routers else None
+        deliver(traffic.draw([e.slot for e in ended], t, parts))
         if on_tick is not None:
             on_tick(t, routers)
     result.injected = traffic.injected

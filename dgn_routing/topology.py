@@ -125,6 +125,24 @@ class Topology:
     def max_length(self) -> int:
         return int(self.lengths.max())
 
+    def components(self, down_links=(), down_routers=()) -> np.ndarray:
+        """(R,) label of each router's part of the network over live routers and links
+        (the smallest router id in it), -1 for a router that is down: a packet can reach its
+        target only within its part."""
+        down_links, down_routers = set(map(int, down_links)), set(map(int, down_routers))
+        label = np.full(self.n_routers, -1, np.int64)
+        for start in range(self.n_routers):
+            if label[start] >= 0 or start in down_routers:
+                continue
+            label[start], stack = start, [start]
+            while stack:
+                r = stack.pop()
+                for link, nbr in zip(self.link_of[r], self.nbr_of[r]):
+                    if link >= 0 and label[nbr] < 0 and int(link) not in down_links and int(nbr) not in down_routers:
+                        label[nbr] = start
+                        stack.append(int(nbr))
+        return label
+
     def to_networkx(self) -> nx.Graph:
         graph = nx.Graph()
         graph.add_nodes_from(range(self.n_routers))
@@ -169,8 +187,12 @@ def _shortest_path_tables(topo: Topology, usable: np.ndarray | None = None) -> t
     edges, lengths = topo.edges, topo.lengths
     if usable is not None:
         valid = valid & usable
+        # a link carries packets only if both its ends can use it: a dead router's own row
+        # may still list its links, and routing through it made packets loop for ever
         ok_links = np.zeros(topo.n_links, bool)
         ok_links[topo.link_of[valid]] = True
+        ok_links[topo.link_of[(topo.link_of >= 0) & ~valid]] = False
+        valid = valid & ok_links[np.maximum(topo.link_of, 0)]
         edges, lengths = edges[ok_links], lengths[ok_links]
     dist = all_pairs_shortest(topo.n_routers, edges, lengths, inf)
     slot_len = np.where(valid, topo.lengths[np.maximum(topo.link_of, 0)], inf)  # (R, D)

@@ -2,6 +2,7 @@
 
 from collections import Counter
 
+import numpy as np
 import pytest
 
 from dgn_routing.distributed import run_lockstep
@@ -74,8 +75,68 @@ def test_link_cut_and_router_down_every_packet_accounted_and_routed_around(polic
     assert seen["load_after"] > 0.0  # restored: used again
     assert reasons["router_down"] == seen["at_dead"] > 0
     assert reasons["target_down"] == seen["for_dead"]
-    assert reasons["delivered"] > 500 and set(reasons) <= {"delivered", "router_down", "target_down", "link_down"}
+    assert reasons["delivered"] > 500
+    assert set(reasons) <= {"delivered", "router_down", "target_down", "link_down", "unreachable"}
     born_while_down = [e for e in res.ended if 100 <= e.born < 199 and e.reason == "delivered"]
     assert born_while_down and all(dead not in (e.source, e.target) for e in born_while_down)
     late = [e for e in res.ended if e.born >= 200 and e.reason == "delivered"]
     assert any(dead in (e.source, e.target) for e in late)  # back in the traffic
+
+
+def test_shortest_paths_under_a_dead_router_never_pass_through_it():
+    topo = load_topology("dgn20")
+    from dgn_routing.topology import shortest_path_tables
+
+    for dead in range(topo.n_routers):
+        usable = (topo.link_of >= 0) & (topo.nbr_of != dead)  # what a router sees: its dead neighbour's slots
+        _, nxt = shortest_path_tables(topo, usable)
+        parts = topo.components((), {dead})
+        for a in range(topo.n_routers):
+            for b in range(topo.n_routers):
+                if dead in (a, b):
+                    continue
+                r, hops = a, 0
+                while r != b and nxt[r, b] > 0 and hops <= topo.n_routers:
+                    r, hops = int(topo.nbr_of[r, nxt[r, b] - 1]), hops + 1
+                    assert r != dead
+                assert (r == b) == (parts[a] == parts[b])  # arrives exactly when it can (no loop)
+
+
+@pytest.mark.parametrize("policy", ["shortest-bl", "dgn:dgn20"])
+def test_routers_die_the_network_keeps_delivering_unreachable_dropped_traffic_stays_reachable(policy):
+    topo = load_topology("dgn20")
+    dead, at, ticks = {0, 1, 2, 3, 4}, 150, 650  # router 5 is cut off without them
+    parts = topo.components((), dead)
+    assert parts[5] == 5 and (parts[6:] == 6).all()
+    if policy == "shortest-bl":
+        decide, spec = (lambda r, table: None), None
+    else:
+        pol = make_policy(policy, topo)
+        spec = pol.spec
+        decide = lambda r, table: pol.act(table.observation(r, topo), None)[0, : table.n_own]  # noqa: E731
+    seen = {"hops": 0, "load_gap": 0.0}
+
+    def on_tick(t, routers):
+        packets = [p for r in routers.values() for p in r.packets.values()]
+        seen["hops"] = max(seen["hops"], max((p.hops for p in packets), default=0))
+        for r in routers.values():  # every arbiter's load is what is on the link, or leaving it as a ghost
+            for lk in r.arbitrated:
+                on = sum(p.size for p in packets if p.remaining > 0 and p.link == lk)
+                ghosts = sum(sum(v.get(lk, [])) for tick, v in r.ghosts.items() if tick > t)
+                seen["load_gap"] = max(seen["load_gap"], abs(r.load.get(lk, 0.0) - on - ghosts))
+
+    res = run_lockstep(topo, Scenario(packets=40), decide, ticks, seed=4, spec=spec, faults={at: (set(), dead)},
+                       on_tick=on_tick)
+    reasons = Counter(e.reason for e in res.ended)
+    assert reasons["unreachable"] > 0 and reasons["router_down"] > 0
+    delivered = np.bincount([e.tick for e in res.ended if e.reason == "delivered"], minlength=ticks + 1)
+    before = delivered[1:at].mean()
+    after = delivered[at:]
+    assert min(after[i:i + 100].sum() for i in range(0, after.size - 100)) > 0  # never 100 ticks without one
+    assert delivered[2 * ticks // 3:].mean() >= 0.35 * before  # 5 of 20 routers gone, one cut off
+    if policy == "shortest-bl":  # its routes never circle (a learned policy's detours are its own: 60+ hops
+        assert seen["hops"] <= topo.n_routers  # without any fault)
+    assert seen["load_gap"] < 1e-6  # no load left on a link by a packet that is gone
+    for e in res.ended:  # traffic after the fault: live sources, targets they can reach
+        if e.born > at:
+            assert parts[e.source] >= 0 and parts[e.source] == parts[e.target], e

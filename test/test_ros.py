@@ -617,17 +617,24 @@ def test_link_cut_and_restore_live_routes_around_and_equals_the_protocol_run(tmp
     params = NetworkParams(lockstep_tick_ms=PACE_MS,
                            policy="shortest-bl", packets=40, ticks=260, routers_per_process=20, seed=5,
                            record=str(tmp_path / "bag"), status_every=10)
-    results = []
+    results, refused = [], []
 
     def faults(run):
+        key = run.params.operator_key
         for when, state in ((60, "down"), (160, "up")):
             if not wait_for_tick(run, when):
                 return
-            results.append(run_cli("fault", "link", str(a), str(b), state, "--key", run.params.operator_key, timeout=60))
+            results.append(run_cli("fault", "link", str(a), str(b), state, "--key", key, timeout=60))
+            if state == "down":  # bad requests: refused with one line, and nothing changes
+                refused.append(run_cli("fault", "link", str(a), str(b), "down", "--key", key, timeout=60))
+                refused.append(run_cli("fault", "link", str(a), "99", "down", "--key", key, timeout=60))
 
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=faults)
     assert_clean(run)
     assert len(results) == 2 and all(r.returncode == 0 for r in results), results
+    assert [r.returncode for r in refused] == [2, 2], refused
+    assert "is already down" in refused[0].stderr and "router 99 is not in dgn20" in refused[1].stderr
+    assert all(r.stderr.count("\n") == 1 for r in refused)
     msgs = read_recording(tmp_path / "bag")
     events = {f.kind: int(f.tick) for f in msgs["/dgn/faults"]}
     down, up = events["link_down"], events["link_up"]

@@ -21,10 +21,9 @@ from dgn_routing_msgs.msg import FaultEvent, FaultRequest, Tick, TickReport, Tic
 from rclpy.node import Node
 
 from ..authority import ReplayGuard, request_payload
-from ..distributed import TrafficSource
+from ..distributed import Ended, TrafficSource
 from .common import ALIVE, RELIABLE, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe, alive_topic
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, report_msg
-from ..distributed import Ended
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
 __all__ = ["ClockNode", "main"]
@@ -55,6 +54,7 @@ class ClockNode(Node):
         self.poisson = params.traffic == "poisson"
         self.free_slots = set(range(params.packets)) if self.poisson else set()
         self.refill: list[tuple[int, int]] = []  # free-running: (slot, tick) ended in a batch of reports
+        self.holding_of: dict[int, set[int]] = {}  # free-running: each router's packets at its last report
         self.refused = 0
         self.fault_pub = self.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
         self.down_links: set[int] = set()
@@ -80,9 +80,11 @@ class ClockNode(Node):
         self.create_timer(0.5, self._maybe_start)
 
     def _maybe_start(self) -> None:
-        recorder = 1 if self.params.record else 0  # a recording must not miss the first tick
-        if (self.tick == 0 and len(self.ready) == self.n and self.pub.get_subscription_count() >= self.n + recorder
-                and self.count_subscribers(TOPIC_REPORTS) >= 1 + recorder):
+        # a recording must not miss the first tick; the viz node reads the same topics, so it
+        # is counted too (else its readers could stand in for a recorder not yet matched)
+        others = (1 if self.params.record else 0) + (1 if self.params.markers_hz > 0 else 0)
+        if (self.tick == 0 and len(self.ready) == self.n and self.pub.get_subscription_count() >= self.n + others
+                and self.count_subscribers(TOPIC_REPORTS) >= 1 + others):
             self.get_logger().info(f"all {self.n} routers connected; starting")
             self.t_start = time.perf_counter()
             self._send(1, self._arrivals([], 0) if self.poisson else self.traffic.initial())
@@ -139,13 +141,21 @@ class ClockNode(Node):
             self.alive_seen.discard(router)
             self.down_routers.add(router)
             self.died_in_tick.add(router)
-            self.get_logger().warning(f"router {router} is gone (liveliness lost) at tick {self.tick}")
-            self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=self.tick, kind="router_down",
+            # free-running: the clock's own tick is its first; the routers' newest is when it happened
+            tick = max(self.router_tick.values(), default=self.tick) if self.params.mode == "free-running" else self.tick
+            self.get_logger().warning(f"router {router} is gone (liveliness lost) at tick {tick}")
+            self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=tick, kind="router_down",
                                               router=router, link=-1, reason="liveliness lost: process gone"))
+            if self.params.mode == "free-running":
+                self.died_in_tick.discard(router)
+                self._free_router_lost(router)
             self._complete_ticks()
 
-    def _alive(self) -> list[int] | None:
-        return None if not self.down_routers else [r for r in range(self.n) if r not in self.down_routers]
+    def _parts(self):
+        """The network's parts over live routers and links (None: no fault): traffic stays in them."""
+        if not (self.down_links or self.down_routers):
+            return None
+        return self.topology.components(self.down_links, self.down_routers)
 
     def _send(self, t: int, packets) -> None:
         self.down_routers -= self.pending_up
@@ -164,8 +174,34 @@ class ClockNode(Node):
             self._on_report(rep)
         if self.refill:  # one Tick for the whole batch: the routers' process decodes one message, not one per router
             slots, tick = [s for s, _ in self.refill], max(t for _, t in self.refill)
-            self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=tick,
-                                  injected=[packet_msg(p) for p in self.traffic.draw(slots, tick)]))
+            self._free_tick(tick, self.traffic.draw(slots, tick, self._parts()))
+
+    def _free_tick(self, tick: int, packets) -> None:
+        """Free-running: new packets, with the network's faults (each router applies them
+        at its next tick); a restarted router is back from here."""
+        self.down_routers -= self.pending_up
+        self.pending_up = set()
+        for p in packets:
+            self.live[p.slot] = p
+        self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=tick, injected=[packet_msg(p) for p in packets],
+                              down_links=sorted(self.down_links), down_routers=sorted(self.down_routers)))
+
+    def _free_router_lost(self, dead: int) -> None:
+        """Free-running: the packets a dead router held at its last report, and no live
+        router holds since, are lost with it (router_down, published as its report) and
+        replaced at once; the new fault state goes out with them."""
+        held_elsewhere = set().union(*(h for r, h in self.holding_of.items() if r not in self.down_routers))
+        slots = sorted(s for s in self.holding_of.pop(dead, set()) if s in self.live and s not in held_elsewhere)
+        tick = self.router_tick.get(dead, 0) + 1
+        lost = [Ended(p.slot, p.pid, p.source, p.target, p.born, tick, 0, p.hops, "router_down", dead)
+                for p in (self.live.pop(s) for s in slots)]
+        self.lost += len(lost)
+        if self.poisson:
+            self.free_slots.update(slots)
+        self.pub_reports.publish(TickReports(schema_version=SCHEMA_VERSION,
+                                             reports=[report_msg(tick, dead, lost, [], 0, "", 0, False, 0.0)]))
+        self._free_tick(max(self.router_tick.values(), default=tick),
+                        self.traffic.draw(slots, tick, self._parts()) if not self.poisson else [])
 
     def _on_report(self, msg: TickReport) -> None:
         try:
@@ -209,7 +245,7 @@ class ClockNode(Node):
                 self._status(t)
                 self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t + 1, stop=True))
                 return
-            packets = self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t, self._alive())
+            packets = self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t, self._parts())
             wait_s = self.params.lockstep_tick_ms / 1000.0 - (time.perf_counter() - self.tick_sent_at)
             if wait_s > 0:  # a paced run: the next tick when its time comes
                 self.paced = (t + 1, packets, self.create_timer(wait_s, self._send_paced))
@@ -228,7 +264,7 @@ class ClockNode(Node):
         """Poisson traffic: ended slots become free; arrivals beyond the free slots are
         refused at entry, counted and announced (a FaultEvent of kind overload)."""
         self.free_slots.update(ended)
-        packets, refused = self.traffic.poisson(sorted(self.free_slots), t, self.params.arrival_rate)
+        packets, refused = self.traffic.poisson(sorted(self.free_slots), t, self.params.arrival_rate, self._parts())
         self.free_slots.difference_update(p.slot for p in packets)
         if refused:
             self.refused += refused
@@ -265,6 +301,7 @@ class ClockNode(Node):
         """Free-running: replace ended packets at once; each router ticks on its own timer."""
         ended = self._tally(rep)
         self.router_tick[int(rep.router)] = int(rep.tick)
+        self.holding_of[int(rep.router)] = {int(x) for x in rep.holding}
         if self.poisson:
             self.free_slots.update(ended)
         else:

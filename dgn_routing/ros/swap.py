@@ -73,6 +73,20 @@ def swap_policy(policy: str, key: str, timeout: float = 10.0) -> tuple[bool, str
             rclpy.try_shutdown()
 
 
+def _down_links(node, until: float) -> set[int] | None:
+    """The cut links the clock's next tick announces (None: no tick came in time)."""
+    from dgn_routing_msgs.msg import Tick
+
+    from .common import RELIABLE, TOPIC_TICK
+
+    got: list = []
+    node.create_subscription(Tick, TOPIC_TICK, lambda m: got.append(m), RELIABLE)
+    while not any(not m.stop for m in got) and time.time() < until:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    ticks = [m for m in got if not m.stop and m.down_links is not None]
+    return {int(x) for x in ticks[-1].down_links} if ticks else None
+
+
 def request_link_fault(a: int, b: int, state: str, key: str, topology: str = "dgn20",
                        timeout: float = 10.0) -> tuple[bool, str]:
     """Ask the clock to cut (``down``) or restore (``up``) the link between routers a and b."""
@@ -83,6 +97,9 @@ def request_link_fault(a: int, b: int, state: str, key: str, topology: str = "dg
 
     signer = Signer.from_file(key)
     topo = load_topology(topology, largest_component=True)
+    for r in (a, b):
+        if not 0 <= r < topo.n_routers:
+            return False, f"router {r} is not in {topo.name} (routers 0-{topo.n_routers - 1})"
     links = [k for k, (x, y) in enumerate(topo.edges) if {int(x), int(y)} == {a, b}]
     if not links:
         return False, f"routers {a} and {b} share no link in {topo.name}"
@@ -99,6 +116,9 @@ def request_link_fault(a: int, b: int, state: str, key: str, topology: str = "dg
             time.sleep(0.05)
         if pub.get_subscription_count() < 1:
             return False, "no clock node is listening (is a lockstep network running?)"
+        down = _down_links(node, end)  # the network's faults now, from its next tick
+        if down is not None and (links[0] in down) == (state == "down"):
+            return False, f"link {links[0]} ({a}-{b}) is already {state}: nothing changed"
         pub.publish(fault_request(f"link_{state}", links[0], topo.name, signer, f"dgn-routing fault link {a} {b} {state}"))
         time.sleep(0.5)  # let reliable delivery finish before the node goes
         return True, f"link {links[0]} ({a}-{b}) {state} from the next tick"

@@ -1,0 +1,87 @@
+"""A real network whose router process dies goes on delivering: the shipped configs, their
+process of routers 0-4 SIGKILLed (router 5 is cut off without them); with respawn the
+process comes back and the network's rate with it."""
+
+import os
+import signal
+
+import numpy as np
+import pytest
+from conftest import REPO
+from test_ros import PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
+
+TICKS, KILL_AT = 450, 150
+
+
+def _per_tick(bag, ticks):
+    ended, _ = recorded_ended(bag)
+    return np.bincount([tick for tick, _, _, delay in ended if delay >= 0 and tick <= ticks], minlength=ticks + 1)
+
+
+@pytest.mark.parametrize("respawn", [False, True])
+def test_shipped_lockstep_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path, respawn):
+    from dgn_routing.analyze import analyze_recording
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import load_network_params
+
+    params = load_network_params(REPO / "config" / "dgn20_lockstep.yaml", ticks=TICKS, record=str(tmp_path / "bag"))
+    assert params.respawn and params.routers_per_process == 5  # shipped with respawn on
+    params = params.with_(lockstep_tick_ms=PACE_MS, status_every=10, respawn=respawn)
+
+    def kill(run):
+        if wait_for_tick(run, KILL_AT):
+            os.killpg(run.procs["routers_0-4"].pid, signal.SIGKILL)
+
+    run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=kill)
+    assert run.procs["clock"].returncode == 0  # every tick ran
+    assert run.respawned == ({"routers_0-4": 1} if respawn else {})
+    t = analyze_recording(tmp_path / "bag")["totals"]
+    assert t["unaccounted"] == 0 and not t["record"]["partial"]
+    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
+    assert t["lost"].get("router_down", 0) > 0
+    faults = t["timeline"]["faults"]
+    down_at = min(e["tick"] for e in faults if e["kind"] == "router_down")
+    assert KILL_AT <= down_at < KILL_AT + 100
+    per_tick = _per_tick(tmp_path / "bag", TICKS)
+    before = per_tick[1:KILL_AT].mean()
+    after = per_tick[down_at:]
+    assert min(after[i:i + 100].sum() for i in range(after.size - 100)) > 0  # never 100 ticks without a delivery
+    last = per_tick[2 * TICKS // 3:].mean()
+    if respawn:  # all five back, the rate with them
+        ups = sorted(e["tick"] for e in faults if e["kind"] == "router_up")
+        assert len(ups) == 5 and ups[-1] < 2 * TICKS // 3
+        assert last >= 0.8 * before, (before, last)
+    else:  # router 5 cut off: its packets' targets unreachable, dropped; the rest goes on
+        assert t["lost"].get("unreachable", 0) > 0, t["lost"]
+        assert last >= 0.35 * before, (before, last)
+    windows = t["timeline"]["windows"]  # the timeline a user reads: deliveries in every window after the fault
+    assert sum(w["delivered"] for w in windows) == t["delivered"]
+    assert all(w["delivered"] > 0 for w in windows if w["tick"] > down_at)
+
+
+def test_free_running_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path):
+    from dgn_routing.analyze import analyze_recording, read_recording
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import load_network_params
+
+    params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
+    params = params.with_(respawn=False, status_every=50)
+    main_part = range(6, 20)  # without 0-4, router 5 is alone: its ticks run ahead, so rates are the others'
+
+    def kill(run):
+        if wait_for_tick(run, 200):
+            os.killpg(run.procs["routers_0-4"].pid, signal.SIGKILL)
+
+    launch(params, duration=28, workdir=tmp_path / "logs", quiet=False, on_started=kill)
+    t = analyze_recording(tmp_path / "bag")["totals"]
+    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
+    assert t["lost"].get("router_down", 0) > 0
+    down_at = min(e["tick"] for e in t["timeline"]["faults"] if e["kind"] == "router_down")
+    reports = [r for r in read_recording(tmp_path / "bag")["/dgn/reports"] if r.tick > 0]
+    end = max(int(r.tick) for r in reports if r.router in main_part)
+    assert end > down_at + 300  # the routers went on ticking ...
+    delivered = np.bincount([int(e.tick) for r in reports if r.router in main_part for e in r.ended
+                             if e.reason == "delivered"], minlength=end + 1)
+    before, last = delivered[1:down_at].mean(), delivered[end - (end - down_at) // 3:end].mean()
+    assert last >= 0.35 * before, (before, last)  # ... and delivering
+    assert all(delivered[i:i + 100].sum() > 0 for i in range(down_at, end - 100))
