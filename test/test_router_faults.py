@@ -85,3 +85,53 @@ def test_free_running_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path)
     before, last = delivered[1:down_at].mean(), delivered[end - (end - down_at) // 3:end].mean()
     assert last >= 0.35 * before, (before, last)  # ... and delivering
     assert all(delivered[i:i + 100].sum() > 0 for i in range(down_at, end - 100))
+
+
+def busy_cores(n: int = 2):
+    """``n`` CPU-bound processes of our own: a starved machine, for as long as they run."""
+    import subprocess
+    import sys
+
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+def kill_detected_after(bag, killed_ns: int, routers) -> dict[int, float]:
+    """Seconds from the kill to each router's recorded ``router_down`` (by recording stamp)."""
+    from dgn_routing.bag import read_messages, typestore
+
+    store, out = typestore(), {}
+    for _, topic, msgtype, stamp, raw in read_messages(bag, []):
+        if topic == "/dgn/faults":
+            f = store.deserialize_cdr(raw, msgtype)
+            if f.kind == "router_down" and f.router in routers and stamp >= killed_ns:
+                out.setdefault(int(f.router), (stamp - killed_ns) / 1e9)
+    return out
+
+
+def test_starved_machine_no_live_router_taken_for_dead_a_kill_still_told_within_3_s(tmp_path):
+    from dgn_routing.analyze import read_recording
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import load_network_params
+
+    params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
+    params = params.with_(respawn=False, status_every=100)
+    hogs = busy_cores(2)
+    killed = {}
+
+    def kill_late(run):
+        import time
+
+        time.sleep(25)  # (a starved start-up first: most false deaths were seen there)
+        if run.procs["clock"].poll() is None:
+            killed["ns"] = time.time_ns()
+            os.killpg(run.procs["routers_10-14"].pid, signal.SIGKILL)
+
+    try:
+        launch(params, duration=35, workdir=tmp_path / "logs", quiet=False, on_started=kill_late)
+    finally:
+        for h in hogs:
+            h.kill()
+    downs = {int(f.router) for f in read_recording(tmp_path / "bag")["/dgn/faults"] if f.kind == "router_down"}
+    assert downs == set(range(10, 15)), downs  # only the killed ones
+    told = kill_detected_after(tmp_path / "bag", killed["ns"], set(range(10, 15)))
+    assert set(told) == set(range(10, 15)) and max(told.values()) < 3.0, told

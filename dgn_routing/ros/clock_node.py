@@ -22,7 +22,7 @@ from rclpy.node import Node
 
 from ..authority import ReplayGuard, request_payload
 from ..distributed import Ended, TrafficSource
-from .common import ALIVE, RELIABLE, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe, alive_topic
+from .common import ALIVE, SILENCE_S, RELIABLE, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe, alive_topic
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, report_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
@@ -67,6 +67,9 @@ class ClockNode(Node):
         from std_msgs.msg import Empty
 
         self.alive_seen: set[int] = set()
+        self.heard: dict[int, float] = {}  # router -> when its last report came (monotonic)
+        self.suspects: set[int] = set()  # lease missed while still reporting
+        self.create_timer(0.25, self._check_suspects)
         for r in range(self.n):
             self.create_subscription(Empty, alive_topic(r), lambda m: None, ALIVE, event_callbacks=SubscriptionEventCallbacks(
                 liveliness=lambda e, r=r: self._on_liveliness(r, e)))
@@ -134,22 +137,45 @@ class ClockNode(Node):
                                           router=msg.router, link=msg.link, reason=msg.reason or "requested"))
 
     def _on_liveliness(self, router: int, event) -> None:
+        """A router is gone when its liveliness lease (``LIVELINESS_LEASE_S``) has lapsed *and*
+        nothing came from it for ``SILENCE_S``: a process on a starved machine can miss its
+        lease while it still reports (seen: live routers taken for dead under load), while a
+        killed one stops reporting at once, so a SIGKILL is still told within the lease."""
         if event.alive_count > 0:
             self.alive_seen.add(router)
+            self.suspects.discard(router)
             return
         if router in self.alive_seen and router not in self.down_routers and self.tick > 0 and not self.finished:
-            self.alive_seen.discard(router)
-            self.down_routers.add(router)
-            self.died_in_tick.add(router)
-            # free-running: the clock's own tick is its first; the routers' newest is when it happened
-            tick = max(self.router_tick.values(), default=self.tick) if self.params.mode == "free-running" else self.tick
-            self.get_logger().warning(f"router {router} is gone (liveliness lost) at tick {tick}")
-            self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=tick, kind="router_down",
-                                              router=router, link=-1, reason="liveliness lost: process gone"))
-            if self.params.mode == "free-running":
-                self.died_in_tick.discard(router)
-                self._free_router_lost(router)
-            self._complete_ticks()
+            quiet = time.monotonic() - self.heard.get(router, 0.0)
+            if quiet < SILENCE_S:
+                if router not in self.suspects:
+                    self.get_logger().info(f"router {router} missed its liveliness lease but reported {quiet:.2f} s "
+                                           "ago: not taken for gone while it reports")
+                self.suspects.add(router)
+                return
+            self._gone(router)
+
+    def _check_suspects(self) -> None:
+        for router in sorted(self.suspects):
+            if time.monotonic() - self.heard.get(router, 0.0) >= SILENCE_S:
+                self.suspects.discard(router)
+                if router not in self.down_routers and not self.finished:
+                    self._gone(router)
+
+    def _gone(self, router: int) -> None:
+        """Declare a router down: told to every router, its packets counted lost."""
+        self.alive_seen.discard(router)
+        self.down_routers.add(router)
+        self.died_in_tick.add(router)
+        # free-running: the clock's own tick is its first; the routers' newest is when it happened
+        tick = max(self.router_tick.values(), default=self.tick) if self.params.mode == "free-running" else self.tick
+        self.get_logger().warning(f"router {router} is gone (liveliness lost) at tick {tick}")
+        self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=tick, kind="router_down",
+                                          router=router, link=-1, reason="liveliness lost: process gone"))
+        if self.params.mode == "free-running":
+            self.died_in_tick.discard(router)
+            self._free_router_lost(router)
+        self._complete_ticks()
 
     def _parts(self):
         """The network's parts over live routers and links (None: no fault): traffic stays in them."""
@@ -211,6 +237,7 @@ class ClockNode(Node):
         except BadMessage as exc:
             self.bad.drop(getattr(msg, "router", "?"), TOPIC_REPORTS, str(exc))
             return
+        self.heard[int(msg.router)] = time.monotonic()
         if msg.tick == 0:
             self.ready.add(int(msg.router))
             if (int(msg.router) in self.down_routers and int(msg.router) not in self.pending_up

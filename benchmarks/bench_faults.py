@@ -1,0 +1,213 @@
+"""Faults on a running network (issue 13): dgn20, 40 packets, ``dgn:dgn20`` from a policy node,
+for lockstep and free-running at 1, 5 and 20 routers a process, each of:
+
+- ``kill``: the process holding router 10 SIGKILLed a third of the way in, no respawn;
+- ``kill_respawn``: the same, with respawn;
+- ``link``: the busiest link cut a third of the way in and restored at two thirds;
+- ``policy``: the policy node SIGKILLed (routers fall back, then the respawned node decides);
+- ``trainer``: the trainer SIGKILLed (lockstep only: the trainer learns in lockstep).
+
+For each: deliveries per second before the fault, in the 5 s after it and in the last third;
+losses by reason; the time to detect (kill to the recorded ``router_down``) and to recover
+(the fault to the first 2 s window at 90% of the rate before); the longest run of ticks with
+no delivery after the fault (per router tick: a free-running router's own clock). Rates are
+per wall second from the recording's stamps, so lockstep and free-running compare.
+
+    python benchmarks/bench_faults.py [--seconds 45] [--modes lockstep,free-running] [--groups 1,5,20]
+        [--cases kill,kill_respawn,link,policy,trainer] [--out benchmarks/results/faults.json]
+
+Writes the JSON and a markdown table next to it (``faults.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "test"))
+
+TARGETS = {"kill_last_third_vs_before": 0.5, "max_ticks_without_delivery": 100, "respawn_recovered_within_s": 10.0}
+VICTIM = 10  # the router whose process is killed
+
+
+def _events(bag: Path):
+    """(stamp_ns, topic, message) of the recording, in order."""
+    from dgn_routing.bag import read_messages, typestore
+
+    store = typestore()
+    for _, topic, msgtype, stamp, raw in read_messages(bag, []):
+        if topic in ("/dgn/reports", "/dgn/faults"):
+            yield stamp, topic, store.deserialize_cdr(raw, msgtype)
+
+
+def _measure(bag: Path, fault_ns: int, end_ns: int) -> dict:
+    deliveries, lost, downs, ticks_with = [], Counter(), [], {}
+    for stamp, topic, msg in _events(bag):
+        if topic == "/dgn/faults":
+            if msg.kind == "router_down" and stamp >= fault_ns:
+                downs.append(stamp)
+            continue
+        for r in msg.reports:
+            for e in r.ended:
+                if e.reason == "delivered":
+                    deliveries.append(stamp)
+                    if stamp >= fault_ns:
+                        ticks_with.setdefault(int(r.router), set()).add(int(e.tick))
+                elif stamp >= fault_ns:
+                    lost[e.reason] += 1
+    d = np.array(deliveries, np.int64)
+    start_ns = d.min() if d.size else fault_ns
+
+    def rate(a, b):
+        return float(((d >= a) & (d < b)).sum() / max((b - a) / 1e9, 1e-9))
+
+    warm = start_ns + int(3e9)  # start-up settles
+    before = rate(warm, fault_ns)
+    after = rate(fault_ns, fault_ns + int(5e9))
+    last = rate(end_ns - (end_ns - fault_ns) // 3, end_ns)
+    recover = None
+    for k in np.arange(fault_ns, end_ns - int(2e9), int(0.5e9)):
+        if rate(k, k + int(2e9)) >= 0.9 * before:
+            recover = round((k + int(2e9) - fault_ns) / 1e9, 1)
+            break
+    # the longest run of ticks with no delivery after the fault (None: none at all after it)
+    after_ticks = sorted(set().union(*ticks_with.values())) if ticks_with else []
+    gaps = [b - a for a, b in zip(after_ticks, after_ticks[1:])]
+    return {"delivered_per_s": {"before": round(before, 2), "first_5_s_after": round(after, 2),
+                                "last_third": round(last, 2)},
+            "last_third_vs_before": round(last / before, 3) if before else None,
+            "lost_after_fault": dict(lost),
+            "detect_s": round((min(downs) - fault_ns) / 1e9, 2) if downs else None,
+            "recover_s": recover,
+            "longest_ticks_without_delivery": int(max(gaps, default=0)) if len(after_ticks) > 1 else None}
+
+
+def one_run(mode: str, group: int, case: str, seconds: float, work: Path) -> dict:
+    from test_faults import busiest_link
+
+    from dgn_routing.authority import Signer
+    from dgn_routing.ros.common import RELIABLE, TOPIC_FAULT_REQUEST
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+    from dgn_routing.ros.swap import fault_request
+    from dgn_routing.topology import load_topology
+
+    tag = f"{mode}_{group}_{case}"
+    bag = work / f"bag_{tag}"
+    params = NetworkParams(policy="dgn:dgn20", packets=40, mode=mode, routers_per_process=group, record=str(bag),
+                           tick_period_ms=20.0, lockstep_tick_ms=20.0, status_every=100, policy_deadline_ms=500.0,
+                           respawn=case != "kill", trainer=case == "trainer", trainer_episode_ticks=100,
+                           trainer_eval_steps=100, markers_hz=0.0)
+    topo = load_topology("dgn20")
+    times: dict[str, int] = {}
+
+    def act(run) -> None:
+        time.sleep(seconds / 3)
+        times["fault"] = time.time_ns()
+        if case in ("kill", "kill_respawn"):
+            name = next(n for n in run.procs if n.startswith("routers_")
+                        and int(n.split("_")[1].split("-")[0]) <= VICTIM <= int(n.split("-")[1]))
+            os.killpg(run.procs[name].pid, signal.SIGKILL)
+        elif case in ("policy", "trainer"):
+            os.killpg(run.procs["policy_0" if case == "policy" else "trainer"].pid, signal.SIGKILL)
+        elif case == "link":
+            import rclpy
+            from dgn_routing_msgs.msg import FaultRequest
+            from rclpy.node import Node
+
+            rclpy.init()
+            node = Node("bench_operator")
+            pub = node.create_publisher(FaultRequest, TOPIC_FAULT_REQUEST, RELIABLE)
+            while pub.get_subscription_count() < 1:
+                time.sleep(0.05)
+            operator = Signer.from_file(run.params.operator_key)
+            pub.publish(fault_request("link_down", busiest_link(topo), topo.name, operator))
+            time.sleep(seconds / 3)
+            pub.publish(fault_request("link_up", busiest_link(topo), topo.name, operator))
+            time.sleep(0.5)
+            node.destroy_node()
+            rclpy.try_shutdown()
+
+    t0 = time.time()
+    run = launch(params, duration=seconds, workdir=work / f"logs_{tag}", quiet=True, on_started=act)
+    end_ns = time.time_ns()
+    out = {"mode": mode, "routers_per_process": group, "case": case, "seconds": round(time.time() - t0, 1),
+           "respawned": run.respawned}
+    out.update(_measure(bag, times.get("fault", end_ns), end_ns))
+    return out
+
+
+def _verdicts(r: dict) -> dict:
+    v = {}
+    if r["case"] == "kill":
+        v["last_third_at_least_half"] = (r["last_third_vs_before"] or 0) >= TARGETS["kill_last_third_vs_before"]
+    if r["case"] in ("kill", "kill_respawn"):
+        longest = r["longest_ticks_without_delivery"]
+        v["never_100_ticks_without_delivery"] = longest is not None and longest < TARGETS["max_ticks_without_delivery"]
+    if r["case"] == "kill_respawn":
+        v["back_to_90pct_within_10_s"] = r["recover_s"] is not None and r["recover_s"] <= TARGETS[
+            "respawn_recovered_within_s"]
+    return v
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=45.0)
+    ap.add_argument("--modes", default="lockstep,free-running")
+    ap.add_argument("--groups", default="1,5,20")
+    ap.add_argument("--cases", default="kill,kill_respawn,link,policy,trainer")
+    ap.add_argument("--out", default="benchmarks/results/faults.json")
+    args = ap.parse_args()
+    from bench_ros import isolated_ros_workdir
+
+    work = isolated_ros_workdir("bench_faults_", 160)
+    runs = []
+    for mode in args.modes.split(","):
+        for group in (int(g) for g in args.groups.split(",")):
+            for case in args.cases.split(","):
+                if case == "trainer" and mode != "lockstep":
+                    continue
+                r = one_run(mode, group, case, args.seconds, work)
+                r["meets"] = _verdicts(r)
+                print(json.dumps(r), flush=True)
+                runs.append(r)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                            text=True).stdout.strip()
+    result = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "commit": commit,
+              "command": f"python benchmarks/bench_faults.py --seconds {args.seconds:g} --modes {args.modes} "
+                         f"--groups {args.groups} --cases {args.cases}",
+              "setup": "dgn20, 40 packets, dgn:dgn20 on one policy node, 20 ms ticks (lockstep paced, free-running "
+                       f"timers), the fault at a third of {args.seconds:g} s; 2-core machine",
+              "targets": TARGETS, "runs": runs}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    lines = [f"# Faults ({result['date']}, commit {commit})", "", f"`{result['command']}`", "",
+             "| mode | per process | case | delivered/s before | 5 s after | last third | last/before | detect s | "
+             "recover s | longest ticks w/o delivery | lost after (by reason) | meets |", "|" + "---|" * 12]
+    for r in runs:
+        d = r["delivered_per_s"]
+        meets = ", ".join(f"{k}: {'yes' if ok else 'NO'}" for k, ok in r["meets"].items()) or "-"
+        lines.append(f"| {r['mode']} | {r['routers_per_process']} | {r['case']} | {d['before']} | "
+                     f"{d['first_5_s_after']} | {d['last_third']} | {r['last_third_vs_before']} | {r['detect_s']} | "
+                     f"{r['recover_s']} | {r['longest_ticks_without_delivery']} | {r['lost_after_fault'] or '-'} | "
+                     f"{meets} |")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
