@@ -80,7 +80,7 @@ def _measure(bag: Path, fault_ns: int, end_ns: int) -> dict:
     recover = None
     for k in np.arange(fault_ns, end_ns - int(2e9), int(0.5e9)):
         if rate(k, k + int(2e9)) >= 0.9 * before:
-            recover = round((k + int(2e9) - fault_ns) / 1e9, 1)
+            recover = round(float(k + int(2e9) - fault_ns) / 1e9, 1)
             break
     # the longest run of ticks with no delivery after the fault (None: none at all after it)
     after_ticks = sorted(set().union(*ticks_with.values())) if ticks_with else []
@@ -107,13 +107,17 @@ def one_run(mode: str, group: int, case: str, seconds: float, work: Path) -> dic
     tag = f"{mode}_{group}_{case}"
     bag = work / f"bag_{tag}"
     params = NetworkParams(policy="dgn:dgn20", packets=40, mode=mode, routers_per_process=group, record=str(bag),
-                           tick_period_ms=20.0, lockstep_tick_ms=20.0, status_every=100, policy_deadline_ms=500.0,
+                           tick_period_ms=20.0, lockstep_tick_ms=20.0, status_every=25, policy_deadline_ms=500.0,
                            respawn=case != "kill", trainer=case == "trainer", trainer_episode_ticks=100,
                            trainer_eval_steps=100, markers_hz=0.0)
     topo = load_topology("dgn20")
     times: dict[str, int] = {}
 
     def act(run) -> None:
+        while not any(line.startswith("tick ") for line in run.lines):  # the network runs (bring-up varies)
+            if run.procs["clock"].poll() is not None:
+                return
+            time.sleep(0.1)
         time.sleep(seconds / 3)
         times["fault"] = time.time_ns()
         if case in ("kill", "kill_respawn"):
@@ -141,24 +145,32 @@ def one_run(mode: str, group: int, case: str, seconds: float, work: Path) -> dic
             rclpy.try_shutdown()
 
     t0 = time.time()
-    run = launch(params, duration=seconds, workdir=work / f"logs_{tag}", quiet=True, on_started=act)
-    end_ns = time.time_ns()
+    def act_then_stop(run) -> None:  # the run lasts ``seconds`` from when the network runs, then stops
+        act(run)
+        if "fault" in times:
+            time.sleep(max(0.0, times["fault"] / 1e9 + 2 * seconds / 3 - time.time()))
+            times["stop"] = time.time_ns()
+            os.killpg(run.procs["clock"].pid, signal.SIGTERM)
+
+    run = launch(params, duration=seconds + 60, workdir=work / f"logs_{tag}", quiet=False, on_started=act_then_stop)
+    end_ns = times.get("stop", time.time_ns())  # rates up to the stop, not through the shutdown
     out = {"mode": mode, "routers_per_process": group, "case": case, "seconds": round(time.time() - t0, 1),
            "respawned": run.respawned}
     out.update(_measure(bag, times.get("fault", end_ns), end_ns))
     return out
 
 
-def _verdicts(r: dict) -> dict:
-    v = {}
+def _verdicts(r: dict) -> dict[str, bool]:
+    v: dict[str, bool] = {}
     if r["case"] == "kill":
-        v["last_third_at_least_half"] = (r["last_third_vs_before"] or 0) >= TARGETS["kill_last_third_vs_before"]
+        v["last_third_at_least_half"] = bool((r["last_third_vs_before"] or 0) >= TARGETS["kill_last_third_vs_before"])
     if r["case"] in ("kill", "kill_respawn"):
         longest = r["longest_ticks_without_delivery"]
-        v["never_100_ticks_without_delivery"] = longest is not None and longest < TARGETS["max_ticks_without_delivery"]
+        v["never_100_ticks_without_delivery"] = bool(longest is not None
+                                                     and longest < TARGETS["max_ticks_without_delivery"])
     if r["case"] == "kill_respawn":
-        v["back_to_90pct_within_10_s"] = r["recover_s"] is not None and r["recover_s"] <= TARGETS[
-            "respawn_recovered_within_s"]
+        v["back_to_90pct_within_10_s"] = bool(r["recover_s"] is not None
+                                              and r["recover_s"] <= TARGETS["respawn_recovered_within_s"])
     return v
 
 

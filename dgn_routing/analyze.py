@@ -56,8 +56,9 @@ def read_recording(bag: str | Path, files: list | None = None) -> dict[str, list
         out[topic].append(msg)
     if files is not None:
         for i, cov in enumerate(coverage):
-            files.append({"file": Path(cov.path).name, "complete": cov.complete, "messages": cov.messages,
-                          "problem": cov.problem, "routers": spans.get(i, {})})
+            rebuilt = any(Path(cov.path).parent.glob(Path(cov.path).name + ".broken*"))  # reindex kept the original
+            files.append({"file": Path(cov.path).name, "complete": cov.complete, "rebuilt": rebuilt,
+                          "messages": cov.messages, "problem": cov.problem, "routers": spans.get(i, {})})
     return out
 
 
@@ -73,11 +74,13 @@ def record_extent(files: list[dict], stop_recorded: bool) -> dict:
         gaps.append({"ticks": missed if missed[0] <= missed[1] else None,  # (free-running routers' ticks overlap)
                      "seconds": round((max(s[1] for s in b.values()) - min(s[3] for s in a.values())) / 1e9, 3)})
     why = [f"{f['file']} {f['problem']}" for f in files if not f["complete"]]
+    why += [f"{f['file']} was rebuilt from its complete chunks (its recorder died)" for f in files if f["rebuilt"]]
     if gaps:
         why.append("the recorder was restarted: no whole record of " + ", ".join(
             (f"ticks {g['ticks'][0]}-{g['ticks'][1]}" if g["ticks"] else "a moment") + f" ({g['seconds']} s)"
             for g in gaps))
-    if not stop_recorded:
+    ended_badly = bool(files) and (not files[-1]["complete"] or files[-1]["rebuilt"])
+    if not stop_recorded and ended_badly:  # (a run stopped by time or Ctrl-C has no stop tick either)
         why.append("the record stops before the run's last tick (no stop tick recorded)")
     ticks = [min(s[0] for s in spans[0].values()), max(s[2] for sp in spans for s in sp.values())] if spans else \
         [None, None]

@@ -188,3 +188,17 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
     assert ("dgn:general", swap_version) in used
     later = [v for n, v in used if n.startswith("trainer:gen") and v > swap_version]
     assert later, used  # the trainer's signed generations still go into use after the operator's swap
+
+
+def test_launch_makes_keys_once_and_a_work_folder_used_again_keeps_them(tmp_path):
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+
+    params = NetworkParams(policy="shortest-bl", ticks=5, routers_per_process=20, markers_hz=0.0)
+    first = launch(params, duration=60, workdir=tmp_path / "work", quiet=True)
+    key = (tmp_path / "work" / "keys" / "operator.key").read_bytes()
+    again = launch(params, duration=60, workdir=tmp_path / "work", quiet=True)
+    assert first.procs["clock"].returncode == 0 and again.procs["clock"].returncode == 0
+    assert again.params.operator_key == first.params.operator_key
+    assert (tmp_path / "work" / "keys" / "operator.key").read_bytes() == key
+    assert stat.S_IMODE((tmp_path / "work" / "keys" / "trainer.key").stat().st_mode) == 0o600

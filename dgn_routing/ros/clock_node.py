@@ -141,7 +141,9 @@ class ClockNode(Node):
         nothing came from it for ``SILENCE_S``: a process on a starved machine can miss its
         lease while it still reports (seen: live routers taken for dead under load), while a
         killed one stops reporting at once, so a SIGKILL is still told within the lease."""
-        if event.alive_count > 0:
+        # a restarted process's writer can join before the dead one's lease lapses: a writer
+        # lost (alive_count_change < 0) is a loss even while another one is alive
+        if event.alive_count > 0 and event.alive_count_change >= 0:
             self.alive_seen.add(router)
             self.suspects.discard(router)
             return
@@ -237,7 +239,8 @@ class ClockNode(Node):
         except BadMessage as exc:
             self.bad.drop(getattr(msg, "router", "?"), TOPIC_REPORTS, str(exc))
             return
-        self.heard[int(msg.router)] = time.monotonic()
+        if msg.tick > 0:  # (a tick-0 report is a process announcing itself: maybe a restarted one)
+            self.heard[int(msg.router)] = time.monotonic()
         if msg.tick == 0:
             self.ready.add(int(msg.router))
             if (int(msg.router) in self.down_routers and int(msg.router) not in self.pending_up
@@ -246,6 +249,8 @@ class ClockNode(Node):
                 self.get_logger().info(f"router {msg.router} is back; it rejoins at tick {self.tick + 1}")
                 self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=self.tick + 1, kind="router_up",
                                                   router=msg.router, link=-1, reason="restarted"))
+                if len(self.down_routers) >= self.n and self.params.mode == "lockstep":
+                    self._complete_ticks()  # the network was empty: its stalled tick ends, the next has this one
             return
         if int(msg.router) in self.down_routers:  # counted down (its packets lost): late words from it do not count
             return
@@ -257,10 +262,12 @@ class ClockNode(Node):
 
     def _complete_ticks(self) -> None:
         while not self.finished and self.paced is None:
+            if len(self.down_routers) >= self.n and not self.pending_up:  # nobody left to tick: wait for one back
+                return
             got = self.reports.get(self.tick, {})
             if not all(r in got for r in range(self.n) if r not in self.down_routers):
                 return
-            done = self.reports.pop(self.tick)
+            done = self.reports.pop(self.tick, {})  # (empty: every router died in this tick)
             if self.died_in_tick:
                 done[-1] = self._lost_with(done)
             ended = [slot for rep in done.values() for slot in self._tally(rep)]

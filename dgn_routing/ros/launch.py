@@ -174,13 +174,16 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
     if not params.keys_configured and not routers_only:  # signed end to end with no set-up step
         from ..authority import keygen
 
-        keys = keygen(workdir / "keys")
+        folder = workdir / "keys"
+        pairs = {n: (folder / f"{n}.key", folder / f"{n}.pub") for n in ("operator", "trainer")}
+        made = all(f.is_file() for pair in pairs.values() for f in pair)  # a work folder used again: its keys
+        keys = pairs if made else keygen(folder)
         operator, trainer = keys["operator"], keys["trainer"]
         params = params.with_(trust_weights=(str(trainer[1]),), trust_swaps=(str(operator[1]),),
                               trust_faults=(str(operator[1]),), trainer_key=str(trainer[0]),
                               operator_key=str(operator[0]))
         if not quiet:
-            print(f"dgn-routing launch: new keys in {workdir / 'keys'} (dgn-routing swap/fault --key "
+            print(f"dgn-routing launch: {'keys' if made else 'new keys'} in {folder} (dgn-routing swap/fault --key "
                   f"{operator[0]})", flush=True)
     run = Launch(params, workdir)
     run.config = params.to_yaml(workdir / "network.yaml")
