@@ -83,11 +83,14 @@ class ClockNode(Node):
         self.create_timer(0.5, self._maybe_start)
 
     def _maybe_start(self) -> None:
-        # a recording must not miss the first tick; the viz node reads the same topics, so it
-        # is counted too (else its readers could stand in for a recorder not yet matched)
+        # a recording must not miss the first tick: wait for the recorder's own readers by
+        # name (counts were fooled by other readers of the same topics, the viz node's)
+        recorded = not self.params.record or all(
+            any(i.node_name == "dgn_recorder" for i in self.get_subscriptions_info_by_topic(topic))
+            for topic in (TOPIC_TICK, TOPIC_REPORTS))
         others = (1 if self.params.record else 0) + (1 if self.params.markers_hz > 0 else 0)
         if (self.tick == 0 and len(self.ready) == self.n and self.pub.get_subscription_count() >= self.n + others
-                and self.count_subscribers(TOPIC_REPORTS) >= 1 + others):
+                and recorded and self.count_subscribers(TOPIC_REPORTS) >= 1 + others):
             self.get_logger().info(f"all {self.n} routers connected; starting")
             self.t_start = time.perf_counter()
             self._send(1, self._arrivals([], 0) if self.poisson else self.traffic.initial())
@@ -242,6 +245,9 @@ class ClockNode(Node):
         if msg.tick > 0:  # (a tick-0 report is a process announcing itself: maybe a restarted one)
             self.heard[int(msg.router)] = time.monotonic()
         if msg.tick == 0:
+            if (int(msg.router) in self.heard and int(msg.router) not in self.down_routers and self.tick > 0
+                    and not self.finished):  # it ran, and announces itself again: a new process, the old one gone
+                self._gone(int(msg.router))
             self.ready.add(int(msg.router))
             if (int(msg.router) in self.down_routers and int(msg.router) not in self.pending_up
                     and self.tick > 0):  # restarted: back from the next tick

@@ -59,13 +59,16 @@ def swap_policy(policy: str, key: str, timeout: float = 10.0) -> tuple[bool, str
                 rclpy.spin_once(node, timeout_sec=0.05)
             return future.result() if future.done() else None
 
-        running = call(SwapPolicy.Request())  # what to sign: the next version, for this network
-        if running is None:
-            return False, f"{SERVICE_SWAP} did not answer within {timeout:.0f} s", 0
-        msg = weights_message(policy[4:], int(running.version) + 1, running.network, signer)
-        res = call(SwapPolicy.Request(weights=msg))
-        if res is None:
-            return False, f"{SERVICE_SWAP} did not answer within {timeout:.0f} s", 0
+        for _ in range(3):  # a trainer's generation can take the next version first: ask again
+            running = call(SwapPolicy.Request())  # what to sign: the next version, for this network
+            if running is None:
+                return False, f"{SERVICE_SWAP} did not answer within {timeout:.0f} s", 0
+            msg = weights_message(policy[4:], int(running.version) + 1, running.network, signer)
+            res = call(SwapPolicy.Request(weights=msg))
+            if res is None:
+                return False, f"{SERVICE_SWAP} did not answer within {timeout:.0f} s", 0
+            if res.ok or "is not newer than" not in res.message:
+                break
         return bool(res.ok), res.message, int(res.version)
     finally:
         node.destroy_node()
