@@ -119,7 +119,9 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
     for p in [*injected.values(), *ended]:
         latest_in_slot[int(p.slot)] = max(latest_in_slot.get(int(p.slot), -1), int(p.pid))
     open_pids = [pid for pid in injected if pid not in ended_pids]
-    ended_unrecorded = sum(1 for pid in open_pids if latest_in_slot[int(injected[pid].slot)] > pid)
+    # (only across a gap: a whole record saw every end, and poisson traffic reuses slots out of order)
+    ended_unrecorded = sum(1 for pid in open_pids if latest_in_slot[int(injected[pid].slot)] > pid) \
+        if record["gaps"] else 0
     delivered = [e for e in ended if e.reason == "delivered"]
     lost = Counter(e.reason for e in ended if e.reason != "delivered")
     last_tick = max((r.tick for r in reports), default=0)

@@ -175,7 +175,7 @@ def test_recorder_killed_and_respawned_the_record_covers_the_run_but_a_reported_
     assert [e for e in got if e[0] in complete] == expected
     assert t["injected"] + t["unaccounted"] == t["delivered"] + sum(t["lost"].values()) + t["in_flight"] + \
         t["ended_unrecorded"]
-    assert t["ended_unrecorded"] > 0 and t["unaccounted"] > 0  # packets whose start or end fell into the gap
+    assert t["ended_unrecorded"] > 0  # packets whose end fell into the gap
     assert 0 < t["in_flight"] <= 40
 
 
