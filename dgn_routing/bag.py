@@ -28,7 +28,7 @@ from io import StringIO
 from pathlib import Path
 
 __all__ = ["BagWriter", "FileCoverage", "read_messages", "reindex", "bag_files", "write_metadata", "typestore",
-           "FLUSH_S", "qos_yaml", "coverage_of", "needs_reindex"]
+           "FLUSH_S", "qos_yaml", "needs_reindex"]
 
 FLUSH_S = 0.25  # the recorder flushes this often: a crash loses at most this much of the record
 CHUNK_BYTES = 1 << 20
@@ -188,15 +188,6 @@ def read_messages(bag: Path, coverage: list[FileCoverage]):
     for i, path in enumerate(files):
         for ch, schema, msg in scan_file(path, coverage):
             yield i, ch.topic, schema.name if schema else "", msg.log_time, msg.data
-
-
-def coverage_of(bag: Path) -> list[FileCoverage]:
-    """Read every file once (messages counted, not kept)."""
-    coverage: list[FileCoverage] = []
-    for path in bag_files(Path(bag)):
-        for _ in scan_file(path, coverage):
-            pass
-    return coverage
 
 
 def _rewrite(path: Path) -> FileCoverage:
