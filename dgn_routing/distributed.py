@@ -45,7 +45,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .observation import OWN_FEATURES, SLOT_FEATURES, Observation, ObsSpec, Observer
-from .sim import Scenario
+from .sim import Scenario, draw_packets
 from .topology import Topology
 
 __all__ = [
@@ -183,7 +183,7 @@ class RouterCore:
             return []
         self._faults = key
         topo = self.topology
-        usable = (topo.link_of >= 0) & ~np.isin(topo.link_of, list(down_links)) & ~np.isin(topo.nbr_of, list(down_routers))
+        usable = topo.usable(down_links, down_routers)
         if key not in self._observers:
             self._observers[key] = Observer(topo, self.spec, self.scenario.capacity, self.scenario.neighbours,
                                             usable=None if usable.all() or not (down_links or down_routers) else usable)
@@ -509,26 +509,14 @@ class TrafficSource:
         self.injected = 0
 
     def draw(self, slots: list[int], t: int, parts: np.ndarray | None = None) -> list[PacketState]:
-        """New packets for ``slots``, in slot order: a source, then a target, then a size per
-        packet, each array drawn at once. With ``parts`` (``Topology.components`` of the
-        network's faults) the source is uniform over the live routers and the target uniform
-        over the live routers of the source's part, so no packet starts at a dead router or
-        for one it cannot reach; with no fault (one part, all up) the draws are the
-        simulator's exactly."""
+        """New packets for ``slots``, in slot order, drawn as the simulator draws them
+        (:func:`dgn_routing.sim.draw_packets`: with ``parts``, the network's parts under its
+        faults, no packet starts at a dead router or for one it cannot reach)."""
         slots = sorted(slots)
         n = len(slots)
         if n == 0:
             return []
-        r = self.topology.n_routers
-        if parts is None or (parts == 0).all():
-            node = self.rng.integers(0, r, n)
-            target = self.rng.integers(0, r, n)
-        else:
-            pool = np.flatnonzero(parts >= 0)
-            node = pool[self.rng.integers(0, pool.size, n)]
-            members = [np.flatnonzero(parts == parts[s]) for s in node]
-            target = np.array([m[i] for m, i in zip(members, self.rng.integers(0, [m.size for m in members]))])
-        size = self.rng.random(n)
+        node, target, size = draw_packets(self.rng, n, self.topology.n_routers, parts)
         out = [PacketState(s, self.injected + i, int(node[i]), int(target[i]), float(size[i]), t)
                for i, s in enumerate(slots)]
         self.injected += n
@@ -580,6 +568,7 @@ def run_lockstep(topology: Topology, scenario: Scenario, decide, ticks: int, see
     table)`` returns the own packets' actions (``None``: the router's fallback).
     ``faults[t] = (down links, down routers)``: the fault state from tick ``t`` on (a router
     that goes down loses its packets, ``router_down``; one that comes back starts empty).
+    The packets drawn for tick ``t`` (at the end of tick ``t - 1``) already see its state.
     ``on_tick(t, routers)`` is called after each tick (for tests)."""
     spec = spec or ObsSpec.for_topology(topology, neighbours=scenario.neighbours)
     observer = Observer(topology, spec, scenario.capacity, scenario.neighbours)
@@ -594,10 +583,19 @@ def run_lockstep(topology: Topology, scenario: Scenario, decide, ticks: int, see
     down_routers: set[int] = set()
 
     def deliver(packets):
+        """Hand new packets to their routers; those for a router that is back only from the
+        next tick wait for it (returned)."""
         for p in packets:
-            routers[p.source].add_packets([replace(p)])
+            if p.source in routers:
+                routers[p.source].add_packets([replace(p)])
+        return [p for p in packets if p.source not in routers]
 
-    deliver(traffic.initial())
+    def parts_at(t: int) -> np.ndarray | None:
+        """The network's parts in tick ``t``'s fault state (None: no fault)."""
+        links, dead = (set(faults[t][0]), set(faults[t][1])) if faults and t in faults else (down_links, down_routers)
+        return topology.components(links, dead) if links or dead else None
+
+    waiting = deliver(traffic.draw(list(range(scenario.packets)), 0, parts_at(1)))
     for t in range(1, ticks + 1):
         ended: list[Ended] = []
         if faults and t in faults:
@@ -608,6 +606,7 @@ def run_lockstep(topology: Topology, scenario: Scenario, decide, ticks: int, see
             for r in sorted(down_routers - new_routers):
                 routers[r] = make(r)
             down_links, down_routers = new_links, new_routers
+        deliver(waiting)
         live = [routers[r] for r in sorted(routers)]
         for r in live:
             ended.extend(r.apply_faults(t, down_links, down_routers))
@@ -632,8 +631,7 @@ def run_lockstep(topology: Topology, scenario: Scenario, decide, ticks: int, see
             r.receive_forward({n: forwards[n][r.router] for n in nbrs[r.router]})
         ended.sort(key=lambda e: e.slot)
         result.ended.extend(ended)
-        parts = topology.components(down_links, down_routers) if down_links or down_routers else None
-        deliver(traffic.draw([e.slot for e in ended], t, parts))
+        waiting = deliver(traffic.draw([e.slot for e in ended], t, parts_at(t + 1)))
         if on_tick is not None:
             on_tick(t, routers)
     result.injected = traffic.injected

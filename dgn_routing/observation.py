@@ -100,11 +100,14 @@ class Observation:
     size: np.ndarray  # (B, P)
     slot_load: np.ndarray  # (B, P, D) load of the current router's links, 0 beyond degree
     degree: np.ndarray  # (B, P) links of the current router: actions 0..degree are allowed
+    next_hop: np.ndarray | None = None  # (B, P) shortest-path action over the usable links
 
 
-def neighbourhoods(node: np.ndarray, topology: Topology, k: int) -> tuple[np.ndarray, np.ndarray]:
+def neighbourhoods(node: np.ndarray, topology: Topology, k: int,
+                   present: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """First ``k`` other packets by index at the same or an adjacent router, for every
-    packet of every network, without a loop over packets.
+    packet of every network, without a loop over packets. ``present`` (B, P) bool: slots
+    that hold a packet (a slot vacant after a fault is nobody's neighbour, and has none).
 
     Only the first k + 1 packets of each router's bucket can be among the first k + 1 of
     any router's closed neighbourhood, so the k + 1 nearest-by-index packets of each
@@ -116,20 +119,34 @@ def neighbourhoods(node: np.ndarray, topology: Topology, k: int) -> tuple[np.nda
     if k == 0:
         return np.zeros((b, p, 0), np.int64), np.zeros((b, p, 0), bool)
     if p <= 64:
-        return _neighbourhoods_bitmask(node, topology, k)
+        nb, mask = _neighbourhoods_bitmask(node, topology, k, present)
+    else:
+        nb, mask = _neighbourhoods_sorted(node, topology, k, present)
+    if present is not None:
+        mask &= present[:, :, None]
+        nb[~mask] = 0
+    return nb, mask
+
+
+def _neighbourhoods_sorted(node: np.ndarray, topology: Topology, k: int,
+                           present: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    b, p = node.shape
+    r = topology.n_routers
     idx_dtype = np.int8 if p < 127 else np.int16 if p < 2**15 - 1 else np.int32
     sentinel = p
     key = (np.arange(b)[:, None] * r + node).reshape(-1)
-    if b * r < 2**16:  # radix sort for small keys
+    if present is not None:  # absent packets go to a bucket of their own, beyond the padding router
+        key = np.where(present.reshape(-1), key, b * r + 1)
+    if b * r + 2 < 2**16:  # radix sort for small keys
         key = key.astype(np.uint16)
     order = np.argsort(key, kind="stable")
     sk = key[order].astype(np.int64)
-    counts = np.bincount(sk, minlength=b * r)
+    counts = np.bincount(sk, minlength=b * r + 2)
     rank = np.arange(sk.size) - (np.cumsum(counts) - counts)[sk]
     # first[g, j]: the j-th packet (by index) of bucket g; column k + 1 collects the rest
-    first = np.full((b * r + 1, k + 2), sentinel, idx_dtype)  # last row: padding router
+    first = np.full((b * r + 2, k + 2), sentinel, idx_dtype)  # row b * r: padding router
     first.reshape(-1)[sk * (k + 2) + np.minimum(rank, k + 1)] = (order % p).astype(idx_dtype)
-    first = first[:, : k + 1]
+    first = first[: b * r + 1, : k + 1]
     rows = np.where(topology.closed_nbhd >= 0, np.arange(b)[:, None, None] * r + topology.closed_nbhd, b * r)
     near = np.take(first, rows.reshape(-1), axis=0).reshape(b * r, -1)  # (1+D)(k+1) per router
     near.sort(axis=1)
@@ -163,7 +180,8 @@ def _half_weights(p: int) -> tuple[np.ndarray, np.ndarray]:
     return _HALF_WEIGHTS[p]
 
 
-def _neighbourhoods_bitmask(node: np.ndarray, topology: Topology, k: int) -> tuple[np.ndarray, np.ndarray]:
+def _neighbourhoods_bitmask(node: np.ndarray, topology: Topology, k: int,
+                            present: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The same answer for P <= 64 packets: each (network, router) bucket as a 64-bit set of
     packet indices (summing distinct powers of two is an OR; two float64 bincounts of 32-bit
     halves keep the sums exact), the closed neighbourhood as the OR of its buckets, then the
@@ -171,9 +189,11 @@ def _neighbourhoods_bitmask(node: np.ndarray, topology: Topology, k: int) -> tup
     b, p = node.shape
     r = topology.n_routers
     key = (np.arange(b)[:, None] * r + node).reshape(-1)
-    w_lo, w_hi = _half_weights(p)
-    lo = np.bincount(key, weights=np.tile(w_lo, b), minlength=b * r)
-    hi = np.bincount(key, weights=np.tile(w_hi, b), minlength=b * r)
+    w_lo, w_hi = np.tile(_half_weights(p)[0], b), np.tile(_half_weights(p)[1], b)
+    if present is not None:  # an absent packet is in no bucket
+        w_lo, w_hi = w_lo * present.reshape(-1), w_hi * present.reshape(-1)
+    lo = np.bincount(key, weights=w_lo, minlength=b * r)
+    hi = np.bincount(key, weights=w_hi, minlength=b * r)
     bucket = np.empty(b * r + 1, np.uint64)
     bucket[:-1] = lo.astype(np.uint64) | (hi.astype(np.uint64) << np.uint64(32))
     bucket[-1] = 0  # padding router: empty
@@ -264,24 +284,28 @@ class Observer:
         end = OWN_FEATURES + SLOT_FEATURES * dt
         feats[:, :, OWN_FEATURES + 1 : end : SLOT_FEATURES] = slot_load * (1.0 / self.capacity)
         feats[:, :, OWN_FEATURES + 5 : end : SLOT_FEATURES] = slot_rel * (1.0 / self.capacity)
-        nb, nb_mask = neighbourhoods(node, self.topology, self.spec.neighbours)
+        vacant = getattr(sim, "vacant", None)
+        present = None if vacant is None or not vacant.any() else ~vacant
+        nb, nb_mask = neighbourhoods(node, self.topology, self.spec.neighbours, present)
         if dt < self.spec.max_degree:
             slot_load = np.pad(slot_load, ((0, 0), (0, 0), (0, self.spec.max_degree - dt)))
         degree = np.take(self.topology.degree, node)
         action_mask = np.take(self._allowed, node, axis=0)  # stay, then one action per (usable) link
-        return Observation(feats, nb, nb_mask, action_mask, node, target, in_transit, sim.size, slot_load, degree)
+        next_hop = np.take(self.next_action.reshape(-1), node * r + target)
+        return Observation(feats, nb, nb_mask, action_mask, node, target, in_transit, sim.size, slot_load, degree,
+                           next_hop)
 
 
 def observe(sim: BatchedRoutingSim, spec: ObsSpec | None = None) -> Observation:
     """Build the observation of every packet of every network in ``sim`` (the Observer for
-    the sim's topology and spec is made once and kept on the sim)."""
+    the sim's topology, spec and fault state is made once and kept on the sim)."""
     if spec is None:
         spec = ObsSpec.for_topology(sim.topology, neighbours=sim.scenario.neighbours)
-    cached = getattr(sim, "_observer", None)
-    if cached is None or cached.spec != spec:
-        cached = Observer(sim.topology, spec, sim.scenario.capacity, sim.scenario.neighbours)
-        sim._observer = cached
-    return cached(sim)
+    key = (spec, sim.fault_key)
+    cache = sim.__dict__.setdefault("_observers", {})
+    if key not in cache:
+        cache[key] = Observer(sim.topology, spec, sim.scenario.capacity, sim.scenario.neighbours, usable=sim.usable)
+    return cache[key](sim)
 
 
 def compatible(spec: ObsSpec, model_spec: ObsSpec) -> str | None:

@@ -28,14 +28,16 @@ class Policy(Protocol):
 
 
 class RandomPolicy:
-    """Uniform over the allowed actions (stay or any existing link)."""
+    """Uniform over the allowed actions (stay or any usable link)."""
 
     name = "random"
     ignores_capacity = False
 
     def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray:
-        n_valid = obs.degree + 1  # allowed actions are 0..degree, contiguous
-        return (rng.random(n_valid.shape) * n_valid).astype(np.int64)
+        allowed = obs.action_mask
+        pick = (rng.random(allowed.shape[:-1]) * allowed.sum(axis=-1)).astype(np.int64)
+        # the pick-th allowed action (with no fault the allowed ones are 0..degree, so pick itself)
+        return (np.cumsum(allowed, axis=-1) <= pick[..., None]).sum(axis=-1)
 
 
 class ShortestPathPolicy:
@@ -55,6 +57,8 @@ class ShortestPathPolicy:
         self.name = "shortest-bl" if bandwidth_limit else "shortest"
 
     def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray:
+        if obs.next_hop is not None:  # the tables of the links usable now
+            return obs.next_hop
         return self.next_action[obs.node, obs.target]
 
 

@@ -24,8 +24,23 @@ These two rules reproduce the scenario's reference figures on dgn20 at 20 packet
 4. **Replacement.** Every delivered or dropped packet is replaced by a new one (uniform
    source and target, which may coincide, size uniform in [0, 1)) born at step ``t``.
 
+**Faults** (optional, ``faults={t: (down links, down routers)}``: the fault state from
+step ``t`` on, the same in every network). A link is down when cut or when either end is
+down: it carries nothing, its load and ghosts are cleared, and observations, action masks
+and shortest paths leave it out. When the state changes, before step ``t`` is observed, a
+packet is lost (a *vacant* slot for the step, refilled with the step's other ended ones):
+at a router that went down or in transit on a link that went down (``router_down`` when
+an end of the link is down, else ``link_down``), heading for a router that is down
+(``target_down``), or cut off from its target over live routers and links
+(``unreachable``). A lost packet still on a live link leaves its load there as a ghost.
+New packets drawn for step ``t`` (at the end of step ``t - 1``, or the first ones) already
+see step ``t``'s state: they start at a live router, for a target in the same part:
+the source uniform over the live routers, the target uniform over the source's part (the
+draw order is in :func:`draw_packets`). This is the distributed protocol's fault model
+exactly (:func:`dgn_routing.distributed.run_lockstep`, checked in the tests).
+
 Accounting, per network, holds after every step:
-``injected == delivered + dropped + at_router + in_transit`` (checked in the tests).
+``injected == delivered + dropped + lost + at_router + in_transit`` (checked in the tests).
 While a packet is in transit, ``node`` is the router it is heading to, as in the original.
 """
 
@@ -37,9 +52,11 @@ import numpy as np
 
 from .topology import Topology
 
-__all__ = ["ARRIVAL_RULES", "BatchedRoutingSim", "Scenario", "StepResult"]
+__all__ = ["ARRIVAL_RULES", "LOSS_REASONS", "BatchedRoutingSim", "Scenario", "StepResult", "check_faults",
+           "draw_packets"]
 
 ARRIVAL_RULES = ("true", "dispatch")
+LOSS_REASONS = ("router_down", "link_down", "target_down", "unreachable")  # StepResult.lost codes 1, 2, ...
 
 
 @dataclass(frozen=True)
@@ -90,11 +107,57 @@ class StepResult:
     dropped: np.ndarray  # bool: dropped by TTL this step
     blocked: np.ndarray  # bool: tried a full link
     delays: np.ndarray  # delay of the delivered packet (0 where not delivered)
+    lost: np.ndarray | None = None  # int8: 1 + index in LOSS_REASONS of a packet lost to a fault, else 0
 
     @property
     def done(self) -> np.ndarray:
         """The slot's packet ended (its slot now holds a new packet)."""
-        return self.delivered | self.dropped
+        done = self.delivered | self.dropped
+        return done if self.lost is None else done | (self.lost > 0)
+
+
+def check_faults(topology: Topology, faults) -> dict[int, tuple[frozenset, frozenset]]:
+    """``{step: (down links, down routers)}`` checked and normalised; ValueError naming the
+    first bad entry."""
+    out = {}
+    for t in sorted(faults or {}):
+        if not isinstance(t, (int, np.integer)) or t < 1:
+            raise ValueError(f"fault schedule: step {t!r} is not a positive integer")
+        try:
+            links, routers = faults[t]
+        except (TypeError, ValueError):
+            raise ValueError(f"fault schedule: step {t}: expected (down links, down routers), got {faults[t]!r}") from None
+        links, routers = frozenset(int(x) for x in links), frozenset(int(x) for x in routers)
+        for lk in links:
+            if not 0 <= lk < topology.n_links:
+                raise ValueError(f"fault schedule: step {t}: link {lk} is not in {topology.name} "
+                                 f"(links 0..{topology.n_links - 1})")
+        for r in routers:
+            if not 0 <= r < topology.n_routers:
+                raise ValueError(f"fault schedule: step {t}: router {r} is not in {topology.name} "
+                                 f"(routers 0..{topology.n_routers - 1})")
+        out[int(t)] = (links, routers)
+    return out
+
+
+def draw_packets(rng: np.random.Generator, n: int, n_routers: int,
+                 parts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sources, targets and sizes of ``n`` new packets: all sources, then all targets, then
+    all sizes, each drawn at once. Without a fault (``parts`` None or one part) source and
+    target are uniform over the routers. With ``parts`` (``Topology.components``) the source
+    is uniform over the live routers and the target uniform over the source's part, by
+    router id."""
+    if parts is None or (parts == 0).all():
+        node = rng.integers(0, n_routers, n)
+        target = rng.integers(0, n_routers, n)
+    else:
+        live = np.flatnonzero(parts >= 0)
+        node = live[rng.integers(0, live.size, n)]
+        by_part = live[np.lexsort((live, parts[live]))]  # members of each part in id order, parts in label order
+        labels, first, size = np.unique(parts[by_part], return_index=True, return_counts=True)
+        where = np.searchsorted(labels, parts[node])
+        target = by_part[first[where] + rng.integers(0, size[where])]
+    return node, target, rng.random(n)
 
 
 @dataclass
@@ -105,6 +168,7 @@ class SimStats:
     steps: int = 0
     delivered: np.ndarray = field(init=False)
     dropped: np.ndarray = field(init=False)
+    lost: np.ndarray = field(init=False)  # to faults
     delay_sum: np.ndarray = field(init=False)
     blocked: np.ndarray = field(init=False)
     attempts: np.ndarray = field(init=False)
@@ -119,6 +183,7 @@ class SimStats:
         self.steps = 0
         self.delivered = np.zeros(b, np.int64)
         self.dropped = np.zeros(b, np.int64)
+        self.lost = np.zeros(b, np.int64)
         self.delay_sum = np.zeros(b, np.int64)
         self.blocked = np.zeros(b, np.int64)
         self.attempts = np.zeros(b, np.int64)
@@ -135,9 +200,11 @@ class BatchedRoutingSim:
     degree is an error (policies must respect the action mask).
     """
 
-    def __init__(self, topology: Topology, scenario: Scenario, batch: int = 1, seed: int = 0) -> None:
+    def __init__(self, topology: Topology, scenario: Scenario, batch: int = 1, seed: int = 0,
+                 faults: dict | None = None) -> None:
         if not isinstance(batch, (int, np.integer)) or batch < 1:
             raise ValueError(f"batch must be a positive integer, got {batch!r}")
+        self.faults = check_faults(topology, faults)
         self.topology = topology
         self.scenario = scenario
         self.batch = int(batch)
@@ -179,8 +246,72 @@ class BatchedRoutingSim:
         self.injected = np.zeros(b, np.int64)
         self.delivered_total = np.zeros(b, np.int64)
         self.dropped_total = np.zeros(b, np.int64)
+        self.lost_total = np.zeros(b, np.int64)
+        self.down_links: frozenset = frozenset()
+        self.down_routers: frozenset = frozenset()
+        self.usable: np.ndarray | None = None  # (R, Dt) usable link slots, None: no fault
+        self.parts: np.ndarray | None = None
+        self.vacant = np.zeros((b, p), bool)  # lost to a fault before this step: refilled at its end
+        self._lost_code = np.zeros((b, p), np.int8)
+        self._lost_release = np.zeros((b, p), np.int64)  # ghost release step of a lost packet on a live link
+        self._lost_link = np.full((b, p), -1, np.int64)
+        newly_down = self._enter_faults(1)
         self._inject(np.ones((b, p), bool))
+        self._lose_to_faults(1, newly_down)
         self.stats.reset()
+
+    @property
+    def fault_key(self) -> tuple[frozenset, frozenset]:
+        return self.down_links, self.down_routers
+
+    def _enter_faults(self, t: int) -> np.ndarray | None:
+        """Take the fault state of step ``t`` (the packets drawn for step ``t`` already use
+        it); returns the routers it takes down, None if the state does not change."""
+        if t not in self.faults or self.faults[t] == self.fault_key:
+            return None
+        links, routers = self.faults[t]
+        newly_down = np.array(sorted(routers - self.down_routers), np.int64)
+        self.down_links, self.down_routers = links, routers
+        faulty = bool(links or routers)
+        self.usable = self.topology.usable(links, routers) if faulty else None
+        self.parts = self.topology.components(links, routers) if faulty else None
+        return newly_down
+
+    def _lose_to_faults(self, t: int, newly_down: np.ndarray | None) -> None:
+        """The packets the state change of step ``t`` loses (see the module docstring)."""
+        if newly_down is None:
+            return
+        topo, links, routers = self.topology, self.down_links, self.down_routers
+        faulty = bool(links or routers)
+        dead = np.zeros(topo.n_routers, bool)
+        dead[list(routers)] = True
+        link_down = np.zeros(topo.n_links + 1, bool)  # last entry: "no link"
+        link_down[list(links)] = True
+        link_down[:-1] |= dead[topo.edges].any(axis=1)
+        transit = self.remaining > 0
+        lk = np.where(transit, self.link, topo.n_links)
+        on_down = transit & link_down[lk]
+        parts = self.parts if faulty else np.zeros(topo.n_routers, np.int64)
+        code = np.zeros(self.node.shape, np.int8)
+        code[parts[self.target] != parts[self.node]] = 4  # unreachable (last: the first reason found wins)
+        code[dead[self.target]] = 3
+        other_end_dead = dead[topo.edges[np.minimum(lk, topo.n_links - 1)]].any(axis=-1)
+        code[on_down] = np.where(other_end_dead[on_down], 1, 2)
+        code[np.isin(self.node, newly_down)] = 1
+        lost = code > 0
+        ghost = lost & transit & ~on_down  # its load leaves when its transit would have
+        self._lost_code = code
+        self._lost_release = np.where(ghost, t + self.remaining, 0)
+        self._lost_link = np.where(ghost, self.link, -1)
+        self.vacant = lost
+        self.lost_total += lost.sum(axis=1)  # in the books from now; reported by the step
+        self.remaining[lost] = 0
+        self.link[lost] = -1
+        down = np.flatnonzero(link_down[:-1])
+        self.load[:, down] = 0.0
+        self.count[:, down] = 0
+        self._ghost_load[:, :, down] = 0.0
+        self._ghost_count[:, :, down] = 0
 
     def _inject(self, slots: np.ndarray) -> None:
         """Fill the slots with new packets born now (one draw per slot, in (b, p) order)."""
@@ -188,11 +319,11 @@ class BatchedRoutingSim:
         n = flat.size
         if n == 0:
             return
-        r = self.topology.n_routers
         bi = flat // slots.shape[1]
-        np.put(self.node, flat, self.rng.integers(0, r, n))
-        np.put(self.target, flat, self.rng.integers(0, r, n))
-        np.put(self.size, flat, self.rng.random(n))
+        node, target, size = draw_packets(self.rng, n, self.topology.n_routers, self.parts)
+        np.put(self.node, flat, node)
+        np.put(self.target, flat, target)
+        np.put(self.size, flat, size)
         np.put(self.born, flat, self.t)
         np.put(self.remaining, flat, 0)
         np.put(self.link, flat, -1)
@@ -215,7 +346,9 @@ class BatchedRoutingSim:
 
     def state(self) -> tuple[dict[str, np.ndarray], dict]:
         """Arrays and the generator state that together restore this sim exactly
-        (for resuming training; saved without pickle)."""
+        (for resuming training; saved without pickle). Not for a sim with faults."""
+        if self.faults:
+            raise ValueError("the state of a simulator with a fault schedule is not saved")
         arrays = {k: getattr(self, k).copy() for k in self._STATE}
         arrays["t"] = np.array([self.t], np.int64)
         return arrays, self.rng.bit_generator.state
@@ -236,8 +369,9 @@ class BatchedRoutingSim:
             "injected": self.injected.copy(),
             "delivered": self.delivered_total.copy(),
             "dropped": self.dropped_total.copy(),
+            "lost": self.lost_total.copy(),
             "in_transit": transit,
-            "at_router": self.scenario.packets - transit,
+            "at_router": self.scenario.packets - transit - self.vacant.sum(axis=1),
         }
 
     # ------------------------------------------------------------------ step
@@ -264,14 +398,15 @@ class BatchedRoutingSim:
         moving = self.remaining > 0
         self.remaining -= moving
         arrived = moving & (self.remaining == 0)
-        at_target = (self.remaining == 0) & (self.node == self.target)
+        vacant = self.vacant
+        at_target = (self.remaining == 0) & (self.node == self.target) & ~vacant
         if sc.arrival == "true":
             delivered = at_target.copy()
         else:  # dispatch rule: only packets injected at their target are found here
             delivered = at_target & ~arrived
 
         # 2. decisions of packets that were at a router when the step began
-        acting = ~moving & ~delivered & (actions > 0)
+        acting = ~moving & ~delivered & ~vacant & (actions > 0)
         claimer = np.flatnonzero(acting)  # (network * P + packet), row-major: index order
         ci = claimer // p
         a = np.take(actions, claimer) - 1
@@ -284,6 +419,12 @@ class BatchedRoutingSim:
                 f"{int(here[k])}, which has {int(self._degree[here[k]])} links"
             )
         slot = here * self._max_degree + a
+        if self.usable is not None:
+            down = ~np.take(self.usable.reshape(-1), slot)
+            if down.any():
+                k = int(np.flatnonzero(down)[0])
+                raise ValueError(f"action {int(a[k]) + 1} for packet {int(claimer[k] % p)} of network {int(ci[k])} "
+                                 f"at router {int(here[k])}: that link is down (policies must respect the action mask)")
         claim_links = np.take(self._link_of, slot)
         ok = self._settle(arrived, acting, ci, claimer, claim_links)
         self.link[arrived] = -1
@@ -307,19 +448,21 @@ class BatchedRoutingSim:
 
         # 3. TTL
         if sc.ttl > 0:
-            dropped = ~delivered & (t - self.born >= sc.ttl)
+            dropped = ~delivered & ~vacant & (t - self.born >= sc.ttl)
         else:
             dropped = np.zeros((b, p), bool)
 
         # bookkeeping before the slots are refilled
         n_del = delivered.sum(axis=1)
         n_drop = dropped.sum(axis=1)
+        n_lost = vacant.sum(axis=1)
         self.delivered_total += n_del
         self.dropped_total += n_drop
         st = self.stats
         st.steps += 1
         st.delivered += n_del
         st.dropped += n_drop
+        st.lost += n_lost
         st.delay_sum += delays.sum(axis=1)
         st.blocked += blocked.sum(axis=1)
         st.load_sum += self.load.mean(axis=1) / sc.capacity
@@ -328,16 +471,33 @@ class BatchedRoutingSim:
         # 4. replacement; a finished packet still on a link leaves its load there as a
         # ghost until its transit would have ended
         done = delivered | dropped
-        ghosts = np.flatnonzero(done & (self.remaining > 0))
+        ended_on_link = done & (self.remaining > 0)
+        lost = None
+        if self.faults:
+            lost = np.where(vacant, self._lost_code, 0).astype(np.int8)
+            release_at = np.where(ended_on_link, t + self.remaining, self._lost_release)
+            ghost_link = np.where(ended_on_link, self.link, self._lost_link)
+            ended_on_link |= vacant & (self._lost_release > 0)
+            done |= vacant
+        else:
+            release_at, ghost_link = t + self.remaining, self.link
+        ghosts = np.flatnonzero(ended_on_link)  # in (b, p) order, as the protocol's arbiters add them
         if ghosts.size:
             gb = ghosts // p
-            release = (t + np.take(self.remaining, ghosts)) % self._ring
-            gl = np.take(self.link, ghosts)
+            release = np.take(release_at, ghosts) % self._ring
+            gl = np.take(ghost_link, ghosts)
             np.add.at(self._ghost_load, (release, gb, gl), np.take(self.size, ghosts))
             np.add.at(self._ghost_count, (release, gb, gl), 1)
         self.remaining[done] = 0
+        newly_down = None
+        if self.faults:
+            self.vacant = np.zeros_like(vacant)
+            self._lost_release[:] = 0
+            self._lost_link[:] = -1
+            newly_down = self._enter_faults(t + 1)
         self._inject(done)
-        return StepResult(rewards, delivered, dropped, blocked, delays)
+        self._lose_to_faults(t + 1, newly_down)
+        return StepResult(rewards, delivered, dropped, blocked, delays, lost)
 
     def _settle(
         self, arrived: np.ndarray, acting: np.ndarray, ci: np.ndarray, claimer: np.ndarray, claim_links: np.ndarray

@@ -125,6 +125,12 @@ class Topology:
     def max_length(self) -> int:
         return int(self.lengths.max())
 
+    def usable(self, down_links=(), down_routers=()) -> np.ndarray:
+        """(R, Dt) bool: the link slots that carry packets when these links are cut and these
+        routers are down (a link is down when cut or when either end is down)."""
+        down_links, down_routers = list(map(int, down_links)), list(map(int, down_routers))
+        return (self.link_of >= 0) & ~np.isin(self.link_of, down_links) & ~np.isin(self.nbr_of, down_routers)
+
     def components(self, down_links=(), down_routers=()) -> np.ndarray:
         """(R,) label of each router's part of the network over live routers and links
         (the smallest router id in it), -1 for a router that is down: a packet can reach its

@@ -7,25 +7,35 @@ from dgn_routing.distributed import run_lockstep
 from dgn_routing.observation import observe
 from dgn_routing.policies import make_policy
 from dgn_routing.rollout import policy_rng
-from dgn_routing.sim import BatchedRoutingSim, Scenario
+from dgn_routing.sim import LOSS_REASONS, BatchedRoutingSim, Scenario
 from dgn_routing.topology import load_topology
 
 
-def sim_ended(topo, scenario, policy, ticks, seed, spec=None):
-    sim = BatchedRoutingSim(topo, scenario, batch=1, seed=seed)
+def sim_ended(topo, scenario, policy, ticks, seed, spec=None, faults=None, reasons=False):
+    """(tick, slot, packet id, delay or -1) of every packet that ended, in the order the
+    protocol reports them; with ``reasons`` the loss reason is appended."""
+    sim = BatchedRoutingSim(topo, scenario, batch=1, seed=seed, faults=faults)
     rng = policy_rng(seed)
     out = []
     for _ in range(ticks):
         pid = sim.packet_id.copy()
         res = sim.step(policy.act(observe(sim, spec), rng))
         for slot in np.flatnonzero(res.done[0]):
-            out.append((sim.t, int(slot), int(pid[0, slot]), int(res.delays[0, slot]) if res.delivered[0, slot] else -1))
+            row = (sim.t, int(slot), int(pid[0, slot]), int(res.delays[0, slot]) if res.delivered[0, slot] else -1)
+            if reasons:
+                lost = int(res.lost[0, slot]) if res.lost is not None else 0
+                why = LOSS_REASONS[lost - 1] if lost else "delivered" if res.delivered[0, slot] else "ttl"
+                row += (why,)
+            out.append(row)
+        books = sim.accounting()
+        assert books["injected"] == sum(books[k] for k in ("delivered", "dropped", "lost", "at_router", "in_transit"))
     return out
 
 
-def lockstep_ended(topo, scenario, decide, ticks, seed, spec=None):
-    res = run_lockstep(topo, scenario, decide, ticks, seed, spec)
-    return [(e.tick, e.slot, e.pid, e.delay if e.reason == "delivered" else -1) for e in res.ended]
+def lockstep_ended(topo, scenario, decide, ticks, seed, spec=None, faults=None, reasons=False):
+    res = run_lockstep(topo, scenario, decide, ticks, seed, spec, faults=faults)
+    return [(e.tick, e.slot, e.pid, e.delay if e.reason == "delivered" else -1) + ((e.reason,) if reasons else ())
+            for e in res.ended]
 
 
 @pytest.mark.parametrize("scenario", [
@@ -60,3 +70,55 @@ def test_a_generated_graph_of_mixed_degree_also_matches():
     scenario = Scenario(packets=35)
     expected = sim_ended(topo, scenario, make_policy("shortest-bl", topo), 200, seed=1)
     assert lockstep_ended(topo, scenario, lambda r, t: None, 200, seed=1) == expected
+
+
+# links cut, routers down (router 5 is cut off while 0-4 are down), some back, all restored
+FAULTS = {40: ({3, 5}, set()), 80: ({3}, {0, 1, 2, 3, 4}), 150: (set(), {4}), 200: ({6, 7, 8, 9}, set()),
+          230: (set(), set())}
+
+
+@pytest.mark.parametrize("name,scenario", [
+    ("shortest-bl", Scenario(packets=40)), ("shortest-bl", Scenario(packets=80, arrival="dispatch", ttl=15)),
+    ("dgn:dgn20", Scenario(packets=40)), ("dgn:dgn20", Scenario(packets=70, arrival="dispatch")),
+])
+def test_under_one_fault_schedule_the_simulator_and_the_protocol_lose_and_deliver_the_same(name, scenario):
+    topo = load_topology("dgn20")
+    policy = make_policy(name, topo)
+    spec = getattr(policy, "spec", None)
+    if spec is None:
+        decide = lambda r, table: None  # noqa: E731
+    else:
+        scenario = scenario.with_(neighbours=spec.neighbours)
+        decide = lambda r, table: policy.act(table.observation(r, topo), None)[0, : table.n_own]  # noqa: E731
+    expected = sim_ended(topo, scenario, policy, 300, 3, spec, FAULTS, reasons=True)
+    got = lockstep_ended(topo, scenario, decide, 300, 3, spec, FAULTS, reasons=True)
+    why = {row[-1] for row in expected}
+    assert {"delivered", "router_down", "link_down", "target_down"} <= why
+    assert got == expected
+
+
+def test_faulty_batch_every_network_keeps_its_books_and_draws_only_reachable_traffic():
+    topo = load_topology("dgn20")
+    sim = BatchedRoutingSim(topo, Scenario(packets=50), batch=6, seed=2, faults={20: (set(), {0, 1, 2, 3, 4})})
+    policy, rng = make_policy("random", topo), policy_rng(2)
+    parts = topo.components((), {0, 1, 2, 3, 4})
+    lost = np.zeros(6, np.int64)
+    for t in range(1, 120):
+        obs = observe(sim, None)
+        res = sim.step(policy.act(obs, rng))  # the sim refuses an action on a down link: random keeps to the mask
+        lost += (res.lost > 0).sum(axis=1)
+        if t >= 20:
+            born = sim.born == t
+            assert (parts[sim.node[born]] >= 0).all() and (parts[sim.node[born]] == parts[sim.target[born]]).all()
+    books = sim.accounting()
+    assert (books["lost"] == lost).all() and (lost > 0).all()
+    assert (books["injected"] == books["delivered"] + books["dropped"] + books["lost"] + books["at_router"]
+            + books["in_transit"]).all()
+
+
+def test_a_bad_fault_schedule_is_refused_naming_the_entry():
+    topo = load_topology("dgn20")
+    for faults, words in (({0: (set(), set())}, "step 0"), ({5: ({99}, set())}, "link 99 is not in dgn20"),
+                          ({5: (set(), {20})}, "router 20 is not in dgn20"), ({5: "x"}, r"expected \(down links")):
+        with pytest.raises(ValueError, match=words):
+            BatchedRoutingSim(topo, Scenario(), faults=faults)

@@ -53,8 +53,12 @@ PACE_MS = 40.0
 
 
 def wait_for_tick(run, n: int) -> bool:
-    """Wait for the clock's status line of tick ``n``; False if the run ended first."""
-    while not any(line.startswith(f"tick {n}:") for line in run.lines):
+    """Wait for a clock status line of tick ``n`` or later; False if the run ended first."""
+    def reached(line):
+        head = line.split(":", 1)[0]
+        return head.startswith("tick ") and head[5:].isdigit() and int(head[5:]) >= n
+
+    while not any(reached(line) for line in run.lines):
         if run.procs["clock"].poll() is not None:
             return False
         time.sleep(0.02)
@@ -605,49 +609,75 @@ def test_poisson_arrivals_bounded_by_the_slots_refusals_counted(tmp_path):
     assert t["in_flight"] <= 30
 
 
-def test_link_cut_and_restore_live_routes_around_and_equals_the_protocol_run(tmp_path):
+def test_links_cut_router_cut_off_restored_ros_protocol_and_simulator_agree(tmp_path):
+    """One fault schedule, three implementations: the ROS network (faults requested live,
+    at whatever tick the clock takes them), then the in-process protocol and the batched
+    simulator with the same faults at the same ticks. The busiest link is cut, then router
+    5's three links one by one (it is cut off: packets for it or at it are unreachable), then
+    all come back."""
     from dgn_routing.analyze import read_recording
     from dgn_routing.distributed import run_lockstep
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
+    TICKS = 420
     topo = load_topology("dgn20")
-    cut = busiest_link(topo)
-    a, b = (int(x) for x in topo.edges[cut])
+    busiest = busiest_link(topo)
+    isolate = [int(lk) for lk in topo.link_of[5, : topo.degree[5]]]
+    assert busiest not in isolate
     params = NetworkParams(lockstep_tick_ms=PACE_MS,
-                           policy="shortest-bl", packets=40, ticks=260, routers_per_process=20, seed=5,
+                           policy="shortest-bl", packets=40, ticks=TICKS, routers_per_process=20, seed=5,
                            record=str(tmp_path / "bag"), status_every=10)
+    # (from tick, links): each step's requests go out at once (a CLI call takes a second or two)
+    schedule = [(40, [busiest]), (60, isolate[:1]), (60, isolate[1:]), (240, [busiest] + isolate)]
     results, refused = [], []
 
     def faults(run):
-        key = run.params.operator_key
-        for when, state in ((60, "down"), (160, "up")):
-            if not wait_for_tick(run, when):
-                return
-            results.append(run_cli("fault", "link", str(a), str(b), state, "--key", key, timeout=60))
-            if state == "down":  # bad requests: refused with one line, and nothing changes
-                refused.append(run_cli("fault", "link", str(a), str(b), "down", "--key", key, timeout=60))
-                refused.append(run_cli("fault", "link", str(a), "99", "down", "--key", key, timeout=60))
+        from concurrent.futures import ThreadPoolExecutor
 
-    run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=faults)
+        key = run.params.operator_key
+        state = "down"
+        with ThreadPoolExecutor(4) as pool:
+            for when, links in schedule:
+                if not wait_for_tick(run, when):
+                    return
+                state = "up" if when == schedule[-1][0] else "down"
+                calls = [pool.submit(run_cli, "fault", "link", *(str(int(x)) for x in topo.edges[lk]), state,
+                                     "--key", key, timeout=60) for lk in links]
+                results.extend(c.result() for c in calls)
+                if when == 40:  # bad requests: refused with one line, and nothing changes
+                    a, b = (str(int(x)) for x in topo.edges[busiest])
+                    refused.append(run_cli("fault", "link", a, b, "down", "--key", key, timeout=60))
+                    refused.append(run_cli("fault", "link", a, "99", "down", "--key", key, timeout=60))
+
+    run = launch(params, duration=300, workdir=tmp_path / "logs", quiet=False, on_started=faults)
     assert_clean(run)
-    assert len(results) == 2 and all(r.returncode == 0 for r in results), results
+    assert len(results) == 1 + len(isolate) + 1 + len(isolate) and all(r.returncode == 0 for r in results), results
     assert [r.returncode for r in refused] == [2, 2], refused
     assert "is already down" in refused[0].stderr and "router 99 is not in dgn20" in refused[1].stderr
     assert all(r.stderr.count("\n") == 1 for r in refused)
     msgs = read_recording(tmp_path / "bag")
-    events = {f.kind: int(f.tick) for f in msgs["/dgn/faults"]}
-    down, up = events["link_down"], events["link_up"]
-    assert 60 < down < up <= 260
+    # the fault state from each tick on, as the clock announced it
+    down, fault_at = set(), {}
+    for f in msgs["/dgn/faults"]:
+        if f.kind in ("link_down", "link_up"):
+            (down.add if f.kind == "link_down" else down.discard)(int(f.link))
+            fault_at[int(f.tick)] = (set(down), set())
+    assert 3 <= len(fault_at) and max(fault_at) <= TICKS and not down
+    assert any(topo.components(links, ())[5] != topo.components(links, ())[0] for links, _ in fault_at.values())
     got, reports = recorded_ended(tmp_path / "bag")
-    arbiter_loads = {(int(r.tick)): float(load) for r in reports for link, load in zip(r.links, r.loads) if link == cut}
-    assert all(arbiter_loads[t] == 0.0 for t in range(down, up))  # nothing crossed it while cut
-    assert any(arbiter_loads[t] > 0 for t in range(up, 261))  # and it carries traffic again
-    # the same faults at the same ticks in the in-process protocol: the same deliveries and losses
-    ref = run_lockstep(topo, Scenario(packets=40), lambda r, t: None, 260, seed=5,
-                       faults={down: ({cut}, set()), up: (set(), set())})
+    cut_at, back_at = (int(f.tick) for f in msgs["/dgn/faults"] if f.link == busiest)
+    arbiter_loads = {int(r.tick): float(load) for r in reports for link, load in zip(r.links, r.loads) if link == busiest}
+    assert all(arbiter_loads[t] == 0.0 for t in range(cut_at, back_at))  # nothing crossed it while cut
+    assert any(arbiter_loads[t] > 0 for t in range(back_at, TICKS + 1))  # and it carries traffic again
+    ref = run_lockstep(topo, Scenario(packets=40), lambda r, t: None, TICKS, seed=5, faults=fault_at)
+    assert sorted(e.reason for e in ref.ended if e.reason == "unreachable")  # router 5 was cut off
     expected = sorted((e.tick, e.slot, e.pid, e.delay if e.reason == "delivered" else -1) for e in ref.ended)
-    assert got == expected
+    assert got == expected  # ROS = protocol
+    simulated = sim_ended(topo, Scenario(packets=40), make_policy("shortest-bl", topo), TICKS, 5, faults=fault_at)
+    assert sorted(simulated) == expected  # = simulator
+    reasons = {e.reason for r in reports for e in r.ended}
+    assert {"delivered", "link_down", "unreachable"} <= reasons
 
 
 def test_router_killed_neighbours_notice_route_around_packets_lost_with_reason_restart_rejoins(tmp_path):

@@ -76,7 +76,7 @@ class ClockNode(Node):
         self.live: dict[int, object] = {}  # slot -> Packet msg of every packet in the network
         self.died_in_tick: set[int] = set()
         self.pending_up: set[int] = set()
-        self.paced = None  # (tick, packets, timer): lockstep_tick_ms holds the next tick back
+        self.paced = None  # (tick, ended slots, timer): lockstep_tick_ms holds the next tick back
         self.tick_sent_at = 0.0
         if self.poisson and params.mode == "free-running":
             self.create_timer(params.tick_period_ms / 1000.0, self._free_poisson)
@@ -285,19 +285,25 @@ class ClockNode(Node):
                 self._status(t)
                 self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t + 1, stop=True))
                 return
-            packets = self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t, self._parts())
             wait_s = self.params.lockstep_tick_ms / 1000.0 - (time.perf_counter() - self.tick_sent_at)
             if wait_s > 0:  # a paced run: the next tick when its time comes
-                self.paced = (t + 1, packets, self.create_timer(wait_s, self._send_paced))
+                self.paced = (t, ended, self.create_timer(wait_s, self._send_paced))
                 return
-            self._send(t + 1, packets)
+            self._send(t + 1, self._refill(ended, t))
+
+    def _refill(self, ended: list[int], t: int) -> list:
+        """Tick ``t + 1``'s new packets, drawn with the faults it will carry (drawn just
+        before it goes out, so a fault requested meanwhile is seen by both)."""
+        self.down_routers -= self.pending_up  # a router back from tick t + 1 is in its traffic
+        self.pending_up = set()
+        return self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t, self._parts())
 
     def _send_paced(self) -> None:
-        t, packets, timer = self.paced
+        t, ended, timer = self.paced
         timer.cancel()
         self.destroy_timer(timer)
         self.paced = None
-        self._send(t, packets)
+        self._send(t + 1, self._refill(ended, t))
         self._complete_ticks()
 
     def _arrivals(self, ended: list[int], t: int):
