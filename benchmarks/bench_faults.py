@@ -160,8 +160,12 @@ def one_run(mode: str, group: int, case: str, seconds: float, work: Path) -> dic
     return out
 
 
-def _verdicts(r: dict) -> dict[str, bool]:
-    v: dict[str, bool] = {}
+def _verdicts(r: dict) -> dict[str, bool | None]:
+    """Each target the run is measured against; None: not applicable (a kill without respawn
+    of the one process that holds all 20 routers leaves nothing to deliver)."""
+    v: dict[str, bool | None] = {}
+    if r["case"] == "kill" and r["routers_per_process"] >= 20:
+        return {"last_third_at_least_half": None, "never_100_ticks_without_delivery": None}
     if r["case"] == "kill":
         v["last_third_at_least_half"] = bool((r["last_third_vs_before"] or 0) >= TARGETS["kill_last_third_vs_before"])
     if r["case"] in ("kill", "kill_respawn"):
@@ -211,7 +215,8 @@ def main() -> int:
              "recover s | longest ticks w/o delivery | lost after (by reason) | meets |", "|" + "---|" * 12]
     for r in runs:
         d = r["delivered_per_s"]
-        meets = ", ".join(f"{k}: {'yes' if ok else 'NO'}" for k, ok in r["meets"].items()) or "-"
+        meets = ", ".join(f"{k}: {'n/a' if ok is None else 'yes' if ok else 'NO'}"
+                          for k, ok in r["meets"].items()) or "-"
         lines.append(f"| {r['mode']} | {r['routers_per_process']} | {r['case']} | {d['before']} | "
                      f"{d['first_5_s_after']} | {d['last_third']} | {r['last_third_vs_before']} | {r['detect_s']} | "
                      f"{r['recover_s']} | {r['longest_ticks_without_delivery']} | {r['lost_after_fault'] or '-'} | "

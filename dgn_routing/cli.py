@@ -19,7 +19,7 @@ from typing import Any
 from .config import ConfigError, load_params
 from .policies import BASELINES, make_policy
 from .rollout import RunResult, run_policy
-from .sim import ARRIVAL_RULES, Scenario
+from .sim import ARRIVAL_RULES, Scenario, check_faults
 from .topology import DEFAULT_LENGTH, Topology, TopologyError, load_topology
 
 __all__ = ["main"]
@@ -69,7 +69,7 @@ RUN_OPTIONS: dict[str, tuple[Any, Any]] = {
 }
 
 
-def _add_run_options(p: argparse.ArgumentParser, policy: bool = True) -> None:
+def _add_run_options(p: argparse.ArgumentParser, policy: bool = True, faults: bool = False) -> None:
     p.add_argument("--config", help="parameter file (ros__parameters format); flags override it")
     p.add_argument("--topology", help="dgn20 (default), a .graphml file, or a generator spec "
                    "such as nearest:n=50,degree=4,seed=1 | regular:n=30,degree=3,seed=0 | "
@@ -92,6 +92,37 @@ def _add_run_options(p: argparse.ArgumentParser, policy: bool = True) -> None:
                    help=f"GraphML: length of links with an end without coordinates (default {DEFAULT_LENGTH})")
     if policy:
         p.add_argument("--policy", help=f"one of {', '.join(BASELINES)} (default shortest-bl)")
+    if faults:
+        p.add_argument("--fault", action="append", default=[], metavar="STEP:KIND:WHAT",
+                       help="from STEP on, in every network: router_down:R, router_up:R, link_down:A-B or "
+                       "link_up:A-B (repeatable; e.g. --fault 500:router_down:4 --fault 900:router_up:4)")
+
+
+def fault_schedule(specs: list[str], topo: Topology) -> dict[int, tuple[set[int], set[int]]]:
+    """``--fault`` options as the simulator's schedule ``{step: (down links, down routers)}``."""
+    events = []
+    for spec in specs:
+        parts = spec.split(":")
+        if len(parts) != 3 or not parts[0].isdigit() or parts[1] not in (
+                "router_down", "router_up", "link_down", "link_up"):
+            raise ValueError(f"--fault {spec!r}: expected STEP:router_down|router_up|link_down|link_up:WHAT")
+        step, kind, what = int(parts[0]), parts[1], parts[2]
+        try:
+            if kind.startswith("router"):
+                item = int(what)
+            else:
+                a, b = (int(x) for x in what.split("-"))
+                item = topo.link_between(a, b)
+        except ValueError as exc:
+            raise ValueError(f"--fault {spec!r}: {exc}") from None
+        events.append((step, kind, item))
+    links, routers, schedule = set(), set(), {}
+    for step, kind, item in sorted(events, key=lambda e: e[0]):
+        target = links if kind.startswith("link") else routers
+        (target.add if kind.endswith("down") else target.discard)(item)
+        schedule[step] = (set(links), set(routers))
+    check_faults(topo, schedule)
+    return schedule
 
 
 def _resolve(args: argparse.Namespace) -> dict[str, Any]:
@@ -145,7 +176,8 @@ def _run(topo: Topology, v: dict[str, Any], policy_name: str, show_progress: boo
     policy = make_policy(policy_name, topo)
     on_step, close = _progress(v["steps"], policy_name, show_progress)
     try:
-        return run_policy(topo, _scenario(v), policy, v["steps"], v["warmup"], v["batch"], v["seed"], on_step=on_step)
+        return run_policy(topo, _scenario(v), policy, v["steps"], v["warmup"], v["batch"], v["seed"], on_step=on_step,
+                          faults=v.get("faults"))
     finally:
         close()
 
@@ -189,6 +221,7 @@ def format_table(results: list[dict[str, Any]]) -> str:
 def cmd_simulate(args: argparse.Namespace) -> int:
     v = _resolve(args)
     topo = _topology(v)
+    v["faults"] = fault_schedule(args.fault, topo)
     result = _run(topo, v, v["policy"], show_progress=not args.json).as_dict()
     print(json.dumps(result) if args.json else format_table([result]))
     return 0
@@ -197,6 +230,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     v = _resolve(args)
     topo = _topology(v)
+    v["faults"] = fault_schedule(args.fault, topo)
     if args.policies:
         policies = args.policies.split(",")
     else:
@@ -500,12 +534,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("simulate", help="run one policy and print its metrics")
-    _add_run_options(p)
+    _add_run_options(p, faults=True)
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("compare", help="run several policies on the same traffic and print a table")
-    _add_run_options(p, policy=False)
+    _add_run_options(p, policy=False, faults=True)
     p.add_argument("--policies", help=f"comma-separated (default {','.join(BASELINES)},q-routing and the "
                    "shipped dgn: policies that fit the topology)")
     p.add_argument("--json", action="store_true")

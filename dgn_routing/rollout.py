@@ -89,17 +89,19 @@ def run_policy(
     seed: int = 0,
     spec: ObsSpec | None = None,
     on_step: Callable[[int], None] | None = None,
+    faults: dict | None = None,
 ) -> RunResult:
     """Run ``steps`` steps; metrics count the steps after the first ``warmup``.
 
-    The policy runs under :func:`policy_setting`.
+    The policy runs under :func:`policy_setting`; ``faults`` is the simulator's fault
+    schedule (``{step: (down links, down routers)}``, every network alike).
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     if not 0 <= warmup < steps:
         raise ValueError(f"warmup must be in 0..steps-1, got {warmup} for {steps} steps")
     scenario, spec = policy_setting(policy, scenario, spec)
-    sim = BatchedRoutingSim(topology, scenario, batch=batch, seed=seed)
+    sim = BatchedRoutingSim(topology, scenario, batch=batch, seed=seed, faults=faults)
     rng = policy_rng(seed)
     for t in range(steps):
         if t == warmup:
@@ -112,6 +114,7 @@ def run_policy(
         "injected": int(acc["injected"].sum()),
         "delivered": int(acc["delivered"].sum()),
         "dropped": int(acc["dropped"].sum()),
+        "lost_to_faults": int(acc["lost"].sum()),
         "in_flight": int((acc["in_transit"] + acc["at_router"]).sum()),
     }
     return RunResult(

@@ -136,6 +136,8 @@ def check_faults(topology: Topology, faults) -> dict[int, tuple[frozenset, froze
             if not 0 <= r < topology.n_routers:
                 raise ValueError(f"fault schedule: step {t}: router {r} is not in {topology.name} "
                                  f"(routers 0..{topology.n_routers - 1})")
+        if len(routers) == topology.n_routers:
+            raise ValueError(f"fault schedule: step {t} takes every router down (new packets need a live one)")
         out[int(t)] = (links, routers)
     return out
 
@@ -152,6 +154,8 @@ def draw_packets(rng: np.random.Generator, n: int, n_routers: int,
         target = rng.integers(0, n_routers, n)
     else:
         live = np.flatnonzero(parts >= 0)
+        if live.size == 0:
+            raise ValueError("no router is up: there is nowhere to start a packet")
         node = live[rng.integers(0, live.size, n)]
         by_part = live[np.lexsort((live, parts[live]))]  # members of each part in id order, parts in label order
         labels, first, size = np.unique(parts[by_part], return_index=True, return_counts=True)

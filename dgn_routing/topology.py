@@ -125,6 +125,16 @@ class Topology:
     def max_length(self) -> int:
         return int(self.lengths.max())
 
+    def link_between(self, a: int, b: int) -> int:
+        """The id of the link between routers ``a`` and ``b``; ValueError naming the problem."""
+        for r in (a, b):
+            if not 0 <= r < self.n_routers:
+                raise ValueError(f"router {r} is not in {self.name} (routers 0-{self.n_routers - 1})")
+        links = [k for k, (x, y) in enumerate(self.edges) if {int(x), int(y)} == {a, b}]
+        if not links:
+            raise ValueError(f"routers {a} and {b} share no link in {self.name}")
+        return links[0]
+
     def usable(self, down_links=(), down_routers=()) -> np.ndarray:
         """(R, Dt) bool: the link slots that carry packets when these links are cut and these
         routers are down (a link is down when cut or when either end is down)."""

@@ -136,3 +136,17 @@ def test_draw_with_a_learned_policy_of_another_spec(tmp_path):
     proc = run_cli("draw", "--policy", "dgn:general", "--packets", "20", "--steps", "10", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_simulate_with_faults_loses_packets_to_them_and_keeps_delivering():
+    args = ("simulate", "--packets", "30", "--steps", "900", "--warmup", "450", "--batch", "2", "--seed", "3", "--json")
+    plain = json.loads(run_cli(*args).stdout)
+    proc = run_cli(*args, "--fault", "300:router_down:4", "--fault", "300:link_down:1-5", "--fault", "600:router_up:4")
+    assert proc.returncode == 0, proc.stderr
+    faulty = json.loads(proc.stdout)
+    assert plain["lost_to_faults"] == 0 < faulty["lost_to_faults"]
+    assert faulty["injected"] == faulty["delivered"] + faulty["dropped"] + faulty["lost_to_faults"] + faulty["in_flight"]
+    assert 0.5 * plain["throughput"] < faulty["throughput"]  # the steps after the first fault still deliver
+    for bad, words in (("300:link_down:1-4", "routers 1 and 4 share no link"),
+                       ("3:router_down:44", "router 44 is not in dgn20"), ("x:router_down:1", "expected STEP")):
+        assert_one_line_error(run_cli("simulate", "--steps", "50", "--fault", bad), words)

@@ -17,6 +17,8 @@ import argparse
 import sys
 import time
 
+import numpy as np
+
 from dgn_routing_msgs.msg import FaultEvent, FaultRequest, Tick, TickReport, TickReports
 from rclpy.node import Node
 
@@ -55,6 +57,7 @@ class ClockNode(Node):
         self.free_slots = set(range(params.packets)) if self.poisson else set()
         self.refill: list[tuple[int, int]] = []  # free-running: (slot, tick) ended in a batch of reports
         self.holding_of: dict[int, set[int]] = {}  # free-running: each router's packets at its last report
+        self.injected_since: dict[int, dict[int, int]] = {}  # free-running: slot -> pid sent to each router, not yet seen
         self.refused = 0
         self.fault_pub = self.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
         self.down_links: set[int] = set()
@@ -76,6 +79,11 @@ class ClockNode(Node):
         self.live: dict[int, object] = {}  # slot -> Packet msg of every packet in the network
         self.died_in_tick: set[int] = set()
         self.pending_up: set[int] = set()
+        self.ran: set[int] = set()  # routers that reported a tick since they last announced themselves
+        self.announced: dict[int, float] = {}  # router -> when it last announced itself (tick-0 report)
+        self.unfilled: set[int] = set()  # free-running: slots left empty while routers' deaths settle
+        self.refill_timer = None
+        self.spent = None  # the last one-shot timer, destroyed when the next is spent
         self.paced = None  # (tick, ended slots, timer): lockstep_tick_ms holds the next tick back
         self.tick_sent_at = 0.0
         if self.poisson and params.mode == "free-running":
@@ -150,6 +158,8 @@ class ClockNode(Node):
             self.alive_seen.add(router)
             self.suspects.discard(router)
             return
+        if event.alive_count > 0 and time.monotonic() - self.announced.get(router, -1e9) < LIVELINESS_LEASE_S + SILENCE_S:
+            return  # the old process's lease lapsing after the new one announced itself (counted gone then)
         if router in self.alive_seen and router not in self.down_routers and self.tick > 0 and not self.finished:
             quiet = time.monotonic() - self.heard.get(router, 0.0)
             if quiet < SILENCE_S:
@@ -205,24 +215,48 @@ class ClockNode(Node):
             self._on_report(rep)
         if self.refill:  # one Tick for the whole batch: the routers' process decodes one message, not one per router
             slots, tick = [s for s, _ in self.refill], max(t for _, t in self.refill)
-            self._free_tick(tick, self.traffic.draw(slots, tick, self._parts()))
+            self._free_tick(tick, slots)
 
-    def _free_tick(self, tick: int, packets) -> None:
-        """Free-running: new packets, with the network's faults (each router applies them
-        at its next tick); a restarted router is back from here."""
+    def _free_tick(self, tick: int, slots: list[int]) -> None:
+        """Free-running: new packets for ``slots``, with the network's faults (each router
+        applies them at its next tick); a restarted router is back from here. With every
+        router down the slots wait, and are filled when one is back."""
         self.down_routers -= self.pending_up
         self.pending_up = set()
+        slots = sorted(set(slots) | self.unfilled)
+        parts = self._parts()
+        if parts is not None and (parts < 0).all():
+            self.unfilled, packets = set(slots), []
+        else:
+            self.unfilled, packets = set(), self.traffic.draw(slots, tick, parts)
         for p in packets:
             self.live[p.slot] = p
+            self.injected_since.setdefault(p.source, {})[p.slot] = p.pid
         self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=tick, injected=[packet_msg(p) for p in packets],
                               down_links=sorted(self.down_links), down_routers=sorted(self.down_routers)))
+
+    def _spent_timer(self, timer) -> None:
+        """A one-shot timer, cancelled in its own callback, is destroyed only when the next
+        one is spent: destroying a timer from inside its callback is not safe in every executor."""
+        if self.spent is not None:
+            self.destroy_timer(self.spent)
+        self.spent = timer
+
+    def _rejoin_tick(self) -> int:
+        """Free-running: the tick a router back up rejoins at, about half a second ahead of
+        the newest router, so that every router has the news before it gets there."""
+        lead = max(5, int(np.ceil(500.0 / max(self.params.tick_period_ms, 1.0))))
+        return max(self.router_tick.values(), default=0) + lead
 
     def _free_router_lost(self, dead: int) -> None:
         """Free-running: the packets a dead router held at its last report, and no live
         router holds since, are lost with it (router_down, published as its report) and
-        replaced at once; the new fault state goes out with them."""
+        replaced a moment later (deaths come in bursts when a process of several routers
+        dies: replacements drawn at once would go to its routers not yet told dead)."""
         held_elsewhere = set().union(*(h for r, h in self.holding_of.items() if r not in self.down_routers))
-        slots = sorted(s for s in self.holding_of.pop(dead, set()) if s in self.live and s not in held_elsewhere)
+        sent = {s for s, pid in self.injected_since.pop(dead, {}).items() if s in self.live and self.live[s].pid == pid}
+        mine = self.holding_of.pop(dead, set()) | sent  # and those sent to it that no report has shown yet
+        slots = sorted(s for s in mine if s in self.live and s not in held_elsewhere)
         tick = self.router_tick.get(dead, 0) + 1
         lost = [Ended(p.slot, p.pid, p.source, p.target, p.born, tick, 0, p.hops, "router_down", dead)
                 for p in (self.live.pop(s) for s in slots)]
@@ -231,8 +265,15 @@ class ClockNode(Node):
             self.free_slots.update(slots)
         self.pub_reports.publish(TickReports(schema_version=SCHEMA_VERSION,
                                              reports=[report_msg(tick, dead, lost, [], 0, "", 0, False, 0.0)]))
-        self._free_tick(max(self.router_tick.values(), default=tick),
-                        self.traffic.draw(slots, tick, self._parts()) if not self.poisson else [])
+        self.unfilled.update([] if self.poisson else slots)
+        if self.refill_timer is None:
+            self.refill_timer = self.create_timer(0.1, self._refill_after_deaths)
+
+    def _refill_after_deaths(self) -> None:
+        self.refill_timer.cancel()
+        self._spent_timer(self.refill_timer)
+        self.refill_timer = None
+        self._free_tick(max(self.router_tick.values(), default=1), [])  # the new fault state goes out with it
 
     def _on_report(self, msg: TickReport) -> None:
         try:
@@ -244,18 +285,28 @@ class ClockNode(Node):
             return
         if msg.tick > 0:  # (a tick-0 report is a process announcing itself: maybe a restarted one)
             self.heard[int(msg.router)] = time.monotonic()
+            if int(msg.router) not in self.down_routers:
+                self.ran.add(int(msg.router))
         if msg.tick == 0:
-            if (int(msg.router) in self.heard and int(msg.router) not in self.down_routers and self.tick > 0
+            self.announced[int(msg.router)] = time.monotonic()
+            if int(msg.router) in self.heard:  # a new process: its silence counts from now
+                self.heard[int(msg.router)] = time.monotonic()
+            if (int(msg.router) in self.ran and int(msg.router) not in self.down_routers and self.tick > 0
                     and not self.finished):  # it ran, and announces itself again: a new process, the old one gone
                 self._gone(int(msg.router))
+            self.ran.discard(int(msg.router))
             self.ready.add(int(msg.router))
             if (int(msg.router) in self.down_routers and int(msg.router) not in self.pending_up
                     and self.tick > 0):  # restarted: back from the next tick
                 self.pending_up.add(int(msg.router))  # (this tick still runs without it)
-                self.get_logger().info(f"router {msg.router} is back; it rejoins at tick {self.tick + 1}")
-                self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=self.tick + 1, kind="router_up",
+                free = self.params.mode == "free-running"
+                at = self._rejoin_tick() if free else self.tick + 1
+                self.get_logger().info(f"router {msg.router} is back; it rejoins at tick {at}")
+                self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=at, kind="router_up",
                                                   router=msg.router, link=-1, reason="restarted"))
-                if len(self.down_routers) >= self.n and self.params.mode == "lockstep":
+                if free:  # its first tick message: it starts ticking on it
+                    self._free_tick(at, [])
+                elif len(self.down_routers) >= self.n:
                     self._complete_ticks()  # the network was empty: its stalled tick ends, the next has this one
             return
         if int(msg.router) in self.down_routers:  # counted down (its packets lost): late words from it do not count
@@ -301,7 +352,7 @@ class ClockNode(Node):
     def _send_paced(self) -> None:
         t, ended, timer = self.paced
         timer.cancel()
-        self.destroy_timer(timer)
+        self._spent_timer(timer)
         self.paced = None
         self._send(t + 1, self._refill(ended, t))
         self._complete_ticks()
@@ -348,6 +399,9 @@ class ClockNode(Node):
         ended = self._tally(rep)
         self.router_tick[int(rep.router)] = int(rep.tick)
         self.holding_of[int(rep.router)] = {int(x) for x in rep.holding}
+        for slot in self.holding_of[int(rep.router)]:  # seen held: no longer only "sent"
+            if slot in self.live:
+                self.injected_since.get(self.live[slot].source, {}).pop(slot, None)
         if self.poisson:
             self.free_slots.update(ended)
         else:

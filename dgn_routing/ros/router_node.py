@@ -207,6 +207,8 @@ class RouterNode(Node):
         self.free_running = params.mode == "free-running"
         self.tick_started = 0.0
         self.started = False
+        self.fault_state: tuple[list, list] = ([], [])  # free-running: the latest from the clock
+        self.rejoin_at: dict[int, int] = {}  # free-running: router back up -> the tick it rejoins at
         self.injections: list = []  # free-running: packets for this router, added at its next tick
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
         self.last_progress = time.perf_counter()
@@ -330,6 +332,16 @@ class RouterNode(Node):
                 self.done_tick = int(msg.tick) - 1
             self.joined = True
         if self.free_running:  # ticks are this router's own; a clock message only injects
+            if self.router in msg.down_routers:  # counted down: start afresh, back when the clock takes it
+                if self.started:
+                    self._start_afresh(int(msg.tick))
+                return
+            # a router back up joins from the tick the clock names, ahead of every router's:
+            # it and its neighbours then start exchanging in the same tick
+            back = set(self.fault_state[1]) - {int(x) for x in msg.down_routers}
+            self.rejoin_at.update({r: int(msg.tick) for r in back})
+            if not self.started and msg.tick > self.done_tick + 1:  # (re)joining a running network
+                self.done_tick = int(msg.tick) - 1
             self.injections.extend(p for p in msg.injected if p.source == self.router)
             self.fault_state = (list(msg.down_links), list(msg.down_routers))
             self.started = True
@@ -346,10 +358,18 @@ class RouterNode(Node):
         self.core = self._new_core()
         self.inbox, self.ticks, self.lost = {}, {}, []
         self.waiting_for, self.pending_request, self.table, self.tick = 0, None, None, 0
-        self.joined = False
+        self.joined = self.started = False
+        self.injections = []
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
 
     def _on_fault(self, msg: FaultEvent) -> None:
+        """A neighbour that died mid-tick: stop waiting for it (the next tick's fault state
+        takes its links down). A death from before this router (re)joined is an earlier
+        incarnation's: a restarted process hears those of its own routers' old selves."""
+        if not (self.started if self.free_running else self.joined):
+            return
+        if not self.free_running and msg.tick <= self.done_tick:  # the ticks since carry it already
+            return
         if msg.kind == "router_down" and msg.router in self.core.live_neighbours:
             self.get_logger().warning(f"neighbour {msg.router} is down ({msg.reason}); routing around it")
             self.core.neighbour_down(int(msg.router))
@@ -365,7 +385,9 @@ class RouterNode(Node):
         t = self.done_tick + 1
         for p in self.injections:
             p.injected_at = t - 1  # born at the end of the tick before its first
-        down_links, down_routers = getattr(self, "fault_state", ([], []))
+        down_links, down_routers = self.fault_state
+        self.rejoin_at = {r: at for r, at in self.rejoin_at.items() if t < at}
+        down_routers = sorted(set(down_routers) | set(self.rejoin_at))
         self.ticks[t] = Tick(schema_version=RouterExchange.SCHEMA_VERSION, tick=t, injected=self.injections,
                              down_links=down_links, down_routers=down_routers)
         self.injections = []

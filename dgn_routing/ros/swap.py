@@ -100,12 +100,10 @@ def request_link_fault(a: int, b: int, state: str, key: str, topology: str = "dg
 
     signer = Signer.from_file(key)
     topo = load_topology(topology, largest_component=True)
-    for r in (a, b):
-        if not 0 <= r < topo.n_routers:
-            return False, f"router {r} is not in {topo.name} (routers 0-{topo.n_routers - 1})"
-    links = [k for k, (x, y) in enumerate(topo.edges) if {int(x), int(y)} == {a, b}]
-    if not links:
-        return False, f"routers {a} and {b} share no link in {topo.name}"
+    try:
+        links = [topo.link_between(a, b)]
+    except ValueError as exc:
+        return False, str(exc)
     if state not in ("down", "up"):
         return False, f"state {state!r}: down or up"
     started = not rclpy.ok()
