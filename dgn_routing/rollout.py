@@ -48,10 +48,11 @@ class RunResult:
             "batch": self.batch,
             "seed": self.seed,
             **s,
-            # whole-run totals over all networks: injected = delivered + dropped + in_flight
+            # whole-run totals over all networks: injected = delivered + dropped + lost_to_faults + in_flight
             "injected": self.accounting["injected"],
             "delivered": self.accounting["delivered"],
             "dropped": self.accounting["dropped"],
+            "lost_to_faults": self.accounting.get("lost_to_faults", 0),
             "in_flight": self.accounting["in_flight"],
             "delivered_counted": self.delivered_counted,
         }
