@@ -16,6 +16,16 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
+  <exec_depend>python3-cryptography</exec_depend>
+  <!-- not every platform has a rosdep key for these: setup.py installs them from the package index -->
+  <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-safetensors</exec_depend>
+  <exec_depend>python3-pettingzoo</exec_depend>
+  <exec_depend>python3-gymnasium</exec_depend>
+  <exec_depend>python3-rosbags</exec_depend>
+  <exec_depend>python3-mcap</exec_depend>
+  <exec_depend>python3-tensorboard</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -73,5 +73,7 @@ setup(
         "policy_node = dgn_routing.ros.policy_node:main",
         "clock_node = dgn_routing.ros.clock_node:main",
         "recorder_node = dgn_routing.ros.recorder_node:main",
+        "trainer_node = dgn_routing.ros.trainer_node:main",
+        "viz_node = dgn_routing.ros.viz_node:main",
     ]},
 )

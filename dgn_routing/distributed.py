@@ -149,6 +149,7 @@ class RouterCore:
         self._releases: list[tuple[int, int, float]] = []
         self._blocked: list[int] = []
         self._delivered: list[PacketState] = []
+        self._granted: dict[int, bool] = {}  # this tick's answers to own claims (grants_payload)
 
     # ------------------------------------------------------------------ packets
 
@@ -437,7 +438,6 @@ class RouterCore:
         rewards: dict[int, float] = {}
         moved: dict[int, list[PacketState]] = {n: [] for n in self.neighbours}
         ghosts: dict[int, list[tuple[int, int, int, float]]] = {n: [] for n in self.neighbours}
-        self._granted = getattr(self, "_granted", {})
         ended: list[Ended] = []
         own_ghosts = []
         delivered_slots = {p.slot for p in self._delivered}
