@@ -82,9 +82,15 @@ class ClockNode(Node):
         self.ran: set[int] = set()  # routers that reported a tick since they last announced themselves
         self.announced: dict[int, float] = {}  # router -> when it last announced itself (tick-0 report)
         self.unfilled: set[int] = set()  # free-running: slots left empty while routers' deaths settle
-        self.refill_timer = None
-        self.spent = None  # the last one-shot timer, destroyed when the next is spent
-        self.paced = None  # (tick, ended slots, timer): lockstep_tick_ms holds the next tick back
+        # timers made once and re-armed (reset) rather than made and destroyed per use: a
+        # clock that destroyed one-shot timers crashed now and then in the EventsExecutor
+        self.refill_timer = self.create_timer(0.1, self._refill_after_deaths)
+        self.refill_timer.cancel()
+        self.paced = None  # (tick, ended slots): lockstep_tick_ms holds the next tick back
+        self.pace_timer = None
+        if params.lockstep_tick_ms > 0:  # fires lockstep_tick_ms after each tick is sent (reset in _send)
+            self.pace_timer = self.create_timer(params.lockstep_tick_ms / 1000.0, self._send_paced)
+            self.pace_timer.cancel()
         self.tick_sent_at = 0.0
         if self.poisson and params.mode == "free-running":
             self.create_timer(params.tick_period_ms / 1000.0, self._free_poisson)
@@ -203,6 +209,8 @@ class ClockNode(Node):
         self.pending_up = set()
         self.tick = t
         self.tick_sent_at = time.perf_counter()
+        if self.pace_timer is not None:
+            self.pace_timer.reset()
         for p in packets:
             self.live[p.slot] = p
         self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t, injected=[packet_msg(p) for p in packets],
@@ -235,13 +243,6 @@ class ClockNode(Node):
         self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=tick, injected=[packet_msg(p) for p in packets],
                               down_links=sorted(self.down_links), down_routers=sorted(self.down_routers)))
 
-    def _spent_timer(self, timer) -> None:
-        """A one-shot timer, cancelled in its own callback, is destroyed only when the next
-        one is spent: destroying a timer from inside its callback is not safe in every executor."""
-        if self.spent is not None:
-            self.destroy_timer(self.spent)
-        self.spent = timer
-
     def _rejoin_tick(self) -> int:
         """Free-running: the tick a router back up rejoins at, about half a second ahead of
         the newest router, so that every router has the news before it gets there."""
@@ -266,13 +267,11 @@ class ClockNode(Node):
         self.pub_reports.publish(TickReports(schema_version=SCHEMA_VERSION,
                                              reports=[report_msg(tick, dead, lost, [], 0, "", 0, False, 0.0)]))
         self.unfilled.update([] if self.poisson else slots)
-        if self.refill_timer is None:
-            self.refill_timer = self.create_timer(0.1, self._refill_after_deaths)
+        if self.refill_timer.is_canceled():
+            self.refill_timer.reset()
 
     def _refill_after_deaths(self) -> None:
         self.refill_timer.cancel()
-        self._spent_timer(self.refill_timer)
-        self.refill_timer = None
         self._free_tick(max(self.router_tick.values(), default=1), [])  # the new fault state goes out with it
 
     def _on_report(self, msg: TickReport) -> None:
@@ -337,8 +336,8 @@ class ClockNode(Node):
                 self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t + 1, stop=True))
                 return
             wait_s = self.params.lockstep_tick_ms / 1000.0 - (time.perf_counter() - self.tick_sent_at)
-            if wait_s > 0:  # a paced run: the next tick when its time comes
-                self.paced = (t, ended, self.create_timer(wait_s, self._send_paced))
+            if wait_s > 0 and not self.pace_timer.is_canceled():  # paced: the next tick when its time comes
+                self.paced = (t, ended)  # sent when the pace timer fires
                 return
             self._send(t + 1, self._refill(ended, t))
 
@@ -350,9 +349,10 @@ class ClockNode(Node):
         return self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t, self._parts())
 
     def _send_paced(self) -> None:
-        t, ended, timer = self.paced
-        timer.cancel()
-        self._spent_timer(timer)
+        self.pace_timer.cancel()  # (re-armed when the next tick goes out)
+        if self.paced is None:  # the tick is not complete yet: it goes out at once when it is
+            return
+        t, ended = self.paced
         self.paced = None
         self._send(t + 1, self._refill(ended, t))
         self._complete_ticks()
