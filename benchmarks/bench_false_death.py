@@ -85,7 +85,7 @@ def main() -> int:
     gaps = [(b - a) / 1e9 for a, b in zip(stamps, stamps[1:])]
     run_s = (kill_ns / 1e9 - times["running"]) if kill_ns else None
     before = sum(1 for s in stamps if s < kill_ns) / run_s if run_s else None
-    totals = analyze_recording(work / "bag")
+    totals = analyze_recording(work / "bag")["totals"]
     result = {
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,

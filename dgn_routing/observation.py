@@ -115,7 +115,6 @@ def neighbourhoods(node: np.ndarray, topology: Topology, k: int,
     its router's list without itself.
     """
     b, p = node.shape
-    r = topology.n_routers
     if k == 0:
         return np.zeros((b, p, 0), np.int64), np.zeros((b, p, 0), bool)
     if p <= 64:

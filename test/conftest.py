@@ -11,8 +11,8 @@ ZOO = REPO.parent / "shared" / "topologies" / "topology-zoo"
 
 @pytest.fixture(scope="session")
 def zoo() -> Path:
-    if not ZOO.is_dir():
-        pytest.fail(f"Topology Zoo not found at {ZOO} (the tests read ../shared/topologies)")
+    if not ZOO.is_dir():  # outside the repository: used if you have it
+        pytest.skip(f"Topology Zoo not found at {ZOO} (these tests read it if you have it)")
     return ZOO
 
 

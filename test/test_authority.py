@@ -10,7 +10,9 @@ import pytest
 from conftest import run_cli
 from test_ros import PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
-from dgn_routing.authority import AuthorityError, ReplayGuard, Signer, Trust, keygen, weights_payload
+from dgn_routing.authority import ReplayGuard, Signer, Trust, keygen, weights_payload
+
+pytestmark = pytest.mark.ros  # starts ROS processes
 
 
 def test_keygen_writes_owner_only_private_keys_and_never_overwrites(tmp_path):

@@ -19,6 +19,8 @@ from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
 from test_ros import recorded_ended
 
+pytestmark = pytest.mark.ros  # starts ROS processes
+
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     return subprocess.run(["ip", *args], capture_output=True, text=True, check=check)

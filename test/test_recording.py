@@ -17,6 +17,8 @@ from dgn_routing.policies import make_policy
 from dgn_routing.sim import Scenario
 from dgn_routing.topology import load_topology
 
+pytestmark = pytest.mark.ros  # starts ROS processes
+
 
 def _tick_bytes(store, i: int) -> bytes:
     Tick = store.types["dgn_routing_msgs/msg/Tick"]

@@ -19,6 +19,8 @@ from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
 from test_faults import busiest_link
 
+pytestmark = pytest.mark.ros  # starts ROS processes
+
 SCHEMA = 5  # msg_schemas' SCHEMA_VERSION
 
 

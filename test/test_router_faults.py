@@ -10,6 +10,8 @@ import pytest
 from conftest import REPO
 from test_ros import PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
+pytestmark = pytest.mark.ros  # starts ROS processes
+
 TICKS, KILL_AT = 450, 150
 
 

@@ -6,6 +6,7 @@ import io
 import os
 
 import numpy as np
+import pytest
 from conftest import run_cli
 from test_ros import PACE_MS, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
@@ -16,6 +17,8 @@ from dgn_routing.rollout import policy_rng
 from dgn_routing.scene import DOWN_RGB, make_scene
 from dgn_routing.sim import BatchedRoutingSim, Scenario
 from dgn_routing.topology import load_topology
+
+pytestmark = pytest.mark.ros  # starts ROS processes
 
 CUT_AT = 100
 

@@ -24,7 +24,7 @@ from rclpy.node import Node
 
 from ..authority import ReplayGuard, request_payload
 from ..distributed import Ended, TrafficSource
-from .common import ALIVE, SILENCE_S, RELIABLE, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe, alive_topic
+from .common import ALIVE, LIVELINESS_LEASE_S, SILENCE_S, RELIABLE, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe, alive_topic
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, report_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 

@@ -11,7 +11,7 @@ grace period), so nothing is left behind.
 Several hosts: ``routers`` picks the routers this host runs, and ``routers_only`` makes
 a worker host that starts nothing but those routers (the clock, policy, recorder and
 trainer run on one main host). Discovery between hosts is ROS's (``ROS_STATIC_PEERS``
-or the subnet range, one ``ROS_DOMAIN_ID``); the README's "Several hosts" says how.
+or the subnet range, one ``ROS_DOMAIN_ID``); docs/several-hosts.md says how.
 """
 
 from __future__ import annotations

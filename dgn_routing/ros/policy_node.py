@@ -180,7 +180,7 @@ class PolicyNode(Node):
             return
         take_waiting(self.request_sub)
         batch, self.queue = self.queue, []
-        spec, model_spec = self.request_spec, self.policy.spec
+        spec = self.request_spec
         requests = []  # (msg, its tables' rows)
         for msg in batch:
             try:

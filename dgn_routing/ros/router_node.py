@@ -209,6 +209,7 @@ class RouterNode(Node):
         self.started = False
         self.fault_state: tuple[list, list] = ([], [])  # free-running: the latest from the clock
         self.rejoin_at: dict[int, int] = {}  # free-running: router back up -> the tick it rejoins at
+        self.first_tick = 1  # free-running: the tick this router (re)started at
         self.injections: list = []  # free-running: packets for this router, added at its next tick
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
         self.last_progress = time.perf_counter()
@@ -342,6 +343,8 @@ class RouterNode(Node):
             self.rejoin_at.update({r: int(msg.tick) for r in back})
             if not self.started and msg.tick > self.done_tick + 1:  # (re)joining a running network
                 self.done_tick = int(msg.tick) - 1
+            if not self.started:
+                self.first_tick = self.done_tick + 1
             self.injections.extend(p for p in msg.injected if p.source == self.router)
             self.fault_state = (list(msg.down_links), list(msg.down_routers))
             self.started = True
@@ -369,6 +372,8 @@ class RouterNode(Node):
         if not (self.started if self.free_running else self.joined):
             return
         if not self.free_running and msg.tick <= self.done_tick:  # the ticks since carry it already
+            return
+        if self.free_running and msg.tick < self.first_tick:  # told before this router (re)started ticking
             return
         if msg.kind == "router_down" and msg.router in self.core.live_neighbours:
             self.get_logger().warning(f"neighbour {msg.router} is down ({msg.reason}); routing around it")
