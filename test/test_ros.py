@@ -611,27 +611,31 @@ def test_poisson_arrivals_bounded_by_the_slots_refusals_counted(tmp_path):
     assert t["in_flight"] <= 30
 
 
-def test_links_cut_router_cut_off_restored_ros_protocol_and_simulator_agree(tmp_path):
+def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_path):
     """One fault schedule, three implementations: the ROS network (faults requested live,
     at whatever tick the clock takes them), then the in-process protocol and the batched
-    simulator with the same faults at the same ticks. The busiest link is cut, then router
-    5's three links one by one (it is cut off: packets for it or at it are unreachable), then
-    all come back."""
+    simulator with the same faults at the same ticks. The busiest link is cut, then the rest
+    of a bisection's cut (the network falls in two halves: packets whose target is in the
+    other half are unreachable), then all come back."""
+    import networkx as nx
+
     from dgn_routing.analyze import read_recording
     from dgn_routing.distributed import run_lockstep
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
-    TICKS = 420
+    TICKS = 320
     topo = load_topology("dgn20")
     busiest = busiest_link(topo)
-    isolate = [int(lk) for lk in topo.link_of[5, : topo.degree[5]]]
-    assert busiest not in isolate
+    half, _ = nx.algorithms.community.kernighan_lin_bisection(topo.to_networkx(), seed=0)
+    cut = [k for k, (x, y) in enumerate(topo.edges.tolist()) if (x in half) != (y in half)]
+    assert busiest in cut and len(cut) == 4
+    rest = [lk for lk in cut if lk != busiest]
     params = NetworkParams(lockstep_tick_ms=PACE_MS,
                            policy="shortest-bl", packets=40, ticks=TICKS, routers_per_process=20, seed=5,
                            record=str(tmp_path / "bag"), status_every=10)
     # (from tick, links): each step's requests go out at once (a CLI call takes a second or two)
-    schedule = [(40, [busiest]), (60, isolate[:1]), (60, isolate[1:]), (240, [busiest] + isolate)]
+    schedule = [(40, [busiest]), (60, rest), (200, cut)]
     results, refused = [], []
 
     def faults(run):
@@ -654,7 +658,7 @@ def test_links_cut_router_cut_off_restored_ros_protocol_and_simulator_agree(tmp_
 
     run = launch(params, duration=300, workdir=tmp_path / "logs", quiet=False, on_started=faults)
     assert_clean(run)
-    assert len(results) == 1 + len(isolate) + 1 + len(isolate) and all(r.returncode == 0 for r in results), results
+    assert len(results) == 2 * len(cut) and all(r.returncode == 0 for r in results), results
     assert [r.returncode for r in refused] == [2, 2], refused
     assert "is already down" in refused[0].stderr and "router 99 is not in dgn20" in refused[1].stderr
     assert all(r.stderr.count("\n") == 1 for r in refused)
@@ -666,14 +670,14 @@ def test_links_cut_router_cut_off_restored_ros_protocol_and_simulator_agree(tmp_
             (down.add if f.kind == "link_down" else down.discard)(int(f.link))
             fault_at[int(f.tick)] = (set(down), set())
     assert 3 <= len(fault_at) and max(fault_at) <= TICKS and not down
-    assert any(topo.components(links, ())[5] != topo.components(links, ())[0] for links, _ in fault_at.values())
+    assert any(len(set(topo.components(links, ()))) == 2 for links, _ in fault_at.values())  # in two halves
     got, reports = recorded_ended(tmp_path / "bag")
     cut_at, back_at = (int(f.tick) for f in msgs["/dgn/faults"] if f.link == busiest)
     arbiter_loads = {int(r.tick): float(load) for r in reports for link, load in zip(r.links, r.loads) if link == busiest}
     assert all(arbiter_loads[t] == 0.0 for t in range(cut_at, back_at))  # nothing crossed it while cut
     assert any(arbiter_loads[t] > 0 for t in range(back_at, TICKS + 1))  # and it carries traffic again
     ref = run_lockstep(topo, Scenario(packets=40), lambda r, t: None, TICKS, seed=5, faults=fault_at)
-    assert sorted(e.reason for e in ref.ended if e.reason == "unreachable")  # router 5 was cut off
+    assert any(e.reason == "unreachable" for e in ref.ended)  # the halves apart
     expected = sorted((e.tick, e.slot, e.pid, e.delay if e.reason == "delivered" else -1) for e in ref.ended)
     assert got == expected  # ROS = protocol
     simulated = sim_ended(topo, Scenario(packets=40), make_policy("shortest-bl", topo), TICKS, 5, faults=fault_at)
