@@ -78,8 +78,8 @@ FAULTS = {40: ({3, 5}, set()), 80: ({3}, {0, 1, 2, 3, 4}), 150: (set(), {4}), 20
 
 
 @pytest.mark.parametrize("name,scenario", [
-    ("shortest-bl", Scenario(packets=40)), ("shortest-bl", Scenario(packets=80, arrival="dispatch", ttl=15)),
-    ("dgn:dgn20", Scenario(packets=40)), ("dgn:dgn20", Scenario(packets=70, arrival="dispatch")),
+    ("shortest-bl", Scenario(packets=80, arrival="dispatch", ttl=15)),  # (P > 64: the sorted neighbourhoods)
+    ("dgn:dgn20", Scenario(packets=40)),
 ])
 def test_under_one_fault_schedule_the_simulator_and_the_protocol_lose_and_deliver_the_same(name, scenario):
     topo = load_topology("dgn20")

@@ -13,7 +13,6 @@ import pytest
 
 from conftest import REPO, run_cli
 from dgn_routing.policies import make_policy
-from dgn_routing.ros.common import LIVELINESS_LEASE_S
 from dgn_routing.sim import Scenario
 from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
@@ -684,70 +683,6 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
     assert sorted(simulated) == expected  # = simulator
     reasons = {e.reason for r in reports for e in r.ended}
     assert {"delivered", "link_down", "unreachable"} <= reasons
-
-
-def test_router_killed_neighbours_notice_route_around_packets_lost_with_reason_restart_rejoins(tmp_path):
-    import signal
-
-    from rosbags.rosbag2 import Reader
-
-    from dgn_routing.analyze import analyze_recording
-    from dgn_routing.ros.launch import launch
-    from dgn_routing.ros.params import NetworkParams
-    from dgn_routing.bag import typestore
-
-    victim = 9
-    params = NetworkParams(policy="shortest-bl", packets=40, ticks=400, routers_per_process=1, seed=1,
-                           record=str(tmp_path / "bag"), status_every=10)
-    when = {}
-
-    def kill_and_restart(run):
-        def wait_tick(n):
-            if not wait_for_tick(run, n):
-                raise RuntimeError("the run ended early")
-
-        wait_tick(80)
-        proc = run.procs[f"routers_{victim}-{victim}"]
-        when["kill_ns"] = time.time_ns()
-        os.killpg(proc.pid, signal.SIGKILL)
-        wait_tick(200)
-        log = open(tmp_path / "restarted.log", "w")
-        run.procs["restarted"] = subprocess.Popen(
-            [sys.executable, "-m", "dgn_routing.ros.router_node", "--config", str(run.config), "--routers", str(victim)],
-            stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=dict(os.environ))
-        run.procs["restarted"]._log = log
-
-    run = launch(params, duration=300, workdir=tmp_path / "logs", quiet=False, on_started=kill_and_restart)
-    assert run.procs["clock"].returncode == 0  # nothing got stuck: the clock ran all 400 ticks
-    store = typestore()
-    faults, reports, ticks = [], [], []
-    with Reader(tmp_path / "bag") as reader:
-        for conn, stamp, raw in reader.messages():
-            msg = store.deserialize_cdr(raw, conn.msgtype)
-            if conn.topic == "/dgn/faults":
-                faults.append((stamp, msg))
-            elif conn.topic == "/dgn/reports":
-                reports.extend(r for r in msg.reports if r.tick > 0)
-            elif conn.topic == "/dgn/tick" and not msg.stop:
-                ticks.append(msg)
-    kinds = {m.kind: (stamp, int(m.tick)) for stamp, m in faults if m.router == victim}
-    assert set(kinds) == {"router_down", "router_up"}
-    noticed_s = (kinds["router_down"][0] - when["kill_ns"]) / 1e9
-    assert 0 < noticed_s < LIVELINESS_LEASE_S + 2.0  # the liveliness lease, and a margin for a loaded machine
-    print(f"neighbours told {noticed_s:.2f} s after the kill")
-    down, up = kinds["router_down"][1], kinds["router_up"][1]
-    assert 80 <= down < up <= 400
-    for t in ticks:  # no traffic from or to it while it is down
-        if down < t.tick < up:
-            assert victim not in t.down_routers or all(victim not in (p.source, p.target) for p in t.injected)
-            assert victim in t.down_routers
-    assert any(p.source == victim for t in ticks if t.tick > up for p in t.injected)  # back in the traffic
-    assert any(r.router == victim and r.tick > up and r.decisions for r in reports)  # deciding again
-    totals = analyze_recording(tmp_path / "bag")["totals"]
-    assert totals["ticks"] == 400 and totals["unaccounted"] == 0
-    assert totals["injected"] == totals["delivered"] + totals["in_flight"] + sum(totals["lost"].values())
-    assert totals["lost"].get("router_down", 0) > 0
-    assert set(totals["lost"]) <= {"router_down", "target_down", "link_down"}
 
 
 def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_weights(tmp_path):

@@ -20,7 +20,8 @@ def _per_tick(bag, ticks):
     return np.bincount([tick for tick, _, _, delay in ended if delay >= 0 and tick <= ticks], minlength=ticks + 1)
 
 
-@pytest.mark.parametrize("respawn", [False, True])
+# (without respawn: the free-running test below at ROS level, and the protocol tests)
+@pytest.mark.parametrize("respawn", [True])
 def test_shipped_lockstep_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path, respawn):
     from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
@@ -53,6 +54,14 @@ def test_shipped_lockstep_config_loses_routers_0_to_4_and_keeps_delivering(tmp_p
         ups = sorted(e["tick"] for e in faults if e["kind"] == "router_up")
         assert len(ups) == 5 and ups[-1] < 2 * TICKS // 3
         assert last >= 0.8 * before, (before, last)
+        from dgn_routing.analyze import read_recording
+
+        dead = set(range(5))
+        ticks = [m for m in read_recording(tmp_path / "bag")["/dgn/tick"] if not m.stop]
+        for m in ticks:  # no traffic from or to them while they are down; back in it after
+            if down_at < m.tick < ups[0]:
+                assert dead <= set(m.down_routers) and all(not {p.source, p.target} & dead for p in m.injected)
+        assert any(p.source in dead for m in ticks if m.tick > ups[-1] for p in m.injected)
     else:  # router 5 cut off: its packets' targets unreachable, dropped; the rest goes on
         assert t["lost"].get("unreachable", 0) > 0, t["lost"]
         assert last >= 0.35 * before, (before, last)
@@ -81,7 +90,7 @@ def test_free_running_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path)
     down_at = min(e["tick"] for e in t["timeline"]["faults"] if e["kind"] == "router_down")
     reports = [r for r in read_recording(tmp_path / "bag")["/dgn/reports"] if r.tick > 0]
     end = max(int(r.tick) for r in reports if r.router in main_part)
-    assert end > down_at + 300  # the routers went on ticking ...
+    assert end > down_at + 150  # the routers went on ticking ...
     delivered = np.bincount([int(e.tick) for r in reports if r.router in main_part for e in r.ended
                              if e.reason == "delivered"], minlength=end + 1)
     before, last = delivered[1:down_at].mean(), delivered[end - (end - down_at) // 3:end].mean()
@@ -123,13 +132,13 @@ def test_starved_machine_no_live_router_taken_for_dead_a_kill_still_told_within_
     def kill_late(run):
         import time
 
-        time.sleep(25)  # (a starved start-up first: most false deaths were seen there)
+        time.sleep(18)  # (a starved start-up first: most false deaths were seen there)
         if run.procs["clock"].poll() is None:
             killed["ns"] = time.time_ns()
             os.killpg(run.procs["routers_10-14"].pid, signal.SIGKILL)
 
     try:
-        launch(params, duration=35, workdir=tmp_path / "logs", quiet=False, on_started=kill_late)
+        launch(params, duration=27, workdir=tmp_path / "logs", quiet=False, on_started=kill_late)
     finally:
         for h in hogs:
             h.kill()

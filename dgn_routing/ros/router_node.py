@@ -235,7 +235,9 @@ class RouterNode(Node):
             return False
         if any(s.get_publisher_count() < 1 for s in self.subs):
             return False
-        listeners = 1 + (1 if self.params.record else 0)  # the clock, and the recorder: it must miss nothing
+        # the clock, the recorder (it must miss nothing) and the live view: with a count short
+        # of the viz node, the recorder's reader could match late and the record miss the start
+        listeners = 1 + (1 if self.params.record else 0) + (1 if self.params.markers_hz > 0 else 0)
         reports = self.local.nodes[self.local.leader].report_pub
         if self.count_publishers(TOPIC_TICK) < 1 or reports.get_subscription_count() < listeners:
             return False
