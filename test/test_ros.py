@@ -623,7 +623,7 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
-    TICKS = 320
+    TICKS = 480  # room for slow CLI calls on a loaded machine: the faults land where they land
     topo = load_topology("dgn20")
     busiest = busiest_link(topo)
     half, _ = nx.algorithms.community.kernighan_lin_bisection(topo.to_networkx(), seed=0)
@@ -634,26 +634,25 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
                            policy="shortest-bl", packets=40, ticks=TICKS, routers_per_process=20, seed=5,
                            record=str(tmp_path / "bag"), status_every=10)
     # (from tick, links): each step's requests go out at once (a CLI call takes a second or two)
-    schedule = [(40, [busiest]), (60, rest), (200, cut)]
+    schedule = [(40, [busiest], "down"), (60, rest, "down"), (150, cut, "up")]
     results, refused = [], []
 
     def faults(run):
         from concurrent.futures import ThreadPoolExecutor
 
         key = run.params.operator_key
-        state = "down"
-        with ThreadPoolExecutor(4) as pool:
-            for when, links in schedule:
+        a, b = (str(int(x)) for x in topo.edges[busiest])
+        with ThreadPoolExecutor(6) as pool:
+            for when, links, state in schedule:
                 if not wait_for_tick(run, when):
                     return
-                state = "up" if when == schedule[-1][0] else "down"
                 calls = [pool.submit(run_cli, "fault", "link", *(str(int(x)) for x in topo.edges[lk]), state,
                                      "--key", key, timeout=60) for lk in links]
+                if when == 60:  # bad requests, alongside: refused with one line, and nothing changes
+                    bad = [pool.submit(run_cli, "fault", "link", a, b, "down", "--key", key, timeout=60),
+                           pool.submit(run_cli, "fault", "link", a, "99", "down", "--key", key, timeout=60)]
+                    refused.extend(c.result() for c in bad)
                 results.extend(c.result() for c in calls)
-                if when == 40:  # bad requests: refused with one line, and nothing changes
-                    a, b = (str(int(x)) for x in topo.edges[busiest])
-                    refused.append(run_cli("fault", "link", a, b, "down", "--key", key, timeout=60))
-                    refused.append(run_cli("fault", "link", a, "99", "down", "--key", key, timeout=60))
 
     run = launch(params, duration=300, workdir=tmp_path / "logs", quiet=False, on_started=faults)
     assert_clean(run)
