@@ -79,6 +79,7 @@ class ClockNode(Node):
         self.live: dict[int, object] = {}  # slot -> Packet msg of every packet in the network
         self.died_in_tick: set[int] = set()
         self.pending_up: set[int] = set()
+        self.sent_down: set[int] = set()  # the down routers of the last tick sent
         self.ran: set[int] = set()  # routers that reported a tick since they last announced themselves
         self.announced: dict[int, float] = {}  # router -> when it last announced itself (tick-0 report)
         self.unfilled: set[int] = set()  # free-running: slots left empty while routers' deaths settle
@@ -205,8 +206,7 @@ class ClockNode(Node):
         return self.topology.components(self.down_links, self.down_routers)
 
     def _send(self, t: int, packets) -> None:
-        self.down_routers -= self.pending_up
-        self.pending_up = set()
+        self._take_back()
         self.tick = t
         self.tick_sent_at = time.perf_counter()
         if self.pace_timer is not None:
@@ -215,6 +215,7 @@ class ClockNode(Node):
             self.live[p.slot] = p
         self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t, injected=[packet_msg(p) for p in packets],
                               down_links=sorted(self.down_links), down_routers=sorted(self.down_routers)))
+        self.sent_down = set(self.down_routers)
 
     def _on_reports(self, msg: TickReports) -> None:
         """A process's reports: each counts as its router's own."""
@@ -229,8 +230,8 @@ class ClockNode(Node):
         """Free-running: new packets for ``slots``, with the network's faults (each router
         applies them at its next tick); a restarted router is back from here. With every
         router down the slots wait, and are filled when one is back."""
-        self.down_routers -= self.pending_up
-        self.pending_up = set()
+        if self._take_back():  # free-running: back from a tick ahead of every router (see _rejoin_tick)
+            tick = max(tick, self._rejoin_tick())
         slots = sorted(set(slots) | self.unfilled)
         parts = self._parts()
         if parts is not None and (parts < 0).all():
@@ -242,6 +243,16 @@ class ClockNode(Node):
             self.injected_since.setdefault(p.source, {})[p.slot] = p.pid
         self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=tick, injected=[packet_msg(p) for p in packets],
                               down_links=sorted(self.down_links), down_routers=sorted(self.down_routers)))
+        self.sent_down = set(self.down_routers)
+
+    def _take_back(self) -> set[int]:
+        """Routers back up rejoin, but only once a tick has gone out with them down: a
+        process that died and came back within one tick would otherwise never be down in
+        any tick, and its neighbours would keep the packets and loads of its old self."""
+        back = {r for r in self.pending_up if r in self.sent_down}
+        self.down_routers -= back
+        self.pending_up -= back
+        return back
 
     def _rejoin_tick(self) -> int:
         """Free-running: the tick a router back up rejoins at, about half a second ahead of
@@ -344,8 +355,7 @@ class ClockNode(Node):
     def _refill(self, ended: list[int], t: int) -> list:
         """Tick ``t + 1``'s new packets, drawn with the faults it will carry (drawn just
         before it goes out, so a fault requested meanwhile is seen by both)."""
-        self.down_routers -= self.pending_up  # a router back from tick t + 1 is in its traffic
-        self.pending_up = set()
+        self._take_back()  # a router back from tick t + 1 is in its traffic
         return self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t, self._parts())
 
     def _send_paced(self) -> None:
