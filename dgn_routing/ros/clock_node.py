@@ -82,7 +82,7 @@ class ClockNode(Node):
         self.sent_down: set[int] = set()  # the down routers of the last tick sent
         self.ran: set[int] = set()  # routers that reported a tick since they last announced themselves
         self.announced: dict[int, float] = {}  # router -> when it last announced itself (tick-0 report)
-        self.unfilled: set[int] = set()  # free-running: slots left empty while routers' deaths settle
+        self.unfilled: set[int] = set()  # slots left empty while routers' deaths settle or none is up
         # timers made once and re-armed (reset) rather than made and destroyed per use: a
         # clock that destroyed one-shot timers crashed now and then in the EventsExecutor
         self.refill_timer = self.create_timer(0.1, self._refill_after_deaths)
@@ -356,7 +356,14 @@ class ClockNode(Node):
         """Tick ``t + 1``'s new packets, drawn with the faults it will carry (drawn just
         before it goes out, so a fault requested meanwhile is seen by both)."""
         self._take_back()  # a router back from tick t + 1 is in its traffic
-        return self._arrivals(ended, t) if self.poisson else self.traffic.draw(ended, t, self._parts())
+        if self.poisson:
+            return self._arrivals(ended, t)
+        slots, parts = sorted(set(ended) | self.unfilled), self._parts()
+        if parts is not None and (parts < 0).all():  # every router down: the slots wait for one back
+            self.unfilled = set(slots)
+            return []
+        self.unfilled = set()
+        return self.traffic.draw(slots, t, parts)
 
     def _send_paced(self) -> None:
         self.pace_timer.cancel()  # (re-armed when the next tick goes out)
