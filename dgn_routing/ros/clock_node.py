@@ -232,12 +232,7 @@ class ClockNode(Node):
         router down the slots wait, and are filled when one is back."""
         if self._take_back():  # free-running: back from a tick ahead of every router (see _rejoin_tick)
             tick = max(tick, self._rejoin_tick())
-        slots = sorted(set(slots) | self.unfilled)
-        parts = self._parts()
-        if parts is not None and (parts < 0).all():
-            self.unfilled, packets = set(slots), []
-        else:
-            self.unfilled, packets = set(), self.traffic.draw(slots, tick, parts)
+        packets = self._draw(slots, tick)
         for p in packets:
             self.live[p.slot] = p
             self.injected_since.setdefault(p.source, {})[p.slot] = p.pid
@@ -356,10 +351,13 @@ class ClockNode(Node):
         """Tick ``t + 1``'s new packets, drawn with the faults it will carry (drawn just
         before it goes out, so a fault requested meanwhile is seen by both)."""
         self._take_back()  # a router back from tick t + 1 is in its traffic
-        if self.poisson:
-            return self._arrivals(ended, t)
-        slots, parts = sorted(set(ended) | self.unfilled), self._parts()
-        if parts is not None and (parts < 0).all():  # every router down: the slots wait for one back
+        return self._arrivals(ended, t) if self.poisson else self._draw(ended, t)
+
+    def _draw(self, slots: list[int], t: int) -> list:
+        """New packets for ``slots`` and those left waiting; with every router down none:
+        the slots wait for one back."""
+        slots, parts = sorted(set(slots) | self.unfilled), self._parts()
+        if parts is not None and (parts < 0).all():
             self.unfilled = set(slots)
             return []
         self.unfilled = set()
