@@ -7,11 +7,15 @@ for lockstep and free-running at 1, 5 and 20 routers a process, each of:
 - ``policy``: the policy node SIGKILLed (routers fall back, then the respawned node decides);
 - ``trainer``: the trainer SIGKILLed (lockstep only: the trainer learns in lockstep).
 
-For each: deliveries per second before the fault, in the 5 s after it and in the last third;
+For each: deliveries per tick (the target's measure: by the reporting router's tick) and per
+wall second, before the fault, in the 5 s after it and in the last third;
 losses by reason; the time to detect (kill to the recorded ``router_down``) and to recover
 (the fault to the first 2 s window at 90% of the rate before); the longest run of ticks with
-no delivery after the fault (per router tick: a free-running router's own clock). Rates are
-per wall second from the recording's stamps, so lockstep and free-running compare.
+no delivery after the fault (per router tick: a free-running router's own clock). Rates per
+wall second come from the recording's stamps; per tick, from the reports' ticks, so a slower
+tick pace under load does not count against the network. A kill also gets the batched
+simulator's ratio on the same fault (same policy and load, 8 networks, 3000 steps): what the
+network itself can still carry without those routers, with no runtime in the way.
 
     python benchmarks/bench_faults.py [--seconds 45] [--modes lockstep,free-running] [--groups 1,5,20]
         [--cases kill,kill_respawn,link,policy,trainer] [--out benchmarks/results/faults.json]
@@ -53,16 +57,27 @@ def _events(bag: Path):
 
 
 def _measure(bag: Path, fault_ns: int, end_ns: int) -> dict:
-    deliveries, lost, downs, ticks_with = [], Counter(), [], {}
+    deliveries, lost, downs, ticks_with, delivered_ticks = [], Counter(), [], {}, []
+    tick_at_fault = tick_at_end = tick_at_warm = 0
+    first_ns = None
     for stamp, topic, msg in _events(bag):
         if topic == "/dgn/faults":
             if msg.kind == "router_down" and stamp >= fault_ns:
                 downs.append(stamp)
             continue
         for r in msg.reports:
+            if stamp < end_ns:
+                first_ns = stamp if first_ns is None else first_ns
+                if stamp < first_ns + int(3e9):
+                    tick_at_warm = max(tick_at_warm, int(r.tick))
+                if stamp < fault_ns:
+                    tick_at_fault = max(tick_at_fault, int(r.tick))
+                tick_at_end = max(tick_at_end, int(r.tick))
             for e in r.ended:
                 if e.reason == "delivered":
                     deliveries.append(stamp)
+                    if stamp < end_ns:
+                        delivered_ticks.append(int(r.tick))
                     if stamp >= fault_ns:
                         ticks_with.setdefault(int(r.router), set()).add(int(e.tick))
                 elif stamp >= fault_ns:
@@ -82,12 +97,22 @@ def _measure(bag: Path, fault_ns: int, end_ns: int) -> dict:
         if rate(k, k + int(2e9)) >= 0.9 * before:
             recover = round(float(k + int(2e9) - fault_ns) / 1e9, 1)
             break
+    t = np.array(delivered_ticks, np.int64)
+
+    def per_tick(a, b):
+        return float(((t >= a) & (t < b)).sum() / max(b - a, 1))
+
+    last_from = tick_at_end - (tick_at_end - tick_at_fault) // 3
+    ticks = {"before": round(per_tick(tick_at_warm, tick_at_fault), 3),
+             "last_third": round(per_tick(last_from, tick_at_end), 3)}
     # the longest run of ticks with no delivery after the fault (None: none at all after it)
     after_ticks = sorted(set().union(*ticks_with.values())) if ticks_with else []
     gaps = [b - a for a, b in zip(after_ticks, after_ticks[1:])]
     return {"delivered_per_s": {"before": round(before, 2), "first_5_s_after": round(after, 2),
                                 "last_third": round(last, 2)},
-            "last_third_vs_before": round(last / before, 3) if before else None,
+            "delivered_per_tick": ticks,
+            "last_third_vs_before": round(ticks["last_third"] / ticks["before"], 3) if ticks["before"] else None,
+            "last_third_vs_before_per_s": round(last / before, 3) if before else None,
             "lost_after_fault": dict(lost),
             "detect_s": round((min(downs) - fault_ns) / 1e9, 2) if downs else None,
             "recover_s": recover,
@@ -157,7 +182,22 @@ def one_run(mode: str, group: int, case: str, seconds: float, work: Path) -> dic
     out = {"mode": mode, "routers_per_process": group, "case": case, "seconds": round(time.time() - t0, 1),
            "respawned": run.respawned}
     out.update(_measure(bag, times.get("fault", end_ns), end_ns))
+    if case in ("kill", "kill_respawn") and group < topo.n_routers:
+        first = VICTIM // group * group
+        out["simulator_kill_vs_before"] = simulator_ratio(list(range(first, min(first + group, topo.n_routers))))
     return out
+
+
+def simulator_ratio(routers: list[int]) -> float:
+    """The batched simulator's throughput with ``routers`` down from the start over its
+    throughput with all up: the same policy and load as the ROS runs, no runtime."""
+    def throughput(faults: list[str]) -> float:
+        cmd = [sys.executable, "-m", "dgn_routing.cli", "simulate", "--packets", "40", "--steps", "3000",
+               "--batch", "8", "--seed", "0", "--policy", "dgn:dgn20", "--json"] + faults
+        out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=True).stdout
+        return float(json.loads(out)["throughput"])
+
+    return round(throughput([f"--fault=1:router_down:{r}" for r in routers]) / throughput([]), 3)
 
 
 def _verdicts(r: dict) -> dict[str, bool | None]:
@@ -211,14 +251,18 @@ def main() -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     lines = [f"# Faults ({result['date']}, commit {commit})", "", f"`{result['command']}`", "",
-             "| mode | per process | case | delivered/s before | 5 s after | last third | last/before | detect s | "
-             "recover s | longest ticks w/o delivery | lost after (by reason) | meets |", "|" + "---|" * 12]
+             "Rates per wall second; `last/before` per tick (the target's measure), then per second; `sim` is "
+             "the batched simulator's ratio on the same kill (no runtime).", "",
+             "| mode | per process | case | delivered/s before | 5 s after | last third | last/before (tick, s) | "
+             "sim | detect s | recover s | longest ticks w/o delivery | lost after (by reason) | meets |",
+             "|" + "---|" * 13]
     for r in runs:
         d = r["delivered_per_s"]
         meets = ", ".join(f"{k}: {'n/a' if ok is None else 'yes' if ok else 'NO'}"
                           for k, ok in r["meets"].items()) or "-"
         lines.append(f"| {r['mode']} | {r['routers_per_process']} | {r['case']} | {d['before']} | "
-                     f"{d['first_5_s_after']} | {d['last_third']} | {r['last_third_vs_before']} | {r['detect_s']} | "
+                     f"{d['first_5_s_after']} | {d['last_third']} | {r['last_third_vs_before']}, "
+                     f"{r['last_third_vs_before_per_s']} | {r.get('simulator_kill_vs_before', '-')} | {r['detect_s']} | "
                      f"{r['recover_s']} | {r['longest_ticks_without_delivery']} | {r['lost_after_fault'] or '-'} | "
                      f"{meets} |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
