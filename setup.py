@@ -26,6 +26,8 @@ setup(
     python_requires=">=3.11",
     install_requires=[
         "numpy>=2.0",  # np.bitwise_count
+        # the compiled simulator engine: the per-packet loops as machine code, cached on disk
+        "numba>=0.61",
         "networkx>=3.2",
         "pyyaml>=6.0",
         "matplotlib>=3.8",

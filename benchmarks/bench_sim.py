@@ -1,8 +1,12 @@
-"""Simulator speed sweep: full steps (observation + neighbourhoods + random actions +
-step) at 20/40/60 packets and batch 1..1024 on dgn20, pinned to one core, against the
-per-packet Python loop with the original's structure measured in the same run.
+"""Simulator speed: full steps (observation + neighbourhoods + random actions + step) on
+dgn20 at 20/40/60 packets and batch 1..1024, pinned to one core, for both engines, against
+the original code's loop (:class:`dgn_routing.bench.OriginalLoop`) measured in the same run;
+the project's richer reference loop is a second row. Also: Cogentco at 400 packets, memory
+as steps grow, and the compiled engine's compile time and first-call cost (fresh processes).
 
     python benchmarks/bench_sim.py [--out benchmarks/results/sim.json] [--min-seconds 1.0]
+
+Writes the JSON and a markdown table next to it (``sim.md``).
 """
 
 from __future__ import annotations
@@ -12,16 +16,69 @@ import json
 import os
 import platform
 import resource
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(var, "1")
 
-from dgn_routing.bench import bench_reference, bench_sim  # noqa: E402
+from dgn_routing.bench import bench_original, bench_reference, bench_sim  # noqa: E402
 from dgn_routing.sim import Scenario  # noqa: E402
-from dgn_routing.topology import dgn20  # noqa: E402
+from dgn_routing.topology import dgn20, load_topology  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+COGENTCO = REPO.parent / "shared" / "topologies" / "topology-zoo" / "Cogentco.graphml"
+TARGETS = {"best_vs_original_60": 100.0, "batch1_vs_original_60": 5.0, "original_loop_60_at_least": 2e5,
+           "cogentco_400_at_least": 1e7}
+
+FIRST_CALL = """
+import time; t0 = time.perf_counter()
+from dgn_routing.sim import BatchedRoutingSim, Scenario
+from dgn_routing.observation import observe
+from dgn_routing.topology import dgn20
+import numpy as np
+sim = BatchedRoutingSim(dgn20(), Scenario(60), batch=4, seed=0, engine="compiled")
+t1 = time.perf_counter(); observe(sim); t2 = time.perf_counter()
+sim.step(np.zeros((4, 60), np.int64)); t3 = time.perf_counter()
+observe(sim); sim.step(np.zeros((4, 60), np.int64)); t4 = time.perf_counter()
+print(t1 - t0, t2 - t1, t3 - t2, t4 - t3)
+"""
+
+
+def first_call_costs() -> dict:
+    """Seconds of the first observation and step in a fresh process, with an empty Numba
+    cache (compile) and then with the cache it left (a later process's cost)."""
+    out = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        for label in ("empty_cache", "warm_cache"):
+            text = subprocess.run([sys.executable, "-c", FIRST_CALL], env=env, capture_output=True, text=True,
+                                  check=True).stdout.split()
+            imports, obs, step, second = (float(x) for x in text)
+            out[label] = {"import_and_setup_s": round(imports, 3), "first_observation_s": round(obs, 3),
+                          "first_step_s": round(step, 3), "second_full_step_s": round(second, 6)}
+    return out
+
+
+def memory_growth(engine: str) -> dict:
+    """Peak RSS after 200 and after 2000 full steps at 60 packets, batch 256."""
+    code = f"""
+import resource
+from dgn_routing.bench import bench_sim
+from dgn_routing.sim import Scenario
+from dgn_routing.topology import dgn20
+rss = []
+for steps in (200, 1800):
+    bench_sim(dgn20(), Scenario(60), batch=256, steps=steps, min_seconds=0.0, engine={engine!r})
+    rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+print(*rss)
+"""
+    text = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    after_200, after_2000 = (float(x) for x in text)
+    return {"peak_rss_mb_after_200_steps": round(after_200, 1), "peak_rss_mb_after_2000_steps": round(after_2000, 1)}
 
 
 def main() -> int:
@@ -29,58 +86,112 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/sim.json")
     ap.add_argument("--min-seconds", type=float, default=1.0)
     ap.add_argument("--packets", default="20,40,60")
-    ap.add_argument("--batches", default="1,4,16,64,128,256,512,1024")
+    ap.add_argument("--batches", default="1,4,16,64,256,1024")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the best of each is kept")
     args = ap.parse_args()
+    costs = first_call_costs()  # before this process warms anything
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
     topo = dgn20()
-    rows, refs = [], {}
+    rows, loops = [], {}
     for packets in map(int, args.packets.split(",")):
         scenario = Scenario(packets)
-        best: dict[int, dict] = {}
-        ref_best = 0.0
-        # interleave the loop and the batched runs and keep each one's best repeat: the
-        # machine's speed drifts by tens of percent over a minute, and a ratio of two
-        # numbers timed far apart would measure the drift
+        best: dict[tuple[str, int], dict] = {}
+        loop_best = {"original": 0.0, "reference": 0.0}
+        # interleave the loops and the batched runs and keep each one's best repeat: the
+        # machine's speed drifts over a minute, and a ratio of two numbers timed far apart
+        # would measure the drift
         for _ in range(args.repeats):
-            ref = bench_reference(topo, scenario, steps=50, min_seconds=args.min_seconds)
-            ref_best = max(ref_best, ref["packet_steps_per_s"])
-            for batch in map(int, args.batches.split(",")):
-                r = bench_sim(topo, scenario, batch=batch, steps=20, min_seconds=args.min_seconds)
-                if batch not in best or r["packet_steps_per_s"] > best[batch]["packet_steps_per_s"]:
-                    best[batch] = r
-        refs[packets] = ref_best
-        print(f"reference loop, {packets} packets: {ref_best:.3g} packet-steps/s", file=sys.stderr)
-        for batch, r in best.items():
-            r["speedup_vs_reference"] = r["packet_steps_per_s"] / ref_best
+            loop_best["original"] = max(loop_best["original"], bench_original(
+                topo, packets, steps=50, min_seconds=args.min_seconds)["packet_steps_per_s"])
+            loop_best["reference"] = max(loop_best["reference"], bench_reference(
+                topo, scenario, steps=50, min_seconds=args.min_seconds)["packet_steps_per_s"])
+            for engine in ("numpy", "compiled"):
+                for batch in map(int, args.batches.split(",")):
+                    r = bench_sim(topo, scenario, batch=batch, steps=20, min_seconds=args.min_seconds, engine=engine)
+                    key = (engine, batch)
+                    if key not in best or r["packet_steps_per_s"] > best[key]["packet_steps_per_s"]:
+                        best[key] = r
+        loops[packets] = loop_best
+        print(f"{packets} packets: original loop {loop_best['original']:.3g}, reference loop "
+              f"{loop_best['reference']:.3g} packet-steps/s", file=sys.stderr)
+        for (engine, batch), r in sorted(best.items()):
+            r["vs_original_loop"] = r["packet_steps_per_s"] / loop_best["original"]
+            r["vs_reference_loop"] = r["packet_steps_per_s"] / loop_best["reference"]
             r["repeats"] = args.repeats
             rows.append(r)
-            print(f"  batch {batch:5d}: {r['packet_steps_per_s']:.3g} packet-steps/s "
-                  f"({r['speedup_vs_reference']:.1f}x), peak {r['peak_traced_mb']} MB", file=sys.stderr)
-    best60 = max((r for r in rows if r["packets"] == 60), key=lambda r: r["packet_steps_per_s"], default=None)
-    b1_60 = next((r for r in rows if r["packets"] == 60 and r["batch"] == 1), None)
+            print(f"  {engine:8s} batch {batch:5d}: {r['packet_steps_per_s']:.3g} packet-steps/s "
+                  f"({r['vs_original_loop']:.1f}x the original loop), peak {r['peak_traced_mb']} MB", file=sys.stderr)
+    cogentco = []
+    if COGENTCO.exists():  # the Zoo copy, if you have it (not shipped)
+        big = load_topology(str(COGENTCO), largest_component=True)
+        for engine in ("numpy", "compiled"):
+            for batch in (1, 16, 64):
+                r = bench_sim(big, Scenario(400), batch=batch, steps=10, min_seconds=args.min_seconds, engine=engine)
+                cogentco.append(r)
+                print(f"  Cogentco {engine:8s} batch {batch}: {r['packet_steps_per_s']:.3g}", file=sys.stderr)
+    memory = {engine: memory_growth(engine) for engine in ("numpy", "compiled")}
+
+    def at60(engine: str) -> list[dict]:
+        return [r for r in rows if r["packets"] == 60 and r["engine"] == engine]
+
+    summary = {}
+    for engine in ("numpy", "compiled"):
+        if at60(engine):
+            top = max(at60(engine), key=lambda r: r["packet_steps_per_s"])
+            one = next((r for r in at60(engine) if r["batch"] == 1), None)
+            summary[engine] = {"best_batch": top["batch"], "best_packet_steps_per_s": top["packet_steps_per_s"],
+                               "best_vs_original_loop": top["vs_original_loop"],
+                               "batch1_vs_original_loop": one and one["vs_original_loop"]}
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                            text=True).stdout.strip()
+    cog_best = max((r["packet_steps_per_s"] for r in cogentco if r["engine"] == "compiled"), default=None)
+    c60 = summary.get("compiled", {})
+    meets = {
+        "original_loop_60_at_least_2e5": loops.get(60, {}).get("original", 0) >= TARGETS["original_loop_60_at_least"],
+        "best_batch_at_least_100x_original_60": (c60.get("best_vs_original_loop") or 0) >= TARGETS["best_vs_original_60"],
+        "batch1_at_least_5x_original_60": (c60.get("batch1_vs_original_loop") or 0) >= TARGETS["batch1_vs_original_60"],
+        "cogentco_400_at_least_1e7": None if cog_best is None else cog_best >= TARGETS["cogentco_400_at_least"],
+        "memory_flat": memory["compiled"]["peak_rss_mb_after_2000_steps"]
+        <= 1.05 * memory["compiled"]["peak_rss_mb_after_200_steps"],
+    }
     result = {
-        "benchmark": "sim full step on dgn20, one core; best of interleaved repeats for loop and batched alike",
-        "command": "python benchmarks/bench_sim.py",
+        "benchmark": "sim full step on dgn20, one core; best of interleaved repeats for loops and engines alike",
+        "command": "python benchmarks/bench_sim.py " + " ".join(sys.argv[1:]),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "commit": commit,
         "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
                     "cpus_used": 1},
-        "reference_packet_steps_per_s": refs,
+        "loops_packet_steps_per_s": loops,
         "rows": rows,
-        "summary_60_packets": None if best60 is None else {
-            "best_batch": best60["batch"],
-            "best_packet_steps_per_s": best60["packet_steps_per_s"],
-            "best_speedup_vs_reference": best60["speedup_vs_reference"],
-            "batch1_speedup_vs_reference": None if b1_60 is None else b1_60["speedup_vs_reference"],
-            "peak_traced_mb_at_best": best60["peak_traced_mb"],
-        },
+        "cogentco_400": cogentco,
+        "memory": memory,
+        "compiled_first_call": costs,
+        "summary_60_packets": summary,
+        "targets": TARGETS,
+        "meets": meets,
         "process_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps(result["summary_60_packets"], indent=2))
+    lines = [f"# Simulator speed ({result['date']}, commit {commit})", "", f"`{result['command']}`", "",
+             "Full steps (observation, neighbourhoods, random actions, step) on dgn20, one core. Loops at "
+             + ", ".join(f"{p} packets: original {v['original']:.3g}, reference {v['reference']:.3g}"
+                         for p, v in loops.items()) + " packet-steps/s.", "",
+             "| packets | engine | batch | packet-steps/s | x original loop | x reference loop | peak traced MB |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['packets']} | {r['engine']} | {r['batch']} | {r['packet_steps_per_s']:.3g} | "
+                     f"{r['vs_original_loop']:.1f} | {r['vs_reference_loop']:.1f} | {r['peak_traced_mb']} |")
+    if cogentco:
+        lines += ["", "Cogentco (197 routers), 400 packets:", "", "| engine | batch | packet-steps/s |", "|---|---|---|"]
+        lines += [f"| {r['engine']} | {r['batch']} | {r['packet_steps_per_s']:.3g} |" for r in cogentco]
+    lines += ["", f"Compiled engine, first calls in a fresh process: {json.dumps(costs)}", "",
+              f"Memory (peak RSS, batch 256, 60 packets): {json.dumps(memory)}", "",
+              "Targets: " + ", ".join(f"{k}: {'n/a' if v is None else 'yes' if v else 'NO'}" for k, v in meets.items())]
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
     return 0
 
 

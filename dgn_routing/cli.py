@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from .config import ConfigError, load_params
+from .kernels import ENGINE_VARIABLE, ENGINES
 from .policies import BASELINES, make_policy
 from .rollout import RunResult, run_policy
 from .sim import ARRIVAL_RULES, Scenario, check_faults
@@ -661,6 +662,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", action="store_true", help="also time the per-packet Python loop")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
+    for name, command in sub.choices.items():
+        if name not in ("build-interfaces", "keygen", "swap", "fault", "topology"):
+            command.add_argument("--engine", choices=ENGINES,
+                                 help="simulator engine: compiled (Numba kernels, the default) or numpy (the "
+                                 "readable array code); the same results. Processes this starts follow it")
     return parser
 
 
@@ -668,6 +674,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        if getattr(args, "engine", None):
+            os.environ[ENGINE_VARIABLE] = args.engine  # read by every simulator, here and in child processes
         return args.func(args)
     except UsageError as exc:
         print(f"dgn-routing: error: {str(exc).removeprefix('dgn-routing: ')}", file=sys.stderr)

@@ -259,6 +259,8 @@ class Observer:
         self._allowed[:, 1 : 1 + dt] = exists
 
     def __call__(self, sim: BatchedRoutingSim) -> Observation:
+        if getattr(sim, "engine", "numpy") == "compiled":
+            return self._compiled(sim)
         node, target = sim.node, sim.target
         b, p = node.shape
         in_transit = sim.remaining > 0
@@ -293,6 +295,28 @@ class Observer:
         next_hop = np.take(self.next_action.reshape(-1), node * r + target)
         return Observation(feats, nb, nb_mask, action_mask, node, target, in_transit, sim.size, slot_load, degree,
                            next_hop)
+
+
+    def _compiled(self, sim: BatchedRoutingSim) -> Observation:
+        """The same observation by the compiled kernel (:mod:`dgn_routing.kernels`)."""
+        from .kernels import observe_core
+
+        b, p = sim.node.shape
+        k, d = self.spec.neighbours, self.spec.max_degree
+        feats = np.empty((b, p, self.spec.n_features), np.float32)
+        nb = np.empty((b, p, k), np.int64)
+        nb_mask = np.empty((b, p, k), bool)
+        action_mask = np.empty((b, p, 1 + d), bool)
+        slot_load = np.empty((b, p, d), np.float64)
+        degree = np.empty((b, p), np.int64)
+        next_hop = np.empty((b, p), np.int64)
+        observe_core(sim.ghost_release(sim.t + 1), sim.node, sim.target, sim.size, sim.remaining, sim.link, sim.load,
+                     sim.vacant, self.static_flat, self._link_of, self._allowed, self.next_action.reshape(-1),
+                     self.topology.degree, self.topology.closed_nbhd, self.topology.n_routers,
+                     self.topology.max_degree, 1.0 / self.spec.length_scale, 1.0 / self.capacity, k,
+                     feats, nb, nb_mask, action_mask, slot_load, degree, next_hop)
+        return Observation(feats, nb, nb_mask, action_mask, sim.node, sim.target, sim.remaining > 0, sim.size,
+                           slot_load, degree, next_hop)
 
 
 def observe(sim: BatchedRoutingSim, spec: ObsSpec | None = None) -> Observation:

@@ -13,6 +13,7 @@ from typing import Protocol
 
 import numpy as np
 
+from .kernels import compiled_unavailable, random_allowed
 from .observation import Observation
 from .topology import Topology
 
@@ -35,7 +36,12 @@ class RandomPolicy:
 
     def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray:
         allowed = obs.action_mask
-        pick = (rng.random(allowed.shape[:-1]) * allowed.sum(axis=-1)).astype(np.int64)
+        u = rng.random(allowed.shape[:-1])
+        if compiled_unavailable() is None:  # the same rule, compiled: this choice costs more than a sim step
+            out = np.empty(u.shape, np.int64)
+            random_allowed(u, np.ascontiguousarray(allowed), out)
+            return out
+        pick = (u * allowed.sum(axis=-1)).astype(np.int64)
         # the pick-th allowed action (with no fault the allowed ones are 0..degree, so pick itself)
         return (np.cumsum(allowed, axis=-1) <= pick[..., None]).sum(axis=-1)
 

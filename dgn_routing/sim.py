@@ -50,12 +50,14 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
+from .kernels import resolve_engine
 from .topology import Topology
 
 __all__ = ["ARRIVAL_RULES", "LOSS_REASONS", "BatchedRoutingSim", "Scenario", "StepResult", "check_faults",
            "draw_packets"]
 
 ARRIVAL_RULES = ("true", "dispatch")
+_NO_FAULT = np.zeros(0, bool)  # the compiled step's "every link usable"
 LOSS_REASONS = ("router_down", "link_down", "target_down", "unreachable")  # StepResult.lost codes 1, 2, ...
 
 
@@ -202,12 +204,18 @@ class BatchedRoutingSim:
     takes int actions of shape (B, P): 0 stays, k in 1..degree sends on link slot k-1;
     actions of packets in transit are ignored. A sending action beyond the router's
     degree is an error (policies must respect the action mask).
+
+    ``engine``: ``"numpy"`` runs the array code below, the readable statement of the rules;
+    ``"compiled"`` runs the same rules as Numba kernels (:mod:`dgn_routing.kernels`), with
+    equal results. None (the default) takes ``$DGN_ROUTING_ENGINE``, else the compiled one,
+    falling back to NumPy with a line on stderr where Numba cannot run.
     """
 
     def __init__(self, topology: Topology, scenario: Scenario, batch: int = 1, seed: int = 0,
-                 faults: dict | None = None) -> None:
+                 faults: dict | None = None, engine: str | None = None) -> None:
         if not isinstance(batch, (int, np.integer)) or batch < 1:
             raise ValueError(f"batch must be a positive integer, got {batch!r}")
+        self.engine = resolve_engine(engine)
         self.faults = check_faults(topology, faults)
         self.topology = topology
         self.scenario = scenario
@@ -381,13 +389,29 @@ class BatchedRoutingSim:
     # ------------------------------------------------------------------ step
 
     def step(self, actions: np.ndarray) -> StepResult:
-        sc = self.scenario
         b, p = self.node.shape
         actions = np.asarray(actions)
         if actions.shape != (b, p):
             raise ValueError(f"actions must have shape {(b, p)}, got {actions.shape}")
         self.t += 1
-        t = self.t
+        if self.engine == "compiled":
+            out = self._advance_compiled(actions, self.t)
+        else:
+            out = self._advance(actions, self.t)
+        return self._finish(self.t, *out)
+
+    def _action_error(self, kind: int, net: int, packet: int, action: int) -> ValueError:
+        here = int(self.node[net, packet])
+        if kind == 1:
+            return ValueError(f"action {action} for packet {packet} of network {net} at router {here}, which has "
+                              f"{int(self._degree[here])} links")
+        return ValueError(f"action {action} for packet {packet} of network {net} at router {here}: that link is down "
+                          "(policies must respect the action mask)")
+
+    def _advance(self, actions: np.ndarray, t: int) -> tuple[np.ndarray, ...]:
+        """Steps 1-3 and the ghosts of the packets that end (the NumPy engine)."""
+        sc = self.scenario
+        b, p = self.node.shape
         rewards = np.zeros((b, p), np.float64)
         delays = np.zeros((b, p), np.int64)
 
@@ -418,17 +442,13 @@ class BatchedRoutingSim:
         bad = a >= np.take(self._degree, here)
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
-            raise ValueError(
-                f"action {int(a[k]) + 1} for packet {int(claimer[k] % p)} of network {int(ci[k])} at router "
-                f"{int(here[k])}, which has {int(self._degree[here[k]])} links"
-            )
+            raise self._action_error(1, int(ci[k]), int(claimer[k] % p), int(a[k]) + 1)
         slot = here * self._max_degree + a
         if self.usable is not None:
             down = ~np.take(self.usable.reshape(-1), slot)
             if down.any():
                 k = int(np.flatnonzero(down)[0])
-                raise ValueError(f"action {int(a[k]) + 1} for packet {int(claimer[k] % p)} of network {int(ci[k])} "
-                                 f"at router {int(here[k])}: that link is down (policies must respect the action mask)")
+                raise self._action_error(2, int(ci[k]), int(claimer[k] % p), int(a[k]) + 1)
         claim_links = np.take(self._link_of, slot)
         ok = self._settle(arrived, acting, ci, claimer, claim_links)
         self.link[arrived] = -1
@@ -456,29 +476,11 @@ class BatchedRoutingSim:
         else:
             dropped = np.zeros((b, p), bool)
 
-        # bookkeeping before the slots are refilled
-        n_del = delivered.sum(axis=1)
-        n_drop = dropped.sum(axis=1)
-        n_lost = vacant.sum(axis=1)
-        self.delivered_total += n_del
-        self.dropped_total += n_drop
-        st = self.stats
-        st.steps += 1
-        st.delivered += n_del
-        st.dropped += n_drop
-        st.lost += n_lost
-        st.delay_sum += delays.sum(axis=1)
-        st.blocked += blocked.sum(axis=1)
-        st.load_sum += self.load.mean(axis=1) / sc.capacity
-        st.reward_sum += rewards.sum(axis=1)
-
-        # 4. replacement; a finished packet still on a link leaves its load there as a
-        # ghost until its transit would have ended
+        # a finished packet still on a link leaves its load there as a ghost until its
+        # transit would have ended; a lost one, as the fault recorded it
         done = delivered | dropped
         ended_on_link = done & (self.remaining > 0)
-        lost = None
         if self.faults:
-            lost = np.where(vacant, self._lost_code, 0).astype(np.int8)
             release_at = np.where(ended_on_link, t + self.remaining, self._lost_release)
             ghost_link = np.where(ended_on_link, self.link, self._lost_link)
             ended_on_link |= vacant & (self._lost_release > 0)
@@ -493,8 +495,59 @@ class BatchedRoutingSim:
             np.add.at(self._ghost_load, (release, gb, gl), np.take(self.size, ghosts))
             np.add.at(self._ghost_count, (release, gb, gl), 1)
         self.remaining[done] = 0
+        return rewards, delivered, dropped, blocked, delays
+
+    def _advance_compiled(self, actions: np.ndarray, t: int) -> tuple[np.ndarray, ...]:
+        """The same as :meth:`_advance`, by the compiled kernel (:mod:`dgn_routing.kernels`)."""
+        from .kernels import step_core
+
+        sc = self.scenario
+        b, p = self.node.shape
+        rewards = np.empty((b, p), np.float64)
+        delays = np.empty((b, p), np.int64)
+        delivered = np.empty((b, p), bool)
+        dropped = np.empty((b, p), bool)
+        blocked = np.empty((b, p), bool)
+        error = np.zeros(4, np.int64)
+        counts = np.empty((b, 5), np.int64)
+        usable = self.usable.reshape(-1) if self.usable is not None else _NO_FAULT
+        step_core(t, self._ring, np.ascontiguousarray(actions, np.int64), self.node, self.target, self.size,
+                  self.born, self.remaining, self.link, self.hops, self.load, self.count, self._ghost_load,
+                  self._ghost_count, self.vacant, self._lost_release, self._lost_link, self._link_of, self._nbr_of,
+                  self._degree, usable, self._lengths, self._max_degree, sc.arrival == "true", sc.ttl,
+                  float(sc.capacity), sc.enforce_capacity, float(sc.reward_delivered), float(sc.reward_blocked),
+                  rewards, delivered, dropped, blocked, delays, self.stats.attempts, counts, error)
+        if error[0]:
+            self.t -= 1  # the kernel checks the actions before it changes anything
+            raise self._action_error(int(error[0]), int(error[1]), int(error[2]), int(error[3]))
+        return rewards, delivered, dropped, blocked, delays, counts.T
+
+    def _finish(self, t: int, rewards: np.ndarray, delivered: np.ndarray, dropped: np.ndarray,
+                blocked: np.ndarray, delays: np.ndarray, counts: np.ndarray | None = None) -> StepResult:
+        """Bookkeeping, then 4. replacement (and the fault state of the next step).
+        ``counts``: per network delivered, dropped, lost, delay sum and blocked, if known."""
+        vacant = self.vacant
+        if counts is None:
+            counts = (delivered.sum(axis=1), dropped.sum(axis=1), vacant.sum(axis=1), delays.sum(axis=1),
+                      blocked.sum(axis=1))
+        n_del, n_drop, n_lost, delay_sum, n_blocked = counts
+        self.delivered_total += n_del
+        self.dropped_total += n_drop
+        st = self.stats
+        st.steps += 1
+        st.delivered += n_del
+        st.dropped += n_drop
+        st.lost += n_lost
+        st.delay_sum += delay_sum
+        st.blocked += n_blocked
+        st.load_sum += self.load.mean(axis=1) / self.scenario.capacity
+        st.reward_sum += rewards.sum(axis=1)
+        done = delivered | dropped
+        lost = None
         newly_down = None
         if self.faults:
+            lost = np.where(vacant, self._lost_code, 0).astype(np.int8)
+            done |= vacant
             self.vacant = np.zeros_like(vacant)
             self._lost_release[:] = 0
             self._lost_link[:] = -1

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from dgn_routing.distributed import run_lockstep
+from dgn_routing.kernels import ENGINE_VARIABLE
 from dgn_routing.observation import observe
 from dgn_routing.policies import make_policy
 from dgn_routing.rollout import policy_rng
@@ -77,11 +78,14 @@ FAULTS = {40: ({3, 5}, set()), 80: ({3}, {0, 1, 2, 3, 4}), 150: (set(), {4}), 20
           230: (set(), set())}
 
 
-@pytest.mark.parametrize("name,scenario", [
-    ("shortest-bl", Scenario(packets=80, arrival="dispatch", ttl=15)),  # (P > 64: the sorted neighbourhoods)
-    ("dgn:dgn20", Scenario(packets=40)),
+@pytest.mark.parametrize("name,scenario,engine", [
+    ("shortest-bl", Scenario(packets=80, arrival="dispatch", ttl=15), "numpy"),  # (P > 64: sorted neighbourhoods)
+    ("shortest-bl", Scenario(packets=80, arrival="dispatch", ttl=15), "compiled"),
+    ("dgn:dgn20", Scenario(packets=40), "compiled"),
 ])
-def test_under_one_fault_schedule_the_simulator_and_the_protocol_lose_and_deliver_the_same(name, scenario):
+def test_under_one_fault_schedule_the_simulator_and_the_protocol_lose_and_deliver_the_same(name, scenario, engine,
+                                                                                           monkeypatch):
+    monkeypatch.setenv(ENGINE_VARIABLE, engine)
     topo = load_topology("dgn20")
     policy = make_policy(name, topo)
     spec = getattr(policy, "spec", None)

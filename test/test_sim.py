@@ -1,10 +1,18 @@
 import numpy as np
 import pytest
 
+from dgn_routing.kernels import ENGINE_VARIABLE, ENGINES
 from dgn_routing.observation import ObsSpec, observe
 from dgn_routing.reference import ReferenceLoopSim
 from dgn_routing.sim import BatchedRoutingSim, Scenario
 from dgn_routing.topology import Topology, dgn20, load_topology
+
+
+@pytest.fixture(autouse=True, params=ENGINES)
+def engine(request, monkeypatch):
+    """Every test here runs on both engines (the simulators below take the default)."""
+    monkeypatch.setenv(ENGINE_VARIABLE, request.param)
+    return request.param
 
 
 def line3(lengths=(2, 1)) -> Topology:

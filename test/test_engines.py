@@ -1,0 +1,117 @@
+"""The compiled engine (Numba kernels) against the NumPy engine, every step, and its
+fallback. The oracle tests in test_sim.py run on both engines as well."""
+
+import numpy as np
+import pytest
+
+from dgn_routing import kernels
+from dgn_routing.observation import ObsSpec, observe
+from dgn_routing.policies import RandomPolicy, make_policy
+from dgn_routing.sim import BatchedRoutingSim, Scenario
+from dgn_routing.topology import load_topology
+
+OBS_FIELDS = ("features", "neighbours", "neighbour_mask", "action_mask", "node", "target", "in_transit", "size",
+              "slot_load", "degree", "next_hop")
+STATS = ("delivered", "dropped", "lost", "delay_sum", "blocked", "attempts", "load_sum", "reward_sum")
+
+
+def assert_same_run(topo, scenario, faults, steps, policy_name="random", batch=3, spec=None):
+    sims = [BatchedRoutingSim(topo, scenario, batch=batch, seed=7, faults=faults, engine=e)
+            for e in ("numpy", "compiled")]
+    assert [s.engine for s in sims] == ["numpy", "compiled"]
+    policy = make_policy(policy_name, topo) if policy_name != "random" else RandomPolicy()
+    rngs = [np.random.default_rng(3), np.random.default_rng(3)]
+    ended = 0
+    for step in range(steps):
+        obs = [observe(s, spec) for s in sims]
+        for f in OBS_FIELDS:
+            a, b = getattr(obs[0], f), getattr(obs[1], f)
+            assert a.dtype == b.dtype and np.array_equal(a, b), (step, f)
+        res = [s.step(policy.act(o, r)) for s, o, r in zip(sims, obs, rngs)]
+        for f in ("rewards", "delivered", "dropped", "blocked", "delays", "lost"):
+            a, b = getattr(res[0], f), getattr(res[1], f)
+            assert (a is None and b is None) or np.array_equal(a, b), (step, f)
+        for key in BatchedRoutingSim._STATE + ("vacant", "t"):
+            assert np.array_equal(getattr(sims[0], key), getattr(sims[1], key)), (step, key)
+        for key in STATS:
+            assert np.array_equal(getattr(sims[0].stats, key), getattr(sims[1].stats, key)), (step, key)
+        ended += int(res[0].done.sum())
+    assert ended > steps // 4  # traffic moved: packets ended all along
+    return sims
+
+
+@pytest.mark.parametrize("topo_spec,scenario,faults", [
+    ("dgn20", Scenario(60), None),
+    ("dgn20", Scenario(40, arrival="dispatch", ttl=20), None),
+    # a packet count above 64 takes the NumPy engine's sorted neighbourhoods
+    ("nearest:n=40,degree=6,seed=1", Scenario(90, ttl=60), {30: ({2, 5}, {4}), 90: ((), {4, 9, 11}), 160: ((), ())}),
+    ("dgn20", Scenario(50, arrival="dispatch"), {1: ((), {0}), 50: ({7}, ()), 120: ((), {3, 12})}),
+])
+def test_compiled_engine_equals_numpy_engine_every_step(topo_spec, scenario, faults):
+    topo = load_topology(topo_spec)
+    assert_same_run(topo, scenario, faults, 250)
+
+
+def test_compiled_engine_equals_numpy_engine_for_a_learned_policy_and_capacity_lifted():
+    topo = load_topology("dgn20")
+    policy = make_policy("dgn:dgn20", topo)
+    assert_same_run(topo, Scenario(40, neighbours=policy.spec.neighbours), {60: ({1}, {6})}, 120, "dgn:dgn20",
+                    batch=2, spec=policy.spec)
+    assert_same_run(topo, Scenario(60, enforce_capacity=False), None, 100, "shortest")
+
+
+def test_a_wider_spec_than_the_graph_observes_the_same_on_both_engines():
+    topo = load_topology("dgn20")
+    assert_same_run(topo, Scenario(30, neighbours=2), None, 60, spec=ObsSpec(max_degree=5, neighbours=2), batch=2)
+
+
+def test_a_bad_action_is_refused_alike_and_the_compiled_sim_is_unchanged():
+    topo = load_topology("dgn20")
+    for engine in ("numpy", "compiled"):
+        sim = BatchedRoutingSim(topo, Scenario(5), batch=2, seed=0, engine=engine)
+        at_router = np.flatnonzero(sim.node[1] != sim.target[1])[0]
+        actions = np.zeros((2, 5), np.int64)
+        actions[1, at_router] = 4  # every dgn20 router has 3 links
+        with pytest.raises(ValueError, match=f"action 4 for packet {at_router} of network 1 .* which has 3 links"):
+            sim.step(actions)
+    assert sim.t == 0
+    faulty = BatchedRoutingSim(topo, Scenario(5), seed=0, faults={1: ({int(topo.link_of[sim.node[0, 0], 0])}, ())},
+                               engine="compiled")
+    actions = np.zeros((1, 5), np.int64)
+    p = int(np.flatnonzero((faulty.node[0] != faulty.target[0]) & ~faulty.usable[faulty.node[0], 0])[0])
+    actions[0, p] = 1
+    with pytest.raises(ValueError, match="that link is down"):
+        faulty.step(actions)
+
+
+def test_without_numba_the_compiled_engine_says_so_once_and_numpy_runs(monkeypatch, capsys):
+    monkeypatch.setattr(kernels, "numba", None)
+    monkeypatch.setattr(kernels, "_IMPORT_ERROR", "ModuleNotFoundError: No module named 'numba'")
+    monkeypatch.setattr(kernels, "_warned", set())
+    topo = load_topology("dgn20")
+    sims = [BatchedRoutingSim(topo, Scenario(10), engine="compiled"), BatchedRoutingSim(topo, Scenario(10))]
+    assert [s.engine for s in sims] == ["numpy", "numpy"]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["dgn_routing: the compiled engine cannot run: numba could not be imported "
+                   "(ModuleNotFoundError: No module named 'numba'); using the numpy engine"]
+    sims[0].step(np.zeros((1, 10), np.int64))  # it runs
+
+
+def test_an_unknown_engine_is_refused_naming_the_choices(monkeypatch):
+    topo = load_topology("dgn20")
+    with pytest.raises(ValueError, match="engine must be one of compiled, numpy, got 'fast'"):
+        BatchedRoutingSim(topo, Scenario(10), engine="fast")
+    monkeypatch.setenv(kernels.ENGINE_VARIABLE, "numpy")
+    assert BatchedRoutingSim(topo, Scenario(10)).engine == "numpy"
+
+
+def test_the_random_policy_picks_the_same_allowed_action_compiled_and_in_numpy(monkeypatch):
+    rng = np.random.default_rng(0)
+    mask = rng.random((50, 30, 7)) < 0.5
+    mask[..., 0] = True  # stay is always allowed
+    obs = type("Obs", (), {"action_mask": mask})()
+    compiled = RandomPolicy().act(obs, np.random.default_rng(1))
+    monkeypatch.setattr("dgn_routing.policies.compiled_unavailable", lambda: "off for this test")
+    plain = RandomPolicy().act(obs, np.random.default_rng(1))
+    assert np.array_equal(compiled, plain) and np.take_along_axis(mask, plain[..., None], axis=2).all()
+    assert len(np.unique(plain)) == 7
