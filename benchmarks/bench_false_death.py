@@ -71,7 +71,8 @@ def main() -> int:
         for h in hogs:
             h.kill()
     kill_ns = int(times.get("kill_ns", 0))
-    downs = [(int(f.router), int(f.tick)) for f in read_recording(work / "bag")["/dgn/faults"] if f.kind == "router_down"]
+    faults = read_recording(work / "bag")["/dgn/faults"]
+    downs = [(int(f.router), int(f.tick)) for f in faults if f.kind == "router_down"]
     told = kill_detected_after(work / "bag", kill_ns, VICTIMS) if kill_ns else {}
     false = sorted({r for r, _ in downs if r not in VICTIMS})
     from dgn_routing.bag import read_messages, typestore

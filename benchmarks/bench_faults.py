@@ -262,7 +262,8 @@ def main() -> int:
                           for k, ok in r["meets"].items()) or "-"
         lines.append(f"| {r['mode']} | {r['routers_per_process']} | {r['case']} | {d['before']} | "
                      f"{d['first_5_s_after']} | {d['last_third']} | {r['last_third_vs_before']}, "
-                     f"{r['last_third_vs_before_per_s']} | {r.get('simulator_kill_vs_before', '-')} | {r['detect_s']} | "
+                     f"{r['last_third_vs_before_per_s']} | {r.get('simulator_kill_vs_before', '-')} | "
+                     f"{r['detect_s']} | "
                      f"{r['recover_s']} | {r['longest_ticks_without_delivery']} | {r['lost_after_fault'] or '-'} | "
                      f"{meets} |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")

@@ -264,7 +264,8 @@ def main() -> int:
     result = {
         "command": f"python benchmarks/bench_ros.py --seconds {args.seconds:g} --groups {args.groups}"
                    + (f" --packets {args.packets} --out {args.out}" if args.packets != 40 else ""),
-        "setup": f"dgn20, 20 routers, {args.packets} packets, free-running (1 ms timers: as fast as the protocol allows), "
+        "setup": f"dgn20, 20 routers, {args.packets} packets, free-running "
+                 "(1 ms timers: as fast as the protocol allows), "
                  "policy dgn:dgn20 on one policy node (groups with c: one in each router process, called "
                  "directly), recorder on; 2-core machine",
         "targets": {"packet_hops_per_s": 2000, "decision_p99_ms": 20, "swap_ms": 500},

@@ -69,7 +69,8 @@ def main() -> int:
     def median(side: str, key: str, sub: str | None = None) -> float:
         return round(statistics.median(r[key][sub] if sub else r[key] for r in runs[side]), 2)
 
-    summary = {side: {"ticks_per_s": median(side, "ticks_per_s"), "packet_hops_per_s": median(side, "packet_hops_per_s"),
+    summary = {side: {"ticks_per_s": median(side, "ticks_per_s"),
+                      "packet_hops_per_s": median(side, "packet_hops_per_s"),
                       "decision_p50_ms": median(side, "decision_latency_ms", "p50"),
                       "decision_p99_ms": median(side, "decision_latency_ms", "p99"),
                       "recorder_cores": median(side, "recorder_cores"),

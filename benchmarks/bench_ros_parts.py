@@ -124,7 +124,8 @@ def inference_agreement(ticks: int = 400) -> dict:
             with torch.no_grad():
                 q, _ = policy.model(*(torch.from_numpy(x[None]) for x in (f, t.neighbours, t.neighbour_mask, am)))
             torch_actions = q[0, : t.n_own].argmax(-1).numpy()
-            numpy_actions = policy.numpy_net.q_rows(f, t.neighbours, t.neighbour_mask, am, np.arange(t.n_own)).argmax(-1)
+            q = policy.numpy_net.q_rows(f, t.neighbours, t.neighbour_mask, am, np.arange(t.n_own))
+            numpy_actions = q.argmax(-1)
             count["decisions"] += t.n_own
             count["different"] += int((torch_actions != numpy_actions).sum())
             return torch_actions
@@ -235,7 +236,8 @@ def main() -> int:
     from bench_ros import isolated_ros_workdir  # noqa: E402 - the benchmarks' ROS isolation
 
     isolated_ros_workdir("bench_ros_parts_", 170)
-    result = {"command": "python benchmarks/bench_ros_parts.py" + (f" --bursts {args.bursts}" if args.bursts != 300 else ""),
+    bursts = f" --bursts {args.bursts}" if args.bursts != 300 else ""
+    result = {"command": "python benchmarks/bench_ros_parts.py" + bursts,
               **protocol_and_forward(), "numpy_vs_torch_actions": inference_agreement(),
               "policy_round_trip": policy_round_trip(),
               "executor": executor_bursts(9, args.bursts)}

@@ -38,7 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_ros import isolated_ros_workdir, one_run  # noqa: E402
 
 ZOO = REPO.parent / "shared" / "topologies" / "topology-zoo"
-NETWORKS = ["dgn20", "Arpanet19728", "Geant2010", "BeyondTheNetwork", "Interoute", "GtsCe", "Cogentco"]  # 20..197 routers
+# 20..197 routers
+NETWORKS = ["dgn20", "Arpanet19728", "Geant2010", "BeyondTheNetwork", "Interoute", "GtsCe", "Cogentco"]
 TARGET_P99_MS = 100.0
 
 

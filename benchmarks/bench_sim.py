@@ -149,7 +149,8 @@ def main() -> int:
     c60 = summary.get("compiled", {})
     meets = {
         "original_loop_60_at_least_2e5": loops.get(60, {}).get("original", 0) >= TARGETS["original_loop_60_at_least"],
-        "best_batch_at_least_100x_original_60": (c60.get("best_vs_original_loop") or 0) >= TARGETS["best_vs_original_60"],
+        "best_batch_at_least_100x_original_60":
+            (c60.get("best_vs_original_loop") or 0) >= TARGETS["best_vs_original_60"],
         "batch1_at_least_5x_original_60": (c60.get("batch1_vs_original_loop") or 0) >= TARGETS["batch1_vs_original_60"],
         "cogentco_400_at_least_1e7": None if cog_best is None else cog_best >= TARGETS["cogentco_400_at_least"],
         "memory_flat": memory["compiled"]["peak_rss_mb_after_2000_steps"]
@@ -185,7 +186,8 @@ def main() -> int:
         lines.append(f"| {r['packets']} | {r['engine']} | {r['batch']} | {r['packet_steps_per_s']:.3g} | "
                      f"{r['vs_original_loop']:.1f} | {r['vs_reference_loop']:.1f} | {r['peak_traced_mb']} |")
     if cogentco:
-        lines += ["", "Cogentco (197 routers), 400 packets:", "", "| engine | batch | packet-steps/s |", "|---|---|---|"]
+        lines += ["", "Cogentco (197 routers), 400 packets:", "", "| engine | batch | packet-steps/s |",
+                  "|---|---|---|"]
         lines += [f"| {r['engine']} | {r['batch']} | {r['packet_steps_per_s']:.3g} |" for r in cogentco]
     lines += ["", f"Compiled engine, first calls in a fresh process: {json.dumps(costs)}", "",
               f"Memory (peak RSS, batch 256, 60 packets): {json.dumps(memory)}", "",

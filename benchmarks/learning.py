@@ -59,7 +59,8 @@ def main() -> int:
 
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)
-    summaries = {a: json.loads((runs / a / "summary.json").read_text()) for a in algos if (runs / a / "summary.json").is_file()}
+    summaries = {a: json.loads((runs / a / "summary.json").read_text())
+                 for a in algos if (runs / a / "summary.json").is_file()}
     draw_learning_curves({a: runs / a for a in summaries}, results / "learning_curves.png")
     out = {
         "command": "python benchmarks/learning.py " + " ".join(sys.argv[1:]),

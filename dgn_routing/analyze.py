@@ -140,8 +140,8 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
                              key=lambda x: x["first_tick"])
     lat = np.array([r.latency_ms for r in reports if r.decisions and not r.fallback and r.latency_ms > 0])
     first = record["ticks"][0] or 1
-    recorded_ticks = last_tick - first + 1 - sum(g["ticks"][1] - g["ticks"][0] + 1 for g in record["gaps"] if g["ticks"]) \
-        if last_tick else 0
+    gap_ticks = sum(g["ticks"][1] - g["ticks"][0] + 1 for g in record["gaps"] if g["ticks"])
+    recorded_ticks = last_tick - first + 1 - gap_ticks if last_tick else 0
     unknown_ended = sum(1 for e in ended if int(e.pid) not in injected)
     timeline = _timeline(ended, msgs.get("/dgn/faults", []), last_tick)
     link_load: dict[int, list[float]] = defaultdict(list)
@@ -242,8 +242,8 @@ def write_analysis(result: dict, out_stem: Path, title: str = "Recorded run") ->
     fig.savefig(png, dpi=100)
     plt.close(fig)
     lines = [f"# {title}", "", "| quantity | value |", "|---|---|"]
-    for key in ("ticks", "injected", "delivered", "in_flight", "lost", "ended_unrecorded", "unaccounted", "mean_delay", "throughput",
-                "blocked", "fallback_decisions", "decision_latency_ms"):
+    for key in ("ticks", "injected", "delivered", "in_flight", "lost", "ended_unrecorded", "unaccounted", "mean_delay",
+                "throughput", "blocked", "fallback_decisions", "decision_latency_ms"):
         v = t[key]
         lines.append(f"| {key} | {v:.3f} |" if isinstance(v, float) else f"| {key} | {v} |")
     rec = t["record"]

@@ -90,8 +90,10 @@ def write_analysis_animation(marker_arrays: list, out: Path, fps: int = 5) -> tu
         if prev is not None:
             if state[0] != prev[0]:
                 said.append(f"swap: {state[0]}")
-            said += [f"link {k} down" for k in sorted(state[1] - prev[1])] + [f"link {k} up" for k in sorted(prev[1] - state[1])]
-            said += [f"router {k} down" for k in sorted(state[2] - prev[2])] + [f"router {k} up" for k in sorted(prev[2] - state[2])]
+            said += [f"link {k} down" for k in sorted(state[1] - prev[1])]
+            said += [f"link {k} up" for k in sorted(prev[1] - state[1])]
+            said += [f"router {k} down" for k in sorted(state[2] - prev[2])]
+            said += [f"router {k} up" for k in sorted(prev[2] - state[2])]
         notes.append(", ".join(said))
         prev = state
     fig, ax = plt.subplots(figsize=(5, 4.5), dpi=64)

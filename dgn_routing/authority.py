@@ -181,7 +181,8 @@ class ReplayGuard:
     def check(self, nonce: bytes, issued_ns: int, now_ns: int | None = None) -> str:
         now_ns = time.time_ns() if now_ns is None else now_ns
         if abs(now_ns - issued_ns) > self.window_ns:
-            return f"issued {(now_ns - issued_ns) / 1e9:+.1f} s from now, outside the {self.window_ns / 1e9:.0f} s window"
+            return (f"issued {(now_ns - issued_ns) / 1e9:+.1f} s from now, "
+                    f"outside the {self.window_ns / 1e9:.0f} s window")
         if len(nonce) < 16:
             return "its nonce is shorter than 16 bytes"
         nonce = bytes(nonce)

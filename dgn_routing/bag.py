@@ -240,7 +240,8 @@ def write_metadata(bag: Path, store=None) -> Path:
             schema = summary.schemas.get(ch.schema_id)
             t = topics.setdefault(ch.topic, {
                 "topic_metadata": {
-                    "name": ch.topic, "type": schema.name if schema else "", "serialization_format": ch.message_encoding,
+                    "name": ch.topic, "type": schema.name if schema else "",
+                    "serialization_format": ch.message_encoding,
                     "offered_qos_profiles": ch.metadata.get("offered_qos_profiles", ""),
                     "type_description_hash": _rihs01(store, schema.name) if schema else "",
                 }, "message_count": 0})

@@ -78,7 +78,8 @@ def bench_sim(
     return result
 
 
-def bench_reference(topology: Topology, scenario: Scenario, steps: int, seed: int = 0, min_seconds: float = 0.5) -> dict:
+def bench_reference(topology: Topology, scenario: Scenario, steps: int, seed: int = 0,
+                    min_seconds: float = 0.5) -> dict:
     """The same full step as a plain per-packet Python loop (the original's structure)."""
     sim = ReferenceLoopSim(topology, scenario, seed=seed)
     spec = ObsSpec.for_topology(topology, neighbours=scenario.neighbours)

@@ -181,7 +181,8 @@ def checkpoint_from_bytes(data: bytes, sidecar: dict[str, Any], what: str = "wei
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{what}: bad model or obs_spec entry ({exc})") from None
     if spec.version != OBS_VERSION:
-        raise CheckpointError(f"{what}: observation spec version {spec.version}, this code builds version {OBS_VERSION}")
+        raise CheckpointError(f"{what}: observation spec version {spec.version}, "
+                              f"this code builds version {OBS_VERSION}")
     if config.n_features != spec.n_features or config.n_actions != spec.n_actions:
         raise CheckpointError(f"{what}: model input/output sizes do not match its observation spec")
     model = RoutingQNet(config)

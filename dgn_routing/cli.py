@@ -370,7 +370,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                    command="dgn-routing " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else None)
     summary = {
         "checkpoint": str(result.final_checkpoint),
-        "baseline_shortest_bl": {"mean_delay": result.baseline["mean_delay"], "throughput": result.baseline["throughput"]},
+        "baseline_shortest_bl": {k: result.baseline[k] for k in ("mean_delay", "throughput")},
         "final": result.history[-1] if result.history else None,
         "matched_baseline_at": result.matched_at,
     }
@@ -473,8 +473,8 @@ def cmd_reindex(args: argparse.Namespace) -> int:
 
     files = reindex(Path(args.bag))
     for f in files:
-        state = "complete" if f.complete else f"rebuilt from its complete chunks: {f.problem}; the original is kept as " \
-            f"{Path(f.path).name}.broken"
+        state = "complete" if f.complete else (f"rebuilt from its complete chunks: {f.problem}; "
+                                               f"the original is kept as {Path(f.path).name}.broken")
         print(f"{f.path}: {f.messages} messages, {state}")
     print(f"wrote {Path(args.bag) / 'metadata.yaml'}")
     return 0

@@ -55,6 +55,7 @@ def load_params(path: str | Path, known: Iterable[str], node: str | None = None)
     unknown = sorted(set(params) - known)
     if unknown:
         raise ConfigError(
-            f"{path.name}: config key(s) {', '.join(map(repr, unknown))} do not exist; known keys: {', '.join(sorted(known))}"
+            f"{path.name}: config key(s) {', '.join(map(repr, unknown))} do not exist; "
+            f"known keys: {', '.join(sorted(known))}"
         )
     return dict(params)

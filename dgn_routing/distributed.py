@@ -467,7 +467,8 @@ class RouterCore:
                 if slot not in delivered_slots and t - p.born >= sc.ttl:
                     dropped.append(p)
                     ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, "ttl", self.router))
-        lost_on_links = [(p.slot, p.link, t + p.remaining, p.size) for p in self._delivered + dropped if p.remaining > 0]
+        lost_on_links = [(p.slot, p.link, t + p.remaining, p.size)
+                         for p in self._delivered + dropped if p.remaining > 0]
         for ghost in lost_on_links + self._fault_ghosts:  # its load stays on the link until the transit would end
             link = ghost[1]
             if min(self.router, self.far[link]) == self.router:  # arbiter: the lower-id end

@@ -132,10 +132,12 @@ def write_report(rows: list[dict], out: str | Path, title: str = "Evaluation") -
     pols = list(dict.fromkeys(r["policy"] for r in rows))
     fig, axes = plt.subplots(1, 2, figsize=(max(8, 2.2 * len(scen) + 4), 4.5))
     width = 0.8 / len(pols)
-    for ax, key, label in ((axes[0], "mean_delay", "mean delay (steps)"), (axes[1], "throughput", "throughput (packets/step)")):
+    for ax, key, label in ((axes[0], "mean_delay", "mean delay (steps)"),
+                           (axes[1], "throughput", "throughput (packets/step)")):
         for j, p in enumerate(pols):
             vals = [next((r[key] for r in rows if r["scenario"] == s and r["policy"] == p), np.nan) for s in scen]
-            errs = [next((r[key + "_ci95"] for r in rows if r["scenario"] == s and r["policy"] == p), np.nan) for s in scen]
+            errs = [next((r[key + "_ci95"] for r in rows if r["scenario"] == s and r["policy"] == p), np.nan)
+                    for s in scen]
             ax.bar(np.arange(len(scen)) + j * width, vals, width, yerr=errs, label=p, capsize=2)
         ax.set_xticks(np.arange(len(scen)) + width * (len(pols) - 1) / 2)
         ax.set_xticklabels(scen, rotation=20, fontsize=8)

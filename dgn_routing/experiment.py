@@ -60,7 +60,8 @@ def _ci(values: list[float]) -> tuple[float, float]:
 
 def _history(folder: Path) -> list[dict]:
     with (folder / "log.csv").open() as f:
-        return [{k: float(v) if v not in ("", "nan") else float("nan") for k, v in row.items()} for row in csv.DictReader(f)]
+        return [{k: float(v) if v not in ("", "nan") else float("nan") for k, v in row.items()}
+                for row in csv.DictReader(f)]
 
 
 def run_evolution_experiment(variants: list[str], seeds: int, population: int, steps: int, packets: int,
@@ -133,7 +134,8 @@ def _report(variants, seeds, population, steps, packets, runs: Path, results: Pa
     (results / "evolution.md").write_text(md)
     (results / "evolution.json").write_text(json.dumps(
         {"command": f"dgn-routing experiment evolution --seeds {seeds} --population {population} --steps {steps} "
-                    f"--packets {packets}", "baseline_shortest_bl": {k: baseline[k] for k in ("mean_delay", "throughput")},
+                    f"--packets {packets}",
+         "baseline_shortest_bl": {k: baseline[k] for k in ("mean_delay", "throughput")},
          "variants": {v: {"summary": data[v]["summary"],
                           "runs": [{k: r[k] for k in ("seed", "matched_at", "wall_s", "peak_rss_mb")} | {
                               "history": r["history"]} for r in data[v]["runs"]]} for v in variants}},
@@ -182,7 +184,8 @@ def _markdown(rows, data, variants, seeds, population, steps, packets, baseline)
             f"{_fmt(r['beat_wall_s'], 0)} | {_fmt(r['final_delay'])} | {_fmt(r['final_throughput'], 3)} | "
             f"{int(r['env_steps'])} | {_fmt(r['wall_s'], 0)} | {r['peak_rss_mb']:.0f} |")
     lines += ["", "Plots: `evolution_curves.png` (delay and throughput against environment steps summed over members, "
-              "and against wall time), `evolution_td_loss.png` (secondary).", "", "## Verdict", "", _verdict(data, variants)]
+              "and against wall time), `evolution_td_loss.png` (secondary).", "", "## Verdict", "",
+              _verdict(data, variants)]
     return "\n".join(lines) + "\n"
 
 
@@ -209,9 +212,10 @@ def _verdict(data, variants) -> str:
         claim = "cannot be judged on speed to the baseline (neither beat it on every seed)"
     else:
         claim = "**holds**" if s_shared < s_single else "**does not hold**"
-    m = data["evo-shared"]["runs"][0]
-    population = round(m["history"][-1]["env_steps"] / max(1.0, m["history"][-1]["step"])
-                       / (data["dgn"]["runs"][0]["history"][-1]["env_steps"] / max(1.0, data["dgn"]["runs"][0]["history"][-1]["step"])))
+    def steps_per_update(run: dict) -> float:
+        return run["history"][-1]["env_steps"] / max(1.0, run["history"][-1]["step"])
+
+    population = round(steps_per_update(data["evo-shared"]["runs"][0]) / steps_per_update(data["dgn"]["runs"][0]))
     return (
         f"The seed's claim, that a population sharing one replay buffer learns faster than the single-model baseline, "
         f"{claim} here, counting environment steps summed over all members and taking \"learned\" to mean "

@@ -274,13 +274,18 @@ class Observer:
         load_ext = np.concatenate([sim.load, np.zeros((b, 1))], axis=1)
         # load leaving each link in the coming step: packets one step from the end, and ghosts
         ending = np.flatnonzero(sim.remaining == 1)
-        releasing = np.bincount((ending // p) * (n_links + 1) + np.take(sim.link, ending), weights=np.take(sim.size, ending),
+        releasing = np.bincount((ending // p) * (n_links + 1) + np.take(sim.link, ending),
+                                weights=np.take(sim.size, ending),
                                 minlength=b * (n_links + 1)).astype(np.float64, copy=False).reshape(b, n_links + 1)
         releasing[:, :n_links] += sim.ghost_release(sim.t + 1)
         flat_node = (np.arange(b)[:, None] * r + node).reshape(-1)
         # per router first (B, R, Dt), then one row per packet
-        slot_load = np.take(np.take(load_ext, self._link_of, axis=1).reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
-        slot_rel = np.take(np.take(releasing, self._link_of, axis=1).reshape(b * r, -1), flat_node, axis=0).reshape(b, p, -1)
+        def per_packet(per_link: np.ndarray) -> np.ndarray:
+            return np.take(np.take(per_link, self._link_of, axis=1).reshape(b * r, -1), flat_node,
+                           axis=0).reshape(b, p, -1)
+
+        slot_load = per_packet(load_ext)
+        slot_rel = per_packet(releasing)
         dt = slot_load.shape[2]
         end = OWN_FEATURES + SLOT_FEATURES * dt
         feats[:, :, OWN_FEATURES + 1 : end : SLOT_FEATURES] = slot_load * (1.0 / self.capacity)
@@ -346,7 +351,8 @@ def compatible(spec: ObsSpec, model_spec: ObsSpec) -> str | None:
     return None
 
 
-def embed(features: np.ndarray, action_mask: np.ndarray, spec: ObsSpec, model_spec: ObsSpec) -> tuple[np.ndarray, np.ndarray]:
+def embed(features: np.ndarray, action_mask: np.ndarray, spec: ObsSpec,
+          model_spec: ObsSpec) -> tuple[np.ndarray, np.ndarray]:
     """Features and action masks of ``spec`` laid out for ``model_spec`` (see :func:`compatible`)."""
     d, big = spec.max_degree, model_spec.max_degree
     if d == big:

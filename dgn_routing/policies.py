@@ -2,7 +2,8 @@
 
 A policy maps an :class:`~dgn_routing.observation.Observation` of a batch to actions of
 shape (B, P). A policy that learns while it routes (Q-routing) may also define
-``before_step(sim)`` and ``after_step(sim, result)``; the rollout calls them. Learned policies (``dgn:<name>``) register through :func:`register` so the
+``before_step(sim)`` and ``after_step(sim, result)``; the rollout calls them. Learned
+policies (``dgn:<name>``) register through :func:`register` so the
 CLI, evaluation and the ROS nodes resolve every policy by the same name.
 """
 

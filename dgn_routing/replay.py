@@ -61,7 +61,8 @@ class StepReplay:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.features, self.neighbours, self.actions, self.rewards, self.done, self.next_index))
+        arrays = (self.features, self.neighbours, self.actions, self.rewards, self.done, self.next_index)
+        return sum(a.nbytes for a in arrays)
 
     def add(self, features, neighbours, neighbour_mask, actions, rewards, done) -> np.ndarray:
         """Store B records (arrays with a leading batch axis); returns their indices."""

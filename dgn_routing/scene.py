@@ -72,7 +72,8 @@ class Scene:
 
     def same_picture(self, other: Scene, tol: float = 1e-9) -> bool:
         """The same routers, links (load, state) and packets (where, how old)."""
-        return (np.array_equal(self.packet_slot, other.packet_slot) and np.array_equal(self.router_down, other.router_down)
+        return (np.array_equal(self.packet_slot, other.packet_slot)
+                and np.array_equal(self.router_down, other.router_down)
                 and np.array_equal(self.link_down, other.link_down)
                 and np.allclose(self.link_load, other.link_load, atol=1e-6)
                 and np.allclose(self.packet_xy, other.packet_xy, atol=tol)

@@ -128,7 +128,8 @@ def check_faults(topology: Topology, faults) -> dict[int, tuple[frozenset, froze
         try:
             links, routers = faults[t]
         except (TypeError, ValueError):
-            raise ValueError(f"fault schedule: step {t}: expected (down links, down routers), got {faults[t]!r}") from None
+            raise ValueError(f"fault schedule: step {t}: expected (down links, down routers), "
+                             f"got {faults[t]!r}") from None
         links, routers = frozenset(int(x) for x in links), frozenset(int(x) for x in routers)
         for lk in links:
             if not 0 <= lk < topology.n_links:

@@ -116,7 +116,8 @@ def test_topology_command_reports_rules(zoo):
 
 def test_evaluate_writes_table_json_and_plot(tmp_path):
     out = tmp_path / "eval"
-    proc = run_cli("evaluate", "--policies", "random,shortest-bl", "--scenarios", "dgn20@10,regular:n=12,degree=3,seed=1@8",
+    proc = run_cli("evaluate", "--policies", "random,shortest-bl",
+                   "--scenarios", "dgn20@10,regular:n=12,degree=3,seed=1@8",
                    "--seeds", "3", "--steps", "200", "--warmup", "50", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     md = (tmp_path / "eval.md").read_text()
@@ -145,7 +146,8 @@ def test_simulate_with_faults_loses_packets_to_them_and_keeps_delivering():
     assert proc.returncode == 0, proc.stderr
     faulty = json.loads(proc.stdout)
     assert plain["lost_to_faults"] == 0 < faulty["lost_to_faults"]
-    assert faulty["injected"] == faulty["delivered"] + faulty["dropped"] + faulty["lost_to_faults"] + faulty["in_flight"]
+    assert faulty["injected"] == (faulty["delivered"] + faulty["dropped"] + faulty["lost_to_faults"]
+                                  + faulty["in_flight"])
     assert 0.5 * plain["throughput"] < faulty["throughput"]  # the steps after the first fault still deliver
     for bad, words in (("300:link_down:1-4", "routers 1 and 4 share no link"),
                        ("3:router_down:44", "router 44 is not in dgn20"), ("x:router_down:1", "expected STEP")):

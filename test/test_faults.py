@@ -67,7 +67,8 @@ def test_link_cut_and_router_down_every_packet_accounted_and_routed_around(polic
         pol = make_policy(policy, topo)
         spec = pol.spec
         decide = lambda r, table: pol.act(table.observation(r, topo), None)[0, : table.n_own]  # noqa: E731
-    res = run_lockstep(topo, scenario.with_(neighbours=3), decide, 300, seed=4, spec=spec, faults=faults, on_tick=on_tick)
+    res = run_lockstep(topo, scenario.with_(neighbours=3), decide, 300, seed=4, spec=spec, faults=faults,
+                       on_tick=on_tick)
     reasons = Counter(e.reason for e in res.ended)
     assert res.injected == len(res.ended) + seen["held"]  # every packet: ended (with a reason) or held
     assert seen["held"] == scenario.packets

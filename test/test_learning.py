@@ -29,7 +29,8 @@ def batch_obs(topo_spec="waxman:n=30,alpha=0.4,beta=0.4,seed=0", packets=25, bat
 def test_models_mask_actions_and_handle_variable_degree(kind):
     spec, inputs, o = batch_obs()
     torch.manual_seed(0)
-    model = RoutingQNet(ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=32, heads=4))
+    model = RoutingQNet(ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=32,
+                                    heads=4))
     q, attn = model(*inputs)
     assert q.shape == (3, 25, spec.n_actions)
     assert (q[~inputs[3]] == MASKED_Q).all()
@@ -82,7 +83,8 @@ def test_neighbours_change_dgn_output_but_not_dqn():
     spec, (f, nb, mask, am), _ = batch_obs(packets=20, batch=1)
     for kind, should_change in (("dgn", True), ("dqn", False)):
         torch.manual_seed(0)
-        m = RoutingQNet(ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=32, heads=4))
+        m = RoutingQNet(ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=32,
+                                    heads=4))
         q1, _ = m(f, nb, mask, am)
         f2 = f.clone()
         i = int(nb[0, 0][mask[0, 0]][0])  # packet 0's first neighbour

@@ -110,7 +110,8 @@ def test_lockstep_network_delivers_exactly_what_the_simulator_delivers(tmp_path,
         assert {r.policy_name for r in reports if r.decisions} == {"dgn:dgn20"}
 
 
-@pytest.mark.parametrize("per_process,colocated", [(10, False), (20, True)])  # policy node apart / in the routers' process
+# the policy node apart from the routers / in the routers' process
+@pytest.mark.parametrize("per_process,colocated", [(10, False), (20, True)])
 def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_process, colocated):
     from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
@@ -231,7 +232,8 @@ def test_bad_launch_input_fails_before_anything_starts(tmp_path):
     assert proc.returncode == 2 and "no_such_model" in proc.stderr
     ok = tmp_path / "ok.yaml"
     ok.write_text("dgn_routing:\n  ros__parameters:\n    policy: shortest-bl\n")
-    proc = subprocess.run([sys.executable, "-m", "dgn_routing.ros.router_node", "--config", str(ok), "--routers", "3,99"],
+    proc = subprocess.run([sys.executable, "-m", "dgn_routing.ros.router_node", "--config", str(ok),
+                           "--routers", "3,99"],
                           capture_output=True, text=True, timeout=60, env=dict(os.environ, PYTHONPATH=str(REPO)))
     assert proc.returncode == 2 and "99" in proc.stderr and "not in dgn20" in proc.stderr
 
@@ -546,7 +548,8 @@ def _fuzz(run, seed, count, done):
                     "tick": serialize_message(Tick(schema_version=9, tick=10**6)),
                     "reports": serialize_message(TickReports(schema_version=SCHEMA, reports=[
                         TickReport(schema_version=SCHEMA, router=999, tick=10**6)])),
-                    "response": serialize_message(InferenceResponse(schema_version=SCHEMA, request_id=2**60, router=999)),
+                    "response": serialize_message(InferenceResponse(schema_version=SCHEMA, request_id=2**60,
+                                                                    router=999)),
                     "request": serialize_message(InferenceRequest(schema_version=SCHEMA, obs_version=1, routers=[2],
                                                                   rows=[3], own=[9], n_features=24, n_neighbours=3,
                                                                   n_actions=4, features=[float("inf")] * 5))}[topic]
@@ -671,7 +674,8 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
     assert any(len(set(topo.components(links, ()))) == 2 for links, _ in fault_at.values())  # in two halves
     got, reports = recorded_ended(tmp_path / "bag")
     cut_at, back_at = (int(f.tick) for f in msgs["/dgn/faults"] if f.link == busiest)
-    arbiter_loads = {int(r.tick): float(load) for r in reports for link, load in zip(r.links, r.loads) if link == busiest}
+    arbiter_loads = {int(r.tick): float(load) for r in reports for link, load in zip(r.links, r.loads)
+                     if link == busiest}
     assert all(arbiter_loads[t] == 0.0 for t in range(cut_at, back_at))  # nothing crossed it while cut
     assert any(arbiter_loads[t] > 0 for t in range(back_at, TICKS + 1))  # and it carries traffic again
     ref = run_lockstep(topo, Scenario(packets=40), lambda r, t: None, TICKS, seed=5, faults=fault_at)
@@ -701,7 +705,8 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
         events["swap"] = run_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60)
         if not wait_for_tick(run, 150):
             return
-        events["killed_at"] = int(next(line for line in reversed(run.lines) if line.startswith("tick "))[5:].split(":")[0])
+        last_status = next(line for line in reversed(run.lines) if line.startswith("tick "))
+        events["killed_at"] = int(last_status[5:].split(":")[0])
         os.killpg(run.procs["policy_0"].pid, signal.SIGKILL)
 
     run = launch(params, duration=280, workdir=tmp_path / "logs", quiet=False, on_started=swap_then_kill)
@@ -723,7 +728,8 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
     log = (tmp_path / "logs" / "policy_0.log").read_text()
     assert "restored dgn:general v2" in log
     # DDS still lists a SIGKILLed node until its lease ends, so the deadline is what catches it
-    assert "no policy answer within 2000 ms" in "".join(p.read_text() for p in (tmp_path / "logs").glob("routers_*.log"))
+    logs = "".join(p.read_text() for p in (tmp_path / "logs").glob("routers_*.log"))
+    assert "no policy answer within 2000 ms" in logs
 
 
 def test_trainer_killed_respawned_resumes_from_its_last_checkpoint(tmp_path):

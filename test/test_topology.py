@@ -135,7 +135,8 @@ def test_graphml_rules_parallel_selfloop_missing_coords(tmp_path):
     t = load_graphml(f)
     assert t.n_routers == 4 and t.n_links == 4  # one parallel merged, the self-loop dropped
     notes = " ".join(t.notes)
-    assert "merged 1 parallel" in notes and "dropped 1 self-loop" in notes and "1 router(s) without coordinates" in notes
+    assert "merged 1 parallel" in notes and "dropped 1 self-loop" in notes
+    assert "1 router(s) without coordinates" in notes
     pairs = [tuple(sorted(e)) for e in t.edges]
     assert pairs == [(0, 1), (1, 2), (2, 3), (0, 3)]
     # links touching router 3 have the stated default length

@@ -63,7 +63,8 @@ class ModelConfig:
         return asdict(self)
 
 
-def gather_neighbourhood(h: torch.Tensor, neighbours: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def gather_neighbourhood(h: torch.Tensor, neighbours: torch.Tensor,
+                         mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Rows of ``h`` (N, P, D) for each packet's neighbourhood, itself first:
     (N, P, 1 + K, D) and the matching mask (N, P, 1 + K)."""
     n, p, d = h.shape
@@ -164,7 +165,8 @@ class RoutingQNet(nn.Module):
             nn.Linear(c.n_features, c.hidden), nn.ReLU(), nn.Linear(c.hidden, c.hidden), nn.ReLU()
         )
         if c.kind in ("dgn", "dgn-m"):
-            layers = [AttentionRelation(c.hidden, c.heads, mean_kernel=c.kind == "dgn-m") for _ in range(c.relation_layers)]
+            layers = [AttentionRelation(c.hidden, c.heads, mean_kernel=c.kind == "dgn-m")
+                      for _ in range(c.relation_layers)]
         elif c.kind == "commnet":
             layers = [CommRelation(c.hidden) for _ in range(c.relation_layers)]
         else:

@@ -112,7 +112,8 @@ class NumpyQNet:
         return q
 
     @staticmethod
-    def _relation(layer, h: np.ndarray, neighbours: np.ndarray, neighbour_mask: np.ndarray, at: np.ndarray) -> np.ndarray:
+    def _relation(layer, h: np.ndarray, neighbours: np.ndarray, neighbour_mask: np.ndarray,
+                  at: np.ndarray) -> np.ndarray:
         idx = np.concatenate([at[:, None], neighbours[at]], axis=1)  # (n, 1+K): itself first
         full = np.concatenate([np.ones((len(at), 1), bool), neighbour_mask[at]], axis=1)
         if layer[0] == "comm":

@@ -24,7 +24,8 @@ from rclpy.node import Node
 
 from ..authority import ReplayGuard, request_payload
 from ..distributed import Ended, TrafficSource
-from .common import ALIVE, LIVELINESS_LEASE_S, SILENCE_S, RELIABLE, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe, alive_topic
+from .common import (ALIVE, LIVELINESS_LEASE_S, RELIABLE, SILENCE_S, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS,
+                     TOPIC_TICK, BadMessageLog, alive_topic, init_ros, spin, subscribe)
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, report_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
@@ -57,7 +58,8 @@ class ClockNode(Node):
         self.free_slots = set(range(params.packets)) if self.poisson else set()
         self.refill: list[tuple[int, int]] = []  # free-running: (slot, tick) ended in a batch of reports
         self.holding_of: dict[int, set[int]] = {}  # free-running: each router's packets at its last report
-        self.injected_since: dict[int, dict[int, int]] = {}  # free-running: slot -> pid sent to each router, not yet seen
+        # free-running: slot -> pid sent to each router, not yet seen in its report
+        self.injected_since: dict[int, dict[int, int]] = {}
         self.refused = 0
         self.fault_pub = self.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
         self.down_links: set[int] = set()
@@ -74,8 +76,8 @@ class ClockNode(Node):
         self.suspects: set[int] = set()  # lease missed while still reporting
         self.create_timer(0.25, self._check_suspects)
         for r in range(self.n):
-            self.create_subscription(Empty, alive_topic(r), lambda m: None, ALIVE, event_callbacks=SubscriptionEventCallbacks(
-                liveliness=lambda e, r=r: self._on_liveliness(r, e)))
+            events = SubscriptionEventCallbacks(liveliness=lambda e, r=r: self._on_liveliness(r, e))
+            self.create_subscription(Empty, alive_topic(r), lambda m: None, ALIVE, event_callbacks=events)
         self.live: dict[int, object] = {}  # slot -> Packet msg of every packet in the network
         self.died_in_tick: set[int] = set()
         self.pending_up: set[int] = set()
@@ -165,7 +167,8 @@ class ClockNode(Node):
             self.alive_seen.add(router)
             self.suspects.discard(router)
             return
-        if event.alive_count > 0 and time.monotonic() - self.announced.get(router, -1e9) < LIVELINESS_LEASE_S + SILENCE_S:
+        since_announced = time.monotonic() - self.announced.get(router, -1e9)
+        if event.alive_count > 0 and since_announced < LIVELINESS_LEASE_S + SILENCE_S:
             return  # the old process's lease lapsing after the new one announced itself (counted gone then)
         if router in self.alive_seen and router not in self.down_routers and self.tick > 0 and not self.finished:
             quiet = time.monotonic() - self.heard.get(router, 0.0)
@@ -382,7 +385,8 @@ class ClockNode(Node):
             self.refused += refused
             self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=t, kind="overload", router=-1,
                                               link=-1, count=refused,
-                                              reason=f"{refused} arrivals refused: all {self.params.packets} slots in use"))
+                                              reason=f"{refused} arrivals refused: "
+                                                     f"all {self.params.packets} slots in use"))
         return packets
 
     def _free_poisson(self) -> None:

@@ -14,8 +14,9 @@ from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
-           "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE", "LATCHED", "spin", "BadMessageLog",
-           "init_ros", "ANSWERS", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S", "SILENCE_S", "take_waiting"]
+           "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
+           "LATCHED", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S",
+           "SILENCE_S", "take_waiting"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
@@ -57,7 +58,8 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Relia
 LIVELINESS_LEASE_S = 2.0  # 1 s missed leases on a starved 2-core machine (a live router taken for dead)
 SILENCE_S = 1.0  # ... and gone only when nothing came from it for this long either (clock_node._on_liveliness)
 ALIVE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                   liveliness=LivelinessPolicy.AUTOMATIC, liveliness_lease_duration=Duration(seconds=LIVELINESS_LEASE_S))
+                   liveliness=LivelinessPolicy.AUTOMATIC,
+                   liveliness_lease_duration=Duration(seconds=LIVELINESS_LEASE_S))
 
 
 def alive_topic(router: int) -> str:

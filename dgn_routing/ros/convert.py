@@ -62,7 +62,8 @@ def packet_state(m: Packet, n_routers: int, n_links: int, packets: int) -> Packe
 def exchange_msg(phase: int, tick: int, sender: int, payload: dict) -> RouterExchange:
     msg = RouterExchange(schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, tick=tick, phase=phase, sender=sender)
     if phase == RouterExchange.PHASE_LINKS:
-        msg.packets = [Packet(slot=s, target=t, size=float(z), remaining=r, link=lk) for s, t, z, r, lk in payload["packets"]]
+        msg.packets = [Packet(slot=s, target=t, size=float(z), remaining=r, link=lk)
+                       for s, t, z, r, lk in payload["packets"]]
         msg.links = [LinkState(link=lk, load=float(ld), ghost_release=float(g)) for lk, ld, g in payload["links"]]
     elif phase in (RouterExchange.PHASE_OBS, RouterExchange.PHASE_RELAY):
         msg.rows = [ObservationRow(slot=s, features=np.asarray(f, np.float32), neighbours=np.asarray(nb, np.int32))
@@ -126,9 +127,12 @@ def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets:
         return {"grants": [(link_ok(g.link), slot_ok(g.slot), bool(g.ok)) for g in msg.grants]}
     if ph == RouterExchange.PHASE_FORWARD:
         if len(msg.packet_to) != len(msg.packets):
-            raise BadMessage(f"exchange from router {msg.sender}: {len(msg.packets)} packets, {len(msg.packet_to)} receivers")
-        return {"packets": [(int(to), packet_state(p, n_routers, n_links, packets)) for p, to in zip(msg.packets, msg.packet_to)],
-                "ghosts": [(slot_ok(g.slot), link_ok(g.link), int(g.release_tick), size_ok(g.size)) for g in msg.ghosts]}
+            raise BadMessage(f"exchange from router {msg.sender}: {len(msg.packets)} packets, "
+                             f"{len(msg.packet_to)} receivers")
+        return {"packets": [(int(to), packet_state(p, n_routers, n_links, packets))
+                            for p, to in zip(msg.packets, msg.packet_to)],
+                "ghosts": [(slot_ok(g.slot), link_ok(g.link), int(g.release_tick), size_ok(g.size))
+                           for g in msg.ghosts]}
     raise BadMessage(f"exchange from router {msg.sender}: unknown phase {ph}")
 
 
@@ -183,7 +187,8 @@ def request_rows(msg: InferenceRequest, n_features: int, k: int, n_actions: int,
     (BadMessage naming the problem)."""
     check_version(msg, f"inference request {msg.request_id}")
     if msg.obs_version != OBS_VERSION:
-        raise BadMessage(f"request {msg.request_id}: observation spec version {msg.obs_version}, policy has {OBS_VERSION}")
+        raise BadMessage(f"request {msg.request_id}: observation spec version {msg.obs_version}, "
+                         f"policy has {OBS_VERSION}")
     if (msg.n_features, msg.n_neighbours, msg.n_actions) != (n_features, k, n_actions):
         raise BadMessage(f"request {msg.request_id}: shape (F={msg.n_features}, K={msg.n_neighbours}, "
                          f"A={msg.n_actions}) does not match the policy's ({n_features}, {k}, {n_actions})")

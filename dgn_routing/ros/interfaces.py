@@ -64,7 +64,8 @@ def build_interfaces(prefix: str | None = None, force: bool = False, quiet: bool
         for cmd in (cfg, ["make", f"-j{os.cpu_count() or 2}"], ["make", "install"]):
             proc = subprocess.run(cmd, cwd=build, env=env, stdout=out, stderr=subprocess.PIPE, text=True)
             if proc.returncode != 0:
-                raise RuntimeError(f"{' '.join(cmd[:2])} failed while building {SCHEMA_PACKAGE}:\n{proc.stderr[-3000:]}")
+                raise RuntimeError(f"{' '.join(cmd[:2])} failed while building {SCHEMA_PACKAGE}:\n"
+                                   f"{proc.stderr[-3000:]}")
     stamp.parent.mkdir(parents=True, exist_ok=True)
     stamp.write_text(digest + "\n")
     return stamp

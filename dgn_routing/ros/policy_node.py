@@ -46,9 +46,8 @@ from ..authority import Signer, Trust, weights_payload
 from ..checkpoint import CheckpointError, atomic_write_files, checkpoint_from_bytes, checkpoint_paths
 from ..learned import QNetPolicy, load_policy, resolve_checkpoint
 from ..observation import ObsSpec, compatible, embed
-from .common import (ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_FAULTS, TOPIC_REQUEST, TOPIC_WEIGHTS, BadMessageLog,
-                     init_ros,
-                     response_topic, spin, subscribe, take_waiting)
+from .common import (ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_FAULTS, TOPIC_REQUEST, TOPIC_WEIGHTS,
+                     BadMessageLog, init_ros, response_topic, spin, subscribe, take_waiting)
 from .convert import SCHEMA_VERSION, BadMessage, RequestRows, request_rows
 from .params import config_from_args, guarded, load_network_params
 
@@ -76,8 +75,8 @@ def sign_weights(msg: WeightsBroadcast, signer: Signer) -> WeightsBroadcast:
 
 def weights_authority(msg: WeightsBroadcast, trust: Trust, rights: tuple[str, ...], network: str) -> str:
     """'' if a key trusted for ``rights`` signed this broadcast, for this network; else why not."""
-    why = trust.check(rights, msg.signer, bytes(msg.signature),
-                      weights_payload(msg.network, msg.name, int(msg.version), bytes(msg.safetensors), msg.sidecar_json))
+    payload = weights_payload(msg.network, msg.name, int(msg.version), bytes(msg.safetensors), msg.sidecar_json)
+    why = trust.check(rights, msg.signer, bytes(msg.signature), payload)
     if not why and msg.network != network:
         why = f"signed for network {msg.network!r}, this is {network!r}"
     return why
@@ -239,9 +238,10 @@ class PolicyNode(Node):
         if not 0 <= router < len(self.pubs):  # no such router: nobody to answer (counted as bad already)
             return
         self.answered += 1
-        self.pubs[router].publish(InferenceResponse(schema_version=SCHEMA_VERSION, request_id=msg.request_id, router=msg.router,
-                                           tick=msg.tick, actions=actions, policy_name=self.policy_name,
-                                           policy_version=self.version, policy_sha256=self.sha, error=error))
+        self.pubs[router].publish(InferenceResponse(schema_version=SCHEMA_VERSION, request_id=msg.request_id,
+                                                    router=msg.router, tick=msg.tick, actions=actions,
+                                                    policy_name=self.policy_name, policy_version=self.version,
+                                                    policy_sha256=self.sha, error=error))
 
     # ------------------------------------------------------------------ swaps
 
@@ -310,7 +310,8 @@ class PolicyNode(Node):
         if why:
             response.ok, response.message, response.version = False, self._refuse(msg, SERVICE_SWAP, why), self.version
             return response
-        ok, reason = self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, int(msg.version), msg)
+        ok, reason = self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, int(msg.version),
+                                   msg)
         if ok:
             self.weights_pub.publish(msg)  # every other policy node follows
         response.ok, response.message, response.version = ok, reason, self.version

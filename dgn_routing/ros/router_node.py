@@ -23,7 +23,8 @@ from collections import deque
 from dataclasses import replace
 
 import numpy as np
-from dgn_routing_msgs.msg import (FaultEvent, InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReports, Transition)
+from dgn_routing_msgs.msg import (FaultEvent, InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReports,
+                                  Transition)
 from rclpy.node import Node
 
 from ..distributed import PHASES, LocalTable, RouterCore
@@ -261,7 +262,8 @@ class RouterNode(Node):
         now = time.perf_counter()
         if now - self.probe_sent >= 0.2:
             self.probe_sent = now
-            empty = LocalTable(np.zeros((0, self.spec.n_features), np.float32), np.zeros((0, self.spec.neighbours), np.int64),
+            empty = LocalTable(np.zeros((0, self.spec.n_features), np.float32),
+                               np.zeros((0, self.spec.neighbours), np.int64),
                                np.zeros((0, self.spec.neighbours), bool), np.zeros((0, self.spec.n_actions), bool),
                                np.zeros(0, np.int64), 0, np.zeros(0, np.int64))
             self.req_pub.publish(request_msg([(self.router, empty)], self.probe_id, self.router, 0))
@@ -489,7 +491,8 @@ class RouterNode(Node):
         if routers is None:
             return  # stale (answered already, or past its deadline)
         n_own = sum(n for _, n in routers)
-        problem = msg.error or (f"{len(msg.actions)} actions for {n_own} packets" if len(msg.actions) != n_own else None)
+        miscount = f"{len(msg.actions)} actions for {n_own} packets" if len(msg.actions) != n_own else None
+        problem = msg.error or miscount
         actions = np.frombuffer(bytes(msg.actions), np.uint8).astype(np.int64) if problem is None else None
         i = 0
         for r, n in routers:
@@ -501,7 +504,8 @@ class RouterNode(Node):
 
     def _on_deadline(self) -> None:
         now = time.perf_counter()
-        for rid in [rid for rid, (_, t0) in self.asked.items() if (now - t0) * 1000.0 >= self.params.policy_deadline_ms]:
+        late = [rid for rid, (_, t0) in self.asked.items() if (now - t0) * 1000.0 >= self.params.policy_deadline_ms]
+        for rid in late:
             for r, _ in self._answered(rid) or []:
                 node = self.local.nodes[r]
                 if node.pending_request == rid:
@@ -538,7 +542,8 @@ class RouterNode(Node):
                                                     self.params.packets) for p in msg.injected
                                        if p.source == self.router])
                 self.latency_ms, self.fallback = 0.0, False
-                self.lost = self.core.apply_faults(t, {int(x) for x in msg.down_links}, {int(x) for x in msg.down_routers})
+                self.lost = self.core.apply_faults(t, {int(x) for x in msg.down_links},
+                                                   {int(x) for x in msg.down_routers})
                 self._publish(P_LINKS, self.core.links_payload(t))
                 continue
             if self.waiting_for == "decide":
@@ -589,7 +594,8 @@ class RouterNode(Node):
                 # the report comes once the tick is complete: what it holds now is exact
                 name, version = self.last_policy if self.use_policy and not self.fallback else ("shortest-bl", 0)
                 self.local.report(t, self.router, self.ended, self.step_info["blocked"], self.table.n_own, name,
-                                  version, self.fallback, self.latency_ms, dict(self.core.load), list(self.core.packets.values()))
+                                  version, self.fallback, self.latency_ms, dict(self.core.load),
+                                  list(self.core.packets.values()))
                 self.done_tick = t
                 self.waiting_for = 0
                 if (self.free_running and self.started and not self.stopped and t not in self.ticks

@@ -120,7 +120,8 @@ def request_link_fault(a: int, b: int, state: str, key: str, topology: str = "dg
         down = _down_links(node, end)  # the network's faults now, from its next tick
         if down is not None and (links[0] in down) == (state == "down"):
             return False, f"link {links[0]} ({a}-{b}) is already {state}: nothing changed"
-        pub.publish(fault_request(f"link_{state}", links[0], topo.name, signer, f"dgn-routing fault link {a} {b} {state}"))
+        pub.publish(fault_request(f"link_{state}", links[0], topo.name, signer,
+                                  f"dgn-routing fault link {a} {b} {state}"))
         time.sleep(0.5)  # let reliable delivery finish before the node goes
         return True, f"link {links[0]} ({a}-{b}) {state} from the next tick"
     finally:

@@ -180,7 +180,8 @@ class TrainerNode(Node):
     def _fitness(self, member: _Member) -> float:
         member.model.eval()
         res = run_policy(self.topology, self.params.scenario(), QNetPolicy(member.model, self.spec, "member"),
-                         self.params.trainer_eval_steps, self.params.trainer_eval_steps // 5, 2, 1_000_003 + self.generation)
+                         self.params.trainer_eval_steps, self.params.trainer_eval_steps // 5, 2,
+                         1_000_003 + self.generation)
         member.model.train()
         m = res.as_dict()  # reward per step: +10 per delivery, -0.2 per refused claim
         return float(10.0 * m["throughput"] - 0.2 * m["blocked_per_step"])
@@ -226,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     params = load_network_params(config_from_args(args.config, ros_args))
     topo = params.validate()
     if not params.trainer_key:
-        print("trainer_node: error: no trainer_key: its broadcasts must be signed (dgn-routing keygen)", file=sys.stderr)
+        print("trainer_node: error: no trainer_key: its broadcasts must be signed (dgn-routing keygen)",
+              file=sys.stderr)
         return 2
     if not params.policy.startswith("dgn:") or params.mode != "lockstep":
         print("the trainer fine-tunes a dgn: policy in lockstep mode", file=sys.stderr)

@@ -60,6 +60,9 @@ def _points(xy: np.ndarray, z: float = 0.0) -> list[Point]:
     return [Point(x=float(x), y=float(y), z=z) for x, y in xy]
 
 
+WHITE = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
+
+
 def _colors(rgb: np.ndarray, a: float = 1.0) -> list[ColorRGBA]:
     return [ColorRGBA(r=float(c[0]), g=float(c[1]), b=float(c[2]), a=a) for c in rgb]
 
@@ -88,11 +91,11 @@ def scene_markers(scene: Scene, stamp, frame: str = "map") -> MarkerArray:
                      colors=_colors(age_rgb(scene.packet_age)))
     out = [routers, links, packets]
     for r, xy in enumerate(at(scene.router_xy)):
-        label = marker("labels", Marker.TEXT_VIEW_FACING, 0.45, text=str(r), color=ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0))
+        label = marker("labels", Marker.TEXT_VIEW_FACING, 0.45, text=str(r), color=WHITE)
         label.id = r
         label.pose.position = Point(x=float(xy[0]), y=float(xy[1]), z=0.7)
         out.append(label)
-    status = marker("status", Marker.TEXT_VIEW_FACING, 0.8, text=scene.text, color=ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0))
+    status = marker("status", Marker.TEXT_VIEW_FACING, 0.8, text=scene.text, color=WHITE)
     status.pose.position = Point(x=MARKER_SPAN_M / 2, y=-1.5, z=0.0)
     out.append(status)
     return MarkerArray(markers=out)
@@ -158,7 +161,8 @@ class VizNode(Node):
             return
         tick, reports, down_links, down_routers = frame
         if not self.lockstep:
-            self.delivered.append((tick, sum(e.reason == "delivered" for r in reports for e in r.ended if e.tick == tick)))
+            delivered = sum(e.reason == "delivered" for r in reports for e in r.ended if e.tick == tick)
+            self.delivered.append((tick, delivered))
         deciding = [r for r in reports if r.decisions]
         policy = max(((r.policy_name, r.policy_version) for r in deciding if not r.fallback), default=("", 0),
                      key=lambda p: p[1])

@@ -121,12 +121,14 @@ class _Envs:
     """The parallel networks: one batched sim on a fixed topology, or one sim per network
     on graphs drawn from a pool (replaced every ``topology_every`` steps)."""
 
-    def __init__(self, cfg: DQNConfig, scenario: Scenario, spec: ObsSpec, fixed: Topology | None, pool: TopologyPool | None):
+    def __init__(self, cfg: DQNConfig, scenario: Scenario, spec: ObsSpec, fixed: Topology | None,
+                 pool: TopologyPool | None):
         self.cfg, self.scenario, self.spec, self.pool = cfg, scenario, spec, pool
         if fixed is not None:
             self.sims = [BatchedRoutingSim(fixed, scenario, batch=cfg.envs, seed=cfg.seed)]
         else:
-            self.sims = [BatchedRoutingSim(pool.draw(), scenario, batch=1, seed=cfg.seed * 1000 + i) for i in range(cfg.envs)]
+            self.sims = [BatchedRoutingSim(pool.draw(), scenario, batch=1, seed=cfg.seed * 1000 + i)
+                         for i in range(cfg.envs)]
         self.generation = 0
 
     def maybe_redraw(self, step: int) -> list[int]:
@@ -135,7 +137,8 @@ class _Envs:
             return []
         self.generation += 1
         seed = self.cfg.seed * 1000 + self.generation * self.cfg.envs
-        self.sims = [BatchedRoutingSim(self.pool.draw(), self.scenario, batch=1, seed=seed + i) for i in range(self.cfg.envs)]
+        self.sims = [BatchedRoutingSim(self.pool.draw(), self.scenario, batch=1, seed=seed + i)
+                     for i in range(self.cfg.envs)]
         return list(range(self.cfg.envs))
 
     def observe(self):
@@ -154,8 +157,8 @@ class _Envs:
 
 def _model_config(cfg: DQNConfig, spec: ObsSpec) -> ModelConfig:
     kind = "dgn" if cfg.algo == "dgn-r" else cfg.algo
-    return ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=cfg.hidden, heads=cfg.heads,
-                       allow_stay=cfg.allow_stay, slot_head=cfg.slot_head)
+    return ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=cfg.hidden,
+                       heads=cfg.heads, allow_stay=cfg.allow_stay, slot_head=cfg.slot_head)
 
 
 def _epsilon(cfg: DQNConfig, step: int) -> float:
@@ -325,7 +328,8 @@ def train(
                 csv.writer(f).writerow([row[c] for c in columns])
             x = row["env_steps"]
             for tag, key in (("eval/delay", "delay"), ("eval/throughput", "throughput"), ("train/reward", "reward"),
-                             ("train/td_loss", "td_loss"), ("train/epsilon", "epsilon"), ("perf/steps_per_s", "steps_per_s")):
+                             ("train/td_loss", "td_loss"), ("train/epsilon", "epsilon"),
+                             ("perf/steps_per_s", "steps_per_s")):
                 if row[key] is not None and not (isinstance(row[key], float) and math.isnan(row[key])):
                     writer.add_scalar(tag, row[key], x)
             writer.flush()
@@ -343,7 +347,8 @@ def train(
             if best_score is None or score < best_score:  # model selection on the evaluation seeds
                 best_score = score
                 save_checkpoint(out / "best", model, spec, meta)
-            _save_state(state_dir, cfg, step, wall(), history, prev_idx, matched_at, model, target, opt, replay, envs, rng)
+            _save_state(state_dir, cfg, step, wall(), history, prev_idx, matched_at, model, target, opt, replay, envs,
+                        rng)
     if bar is not None:
         bar.close()
     writer.close()
@@ -373,7 +378,8 @@ def _guide_actions(features: np.ndarray, spec: ObsSpec, wait_when_full: bool = T
     """Shortest path (waiting while its link looks full, if asked): read from the features
     alone (the on-shortest-path flag and the load of each slot), so it works on any graph."""
     base = OWN_FEATURES
-    slots = features[..., base : base + SLOT_FEATURES * spec.max_degree].reshape(*features.shape[:-1], spec.max_degree, SLOT_FEATURES)
+    slots = features[..., base : base + SLOT_FEATURES * spec.max_degree].reshape(*features.shape[:-1], spec.max_degree,
+                                                                                  SLOT_FEATURES)
     on_path = slots[..., 4] > 0.5
     a = np.where(on_path.any(-1), 1 + on_path.argmax(-1), 0)
     if not wait_when_full:
@@ -443,14 +449,16 @@ def _update(cfg: DQNConfig, model, target, opt, replay: StepReplay, rng: np.rand
     return float(loss.item())
 
 
-def _save_state(state_dir: Path, cfg, step, wall_s, history, prev_idx, matched_at, model, target, opt, replay, envs, rng):
+def _save_state(state_dir: Path, cfg, step, wall_s, history, prev_idx, matched_at, model, target, opt, replay, envs,
+                rng):
     """Everything a resumed run needs, without pickle: tensors in safetensors, arrays in
     .npy files inside an uncompressed .npz (read back with allow_pickle=False), the rest JSON."""
     from safetensors.torch import save as st_save
 
     state_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(state_dir / "model.safetensors", st_save({k: v.contiguous() for k, v in model.state_dict().items()}))
-    atomic_write_bytes(state_dir / "target.safetensors", st_save({k: v.contiguous() for k, v in target.state_dict().items()}))
+    for name, net in (("model", model), ("target", target)):
+        atomic_write_bytes(state_dir / f"{name}.safetensors",
+                           st_save({k: v.contiguous() for k, v in net.state_dict().items()}))
     atomic_write_bytes(state_dir / "optimizer.safetensors", st_save(_optimizer_tensors(opt)))
     arrays = {f"replay.{k}": v for k, v in replay.state_arrays().items()}
     sim_rng = []
@@ -503,7 +511,8 @@ def _load_state(state_dir: Path, cfg, model, target, opt, replay, envs, rng):
             for i in range(len(envs.sims))
         ]
     for i, sim in enumerate(envs.sims):
-        sim.set_state({k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(f"sim{i}.")}, meta["sim_rng"][i])
+        sim.set_state({k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(f"sim{i}.")},
+                      meta["sim_rng"][i])
     rng.bit_generator.state = meta["rng"]
     prev = None if meta["prev_idx"] is None else np.array(meta["prev_idx"], np.int64)
     return meta["step"], meta["wall_s"], meta["history"], prev, meta["matched_at"]
