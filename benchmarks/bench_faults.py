@@ -121,12 +121,10 @@ def _measure(bag: Path, fault_ns: int, end_ns: int) -> dict:
 
 def one_run(mode: str, group: int, case: str, seconds: float, work: Path) -> dict:
     from test_faults import busiest_link
+    from test_ros import send_fault_requests
 
-    from dgn_routing.authority import Signer
-    from dgn_routing.ros.common import RELIABLE, TOPIC_FAULT_REQUEST
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
-    from dgn_routing.ros.swap import fault_request
     from dgn_routing.topology import load_topology
 
     tag = f"{mode}_{group}_{case}"
@@ -151,23 +149,9 @@ def one_run(mode: str, group: int, case: str, seconds: float, work: Path) -> dic
             os.killpg(run.procs[name].pid, signal.SIGKILL)
         elif case in ("policy", "trainer"):
             os.killpg(run.procs["policy_0" if case == "policy" else "trainer"].pid, signal.SIGKILL)
-        elif case == "link":
-            import rclpy
-            from dgn_routing_msgs.msg import FaultRequest
-            from rclpy.node import Node
-
-            rclpy.init()
-            node = Node("bench_operator")
-            pub = node.create_publisher(FaultRequest, TOPIC_FAULT_REQUEST, RELIABLE)
-            while pub.get_subscription_count() < 1:
-                time.sleep(0.05)
-            operator = Signer.from_file(run.params.operator_key)
-            pub.publish(fault_request("link_down", busiest_link(topo), topo.name, operator))
-            time.sleep(seconds / 3)
-            pub.publish(fault_request("link_up", busiest_link(topo), topo.name, operator))
-            time.sleep(0.5)
-            node.destroy_node()
-            rclpy.try_shutdown()
+        elif case == "link":  # cut, and restored a third of the run later
+            link = busiest_link(topo)
+            send_fault_requests(run, topo, [("link_down", link), ("link_up", link)], gap_s=seconds / 3)
 
     t0 = time.time()
     def act_then_stop(run) -> None:  # the run lasts ``seconds`` from when the network runs, then stops

@@ -66,6 +66,35 @@ def wait_for_tick(run, n: int) -> bool:
     return True
 
 
+def send_fault_requests(run, topo, changes, gap_s: float = 0.5) -> list[int]:
+    """Publish signed link fault requests ``changes`` ([(kind, link)]) to the running network
+    from an in-process node, ``gap_s`` apart; returns when (wall ns) each went out."""
+    import rclpy
+    from dgn_routing_msgs.msg import FaultRequest
+    from rclpy.node import Node
+
+    from dgn_routing.authority import Signer
+    from dgn_routing.ros.common import RELIABLE, TOPIC_FAULT_REQUEST
+    from dgn_routing.ros.swap import fault_request
+
+    rclpy.init()
+    try:
+        node = Node("test_operator")
+        pub = node.create_publisher(FaultRequest, TOPIC_FAULT_REQUEST, RELIABLE)
+        deadline = time.time() + 20
+        while pub.get_subscription_count() < 1 and time.time() < deadline:
+            time.sleep(0.05)
+        operator, sent = Signer.from_file(run.params.operator_key), []
+        for kind, link in changes:
+            pub.publish(fault_request(kind, link, topo.name, operator))
+            sent.append(time.time_ns())
+            time.sleep(gap_s)
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+    return sent
+
+
 def run_network(tmp_path, name, **kw):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams

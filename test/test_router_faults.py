@@ -98,6 +98,40 @@ def test_free_running_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path)
     assert all(delivered[i:i + 100].sum() > 0 for i in range(down_at, end - 100))
 
 
+def test_free_running_all_in_one_process_killed_and_respawned_comes_back_to_its_rate(tmp_path):
+    """The one process of all 20 routers dies and the launcher restarts it. Its routers
+    announce themselves one by one; the clock takes them back together, at one tick ahead of
+    every router (taken back one at a time, the first started its rejoin tick seeing the
+    others down, waited for them for good, and the network never delivered again)."""
+    from dgn_routing.analyze import analyze_recording, read_recording
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import load_network_params
+
+    params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
+    params = params.with_(respawn=True, routers_per_process=20, status_every=50)
+
+    def kill(run):
+        if wait_for_tick(run, 250):
+            os.killpg(run.procs["routers_0-19"].pid, signal.SIGKILL)
+
+    run = launch(params, duration=30, workdir=tmp_path / "logs", quiet=False, on_started=kill)
+    assert run.respawned.get("routers_0-19", 0) >= 1
+    t = analyze_recording(tmp_path / "bag")["totals"]
+    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
+    msgs = read_recording(tmp_path / "bag")
+    ups = [f for f in msgs["/dgn/faults"] if f.kind == "router_up"]
+    assert {int(f.router) for f in ups} == set(range(20))
+    back_at = max(int(f.tick) for f in ups)
+    ticks = [int(r.tick) for r in msgs["/dgn/reports"] if r.tick > 0]
+    end = max(ticks)
+    assert end > back_at + 150  # the restarted routers ticked on ...
+    delivered = np.bincount([int(e.tick) for r in msgs["/dgn/reports"] for e in r.ended if e.reason == "delivered"],
+                            minlength=end + 1)
+    before = delivered[50:240].mean()
+    after = delivered[back_at + 50:end].mean()
+    assert after >= 0.8 * before, (before, after)  # ... and are back to their rate
+
+
 def busy_cores(n: int = 2):
     """``n`` CPU-bound processes of our own: a starved machine, for as long as they run."""
     import subprocess
@@ -146,3 +180,54 @@ def test_starved_machine_no_live_router_taken_for_dead_a_kill_still_told_within_
     assert downs == set(range(10, 15)), downs  # only the killed ones
     told = kill_detected_after(tmp_path / "bag", killed["ns"], set(range(10, 15)))
     assert set(told) == set(range(10, 15)) and max(told.values()) < 3.0, told
+
+
+def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_delivery_goes_on(tmp_path):
+    """Free-running routers tick on their own clocks. A link's two ends must take it down (or
+    up) in the same tick, or the one that switched first waits for the other for good and
+    the whole network stalls behind it (seen: every router stopped at one tick). The clock
+    names a tick ahead of every router for each switch. The four links of a bisection are
+    cut one by one and restored; at 5 routers a process most ends are in two processes."""
+    import networkx as nx
+    from test_ros import send_fault_requests
+
+    from dgn_routing.analyze import analyze_recording
+    from dgn_routing.bag import read_messages, typestore
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+    from dgn_routing.topology import load_topology
+
+    topo = load_topology("dgn20")
+    half, _ = nx.algorithms.community.kernighan_lin_bisection(topo.to_networkx(), seed=0)
+    cut = [k for k, (x, y) in enumerate(topo.edges.tolist()) if (x in half) != (y in half)]
+    params = NetworkParams(mode="free-running", policy="shortest-bl", packets=40, routers_per_process=5, seed=3,
+                           tick_period_ms=20.0, record=str(tmp_path / "bag"), status_every=50, markers_hz=0.0)
+    changes = [("link_down", lk) for lk in cut] + [("link_up", lk) for lk in cut]
+    sent = []
+
+    def faults(run):
+        if wait_for_tick(run, 60):
+            sent.extend(send_fault_requests(run, topo, changes, gap_s=0.7))
+
+    launch(params, duration=22, workdir=tmp_path / "logs", quiet=False, on_started=faults)
+    assert len(sent) == len(changes)
+    t = analyze_recording(tmp_path / "bag")["totals"]
+    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
+    store, newest, switches, last_tick, delivered = typestore(), 0, [], {}, []
+    for _, topic, msgtype, stamp, raw in read_messages(tmp_path / "bag", []):
+        if topic == "/dgn/reports":
+            for r in store.deserialize_cdr(raw, msgtype).reports:
+                if r.tick > 0:
+                    newest = max(newest, int(r.tick))
+                    last_tick[int(r.router)] = int(r.tick)
+                    delivered.extend(int(e.tick) for e in r.ended if e.reason == "delivered")
+        elif topic == "/dgn/faults":
+            f = store.deserialize_cdr(raw, msgtype)
+            if f.kind in ("link_down", "link_up"):
+                switches.append((f.kind, int(f.link), int(f.tick), newest))
+    assert [(kind, lk) for kind, lk, _, _ in switches] == changes
+    assert all(at > newest_then for _, _, at, newest_then in switches)  # named ahead of every router
+    end = min(last_tick.values())
+    assert len(last_tick) == topo.n_routers and end > max(at for _, _, at, _ in switches) + 100  # none stalled
+    per_tick = np.bincount(delivered, minlength=end + 1)[: end + 1]
+    assert all(per_tick[i:i + 50].sum() > 0 for i in range(1, end - 50))  # never 50 ticks without a delivery

@@ -89,6 +89,12 @@ class ClockNode(Node):
         # clock that destroyed one-shot timers crashed now and then in the EventsExecutor
         self.refill_timer = self.create_timer(0.1, self._refill_after_deaths)
         self.refill_timer.cancel()
+        # free-running: routers back up rejoin together, in one tick message, once announcements
+        # have settled (a restarted process announces its routers one by one; taken back one at
+        # a time, the first would start its rejoin tick still seeing the others down)
+        self.rejoin_timer = self.create_timer(0.2, self._rejoin_announced)
+        self.rejoin_timer.cancel()
+        self.named_tick = 0  # free-running: the newest tick a tick message named
         self.paced = None  # (tick, ended slots): lockstep_tick_ms holds the next tick back
         self.pace_timer = None
         if params.lockstep_tick_ms > 0:  # fires lockstep_tick_ms after each tick is sent (reset in _send)
@@ -132,8 +138,9 @@ class ClockNode(Node):
         return rep
 
     def _on_fault_request(self, msg: FaultRequest) -> None:
-        """``link_down``/``link_up`` (link id): from the next tick on, for every router alike;
-        only signed by a key trusted for faults, for this network, once, near its issue time."""
+        """``link_down``/``link_up`` (link id): from the next tick on (free-running: from the
+        tick :meth:`_rejoin_tick` names), for every router alike; only signed by a key trusted
+        for faults, for this network, once, near its issue time."""
         why = self.trust.check(("faults",), msg.signer, bytes(msg.signature), request_payload(
             msg.network, msg.kind, int(msg.link), int(msg.router), bytes(msg.nonce), int(msg.issued_ns)))
         if not why and msg.network != self.topology.name:
@@ -152,9 +159,15 @@ class ClockNode(Node):
             (self.down_links.add if msg.kind == "link_down" else self.down_links.discard)(int(msg.link))
         else:
             raise BadMessage(f"fault request: unknown kind {msg.kind!r}")
-        self.get_logger().info(f"fault {msg.kind} link {msg.link} router {msg.router}: from tick {self.tick + 1}")
-        self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=self.tick + 1, kind=msg.kind,
+        # free-running: from a tick ahead of every router, as a rejoin, so both ends of the link
+        # switch in the same tick (one end switching first waits for the other for good)
+        free = self.params.mode == "free-running"
+        at = self._rejoin_tick() if free else self.tick + 1
+        self.get_logger().info(f"fault {msg.kind} link {msg.link} router {msg.router}: from tick {at}")
+        self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=at, kind=msg.kind,
                                           router=msg.router, link=msg.link, reason=msg.reason or "requested"))
+        if free:  # the new state goes out at once, named for that tick
+            self._free_tick(at, [])
 
     def _on_liveliness(self, router: int, event) -> None:
         """A router is gone when its liveliness lease (``LIVELINESS_LEASE_S``) has lapsed *and*
@@ -229,11 +242,11 @@ class ClockNode(Node):
             slots, tick = [s for s, _ in self.refill], max(t for _, t in self.refill)
             self._free_tick(tick, slots)
 
-    def _free_tick(self, tick: int, slots: list[int]) -> None:
+    def _free_tick(self, tick: int, slots: list[int], take_back: bool = True) -> None:
         """Free-running: new packets for ``slots``, with the network's faults (each router
         applies them at its next tick); a restarted router is back from here. With every
         router down the slots wait, and are filled when one is back."""
-        if self._take_back():  # free-running: back from a tick ahead of every router (see _rejoin_tick)
+        if take_back and self._take_back():  # back from a tick ahead of every router (see _rejoin_tick)
             tick = max(tick, self._rejoin_tick())
         packets = self._draw(slots, tick)
         for p in packets:
@@ -242,6 +255,7 @@ class ClockNode(Node):
         self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=tick, injected=[packet_msg(p) for p in packets],
                               down_links=sorted(self.down_links), down_routers=sorted(self.down_routers)))
         self.sent_down = set(self.down_routers)
+        self.named_tick = max(self.named_tick, tick)
 
     def _take_back(self) -> set[int]:
         """Routers back up rejoin, but only once a tick has gone out with them down: a
@@ -253,10 +267,12 @@ class ClockNode(Node):
         return back
 
     def _rejoin_tick(self) -> int:
-        """Free-running: the tick a router back up rejoins at, about half a second ahead of
-        the newest router, so that every router has the news before it gets there."""
+        """Free-running: the tick a router back up rejoins at (or a link switches at), about
+        half a second ahead of the newest router, so that every router has the news before
+        it gets there. A restarted router starts at its rejoin tick at once, so the newest
+        tick named before counts as a router's too."""
         lead = max(5, int(np.ceil(500.0 / max(self.params.tick_period_ms, 1.0))))
-        return max(self.router_tick.values(), default=0) + lead
+        return max(max(self.router_tick.values(), default=0), self.named_tick) + lead
 
     def _free_router_lost(self, dead: int) -> None:
         """Free-running: the packets a dead router held at its last report, and no live
@@ -278,6 +294,24 @@ class ClockNode(Node):
         self.unfilled.update([] if self.poisson else slots)
         if self.refill_timer.is_canceled():
             self.refill_timer.reset()
+
+    def _announce_up(self, routers: list[int], at: int) -> None:
+        for r in routers:
+            self.get_logger().info(f"router {r} is back; it rejoins at tick {at}")
+            self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=at, kind="router_up",
+                                              router=r, link=-1, reason="restarted"))
+
+    def _rejoin_announced(self) -> None:
+        """Free-running: every router announced back since the last call rejoins at one tick
+        ahead of every router; the tick message naming it is their first (they start on it)."""
+        self.rejoin_timer.cancel()
+        if not self.pending_up:
+            return
+        if not self.pending_up <= self.sent_down:  # a tick must go out with them down first (see _take_back)
+            self._free_tick(max(self.router_tick.values(), default=1), [], take_back=False)
+        at = self._rejoin_tick()
+        self._announce_up(sorted(self.pending_up), at)
+        self._free_tick(at, [])
 
     def _refill_after_deaths(self) -> None:
         self.refill_timer.cancel()
@@ -307,14 +341,11 @@ class ClockNode(Node):
             if (int(msg.router) in self.down_routers and int(msg.router) not in self.pending_up
                     and self.tick > 0):  # restarted: back from the next tick
                 self.pending_up.add(int(msg.router))  # (this tick still runs without it)
-                free = self.params.mode == "free-running"
-                at = self._rejoin_tick() if free else self.tick + 1
-                self.get_logger().info(f"router {msg.router} is back; it rejoins at tick {at}")
-                self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=at, kind="router_up",
-                                                  router=msg.router, link=-1, reason="restarted"))
-                if free:  # its first tick message: it starts ticking on it
-                    self._free_tick(at, [])
-                elif len(self.down_routers) >= self.n:
+                if self.params.mode == "free-running":
+                    self.rejoin_timer.reset()  # (again: a burst of announcements settles first)
+                    return
+                self._announce_up([int(msg.router)], self.tick + 1)
+                if len(self.down_routers) >= self.n:
                     self._complete_ticks()  # the network was empty: its stalled tick ends, the next has this one
             return
         if int(msg.router) in self.down_routers:  # counted down (its packets lost): late words from it do not count

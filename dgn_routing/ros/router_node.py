@@ -210,6 +210,7 @@ class RouterNode(Node):
         self.started = False
         self.fault_state: tuple[list, list] = ([], [])  # free-running: the latest from the clock
         self.rejoin_at: dict[int, int] = {}  # free-running: router back up -> the tick it rejoins at
+        self.link_switch_at: dict[int, int] = {}  # free-running: link cut or restored -> the tick it is from
         self.first_tick = 1  # free-running: the tick this router (re)started at
         self.injections: list = []  # free-running: packets for this router, added at its next tick
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
@@ -345,6 +346,9 @@ class RouterNode(Node):
             # it and its neighbours then start exchanging in the same tick
             back = set(self.fault_state[1]) - {int(x) for x in msg.down_routers}
             self.rejoin_at.update({r: int(msg.tick) for r in back})
+            if self.started:  # so does a link cut or restored: both its ends switch in that tick
+                switched = set(self.fault_state[0]) ^ {int(x) for x in msg.down_links}
+                self.link_switch_at.update({lk: int(msg.tick) for lk in switched})
             if not self.started and msg.tick > self.done_tick + 1:  # (re)joining a running network
                 self.done_tick = int(msg.tick) - 1
             if not self.started:
@@ -366,7 +370,7 @@ class RouterNode(Node):
         self.inbox, self.ticks, self.lost = {}, {}, []
         self.waiting_for, self.pending_request, self.table, self.tick = 0, None, None, 0
         self.joined = self.started = False
-        self.injections = []
+        self.injections, self.link_switch_at = [], {}
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
 
     def _on_fault(self, msg: FaultEvent) -> None:
@@ -397,6 +401,8 @@ class RouterNode(Node):
         down_links, down_routers = self.fault_state
         self.rejoin_at = {r: at for r, at in self.rejoin_at.items() if t < at}
         down_routers = sorted(set(down_routers) | set(self.rejoin_at))
+        self.link_switch_at = {lk: at for lk, at in self.link_switch_at.items() if t < at}
+        down_links = sorted(set(down_links) ^ set(self.link_switch_at))  # not yet switched: as before
         self.ticks[t] = Tick(schema_version=RouterExchange.SCHEMA_VERSION, tick=t, injected=self.injections,
                              down_links=down_links, down_routers=down_routers)
         self.injections = []
