@@ -209,10 +209,14 @@ def main() -> int:
     ap.add_argument("--groups", default="1,5,20")
     ap.add_argument("--cases", default="kill,kill_respawn,link,policy,trainer")
     ap.add_argument("--out", default="benchmarks/results/faults.json")
+    ap.add_argument("--merge", action="store_true", help="keep the cells of --out that this run does not re-run "
+                    "(each cell keeps its own date and commit)")
     args = ap.parse_args()
     from bench_ros import isolated_ros_workdir
 
     work = isolated_ros_workdir("bench_faults_", 160)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                            text=True).stdout.strip()
     runs = []
     for mode in args.modes.split(","):
         for group in (int(g) for g in args.groups.split(",")):
@@ -221,20 +225,33 @@ def main() -> int:
                     continue
                 r = one_run(mode, group, case, args.seconds, work)
                 r["meets"] = _verdicts(r)
+                r["date"], r["commit"] = datetime.datetime.now().isoformat(timespec="seconds"), commit
                 print(json.dumps(r), flush=True)
                 runs.append(r)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
-                            text=True).stdout.strip()
+    command = (f"python benchmarks/bench_faults.py --seconds {args.seconds:g} --modes {args.modes} "
+               f"--groups {args.groups} --cases {args.cases}" + (" --merge" if args.merge else ""))
+    commands = [command]
+    out = Path(args.out)
+    if args.merge and out.exists():  # earlier cells this run did not re-run stay, in the order of the matrix
+        old = json.loads(out.read_text())
+        cell = lambda r: (r["mode"], r["routers_per_process"], r["case"])  # noqa: E731
+        fresh = {cell(r): r for r in runs}
+        kept = [r for r in old["runs"] if cell(r) not in fresh]
+        for r in kept:
+            r.setdefault("commit", old.get("commit"))
+            r.setdefault("date", old.get("date"))
+        order = {c: i for i, c in enumerate(cell(r) for r in old["runs"])}
+        runs = sorted(kept + runs, key=lambda r: order.get(cell(r), len(order)))
+        commands = old.get("commands", [old["command"]]) + [command]
     result = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "commit": commit,
-              "command": f"python benchmarks/bench_faults.py --seconds {args.seconds:g} --modes {args.modes} "
-                         f"--groups {args.groups} --cases {args.cases}",
+              "command": command, "commands": commands,
               "setup": "dgn20, 40 packets, dgn:dgn20 on one policy node, 20 ms ticks (lockstep paced, free-running "
                        f"timers), the fault at a third of {args.seconds:g} s; 2-core machine",
               "targets": TARGETS, "runs": runs}
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
-    lines = [f"# Faults ({result['date']}, commit {commit})", "", f"`{result['command']}`", "",
+    lines = [f"# Faults ({result['date']}, commit {commit})", "", *(f"`{c}`" for c in commands), "",
+             "Each cell's own date and commit are in the JSON.", "",
              "Rates per wall second; `last/before` per tick (the target's measure), then per second; `sim` is "
              "the batched simulator's ratio on the same kill (no runtime).", "",
              "| mode | per process | case | delivered/s before | 5 s after | last third | last/before (tick, s) | "
