@@ -47,7 +47,7 @@ def main() -> int:
 
     work = isolated_ros_workdir("bench_false_death_", 180)
     params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(work / "bag"))
-    params = params.with_(respawn=False, status_every=1000)
+    params = params.with_(respawn=False, status_every=50)  # (the kill waits for a status line)
     times: dict[str, float] = {}
 
     def kill_late(run) -> None:
@@ -66,7 +66,7 @@ def main() -> int:
     hogs = busy_cores(2)
     times["start"] = time.time()
     try:
-        launch(params, duration=args.seconds + 60, workdir=work / "logs", quiet=True, on_started=kill_late)
+        launch(params, duration=args.seconds + 60, workdir=work / "logs", quiet=False, on_started=kill_late)
     finally:
         for h in hogs:
             h.kill()

@@ -115,3 +115,23 @@ def test_the_random_policy_picks_the_same_allowed_action_compiled_and_in_numpy(m
     plain = RandomPolicy().act(obs, np.random.default_rng(1))
     assert np.array_equal(compiled, plain) and np.take_along_axis(mask, plain[..., None], axis=2).all()
     assert len(np.unique(plain)) == 7
+
+
+def test_the_pettingzoo_env_and_rollouts_run_on_the_compiled_engine_by_default(monkeypatch):
+    from dgn_routing import rollout
+    from dgn_routing.envs.pettingzoo_env import RoutingParallelEnv
+
+    monkeypatch.delenv(kernels.ENGINE_VARIABLE, raising=False)
+    env = RoutingParallelEnv()
+    env.reset(seed=0)
+    assert env._sim.engine == "compiled"
+    made = []
+
+    class Recorded(BatchedRoutingSim):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            made.append(self.engine)
+
+    monkeypatch.setattr(rollout, "BatchedRoutingSim", Recorded)
+    rollout.run_policy(load_topology("dgn20"), Scenario(10), RandomPolicy(), 20, 5, 2, 0)
+    assert made == ["compiled"]
