@@ -395,6 +395,12 @@ def cmd_build_interfaces(args: argparse.Namespace) -> int:
 
     stamp = build_interfaces(force=args.force)
     print(f"dgn_routing_msgs installed under {stamp.parents[2]}")
+    # the other one-off build: the compiled engine's kernels, cached, so that the first ROS
+    # process that simulates (the trainer's evaluation) does not spend seconds compiling
+    from .kernels import compiled_unavailable, warm
+
+    if compiled_unavailable() is None:
+        print(f"simulator kernels compiled and cached ({warm():.1f} s)")
     return 0
 
 

@@ -21,7 +21,8 @@ import sys
 
 import numpy as np
 
-__all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "observe_core", "resolve_engine", "step_core"]
+__all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "observe_core", "random_allowed", "resolve_engine",
+           "step_core", "warm"]
 
 ENGINES = ("compiled", "numpy")
 ENGINE_VARIABLE = "DGN_ROUTING_ENGINE"
@@ -312,3 +313,21 @@ def _random_allowed(u, allowed, out):
 
 
 random_allowed = _jit(_random_allowed)
+
+
+def warm() -> float:
+    """Compile (or load from the cache) every kernel with the types the simulator passes:
+    a few steps of a small faulty run. Returns the seconds it took."""
+    import time
+
+    from .observation import observe
+    from .policies import RandomPolicy
+    from .sim import BatchedRoutingSim, Scenario
+    from .topology import dgn20
+
+    start = time.perf_counter()
+    sim = BatchedRoutingSim(dgn20(), Scenario(8, ttl=5), batch=2, seed=0, faults={3: ((), {1})}, engine="compiled")
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        sim.step(RandomPolicy().act(observe(sim), rng))
+    return time.perf_counter() - start
