@@ -27,20 +27,29 @@ __all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "observe_core",
 ENGINES = ("compiled", "numpy")
 ENGINE_VARIABLE = "DGN_ROUTING_ENGINE"
 
-try:  # Numba is a dependency; without it (or on a platform it cannot target) NumPy runs
-    import numba
-
-    _IMPORT_ERROR: str | None = None
-except Exception as exc:  # noqa: BLE001 - any failure to import means "not available", said once
-    numba = None
-    _IMPORT_ERROR = f"{type(exc).__name__}: {exc}"
-
+numba = None  # imported on first need: every process imports this module, few simulate
+_IMPORT_ERROR: str | None = None
+_tried = False
 _warned: set[str] = set()
+
+
+def _load():
+    """Numba, imported once (None where it cannot be)."""
+    global numba, _IMPORT_ERROR, _tried
+    if not _tried:
+        _tried = True
+        try:
+            import numba as nb
+
+            numba = nb
+        except Exception as exc:  # noqa: BLE001 - any failure to import means "not available", said once
+            _IMPORT_ERROR = f"{type(exc).__name__}: {exc}"
+    return numba
 
 
 def compiled_unavailable() -> str | None:
     """Why the compiled engine cannot run here (None: it can)."""
-    return None if numba is not None else f"numba could not be imported ({_IMPORT_ERROR})"
+    return None if _load() is not None else f"numba could not be imported ({_IMPORT_ERROR})"
 
 
 def resolve_engine(engine: str | None) -> str:
@@ -62,10 +71,21 @@ def resolve_engine(engine: str | None) -> str:
     return engine
 
 
+class _Kernel:
+    """A kernel compiled on its first call (and cached on disk by Numba)."""
+
+    def __init__(self, fn) -> None:
+        self.fn, self.compiled = fn, None
+
+    def __call__(self, *args):
+        if self.compiled is None:
+            nb = _load()
+            self.compiled = self.fn if nb is None else nb.njit(cache=True, nogil=True)(self.fn)
+        return self.compiled(*args)
+
+
 def _jit(fn):
-    if numba is None:
-        return fn
-    return numba.njit(cache=True, nogil=True)(fn)
+    return _Kernel(fn)
 
 
 # ---------------------------------------------------------------------------- step

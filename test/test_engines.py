@@ -86,6 +86,7 @@ def test_a_bad_action_is_refused_alike_and_the_compiled_sim_is_unchanged():
 
 def test_without_numba_the_compiled_engine_says_so_once_and_numpy_runs(monkeypatch, capsys):
     monkeypatch.setattr(kernels, "numba", None)
+    monkeypatch.setattr(kernels, "_tried", True)
     monkeypatch.setattr(kernels, "_IMPORT_ERROR", "ModuleNotFoundError: No module named 'numba'")
     monkeypatch.setattr(kernels, "_warned", set())
     topo = load_topology("dgn20")

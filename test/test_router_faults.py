@@ -83,7 +83,7 @@ def test_free_running_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path)
         if wait_for_tick(run, 200):
             os.killpg(run.procs["routers_0-4"].pid, signal.SIGKILL)
 
-    launch(params, duration=28, workdir=tmp_path / "logs", quiet=False, on_started=kill)
+    launch(params, duration=36, workdir=tmp_path / "logs", quiet=False, on_started=kill)  # (CI ticks at 11 a second)
     t = analyze_recording(tmp_path / "bag")["totals"]
     assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
     assert t["lost"].get("router_down", 0) > 0
@@ -205,11 +205,14 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
     changes = [("link_down", lk) for lk in cut] + [("link_up", lk) for lk in cut]
     sent = []
 
-    def faults(run):
+    def faults(run):  # then 150 ticks more, however fast the machine ticks
         if wait_for_tick(run, 60):
             sent.extend(send_fault_requests(run, topo, changes, gap_s=0.7))
+            last = int(next(line for line in reversed(run.lines) if line.startswith("tick "))[5:].split(":")[0])
+            if wait_for_tick(run, last + 150):
+                os.killpg(run.procs["clock"].pid, signal.SIGTERM)
 
-    launch(params, duration=22, workdir=tmp_path / "logs", quiet=False, on_started=faults)
+    launch(params, duration=90, workdir=tmp_path / "logs", quiet=False, on_started=faults)
     assert len(sent) == len(changes)
     t = analyze_recording(tmp_path / "bag")["totals"]
     assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
