@@ -205,11 +205,11 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
     changes = [("link_down", lk) for lk in cut] + [("link_up", lk) for lk in cut]
     sent = []
 
-    def faults(run):  # then 150 ticks more, however fast the machine ticks
+    def faults(run):  # then 250 ticks more, however fast the machine ticks
         if wait_for_tick(run, 60):
             sent.extend(send_fault_requests(run, topo, changes, gap_s=0.7))
             last = int(next(line for line in reversed(run.lines) if line.startswith("tick "))[5:].split(":")[0])
-            if wait_for_tick(run, last + 150):
+            if wait_for_tick(run, last + 250):  # (the last switch is named up to a lead and a status line ahead)
                 os.killpg(run.procs["clock"].pid, signal.SIGTERM)
 
     launch(params, duration=90, workdir=tmp_path / "logs", quiet=False, on_started=faults)
@@ -233,4 +233,5 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
     end = min(last_tick.values())
     assert len(last_tick) == topo.n_routers and end > max(at for _, _, at, _ in switches) + 100  # none stalled
     per_tick = np.bincount(delivered, minlength=end + 1)[: end + 1]
-    assert all(per_tick[i:i + 50].sum() > 0 for i in range(1, end - 50))  # never 50 ticks without a delivery
+    # never 50 ticks without a delivery (up to the stop: a stopped clock sends no new packets)
+    assert all(per_tick[i:i + 50].sum() > 0 for i in range(1, end - 150))
