@@ -84,10 +84,6 @@ class _Kernel:
         return self.compiled(*args)
 
 
-def _jit(fn):
-    return _Kernel(fn)
-
-
 # ---------------------------------------------------------------------------- step
 
 def _step_core(t, ring, actions, node, target, size, born, remaining, link, hops, load, count, ghost_load,
@@ -211,7 +207,7 @@ def _step_core(t, ring, actions, node, target, size, born, remaining, link, hops
                 remaining[b, i] = 0
 
 
-step_core = _jit(_step_core)
+step_core = _Kernel(_step_core)
 
 
 # ---------------------------------------------------------------------------- observation
@@ -308,7 +304,7 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
                 nb_mask[b, i, c] = False
 
 
-observe_core = _jit(_observe_core)
+observe_core = _Kernel(_observe_core)
 
 
 # ---------------------------------------------------------------------------- policies
@@ -332,7 +328,7 @@ def _random_allowed(u, allowed, out):
             out[b, i] = chosen
 
 
-random_allowed = _jit(_random_allowed)
+random_allowed = _Kernel(_random_allowed)
 
 
 def warm() -> float:

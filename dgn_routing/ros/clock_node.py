@@ -242,13 +242,10 @@ class ClockNode(Node):
             slots, tick = [s for s, _ in self.refill], max(t for _, t in self.refill)
             self._free_tick(tick, slots)
 
-    def _free_tick(self, tick: int, slots: list[int], take_back: bool = False) -> None:
+    def _free_tick(self, tick: int, slots: list[int]) -> None:
         """Free-running: new packets for ``slots``, with the network's faults (each router
-        applies them at its next tick). ``take_back``: routers announced back rejoin here (only
-        :meth:`_rejoin_announced`, so that they rejoin together). With every router down the
-        slots wait, and are filled when one is back."""
-        if take_back and self._take_back():  # back from a tick ahead of every router (see _rejoin_tick)
-            tick = max(tick, self._rejoin_tick())
+        applies them at its next tick). With every router down the slots wait, and are
+        filled when one is back."""
         packets = self._draw(slots, tick)
         for p in packets:
             self.live[p.slot] = p
@@ -310,9 +307,10 @@ class ClockNode(Node):
             return
         if not self.pending_up <= self.sent_down:  # a tick must go out with them down first (see _take_back)
             self._free_tick(max(self.router_tick.values(), default=1), [])
-        at = self._rejoin_tick()
+        at = self._rejoin_tick()  # (only here are they taken back: so they rejoin together)
         self._announce_up(sorted(self.pending_up), at)
-        self._free_tick(at, [], take_back=True)
+        self._take_back()
+        self._free_tick(at, [])
 
     def _refill_after_deaths(self) -> None:
         self.refill_timer.cancel()
