@@ -111,6 +111,17 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
         spinner.start()
         policy_log = tmp_path / "logs" / "policy_0.log"
 
+        def wait_matched(pub, topic):
+            # a reader that has not matched this fresh writer yet never sees what it publishes
+            end = time.time() + 20
+            while time.time() < end:
+                with lock:  # our own reader of the weights counts in the graph, whether or not it matches
+                    others = node.count_subscribers(topic) - (topic == TOPIC_WEIGHTS)
+                if others >= 1 and pub.get_subscription_count() >= others:
+                    return
+                time.sleep(0.05)
+            raise RuntimeError(f"no reader of {topic} matched the stranger's writer")
+
         def wait_log(text):
             while text not in policy_log.read_text():
                 if run.procs["clock"].poll() is not None:
@@ -120,6 +131,9 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
         try:
             if not wait_for_tick(run, 20):
                 return
+            wait_matched(weights_pub, TOPIC_WEIGHTS)
+            wait_matched(fault_pub, TOPIC_FAULT_REQUEST)
+            swap.wait_for_service(timeout_sec=20)
             # well-formed weights of the right shapes: unsigned, and signed by an unknown key, at the top version
             weights_pub.publish(weights_message("general", 4294967295, "dgn20"))
             time.sleep(0.3)
