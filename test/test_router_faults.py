@@ -4,6 +4,7 @@ process comes back and the network's rate with it."""
 
 import os
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -68,6 +69,44 @@ def test_shipped_lockstep_config_loses_routers_0_to_4_and_keeps_delivering(tmp_p
     windows = t["timeline"]["windows"]  # the timeline a user reads: deliveries in every window after the fault
     assert sum(w["delivered"] for w in windows) == t["delivered"]
     assert all(w["delivered"] > 0 for w in windows if w["tick"] > down_at)
+
+
+def test_lockstep_process_frozen_past_its_lease_is_taken_for_dead_rejoins_and_the_network_goes_on(tmp_path):
+    """A process that stops (SIGSTOP) for longer than lease and grace is taken for dead; when it
+    runs again its routers drop their state and rejoin as restarted ones. (Taken for dead while
+    they ran and still waited on neighbours that had stopped waiting for them, such routers
+    once stalled a lockstep network for good.)"""
+    from dgn_routing.analyze import analyze_recording, read_recording
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+
+    ticks, freeze_at, frozen = 300, 80, set(range(5, 10))
+    params = NetworkParams(lockstep_tick_ms=PACE_MS, policy="shortest-bl", packets=40, ticks=ticks, seed=2,
+                           routers_per_process=5, status_every=10, record=str(tmp_path / "bag"))
+
+    def freeze(run):
+        if wait_for_tick(run, freeze_at):
+            pid = run.procs["routers_5-9"].pid
+            os.killpg(pid, signal.SIGSTOP)
+            time.sleep(4.0)
+            os.killpg(pid, signal.SIGCONT)
+
+    run = launch(params, duration=200, workdir=tmp_path / "logs", quiet=False, on_started=freeze)
+    assert run.procs["clock"].returncode == 0 and run.respawned == {}  # every tick ran; nothing restarted
+    t = analyze_recording(tmp_path / "bag")["totals"]
+    assert t["unaccounted"] == 0 and t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
+    faults = read_recording(tmp_path / "bag")["/dgn/faults"]
+    downs = {int(f.router): int(f.tick) for f in faults if f.kind == "router_down"}
+    ups = {int(f.router): int(f.tick) for f in faults if f.kind == "router_up"}
+    assert set(downs) == frozen and set(ups) == frozen and all(ups[r] > downs[r] for r in frozen)
+    assert "counts this router as down although it runs" in (tmp_path / "logs" / "routers_5-9.log").read_text()
+    per_tick = _per_tick(tmp_path / "bag", ticks)
+    back = max(ups.values())
+    assert back < ticks - 100 and per_tick[back:].sum() > 0
+    assert all(per_tick[i:i + 100].sum() > 0 for i in range(min(downs.values()), ticks - 100))
+    _, reports = recorded_ended(tmp_path / "bag")
+    assert any(e.source in frozen for r in reports for e in r.ended  # their own packets delivered again
+               if e.reason == "delivered" and e.injected_at > back)
 
 
 def test_free_running_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path):

@@ -24,8 +24,8 @@ from rclpy.node import Node
 
 from ..authority import ReplayGuard, request_payload
 from ..distributed import Ended, TrafficSource
-from .common import (ALIVE, LIVELINESS_LEASE_S, RELIABLE, SILENCE_S, TOPIC_FAULT_REQUEST, TOPIC_FAULTS, TOPIC_REPORTS,
-                     TOPIC_TICK, BadMessageLog, alive_topic, init_ros, spin, subscribe)
+from .common import (ALIVE, LAPSE_GRACE_S, LIVELINESS_LEASE_S, RELIABLE, SILENCE_S, TOPIC_FAULT_REQUEST, TOPIC_FAULTS,
+                     TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, alive_topic, init_ros, spin, subscribe)
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, report_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
@@ -73,7 +73,7 @@ class ClockNode(Node):
 
         self.alive_seen: set[int] = set()
         self.heard: dict[int, float] = {}  # router -> when its last report came (monotonic)
-        self.suspects: set[int] = set()  # lease missed while still reporting
+        self.suspects: dict[int, float] = {}  # router -> when its lease lapsed (not regained since)
         self.create_timer(0.25, self._check_suspects)
         for r in range(self.n):
             events = SubscriptionEventCallbacks(liveliness=lambda e, r=r: self._on_liveliness(r, e))
@@ -170,35 +170,40 @@ class ClockNode(Node):
             self._free_tick(at, [])
 
     def _on_liveliness(self, router: int, event) -> None:
-        """A router is gone when its liveliness lease (``LIVELINESS_LEASE_S``) has lapsed *and*
-        nothing came from it for ``SILENCE_S``: a process on a starved machine can miss its
-        lease while it still reports (seen: live routers taken for dead under load), while a
-        killed one stops reporting at once, so a SIGKILL is still told within the lease."""
+        """A router is gone when its liveliness lease (``LIVELINESS_LEASE_S``) has lapsed, has
+        stayed lapsed for ``LAPSE_GRACE_S``, *and* nothing came from it for ``SILENCE_S``
+        (:meth:`_check_suspects`): a process on a starved machine can miss its lease while it
+        runs (seen: live routers taken for dead under load) and has it back at its next
+        assertion, while a killed one stops for good, so a SIGKILL is still told within the
+        lease and the grace."""
         # a restarted process's writer can join before the dead one's lease lapses: a writer
         # lost (alive_count_change < 0) is a loss even while another one is alive
         if event.alive_count > 0 and event.alive_count_change >= 0:
             self.alive_seen.add(router)
-            self.suspects.discard(router)
+            if self.suspects.pop(router, None) is not None:  # a live process missed its lease: say so
+                quiet = time.monotonic() - self.heard.get(router, 0.0)
+                self.get_logger().info(f"router {router} missed its liveliness lease and has it back (reported "
+                                       f"{quiet:.2f} s ago): not gone")
             return
         since_announced = time.monotonic() - self.announced.get(router, -1e9)
         if event.alive_count > 0 and since_announced < LIVELINESS_LEASE_S + SILENCE_S:
             return  # the old process's lease lapsing after the new one announced itself (counted gone then)
         if router in self.alive_seen and router not in self.down_routers and self.tick > 0 and not self.finished:
-            quiet = time.monotonic() - self.heard.get(router, 0.0)
-            if quiet < SILENCE_S:
-                if router not in self.suspects:
-                    self.get_logger().info(f"router {router} missed its liveliness lease but reported {quiet:.2f} s "
-                                           "ago: not taken for gone while it reports")
-                self.suspects.add(router)
-                return
-            self._gone(router)
+            self.suspects.setdefault(router, time.monotonic())
+            self._check_suspects()
 
     def _check_suspects(self) -> None:
-        for router in sorted(self.suspects):
-            if time.monotonic() - self.heard.get(router, 0.0) >= SILENCE_S:
-                self.suspects.discard(router)
-                if router not in self.down_routers and not self.finished:
-                    self._gone(router)
+        """Gone: the lease lapsed ``LAPSE_GRACE_S`` ago and is still lapsed, and nothing came
+        from it for ``SILENCE_S``. In lockstep every router falls silent while a tick waits
+        for a dead one, so silence alone does not tell a starved process from a dead one."""
+        now = time.monotonic()
+        for router, since in sorted(self.suspects.items()):
+            quiet = now - self.heard.get(router, 0.0)
+            if now - since < LAPSE_GRACE_S or quiet < SILENCE_S:
+                continue
+            del self.suspects[router]
+            if router not in self.down_routers and not self.finished:
+                self._gone(router)
 
     def _gone(self, router: int) -> None:
         """Declare a router down: told to every router, its packets counted lost."""
@@ -210,9 +215,10 @@ class ClockNode(Node):
         self.get_logger().warning(f"router {router} is gone (liveliness lost) at tick {tick}")
         self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=tick, kind="router_down",
                                           router=router, link=-1, reason="liveliness lost: process gone"))
-        if self.params.mode == "free-running":
+        if self.params.mode == "free-running":  # (the lockstep rules below would send a tick of their own)
             self.died_in_tick.discard(router)
             self._free_router_lost(router)
+            return
         self._complete_ticks()
 
     def _parts(self):

@@ -16,7 +16,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
            "LATCHED", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S",
-           "SILENCE_S", "take_waiting"]
+           "LAPSE_GRACE_S", "SILENCE_S", "take_waiting"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
@@ -56,6 +56,8 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Relia
 # A router's "I am alive" topic: no messages, DDS asserts liveliness for the process; a
 # subscriber learns within the lease that the process is gone (SIGKILL included).
 LIVELINESS_LEASE_S = 2.0  # 1 s missed leases on a starved 2-core machine (a live router taken for dead)
+# a lapse under load is regained at the process's next assertion; a killed process's never is
+LAPSE_GRACE_S = 0.6
 SILENCE_S = 1.0  # ... and gone only when nothing came from it for this long either (clock_node._on_liveliness)
 ALIVE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                    liveliness=LivelinessPolicy.AUTOMATIC,

@@ -383,6 +383,9 @@ class RouterNode(Node):
             return
         if self.free_running and msg.tick < self.first_tick:  # told before this router (re)started ticking
             return
+        if msg.kind == "router_down" and msg.router == self.router:  # taken for dead while it runs: its
+            self._start_afresh(int(msg.tick))  # neighbours stop waiting for it, so it must not wait for them
+            return
         if msg.kind == "router_down" and msg.router in self.core.live_neighbours:
             self.get_logger().warning(f"neighbour {msg.router} is down ({msg.reason}); routing around it")
             self.core.neighbour_down(int(msg.router))
