@@ -2,6 +2,7 @@
 The network test starts real nodes and attacks them from a foreign process's node."""
 
 import os
+import re
 import stat
 import threading
 import time
@@ -199,7 +200,9 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
         return [r.tick for r in reports if r.policy_name == name and r.decisions and not r.fallback]
 
     assert max(ticks_of("trainer:gen1")) < min(ticks_of("trainer:gen2"))  # the replayed generation never came back
-    assert "ignored weights trainer:gen1 v2: not newer than v3" in (tmp_path / "logs" / "policy_0.log").read_text()
+    # (v3 or a later generation, whichever runs when the replay comes)
+    assert re.search(r"ignored weights trainer:gen1 v2: not newer than v([3-9]|\d\d)",
+                     (tmp_path / "logs" / "policy_0.log").read_text())
     swap_version = int(events["swap"].stdout.split(" v")[1].split()[0])
     assert ("dgn:general", swap_version) in used
     later = [v for n, v in used if n.startswith("trainer:gen") and v > swap_version]

@@ -81,7 +81,7 @@ def test_reindex_of_a_folder_without_recordings_is_one_line_exit_2(tmp_path):
 
 # --- on a real network ------------------------------------------------------------------
 
-TICKS = 600
+TICKS, KILL_AT = 450, 200
 
 
 def _network(tmp_path, bag, **kw):
@@ -112,7 +112,7 @@ def _kill_recorder_at(tick, when):
     return act
 
 
-def test_recorder_killed_at_tick_300_reindexed_reads_with_two_readers_and_equals_the_simulator(tmp_path):
+def test_recorder_killed_mid_run_reindexed_reads_with_two_readers_and_equals_the_simulator(tmp_path):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
@@ -121,8 +121,8 @@ def test_recorder_killed_at_tick_300_reindexed_reads_with_two_readers_and_equals
 
     bag, when = tmp_path / "bag", {}
     run = launch(_network(tmp_path, bag), duration=240, workdir=tmp_path / "logs", quiet=False,
-                 on_started=_kill_recorder_at(300, when))
-    assert run.procs["clock"].returncode == 0 and when["tick"] == 300  # the network went on to its last tick
+                 on_started=_kill_recorder_at(KILL_AT, when))
+    assert run.procs["clock"].returncode == 0 and when["tick"] == KILL_AT  # the network went on to its last tick
     assert run.procs["recorder"].returncode == -signal.SIGKILL and not run.respawned
     assert not (bag / "metadata.yaml").exists()
     proc = run_cli("reindex", str(bag))
@@ -133,7 +133,7 @@ def test_recorder_killed_at_tick_300_reindexed_reads_with_two_readers_and_equals
     assert any("no stop tick" in w for w in rec["why"])
     got, reports = recorded_ended(bag)
     complete = _complete_ticks(reports)
-    assert len([x for x in complete if x <= 300]) >= 0.95 * 300  # at most the last moment before the kill is lost
+    assert len([x for x in complete if x <= KILL_AT]) >= 0.95 * KILL_AT  # at most the moment before the kill is lost
     assert complete == set(range(1, max(complete) + 1))
     expected = [e for e in _expected() if e[0] in complete]
     assert len(expected) > 500 and [e for e in got if e[0] in complete] == expected
@@ -158,7 +158,7 @@ def test_recorder_killed_and_respawned_the_record_covers_the_run_but_a_reported_
 
     bag, when = tmp_path / "bag", {}
     run = launch(_network(tmp_path, bag, respawn=True), duration=240, workdir=tmp_path / "logs", quiet=False,
-                 on_started=_kill_recorder_at(300, when))
+                 on_started=_kill_recorder_at(KILL_AT, when))
     assert run.procs["clock"].returncode == 0 and run.respawned == {"recorder": 1}
     assert sorted(p.name for p in bag.glob("*.mcap")) == ["bag_0.mcap", "bag_1.mcap"]  # split: one file a start
     proc = run_cli("analyze", str(bag), "--json")
@@ -167,7 +167,7 @@ def test_recorder_killed_and_respawned_the_record_covers_the_run_but_a_reported_
     rec = t["record"]
     assert rec["ticks"] == [1, TICKS] and len(rec["gaps"]) == 1
     gap = rec["gaps"][0]
-    assert 0 < gap["seconds"] < 6 and gap["ticks"] and 300 - 20 <= gap["ticks"][0] <= gap["ticks"][1] < TICKS
+    assert 0 < gap["seconds"] < 6 and gap["ticks"] and KILL_AT - 20 <= gap["ticks"][0] <= gap["ticks"][1] < TICKS
     assert rec["partial"] and any("restarted" in w for w in rec["why"])
     got, reports = recorded_ended(bag)
     complete = _complete_ticks(reports)

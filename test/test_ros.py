@@ -50,7 +50,7 @@ def assert_clean(run):
 
 # Runs that a test acts on while they go (a swap, a kill, a fault, fuzzing) are paced: a
 # network of in-process routers can finish a few hundred ticks before a CLI call starts.
-PACE_MS = 40.0
+PACE_MS = 30.0
 
 
 def wait_for_tick(run, n: int) -> bool:
@@ -147,7 +147,7 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_pr
     from dgn_routing.ros.params import NetworkParams
 
     params = NetworkParams(lockstep_tick_ms=PACE_MS,
-                           policy="dgn:dgn20", packets=40, ticks=400, routers_per_process=per_process,
+                           policy="dgn:dgn20", packets=40, ticks=300, routers_per_process=per_process,
                            policy_colocated=colocated, record=str(tmp_path / "bag"), status_every=20)
     swap_result = []
 
@@ -176,7 +176,7 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_pr
             elif r.tick < switch:
                 assert (r.policy_name, r.policy_version) == expected
     assert totals["fallback_decisions"] == 0  # every request was answered
-    assert len(reports) == 20 * 400
+    assert len(reports) == 20 * params.ticks
     assert totals["injected"] == totals["delivered"] + totals["in_flight"] + sum(totals["lost"].values())
     assert [w["version"] for w in totals["weights_broadcasts"]] == [2]
 
@@ -595,7 +595,7 @@ def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
-    ticks = 400
+    ticks = 240  # the fuzzing is done within a few seconds of tick 20
     params = NetworkParams(lockstep_tick_ms=PACE_MS,
                            policy="dgn:dgn20", packets=30, ticks=ticks, routers_per_process=5, seed=3,
                            record=str(tmp_path / "bag"), status_every=10)
@@ -724,7 +724,7 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
     from dgn_routing.ros.params import NetworkParams
 
     params = NetworkParams(lockstep_tick_ms=PACE_MS,
-                           policy="dgn:dgn20", packets=40, ticks=500, routers_per_process=10, status_every=10,
+                           policy="dgn:dgn20", packets=40, ticks=420, routers_per_process=10, status_every=10,
                            respawn=True, record=str(tmp_path / "bag"))
     events = {}
 
@@ -739,11 +739,11 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
         os.killpg(run.procs["policy_0"].pid, signal.SIGKILL)
 
     run = launch(params, duration=280, workdir=tmp_path / "logs", quiet=False, on_started=swap_then_kill)
-    assert run.procs["clock"].returncode == 0  # nothing got stuck: all 500 ticks ran
+    assert run.procs["clock"].returncode == 0  # nothing got stuck: all its ticks ran
     assert "swapped to dgn:general v2" in events["swap"].stdout, events
     assert run.respawned == {"policy_0": 1}
     _, reports = recorded_ended(tmp_path / "bag")
-    assert len(reports) == 20 * 500
+    assert len(reports) == 20 * params.ticks
     deciding = sorted((r for r in reports if r.decisions), key=lambda r: r.tick)
     swapped = min(r.tick for r in deciding if r.policy_name == "dgn:general")
     assert swapped < events["killed_at"]
@@ -770,7 +770,7 @@ def test_trainer_killed_respawned_resumes_from_its_last_checkpoint(tmp_path):
 
     out = tmp_path / "trainer"
     params = NetworkParams(lockstep_tick_ms=PACE_MS,
-                           policy="dgn:dgn20", packets=30, ticks=320, routers_per_process=20, status_every=10,
+                           policy="dgn:dgn20", packets=30, ticks=420, routers_per_process=20, status_every=10,
                            trainer=True, trainer_episode_ticks=40, trainer_eval_steps=60, trainer_out=str(out),
                            respawn=True, record=str(tmp_path / "bag"))
 

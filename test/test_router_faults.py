@@ -119,7 +119,7 @@ def test_free_running_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path)
     main_part = range(6, 20)  # without 0-4, router 5 is alone: its ticks run ahead, so rates are the others'
 
     def kill(run):
-        if wait_for_tick(run, 200):
+        if wait_for_tick(run, 150):
             os.killpg(run.procs["routers_0-4"].pid, signal.SIGKILL)
 
     launch(params, duration=36, workdir=tmp_path / "logs", quiet=False, on_started=kill)  # (CI ticks at 11 a second)

@@ -103,7 +103,7 @@ class ClockNode(Node):
         self.tick_sent_at = 0.0
         if self.poisson and params.mode == "free-running":
             self.create_timer(params.tick_period_ms / 1000.0, self._free_poisson)
-        self.create_timer(0.5, self._maybe_start)
+        self.create_timer(0.1, self._maybe_start)
 
     def _maybe_start(self) -> None:
         # a recording must not miss the first tick: wait for the recorder's own readers by
