@@ -63,7 +63,8 @@ setup(
         "cryptography>=42",
     ],
     # mcap-ros2-support: a second, independent reader of the recordings in the tests
-    extras_require={"test": ["pytest>=8", "mcap-ros2-support>=0.5", "ruff>=0.6", "colcon-common-extensions>=0.3"]},
+    extras_require={"test": ["pytest>=8", "pytest-xdist>=3", "mcap-ros2-support>=0.5", "ruff>=0.6",
+                             "colcon-common-extensions>=0.3"]},
     zip_safe=True,
     maintainer="dgn_routing maintainers",
     maintainer_email="maintainers@dgn-routing.dev",

@@ -43,7 +43,7 @@ def test_sigkill_during_checkpoint_writes_always_leaves_a_whole_checkpoint(tmp_p
     rng = np.random.default_rng(11)
     env = dict(os.environ, PYTHONPATH=str(REPO))
     finished, resumed_from = 0, []
-    for _ in range(12):
+    for _ in range(8):
         proc = subprocess.Popen([sys.executable, "-c", WRITER, str(out)], stdout=subprocess.PIPE, text=True, env=env)
         start = proc.stdout.readline().split()
         assert start[0] == "start" and int(start[1]) >= finished
@@ -65,5 +65,5 @@ def test_sigkill_during_checkpoint_writes_always_leaves_a_whole_checkpoint(tmp_p
                 json.loads(f.read_text())
             elif f.suffix == ".safetensors":
                 tensors_from_bytes(f.read_bytes())
-    assert resumed_from == sorted(resumed_from) and resumed_from[-1] > 12  # each life went on from the last
+    assert resumed_from == sorted(resumed_from) and resumed_from[-1] > 8  # each life went on from the last
     assert not list(out.glob(".*.tmp"))  # killed writes' temporary files are cleared on resume

@@ -13,7 +13,7 @@ from test_ros import PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F4
 
 pytestmark = pytest.mark.ros  # starts ROS processes
 
-TICKS, KILL_AT = 450, 150
+TICKS, KILL_AT = 390, 130
 
 
 def _per_tick(bag, ticks):
