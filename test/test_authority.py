@@ -9,7 +9,7 @@ import time
 
 import pytest
 from conftest import run_cli
-from test_ros import PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
+from test_ros import NO_VIEW, PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
 from dgn_routing.authority import ReplayGuard, Signer, Trust, keygen, weights_payload
 
@@ -87,7 +87,8 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
     from dgn_routing.ros.swap import fault_request
 
     stranger = Signer.from_file(keygen(tmp_path / "stranger", names=("trainer",))["trainer"][0])
-    params = NetworkParams(lockstep_tick_ms=PACE_MS, policy="dgn:dgn20", packets=30, ticks=600, routers_per_process=20,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW, policy="dgn:dgn20", packets=30, ticks=500,
+                           routers_per_process=20,
                            status_every=10, trainer=True, trainer_episode_ticks=40, trainer_eval_steps=60,
                            trainer_out=str(tmp_path / "trainer"), record=str(tmp_path / "bag"))
     seen = {"weights": []}

@@ -2,7 +2,7 @@
 a veth pair, each with its own address on a private test subnet. Routers split between
 them, discovery explicit (``ROS_STATIC_PEERS``, automatic discovery limited to each
 host's own loopback, shared memory off so every message crosses the veth). The lockstep
-result must be identical to the same network on one host."""
+result must be identical to the simulator's, as a network on one host is."""
 
 import os
 import shutil
@@ -73,34 +73,27 @@ def _tx_bytes(ns: str, dev: str) -> int:
     return int(out.stdout)
 
 
-def test_network_split_across_two_namespaced_hosts_equals_the_single_host_run(tmp_path, two_hosts):
+def test_network_split_across_two_namespaced_hosts_crosses_the_link_and_equals_the_simulator(tmp_path, two_hosts):
     (a, (ip_a, dev_a)), (b, (ip_b, dev_b)) = two_hosts.items()
     ticks, seed = 120, 3
-    runs = {}
-    for name in ("single", "split"):
-        params = NetworkParams(policy="dgn:dgn20", packets=40, ticks=ticks, seed=seed, routers_per_process=5,
-                               record=str(tmp_path / f"{name}_bag"), status_every=40)
-        config = params.to_yaml(tmp_path / f"{name}.yaml")
-        sent = {a: _tx_bytes(a, dev_a), b: _tx_bytes(b, dev_b)}
-        if name == "single":
-            procs = [_launch(a, _host_env(tmp_path, None), config, tmp_path / "single_logs")]  # needs no peer
-        else:  # host A: clock, policy node, recorder and routers 0-9; host B: routers 10-19
-            procs = [_launch(b, _host_env(tmp_path, ip_a), config, tmp_path / "split_b", "--routers", "10-19",
-                             "--routers-only"),
-                     _launch(a, _host_env(tmp_path, ip_b), config, tmp_path / "split_a", "--routers", "0-9")]
-        outs = [p.communicate(timeout=260)[0] for p in procs]
-        assert all(p.returncode == 0 for p in procs), outs
-        assert f"tick {ticks}:" in outs[-1], outs
-        runs[name] = (recorded_ended(tmp_path / f"{name}_bag"), {a: _tx_bytes(a, dev_a) - sent[a],
-                                                                 b: _tx_bytes(b, dev_b) - sent[b]})
-    (single, single_reports), single_bytes = runs["single"]
-    (split, split_reports), split_bytes = runs["split"]
-    # the split run really crossed the link, both ways; the single-host run stayed on its host
-    assert min(split_bytes.values()) > 200_000, split_bytes
-    assert max(single_bytes.values()) < min(split_bytes.values()) / 10, (single_bytes, split_bytes)
-    assert len(split) > 200 and split == single
+    params = NetworkParams(policy="dgn:dgn20", packets=40, ticks=ticks, seed=seed, routers_per_process=5,
+                           markers_hz=0.0, record=str(tmp_path / "split_bag"), status_every=40)
+    config = params.to_yaml(tmp_path / "split.yaml")
+    sent = {a: _tx_bytes(a, dev_a), b: _tx_bytes(b, dev_b)}
+    # host A: clock, policy node, recorder and routers 0-9; host B: routers 10-19
+    procs = [_launch(b, _host_env(tmp_path, ip_a), config, tmp_path / "split_b", "--routers", "10-19",
+                     "--routers-only"),
+             _launch(a, _host_env(tmp_path, ip_b), config, tmp_path / "split_a", "--routers", "0-9")]
+    outs = [p.communicate(timeout=260)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    assert f"tick {ticks}:" in outs[-1], outs
+    crossed = {a: _tx_bytes(a, dev_a) - sent[a], b: _tx_bytes(b, dev_b) - sent[b]}
+    split, split_reports = recorded_ended(tmp_path / "split_bag")
+    # the run really crossed the link, both ways (a whole run on one host equals the simulator
+    # in test_ros's lockstep tests, so equal to the simulator here is equal to one host)
+    assert min(crossed.values()) > 200_000, crossed
+    assert len(split) > 200
     assert len(split_reports) == 20 * ticks and not any(r.fallback for r in split_reports)
-    # and both equal the simulator's own run
     topo = load_topology("dgn20")
     pol = make_policy("dgn:dgn20", topo)
     assert split == sim_ended(topo, Scenario(packets=40), pol, ticks, seed=seed, spec=pol.spec)

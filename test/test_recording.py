@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import run_cli
 from test_distributed import sim_ended
-from test_ros import PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
+from test_ros import NO_VIEW, PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
 from dgn_routing.policies import make_policy
 from dgn_routing.sim import Scenario
@@ -88,7 +88,7 @@ def _network(tmp_path, bag, **kw):
     from dgn_routing.ros.params import NetworkParams
 
     return NetworkParams(policy="shortest-bl", packets=40, ticks=TICKS, routers_per_process=10, seed=4,
-                         lockstep_tick_ms=PACE_MS, status_every=10, record=str(bag), **kw)
+                         lockstep_tick_ms=PACE_MS, status_every=10, record=str(bag), markers_hz=NO_VIEW, **kw)
 
 
 def _expected():

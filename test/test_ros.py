@@ -51,6 +51,9 @@ def assert_clean(run):
 # Runs that a test acts on while they go (a swap, a kill, a fault, fuzzing) are paced: a
 # network of in-process routers can finish a few hundred ticks before a CLI call starts.
 PACE_MS = 30.0
+# The live view has tests of its own (test_viz, the fuzzing, the shipped configs); elsewhere it
+# only takes CPU from the network under test.
+NO_VIEW = 0.0
 
 
 def wait_for_tick(run, n: int) -> bool:
@@ -99,6 +102,7 @@ def run_network(tmp_path, name, **kw):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
+    kw.setdefault("markers_hz", NO_VIEW)
     params = NetworkParams(record=str(tmp_path / f"{name}_bag"), status_every=50, **kw)
     run = launch(params, duration=240, workdir=tmp_path / f"{name}_logs", quiet=True)
     codes = {n: p.returncode for n, p in run.procs.items()}
@@ -146,7 +150,7 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_pr
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
-    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW,
                            policy="dgn:dgn20", packets=40, ticks=300, routers_per_process=per_process,
                            policy_colocated=colocated, record=str(tmp_path / "bag"), status_every=20)
     swap_result = []
@@ -187,7 +191,7 @@ def test_policy_node_paused_routers_fall_back_then_resume_dgn(tmp_path):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
-    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW,
                            policy="dgn:dgn20", packets=20, ticks=160, routers_per_process=20, status_every=10,
                            policy_deadline_ms=300, record=str(tmp_path / "bag"))
 
@@ -662,7 +666,7 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
     cut = [k for k, (x, y) in enumerate(topo.edges.tolist()) if (x in half) != (y in half)]
     assert busiest in cut and len(cut) == 4
     rest = [lk for lk in cut if lk != busiest]
-    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW,
                            policy="shortest-bl", packets=40, ticks=TICKS, routers_per_process=20, seed=5,
                            record=str(tmp_path / "bag"), status_every=10)
     # (from tick, links): each step's requests go out at once (a CLI call takes a second or two)
@@ -723,7 +727,7 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
-    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW,
                            policy="dgn:dgn20", packets=40, ticks=420, routers_per_process=10, status_every=10,
                            respawn=True, record=str(tmp_path / "bag"))
     events = {}
@@ -769,7 +773,7 @@ def test_trainer_killed_respawned_resumes_from_its_last_checkpoint(tmp_path):
     from dgn_routing.ros.params import NetworkParams
 
     out = tmp_path / "trainer"
-    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW,
                            policy="dgn:dgn20", packets=30, ticks=420, routers_per_process=20, status_every=10,
                            trainer=True, trainer_episode_ticks=40, trainer_eval_steps=60, trainer_out=str(out),
                            respawn=True, record=str(tmp_path / "bag"))

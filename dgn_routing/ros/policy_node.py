@@ -290,8 +290,8 @@ class PolicyNode(Node):
         if why:
             self._refuse(msg, TOPIC_WEIGHTS, why)
             return
-        if msg.version <= self.version and msg.sha256 == self.sha:
-            return  # our own broadcast, or one we already run
+        if msg.version == self.version and msg.sha256 == self.sha:
+            return  # our own broadcast, or the one we run (an older version is a replay, whatever its bytes)
         if msg.version <= self.version:  # a replay, or one overtaken by a newer one
             self.get_logger().warning(f"ignored weights {msg.name} v{msg.version}: not newer than v{self.version}")
             return
