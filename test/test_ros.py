@@ -659,7 +659,7 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
-    TICKS = 480  # room for slow CLI calls on a loaded machine: the faults land where they land
+    TICKS = 640  # room for slow CLI calls on a loaded machine: the faults land where they land
     topo = load_topology("dgn20")
     busiest = busiest_link(topo)
     half, _ = nx.algorithms.community.kernighan_lin_bisection(topo.to_networkx(), seed=0)

@@ -119,10 +119,10 @@ def test_free_running_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path)
     main_part = range(6, 20)  # without 0-4, router 5 is alone: its ticks run ahead, so rates are the others'
 
     def kill(run):
-        if wait_for_tick(run, 150):
+        if wait_for_tick(run, 120):
             os.killpg(run.procs["routers_0-4"].pid, signal.SIGKILL)
 
-    launch(params, duration=36, workdir=tmp_path / "logs", quiet=False, on_started=kill)  # (CI ticks at 11 a second)
+    launch(params, duration=42, workdir=tmp_path / "logs", quiet=False, on_started=kill)  # (CI ticks at 11 a second)
     t = analyze_recording(tmp_path / "bag")["totals"]
     assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
     assert t["lost"].get("router_down", 0) > 0

@@ -29,8 +29,6 @@ from pathlib import Path
 from ..config import ConfigError
 from .params import NetworkParams
 
-FASTDDS_PROFILES = Path(__file__).with_name("fastdds_profiles.xml")
-
 __all__ = ["Launch", "launch"]
 
 MAX_RESPAWNS = 10  # a process that keeps dying (a bad checkpoint, say) is not restarted forever
@@ -173,8 +171,6 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
     workdir = Path(workdir or tempfile.mkdtemp(prefix="dgn_launch_"))
     workdir.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("ROS_LOG_DIR", str(workdir / "ros_logs"))
-    if not (os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE") or os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")):
-        os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = str(FASTDDS_PROFILES)  # (see the file: a faster exit)
     if not params.keys_configured and not routers_only:  # signed end to end with no set-up step
         from ..authority import keygen
 
