@@ -208,6 +208,7 @@ class ClockNode(Node):
     def _gone(self, router: int) -> None:
         """Declare a router down: told to every router, its packets counted lost."""
         self.alive_seen.discard(router)
+        self.suspects.pop(router, None)  # its lapse is spent: a rejoined process's silence must not find it
         self.down_routers.add(router)
         self.died_in_tick.add(router)
         # free-running: the clock's own tick is its first; the routers' newest is when it happened
