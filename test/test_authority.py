@@ -88,9 +88,8 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
 
     stranger = Signer.from_file(keygen(tmp_path / "stranger", names=("trainer",))["trainer"][0])
     params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW, policy="dgn:dgn20", packets=30, ticks=500,
-                           routers_per_process=20,
-                           status_every=10, trainer=True, trainer_episode_ticks=40, trainer_eval_steps=60,
-                           trainer_out=str(tmp_path / "trainer"), record=str(tmp_path / "bag"))
+                           routers_per_process=20, status_every=10, trainer=True, trainer_episode_ticks=40,
+                           trainer_eval_steps=60, trainer_out=str(tmp_path / "trainer"), record=str(tmp_path / "bag"))
     seen = {"weights": []}
     events = {}
 

@@ -17,7 +17,7 @@ from dgn_routing.ros.params import NetworkParams
 from dgn_routing.sim import Scenario
 from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
-from test_ros import recorded_ended
+from test_ros import NO_VIEW, recorded_ended
 
 pytestmark = pytest.mark.ros  # starts ROS processes
 
@@ -52,13 +52,9 @@ def two_hosts():
             _ip("netns", "del", ns, check=False)  # removes its end of the veth, and so the pair
 
 
-def _host_env(tmp_path, peer: str | None) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(REPO), ROS_DOMAIN_ID="42", ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", ROS_LOG_DIR=str(tmp_path / "ros_logs"))
-    env.pop("ROS_STATIC_PEERS", None)
-    if peer:
-        env["ROS_STATIC_PEERS"] = peer
-    return env
+def _host_env(tmp_path, peer: str) -> dict:
+    return dict(os.environ, PYTHONPATH=str(REPO), ROS_DOMAIN_ID="42", ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+                FASTDDS_BUILTIN_TRANSPORTS="UDPv4", ROS_LOG_DIR=str(tmp_path / "ros_logs"), ROS_STATIC_PEERS=peer)
 
 
 def _launch(ns: str, env: dict, config, workdir, *extra: str) -> subprocess.Popen:
@@ -77,7 +73,7 @@ def test_network_split_across_two_namespaced_hosts_crosses_the_link_and_equals_t
     (a, (ip_a, dev_a)), (b, (ip_b, dev_b)) = two_hosts.items()
     ticks, seed = 120, 3
     params = NetworkParams(policy="dgn:dgn20", packets=40, ticks=ticks, seed=seed, routers_per_process=5,
-                           markers_hz=0.0, record=str(tmp_path / "split_bag"), status_every=40)
+                           markers_hz=NO_VIEW, record=str(tmp_path / "split_bag"), status_every=40)
     config = params.to_yaml(tmp_path / "split.yaml")
     sent = {a: _tx_bytes(a, dev_a), b: _tx_bytes(b, dev_b)}
     # host A: clock, policy node, recorder and routers 0-9; host B: routers 10-19
