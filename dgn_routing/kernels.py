@@ -21,7 +21,7 @@ import sys
 
 import numpy as np
 
-__all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "observe_core", "random_allowed", "resolve_engine",
+__all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "inject_core", "observe_core", "random_allowed", "resolve_engine",
            "step_core", "warm"]
 
 ENGINES = ("compiled", "numpy")
@@ -31,6 +31,7 @@ numba = None  # imported on first need: every process imports this module, few s
 _IMPORT_ERROR: str | None = None
 _tried = False
 _warned: set[str] = set()
+_HELPERS = ("_pairwise_block", "_pairwise_sum")  # callees first
 
 
 def _load():
@@ -42,6 +43,12 @@ def _load():
             import numba as nb
 
             numba = nb
+            # helpers the kernels call, compiled before any kernel that names them
+            from numba.cpython.unsafe.numbers import trailing_zeros
+
+            globals()["_trailing_zeros"] = trailing_zeros
+            for name in _HELPERS:
+                globals()[name] = nb.njit(cache=True, nogil=True)(globals()[name])
         except Exception as exc:  # noqa: BLE001 - any failure to import means "not available", said once
             _IMPORT_ERROR = f"{type(exc).__name__}: {exc}"
     return numba
@@ -77,52 +84,134 @@ class _Kernel:
     def __init__(self, fn) -> None:
         self.fn, self.compiled = fn, None
 
-    def __call__(self, *args):
+    def get(self):
+        """The compiled function (callers on a hot path keep it and skip this wrapper)."""
         if self.compiled is None:
             nb = _load()
             self.compiled = self.fn if nb is None else nb.njit(cache=True, nogil=True)(self.fn)
-        return self.compiled(*args)
+        return self.compiled
+
+    def __call__(self, *args):
+        return self.get()(*args)
 
 
 # ---------------------------------------------------------------------------- step
 
+def _pairwise_block(a, start, n):
+    """NumPy's pairwise float sum of ``a[start:start + n]`` for n <= 128: eight
+    accumulators, then the rest in order."""
+    if n < 8:
+        res = -0.0
+        for i in range(n):
+            res += a[start + i]
+        return res
+    r0, r1, r2, r3 = a[start], a[start + 1], a[start + 2], a[start + 3]
+    r4, r5, r6, r7 = a[start + 4], a[start + 5], a[start + 6], a[start + 7]
+    i = 8
+    while i < n - n % 8:
+        j = start + i
+        r0 += a[j]
+        r1 += a[j + 1]
+        r2 += a[j + 2]
+        r3 += a[j + 3]
+        r4 += a[j + 4]
+        r5 += a[j + 5]
+        r6 += a[j + 6]
+        r7 += a[j + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[start + i]
+        i += 1
+    return res
+
+
+def _pairwise_sum(a, start, n):
+    """NumPy's pairwise float sum of ``a[start:start + n]`` in its exact order (blocks of
+    at most 128, halves rounded down to eights above), so a row's sum here equals
+    ``ndarray.sum`` there bit for bit. The halving runs on an explicit stack: Numba's
+    cache does not take recursive functions well."""
+    if n <= 128:
+        return _pairwise_block(a, start, n)
+    starts = np.empty(64, np.int64)
+    sizes = np.empty(64, np.int64)
+    phase = np.empty(64, np.int64)
+    values = np.empty(64, np.float64)
+    top = 1
+    n_values = 0
+    starts[0], sizes[0], phase[0] = start, n, 0
+    while top > 0:
+        s, m = starts[top - 1], sizes[top - 1]
+        half = m // 2
+        half -= half % 8
+        if m <= 128:
+            values[n_values] = _pairwise_block(a, s, m)
+            n_values += 1
+            top -= 1
+        elif phase[top - 1] == 0:
+            phase[top - 1] = 1
+            starts[top], sizes[top], phase[top] = s, half, 0
+            top += 1
+        elif phase[top - 1] == 1:
+            phase[top - 1] = 2
+            starts[top], sizes[top], phase[top] = s + half, m - half, 0
+            top += 1
+        else:
+            values[n_values - 2] = values[n_values - 2] + values[n_values - 1]
+            n_values -= 1
+            top -= 1
+    return values[0]
+
+
 def _step_core(t, ring, actions, node, target, size, born, remaining, link, hops, load, count, ghost_load,
                ghost_count, vacant, lost_release, lost_link, link_of, nbr_of, degree, usable, lengths, max_degree,
                true_arrival, ttl, capacity, enforce, reward_delivered, reward_blocked,
-               rewards, delivered, dropped, blocked, delays, attempts, counts, error):
-    """One step of every network, in place (see :meth:`BatchedRoutingSim.step`). Returns
-    nothing; ``counts`` (B, 5) gets each network's delivered, dropped, lost (vacant),
-    delay sum and blocked; ``error`` gets (kind, network, packet, action) of the first action a policy
-    should not have sent (kind 1: beyond the degree, 2: on a link that is down), checked
-    before anything changes."""
+               rewards, delivered, dropped, blocked, delays, error, attempts, delivered_total, dropped_total,
+               stat_delivered, stat_dropped, stat_lost, stat_delay_sum, stat_blocked, stat_load_sum, stat_reward_sum):
+    """One step of every network, in place (see :meth:`BatchedRoutingSim.step`), with the
+    step's bookkeeping of :meth:`BatchedRoutingSim._finish` (totals and ``stat_*``, the
+    rows of :class:`SimStats`). Returns how many slots end (delivered, dropped or vacant),
+    the packets the next draw must replace; ``error`` gets (kind, network, packet, action)
+    of the first action a policy should not have sent (kind 1: beyond the degree, 2: on a
+    link that is down), checked before anything changes (then nothing does, and -1 is
+    returned).
+
+    One pass over each network's packets in index order does what the NumPy engine does in
+    phases: a packet's transit, its claim or release (only later packets see the room), its
+    admission, reward, TTL and ghost touch its own slot and link alone."""
     b_n, p_n = node.shape
     n_links = load.shape[1]
     faulty = usable.size > 0
     # actions first, as the NumPy engine raises before it settles anything
-    first_bad = -1
-    first_down = -1
+    any_bad = False
     for b in range(b_n):
         for i in range(p_n):
             a = actions[b, i]
-            if a > 0 and remaining[b, i] == 0 and not vacant[b, i] and node[b, i] != target[b, i]:
-                here = node[b, i]
-                if a - 1 >= degree[here]:
-                    if first_bad < 0:
-                        first_bad = b * p_n + i
-                elif faulty and not usable[here * max_degree + a - 1]:
-                    if first_down < 0:
-                        first_down = b * p_n + i
-    if first_bad >= 0 or first_down >= 0:
-        k = first_bad if first_bad >= 0 else first_down
-        error[0] = 1 if first_bad >= 0 else 2
-        error[1] = k // p_n
-        error[2] = k % p_n
-        error[3] = actions[k // p_n, k % p_n]
-        return
+            here = node[b, i]
+            acting = (a > 0) & (remaining[b, i] == 0) & (not vacant[b, i]) & (here != target[b, i])
+            over = a - 1 >= degree[here]
+            down = False
+            if faulty and not over:
+                down = not usable[here * max_degree + a - 1]
+            any_bad |= acting & (over | down)
+    if any_bad:
+        for kind in (1, 2):
+            for b in range(b_n):
+                for i in range(p_n):
+                    a = actions[b, i]
+                    here = node[b, i]
+                    if a > 0 and remaining[b, i] == 0 and not vacant[b, i] and here != target[b, i]:
+                        over = a - 1 >= degree[here]
+                        if (kind == 1 and over) or (kind == 2 and not over and not usable[here * max_degree + a - 1]):
+                            error[0] = kind
+                            error[1] = b
+                            error[2] = i
+                            error[3] = a
+                            return -1
     slot = t % ring
     current = np.empty(n_links, np.float64)
     change = np.empty(n_links, np.float64)
-    claim_link = np.empty(p_n, np.int64)
+    n_done = 0
     for b in range(b_n):
         # ghosts (credited or dropped packets still on a link) leave at the step's start
         for lk in range(n_links):
@@ -133,90 +222,124 @@ def _step_core(t, ring, actions, node, target, size, born, remaining, link, hops
             current[lk] = load[b, lk]
             change[lk] = 0.0
         n_claims = 0
-        # 1. transit and 2. decisions, then every link event in index order
+        n_del = 0
+        n_drop = 0
+        n_lost = 0
+        n_blocked = 0
+        delay_sum = 0
         for i in range(p_n):
-            rewards[b, i] = 0.0
-            delays[b, i] = 0
-            blocked[b, i] = False
-            dropped[b, i] = False
-            claim_link[i] = -1
-            moving = remaining[b, i] > 0
-            if moving:
-                remaining[b, i] -= 1
-            arrived = moving and remaining[b, i] == 0
-            at_target = remaining[b, i] == 0 and node[b, i] == target[b, i] and not vacant[b, i]
-            done = at_target and (true_arrival or not arrived)
-            delivered[b, i] = done
+            rem = remaining[b, i]
+            vac = vacant[b, i]
+            moving = rem > 0
+            rem -= np.int64(moving)
+            arrived = moving & (rem == 0)
+            here = node[b, i]
+            tgt = target[b, i]
+            sz = size[b, i]
+            done = (rem == 0) & (here == tgt) & (not vac) & (true_arrival | (not arrived))
+            blk = False
             if arrived:  # releases its link at its turn: only later packets see the room
                 lk = link[b, i]
-                current[lk] -= size[b, i]
-                change[lk] -= size[b, i]
+                current[lk] -= sz
+                change[lk] -= sz
                 count[b, lk] -= 1
                 link[b, i] = -1
-            elif not moving and not done and not vacant[b, i] and actions[b, i] > 0:
+            elif not moving and not done and not vac and actions[b, i] > 0:
                 n_claims += 1
-                lk = link_of[node[b, i] * max_degree + actions[b, i] - 1]
-                if not enforce or current[lk] + size[b, i] <= capacity:
-                    current[lk] += size[b, i]
-                    change[lk] += size[b, i]
+                s = here * max_degree + actions[b, i] - 1
+                lk = link_of[s]
+                if not enforce or current[lk] + sz <= capacity:  # admitted: enters its link
+                    current[lk] += sz
+                    change[lk] += sz
                     count[b, lk] += 1
-                    claim_link[i] = lk
+                    here = nbr_of[s]
+                    node[b, i] = here
+                    rem = lengths[lk]
+                    link[b, i] = lk
+                    hops[b, i] += 1
+                    done = (not true_arrival) & (here == tgt)
                 else:
-                    blocked[b, i] = True
+                    blk = True
+            age = t - born[b, i]
+            drop = (not done) & (ttl > 0) & (not vac) & (age >= ttl)
+            delivered[b, i] = done
+            dropped[b, i] = drop
+            blocked[b, i] = blk
+            rewards[b, i] = reward_delivered if done else (reward_blocked if blk else 0.0)
+            delays[b, i] = age if done else 0
+            n_del += done
+            n_drop += drop
+            n_lost += vac
+            n_blocked += blk
+            delay_sum += age if done else 0
+            # a finished packet still on a link leaves its load there until its transit
+            # would have ended (a lost one: as the fault recorded it)
+            ends = done | drop
+            if ends and rem > 0:
+                rel = (t + rem) % ring
+                ghost_load[rel, b, link[b, i]] += sz
+                ghost_count[rel, b, link[b, i]] += 1
+            elif vac and lost_release[b, i] > 0:
+                rel = lost_release[b, i] % ring
+                ghost_load[rel, b, lost_link[b, i]] += sz
+                ghost_count[rel, b, lost_link[b, i]] += 1
+            if ends | vac:
+                rem = 0
+                n_done += 1
+            remaining[b, i] = rem
         for lk in range(n_links):
             load[b, lk] += change[lk]
             if count[b, lk] == 0:
                 load[b, lk] = 0.0  # no float residue on an empty link
         attempts[b] += n_claims
-        for i in range(p_n):
-            lk = claim_link[i]
-            if lk >= 0:  # admitted: enters its link
-                node[b, i] = nbr_of[node[b, i] * max_degree + actions[b, i] - 1]
-                remaining[b, i] = lengths[lk]
-                link[b, i] = lk
-                hops[b, i] += 1
-                if not true_arrival and node[b, i] == target[b, i]:
-                    delivered[b, i] = True
-            if blocked[b, i]:
-                rewards[b, i] = reward_blocked
-            if delivered[b, i]:
-                rewards[b, i] = reward_delivered
-                delays[b, i] = t - born[b, i]
-            elif ttl > 0 and not vacant[b, i] and t - born[b, i] >= ttl:
-                dropped[b, i] = True
-        # 4. a finished packet still on a link leaves its load there until its transit
-        # would have ended (a lost one: as the fault recorded it)
-        for c in range(5):
-            counts[b, c] = 0
-        for i in range(p_n):
-            counts[b, 0] += delivered[b, i]
-            counts[b, 1] += dropped[b, i]
-            counts[b, 2] += vacant[b, i]
-            counts[b, 3] += delays[b, i]
-            counts[b, 4] += blocked[b, i]
-            ends = delivered[b, i] or dropped[b, i]
-            if ends and remaining[b, i] > 0:
-                rel = (t + remaining[b, i]) % ring
-                ghost_load[rel, b, link[b, i]] += size[b, i]
-                ghost_count[rel, b, link[b, i]] += 1
-            elif vacant[b, i] and lost_release[b, i] > 0:
-                rel = lost_release[b, i] % ring
-                ghost_load[rel, b, lost_link[b, i]] += size[b, i]
-                ghost_count[rel, b, lost_link[b, i]] += 1
-            if ends or vacant[b, i]:
-                remaining[b, i] = 0
+        delivered_total[b] += n_del
+        dropped_total[b] += n_drop
+        stat_delivered[b] += n_del
+        stat_dropped[b] += n_drop
+        stat_lost[b] += n_lost
+        stat_delay_sum[b] += delay_sum
+        stat_blocked[b] += n_blocked
+        # the NumPy engine's load.mean(axis=1) / capacity and rewards.sum(axis=1), in its order
+        stat_load_sum[b] += _pairwise_sum(load[b], 0, n_links) / n_links / capacity
+        stat_reward_sum[b] += _pairwise_sum(rewards[b], 0, p_n)
+    return n_done
 
 
 step_core = _Kernel(_step_core)
 
 
+def _inject_core(t, delivered, dropped, vacant, new_node, new_target, new_size, node, target, size, born,
+                 remaining, link, hops, packet_id, injected):
+    """Fill every slot that ended (delivered, dropped or vacant) with the next drawn packet,
+    in (network, slot) order: :meth:`BatchedRoutingSim._inject`."""
+    b_n, p_n = node.shape
+    k = 0
+    for b in range(b_n):
+        for i in range(p_n):
+            if delivered[b, i] | dropped[b, i] | vacant[b, i]:
+                node[b, i] = new_node[k]
+                target[b, i] = new_target[k]
+                size[b, i] = new_size[k]
+                born[b, i] = t
+                remaining[b, i] = 0
+                link[b, i] = -1
+                hops[b, i] = 0
+                packet_id[b, i] = injected[b]  # the k-th packet ever injected into network b has id k
+                injected[b] += 1
+                k += 1
+
+
+inject_core = _Kernel(_inject_core)
+
+
 # ---------------------------------------------------------------------------- observation
 
-# the index of a power of two 2**i: ((2**i * _DEBRUIJN) >> 58) is distinct for every i < 64
-_DEBRUIJN = np.uint64(0x03F79D71B4CB0A89)
-_DEBRUIJN_INDEX = np.zeros(64, np.int64)
-for _i in range(64):
-    _DEBRUIJN_INDEX[((1 << _i) * 0x03F79D71B4CB0A89 % 2**64) >> 58] = _i
+def _trailing_zeros(m):
+    """Index of the lowest set bit of a nonzero uint64 (64 for zero); replaced by the CPU's
+    instruction (Numba's intrinsic) when the kernels compile."""
+    m = int(m)
+    return 64 if m == 0 else (m & -m).bit_length() - 1
+
 
 def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, static_flat, link_of_obs, allowed,
                   next_action, degree_of, closed_nbhd, n_routers, dt, inv_length_scale, inv_capacity, k_nbrs,
@@ -283,6 +406,17 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
                     if q >= 0:
                         acc |= bucket[q, w]
                 near[r, w] = acc
+        if n_words == 1:  # the common case, without a branch on the (random) bits
+            for i in range(p_n):
+                m = near[node[b, i], 0] & ~(one << np.uint64(i))
+                if vacant[b, i]:
+                    m = zero
+                for c in range(k_nbrs):
+                    found = m != zero
+                    nb[b, i, c] = _trailing_zeros(m) if found else 0
+                    nb_mask[b, i, c] = found
+                    m &= m - one
+            continue
         for i in range(p_n):
             filled = 0
             if not vacant[b, i]:
@@ -292,11 +426,10 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
                     if w == i >> 6:
                         m &= ~(one << np.uint64(i & 63))
                     while m != zero and filled < k_nbrs:
-                        low = m & (~m + one)
-                        nb[b, i, filled] = w * 64 + _DEBRUIJN_INDEX[(low * _DEBRUIJN) >> np.uint64(58)]
+                        nb[b, i, filled] = w * 64 + _trailing_zeros(m)
                         nb_mask[b, i, filled] = True
                         filled += 1
-                        m ^= low
+                        m &= m - one
                     if filled == k_nbrs:
                         break
             for c in range(filled, k_nbrs):
@@ -310,7 +443,9 @@ observe_core = _Kernel(_observe_core)
 # ---------------------------------------------------------------------------- policies
 
 def _random_allowed(u, allowed, out):
-    """The pick-th allowed action, pick = floor(u * number allowed): RandomPolicy's rule."""
+    """The pick-th allowed action, pick = floor(u * number allowed): RandomPolicy's rule,
+    without branches (a random pick would mispredict every one): the chosen action is
+    the number of allowed prefixes with at most ``pick`` allowed actions."""
     b_n, p_n, n_act = allowed.shape
     for b in range(b_n):
         for i in range(p_n):
@@ -318,13 +453,11 @@ def _random_allowed(u, allowed, out):
             for a in range(n_act):
                 n += allowed[b, i, a]
             pick = np.int64(u[b, i] * n)
+            seen = 0
             chosen = 0
             for a in range(n_act):
-                if allowed[b, i, a]:
-                    if pick == 0:
-                        chosen = a
-                        break
-                    pick -= 1
+                seen += allowed[b, i, a]
+                chosen += seen <= pick
             out[b, i] = chosen
 
 

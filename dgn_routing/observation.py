@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .kernels import observe_core
 from .sim import BatchedRoutingSim
 from .topology import Topology, shortest_path_tables
 
@@ -257,6 +258,8 @@ class Observer:
         self._allowed = np.zeros((r, 1 + d), bool)
         self._allowed[:, 0] = True
         self._allowed[:, 1 : 1 + dt] = exists
+        self._n_features = spec.n_features
+        self._kernel_tables: tuple | None = None
 
     def __call__(self, sim: BatchedRoutingSim) -> Observation:
         if getattr(sim, "engine", "numpy") == "compiled":
@@ -304,22 +307,23 @@ class Observer:
 
     def _compiled(self, sim: BatchedRoutingSim) -> Observation:
         """The same observation by the compiled kernel (:mod:`dgn_routing.kernels`)."""
-        from .kernels import observe_core
-
         b, p = sim.node.shape
-        k, d = self.spec.neighbours, self.spec.max_degree
-        feats = np.empty((b, p, self.spec.n_features), np.float32)
+        if self._kernel_tables is None:  # what the kernel reads besides the sim's state, built once
+            topo = self.topology
+            self._kernel_tables = (self.static_flat, self._link_of, self._allowed, self.next_action.reshape(-1),
+                                   topo.degree, topo.closed_nbhd, topo.n_routers, topo.max_degree,
+                                   1.0 / self.spec.length_scale, 1.0 / self.capacity, self.spec.neighbours)
+        k, d, n_features = self.spec.neighbours, self.spec.max_degree, self._n_features
+        feats = np.empty((b, p, n_features), np.float32)
         nb = np.empty((b, p, k), np.int64)
         nb_mask = np.empty((b, p, k), bool)
         action_mask = np.empty((b, p, 1 + d), bool)
         slot_load = np.empty((b, p, d), np.float64)
         degree = np.empty((b, p), np.int64)
         next_hop = np.empty((b, p), np.int64)
-        observe_core(sim.ghost_release(sim.t + 1), sim.node, sim.target, sim.size, sim.remaining, sim.link, sim.load,
-                     sim.vacant, self.static_flat, self._link_of, self._allowed, self.next_action.reshape(-1),
-                     self.topology.degree, self.topology.closed_nbhd, self.topology.n_routers,
-                     self.topology.max_degree, 1.0 / self.spec.length_scale, 1.0 / self.capacity, k,
-                     feats, nb, nb_mask, action_mask, slot_load, degree, next_hop)
+        observe_core.get()(sim.ghost_release(sim.t + 1), sim.node, sim.target, sim.size, sim.remaining, sim.link,
+                           sim.load, sim.vacant, *self._kernel_tables, feats, nb, nb_mask, action_mask, slot_load,
+                           degree, next_hop)
         return Observation(feats, nb, nb_mask, action_mask, sim.node, sim.target, sim.remaining > 0, sim.size,
                            slot_load, degree, next_hop)
 
@@ -327,13 +331,17 @@ class Observer:
 def observe(sim: BatchedRoutingSim, spec: ObsSpec | None = None) -> Observation:
     """Build the observation of every packet of every network in ``sim`` (the Observer for
     the sim's topology, spec and fault state is made once and kept on the sim)."""
-    if spec is None:
-        spec = ObsSpec.for_topology(sim.topology, neighbours=sim.scenario.neighbours)
-    key = (spec, sim.fault_key)
     cache = sim.__dict__.setdefault("_observers", {})
-    if key not in cache:
-        cache[key] = Observer(sim.topology, spec, sim.scenario.capacity, sim.scenario.neighbours, usable=sim.usable)
-    return cache[key](sim)
+    key = (spec, sim.fault_key)  # (None, ...): the default spec, found without building it each step
+    observer = cache.get(key)
+    if observer is None:
+        full = spec if spec is not None else ObsSpec.for_topology(sim.topology, neighbours=sim.scenario.neighbours)
+        observer = cache.get((full, sim.fault_key))
+        if observer is None:
+            observer = Observer(sim.topology, full, sim.scenario.capacity, sim.scenario.neighbours, usable=sim.usable)
+            cache[(full, sim.fault_key)] = observer
+        cache[key] = observer
+    return observer(sim)
 
 
 def compatible(spec: ObsSpec, model_spec: ObsSpec) -> str | None:

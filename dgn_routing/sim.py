@@ -50,7 +50,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from .kernels import resolve_engine
+from .kernels import inject_core, resolve_engine, step_core
 from .topology import Topology
 
 __all__ = ["ARRIVAL_RULES", "LOSS_REASONS", "BatchedRoutingSim", "Scenario", "StepResult", "check_faults",
@@ -153,8 +153,10 @@ def draw_packets(rng: np.random.Generator, n: int, n_routers: int,
     is uniform over the live routers and the target uniform over the source's part, by
     router id."""
     if parts is None or (parts == 0).all():
-        node = rng.integers(0, n_routers, n)
-        target = rng.integers(0, n_routers, n)
+        # one call for both: the same stream as two (each bounded draw takes the bit
+        # generator's next 32 bits, which it buffers itself), at half the call overhead
+        both = rng.integers(0, n_routers, 2 * n)
+        node, target = both[:n], both[n:]
     else:
         live = np.flatnonzero(parts >= 0)
         if live.size == 0:
@@ -233,6 +235,8 @@ class BatchedRoutingSim:
         # dispatch or dropped on a link leaves its load there until its transit would end.
         self._ring = topology.max_length + 1
         self.stats = SimStats(self.batch)
+        self._error = np.zeros(4, np.int64)  # the compiled step's refused action, if any
+        self._rules: tuple | None = None
         self.reset(seed)
 
     # ------------------------------------------------------------------ state
@@ -396,10 +400,8 @@ class BatchedRoutingSim:
             raise ValueError(f"actions must have shape {(b, p)}, got {actions.shape}")
         self.t += 1
         if self.engine == "compiled":
-            out = self._advance_compiled(actions, self.t)
-        else:
-            out = self._advance(actions, self.t)
-        return self._finish(self.t, *out)
+            return self._step_compiled(actions, self.t)
+        return self._finish(self.t, *self._advance(actions, self.t))
 
     def _action_error(self, kind: int, net: int, packet: int, action: int) -> ValueError:
         here = int(self.node[net, packet])
@@ -498,40 +500,57 @@ class BatchedRoutingSim:
         self.remaining[done] = 0
         return rewards, delivered, dropped, blocked, delays
 
-    def _advance_compiled(self, actions: np.ndarray, t: int) -> tuple[np.ndarray, ...]:
-        """The same as :meth:`_advance`, by the compiled kernel (:mod:`dgn_routing.kernels`)."""
-        from .kernels import step_core
-
-        sc = self.scenario
+    def _step_compiled(self, actions: np.ndarray, t: int) -> StepResult:
+        """The same as :meth:`_advance` then :meth:`_finish`, by the compiled kernels
+        (:mod:`dgn_routing.kernels`); only the generator's draws stay in NumPy."""
         b, p = self.node.shape
         rewards = np.empty((b, p), np.float64)
         delays = np.empty((b, p), np.int64)
         delivered = np.empty((b, p), bool)
         dropped = np.empty((b, p), bool)
         blocked = np.empty((b, p), bool)
-        error = np.zeros(4, np.int64)
-        counts = np.empty((b, 5), np.int64)
+        error = self._error
         usable = self.usable.reshape(-1) if self.usable is not None else _NO_FAULT
-        step_core(t, self._ring, np.ascontiguousarray(actions, np.int64), self.node, self.target, self.size,
-                  self.born, self.remaining, self.link, self.hops, self.load, self.count, self._ghost_load,
-                  self._ghost_count, self.vacant, self._lost_release, self._lost_link, self._link_of, self._nbr_of,
-                  self._degree, usable, self._lengths, self._max_degree, sc.arrival == "true", sc.ttl,
-                  float(sc.capacity), sc.enforce_capacity, float(sc.reward_delivered), float(sc.reward_blocked),
-                  rewards, delivered, dropped, blocked, delays, self.stats.attempts, counts, error)
-        if error[0]:
+        st = self.stats
+        vacant = self.vacant
+        sc = self.scenario
+        if self._rules is None or self._rules[0] is not sc:  # its constants as the kernel takes them, built once
+            self._rules = (sc, self._lengths, self._max_degree, sc.arrival == "true", sc.ttl, float(sc.capacity),
+                           sc.enforce_capacity, float(sc.reward_delivered), float(sc.reward_blocked))
+        n_done = step_core.get()(
+            t, self._ring, np.ascontiguousarray(actions, np.int64), self.node, self.target, self.size, self.born,
+            self.remaining, self.link, self.hops, self.load, self.count, self._ghost_load, self._ghost_count, vacant,
+            self._lost_release, self._lost_link, self._link_of, self._nbr_of, self._degree, usable, *self._rules[1:],
+            rewards, delivered, dropped, blocked, delays, error, st.attempts, self.delivered_total,
+            self.dropped_total, st.delivered, st.dropped, st.lost, st.delay_sum, st.blocked, st.load_sum,
+            st.reward_sum)
+        if n_done < 0:
             self.t -= 1  # the kernel checks the actions before it changes anything
-            raise self._action_error(int(error[0]), int(error[1]), int(error[2]), int(error[3]))
-        return rewards, delivered, dropped, blocked, delays, counts.T
+            kind, net, packet, action = (int(x) for x in error)
+            error[:] = 0
+            raise self._action_error(kind, net, packet, action)
+        st.steps += 1
+        lost = None
+        newly_down = None
+        if self.faults:
+            lost = np.where(vacant, self._lost_code, 0).astype(np.int8)
+            self.vacant = np.zeros_like(vacant)
+            self._lost_release[:] = 0
+            self._lost_link[:] = -1
+            newly_down = self._enter_faults(t + 1)
+        if n_done:
+            node, target, size = draw_packets(self.rng, n_done, self.topology.n_routers, self.parts)
+            inject_core.get()(t, delivered, dropped, vacant, node, target, size, self.node, self.target, self.size,
+                              self.born, self.remaining, self.link, self.hops, self.packet_id, self.injected)
+        self._lose_to_faults(t + 1, newly_down)
+        return StepResult(rewards, delivered, dropped, blocked, delays, lost)
 
     def _finish(self, t: int, rewards: np.ndarray, delivered: np.ndarray, dropped: np.ndarray,
-                blocked: np.ndarray, delays: np.ndarray, counts: np.ndarray | None = None) -> StepResult:
-        """Bookkeeping, then 4. replacement (and the fault state of the next step).
-        ``counts``: per network delivered, dropped, lost, delay sum and blocked, if known."""
+                blocked: np.ndarray, delays: np.ndarray) -> StepResult:
+        """Bookkeeping, then 4. replacement (and the fault state of the next step)."""
         vacant = self.vacant
-        if counts is None:
-            counts = (delivered.sum(axis=1), dropped.sum(axis=1), vacant.sum(axis=1), delays.sum(axis=1),
-                      blocked.sum(axis=1))
-        n_del, n_drop, n_lost, delay_sum, n_blocked = counts
+        n_del, n_drop, n_lost, delay_sum, n_blocked = (delivered.sum(axis=1), dropped.sum(axis=1),
+                                                       vacant.sum(axis=1), delays.sum(axis=1), blocked.sum(axis=1))
         self.delivered_total += n_del
         self.dropped_total += n_drop
         st = self.stats

@@ -136,3 +136,13 @@ def test_the_pettingzoo_env_and_rollouts_run_on_the_compiled_engine_by_default(m
     monkeypatch.setattr(rollout, "BatchedRoutingSim", Recorded)
     rollout.run_policy(load_topology("dgn20"), Scenario(10), RandomPolicy(), 20, 5, 2, 0)
     assert made == ["compiled"]
+
+
+def test_a_compiled_row_sum_equals_numpys_bit_for_bit():
+    # the kernel's load and reward statistics must equal the NumPy engine's .sum(axis=1)
+    assert kernels.compiled_unavailable() is None  # numba is a dependency
+    kernels.step_core.get()  # compiles the helpers too
+    rng = np.random.default_rng(0)
+    for n in [*range(0, 300), 1000, 1023, 4097, 33333]:
+        row = rng.random(n) * 10 - 3
+        assert kernels._pairwise_sum(row, 0, n) == row.sum(), n

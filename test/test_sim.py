@@ -4,7 +4,7 @@ import pytest
 from dgn_routing.kernels import ENGINE_VARIABLE, ENGINES
 from dgn_routing.observation import ObsSpec, observe
 from dgn_routing.reference import ReferenceLoopSim
-from dgn_routing.sim import BatchedRoutingSim, Scenario
+from dgn_routing.sim import BatchedRoutingSim, Scenario, draw_packets
 from dgn_routing.topology import Topology, dgn20, load_topology
 
 
@@ -243,3 +243,16 @@ def test_spec_mismatch_is_refused():
         observe(sim, ObsSpec(max_degree=3))
     with pytest.raises(ValueError, match="one-hot encodes 20 routers"):
         observe(sim, ObsSpec(max_degree=topo.max_degree, router_ids=20))
+
+
+@pytest.mark.parametrize("n_routers", [2, 20, 197, 70000])
+def test_sources_and_targets_drawn_at_once_are_the_stream_of_two_draws(n_routers):
+    # draw_packets takes both in one call; the reference loop (and earlier runs) took two
+    for n in (1, 2, 3, 17, 64):
+        ours, theirs = np.random.default_rng(n), np.random.default_rng(n)
+        for _ in range(3):
+            node, target, size = draw_packets(ours, n, n_routers)
+            assert np.array_equal(node, theirs.integers(0, n_routers, n))
+            assert np.array_equal(target, theirs.integers(0, n_routers, n))
+            assert np.array_equal(size, theirs.random(n))
+        assert ours.bit_generator.state == theirs.bit_generator.state
