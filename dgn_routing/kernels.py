@@ -21,8 +21,8 @@ import sys
 
 import numpy as np
 
-__all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "inject_core", "observe_core", "random_allowed", "resolve_engine",
-           "step_core", "warm"]
+__all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "inject_core", "observe_core", "random_allowed",
+           "resolve_engine", "step_core", "warm"]
 
 ENGINES = ("compiled", "numpy")
 ENGINE_VARIABLE = "DGN_ROUTING_ENGINE"
