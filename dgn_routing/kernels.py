@@ -351,9 +351,15 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
     n_act = allowed.shape[1]
     width = closed_nbhd.shape[1]
     releasing = np.empty(n_links + 1, np.float64)
-    n_words = (p_n + 63) // 64
-    bucket = np.empty((n_routers, n_words), np.uint64)
-    near = np.empty((n_routers, n_words), np.uint64)
+    bucket = np.empty((n_routers, 1), np.uint64)
+    near = np.empty((n_routers, 1), np.uint64)
+    start = np.empty(n_routers + 1, np.int64)
+    fill = np.empty(n_routers, np.int64)
+    order = np.empty(p_n, np.int64)
+    heads = np.empty(width, np.int64)
+    ends = np.empty(width, np.int64)
+    first = np.empty((n_routers, k_nbrs + 1), np.int64)
+    n_first = np.empty(n_routers, np.int64)
     one = np.uint64(1)
     zero = np.uint64(0)
     for b in range(b_n):
@@ -377,7 +383,8 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
             feats[b, i, 5] = i / p_n
             for k in range(slot_load_out.shape[2]):
                 slot_load_out[b, i, k] = 0.0
-            for k in range(dt):
+            # slots beyond the degree read the padding column (load 0) over zeros already
+            for k in range(degree_of[here]):
                 lk = link_of_obs[here, k]
                 ld = load[b, lk] if lk < n_links else 0.0
                 slot_load_out[b, i, k] = ld
@@ -389,24 +396,22 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
             next_hop[b, i] = next_action[row]
         if k_nbrs == 0:
             continue
-        # neighbourhoods as bit sets of packet indices, 64 to a word: each router's packets,
-        # then the OR over its closed neighbourhood; a packet takes the k lowest set bits
-        # of its router's set without its own
-        for r in range(n_routers):
-            for w in range(n_words):
-                bucket[r, w] = 0
-        for i in range(p_n):
-            if not vacant[b, i]:
-                bucket[node[b, i], i >> 6] |= one << np.uint64(i & 63)
-        for r in range(n_routers):
-            for w in range(n_words):
+        if p_n <= 64:
+            # neighbourhoods as 64-bit sets of packet indices: each router's packets, then the
+            # OR over its closed neighbourhood; a packet takes the k lowest set bits of its
+            # router's set without its own, without a branch on the (random) bits
+            for r in range(n_routers):
+                bucket[r, 0] = zero
+            for i in range(p_n):
+                if not vacant[b, i]:
+                    bucket[node[b, i], 0] |= one << np.uint64(i)
+            for r in range(n_routers):
                 acc = zero
-                for j in range(width):
+                for j in range(1 + degree_of[r]):
                     q = closed_nbhd[r, j]
                     if q >= 0:
-                        acc |= bucket[q, w]
-                near[r, w] = acc
-        if n_words == 1:  # the common case, without a branch on the (random) bits
+                        acc |= bucket[q, 0]
+                near[r, 0] = acc
             for i in range(p_n):
                 m = near[node[b, i], 0] & ~(one << np.uint64(i))
                 if vacant[b, i]:
@@ -417,21 +422,53 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
                     nb_mask[b, i, c] = found
                     m &= m - one
             continue
+        # more than 64 packets: each router's packets in index order (a counting sort), then
+        # per router the first k + 1 of its closed neighbourhood by merging those lists; a
+        # packet takes them without itself
+        for r in range(n_routers + 1):
+            start[r] = 0
+        for i in range(p_n):
+            if not vacant[b, i]:
+                start[node[b, i] + 1] += 1
+        for r in range(n_routers):
+            start[r + 1] += start[r]
+            fill[r] = start[r]
+        for i in range(p_n):
+            if not vacant[b, i]:
+                r = node[b, i]
+                order[fill[r]] = i
+                fill[r] += 1
+        for r in range(n_routers):
+            if start[r + 1] == start[r]:
+                continue  # nobody here asks
+            around = 1 + degree_of[r]  # the router, then its neighbours (padding after them)
+            for j in range(around):
+                q = closed_nbhd[r, j]
+                heads[j] = start[q] if q >= 0 else 0
+                ends[j] = start[q + 1] if q >= 0 else 0
+            taken = 0
+            while taken <= k_nbrs:
+                best = p_n
+                pick = -1
+                for j in range(around):
+                    if heads[j] < ends[j] and order[heads[j]] < best:
+                        best = order[heads[j]]
+                        pick = j
+                if pick < 0:
+                    break
+                first[r, taken] = best
+                heads[pick] += 1
+                taken += 1
+            n_first[r] = taken
         for i in range(p_n):
             filled = 0
             if not vacant[b, i]:
                 r = node[b, i]
-                for w in range(n_words):
-                    m = near[r, w]
-                    if w == i >> 6:
-                        m &= ~(one << np.uint64(i & 63))
-                    while m != zero and filled < k_nbrs:
-                        nb[b, i, filled] = w * 64 + _trailing_zeros(m)
+                for c in range(n_first[r]):
+                    if filled < k_nbrs and first[r, c] != i:
+                        nb[b, i, filled] = first[r, c]
                         nb_mask[b, i, filled] = True
                         filled += 1
-                        m &= m - one
-                    if filled == k_nbrs:
-                        break
             for c in range(filled, k_nbrs):
                 nb[b, i, c] = 0
                 nb_mask[b, i, c] = False
