@@ -6,9 +6,10 @@ the rules (the NumPy engine); these kernels follow them line by line, and the te
 that both engines (and the reference loop) give equal arrays every step. Where a float
 sum's order matters the kernels add in the NumPy engine's order: a link's load changes by
 the sum of the step's accepted events in index order (``np.bincount``'s order), and a
-claim is checked against the load as it stands at its turn. The generator draws
-(injection) and the float reductions over a whole row (``mean``, ``sum``) stay in NumPy,
-so random streams and statistics are the NumPy engine's exactly.
+claim is checked against the load as it stands at its turn, and a row's ``sum`` and
+``mean`` are NumPy's pairwise sums re-stated (:func:`_pairwise_sum`). The generator's
+draws (new packets, random choices) stay in NumPy, so random streams are the NumPy
+engine's exactly.
 
 Numba compiles each kernel on first use (a few seconds) and caches the machine code next
 to this file, so later processes load it in well under a second.
