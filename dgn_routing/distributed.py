@@ -44,7 +44,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .observation import OWN_FEATURES, SLOT_FEATURES, Observation, ObsSpec, Observer
+from .features import Own, Slot, slot_columns
+from .observation import Observation, ObsSpec, Observer
 from .sim import Scenario, draw_packets
 from .topology import Topology
 
@@ -110,10 +111,11 @@ class LocalTable:
         target = np.zeros((1, n), np.int64)
         target[0, : self.n_own] = self.own_targets
         spec_d = self.action_mask.shape[1] - 1
-        loads = self.features[:, OWN_FEATURES + 1 : OWN_FEATURES + SLOT_FEATURES * spec_d : SLOT_FEATURES]
+        loads = self.features[:, slot_columns(spec_d, Slot.LOAD)]
         return Observation(
             self.features[None], self.neighbours[None], self.neighbour_mask[None], self.action_mask[None],
-            node, target, (self.features[:, 0] > 0.5)[None], self.features[:, 2][None].astype(np.float64),
+            node, target, (self.features[:, Own.IN_TRANSIT] > 0.5)[None],
+            self.features[:, Own.SIZE][None].astype(np.float64),
             loads[None].astype(np.float64), np.full((1, n), topology.degree[router], np.int64),
         )
 
@@ -267,13 +269,12 @@ class RouterCore:
         slot_load = np.array([0.0 if lk in self.down_links else load.get(lk, 0.0) for lk in self.links], np.float64)
         slot_rel = np.array([0.0 if lk in self.down_links else releasing[lk] for lk in self.links], np.float64)
         for i, p in enumerate(own):
-            feats[i, 0] = p.remaining > 0
-            feats[i, 1] = p.remaining * (1.0 / self.spec.length_scale)
-            feats[i, 2] = p.size
-            feats[i, 5] = p.slot / p_total
-        end = OWN_FEATURES + SLOT_FEATURES * deg
-        feats[:, OWN_FEATURES + 1 : end : SLOT_FEATURES] = slot_load * (1.0 / self.scenario.capacity)
-        feats[:, OWN_FEATURES + 5 : end : SLOT_FEATURES] = slot_rel * (1.0 / self.scenario.capacity)
+            feats[i, Own.IN_TRANSIT] = p.remaining > 0
+            feats[i, Own.TRANSIT_LEFT] = p.remaining * (1.0 / self.spec.length_scale)
+            feats[i, Own.SIZE] = p.size
+            feats[i, Own.PRIORITY] = p.slot / p_total
+        feats[:, slot_columns(deg, Slot.LOAD)] = slot_load * (1.0 / self.scenario.capacity)
+        feats[:, slot_columns(deg, Slot.RELEASING)] = slot_rel * (1.0 / self.scenario.capacity)
         cand = sorted(candidates)
         k = self.spec.neighbours
         rows = []
@@ -323,7 +324,7 @@ class RouterCore:
             for j, other in enumerate(nb):
                 if other >= 0 and other in index:
                     nbrs[i, j], mask[i, j] = index[other], True
-        exists = feats[:, OWN_FEATURES : OWN_FEATURES + SLOT_FEATURES * self.spec.max_degree : SLOT_FEATURES] > 0.5
+        exists = feats[:, slot_columns(self.spec.max_degree, Slot.EXISTS)] > 0.5
         amask = np.concatenate([np.ones((n_rows, 1), bool), exists], axis=1)
         n_own = len(self._own_rows)
         return LocalTable(feats, nbrs, mask, amask, np.array(order, np.int64), n_own,

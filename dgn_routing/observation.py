@@ -2,7 +2,8 @@
 
 Feature vector of one packet (``ObsSpec.n_features`` numbers, float32), version
 ``OBS_VERSION``. No raw ids: everything is either a flag, a normalised quantity, or a
-one-hot block.
+one-hot block. The columns have names in :mod:`dgn_routing.features` (``Own``, ``Slot``,
+``slot_columns``), which every reader and writer of a column uses.
 
 - own (6): in_transit flag, remaining transit steps / length_scale, size,
   shortest distance from the current router (the one heading to while in transit) to the
@@ -28,15 +29,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .kernels import observe_core
+from .features import OWN_FEATURES, SLOT_FEATURES, Own, Slot, ids_start, slot_columns
+from .kernels import feature_columns, observe_core
 from .sim import BatchedRoutingSim
 from .topology import Topology, shortest_path_tables
 
 __all__ = ["OBS_VERSION", "ObsSpec", "Observation", "Observer", "compatible", "embed", "neighbourhoods", "observe"]
 
 OBS_VERSION = 1
-OWN_FEATURES = 6
-SLOT_FEATURES = 6
 
 
 @dataclass(frozen=True)
@@ -52,7 +52,7 @@ class ObsSpec:
 
     @property
     def n_features(self) -> int:
-        return OWN_FEATURES + SLOT_FEATURES * self.max_degree + 2 * self.router_ids
+        return ids_start(self.max_degree) + 2 * self.router_ids
 
     @property
     def n_actions(self) -> int:
@@ -239,15 +239,15 @@ class Observer:
         lengths = np.where(exists, topology.lengths[np.maximum(topology.link_of, 0)], 0)
         dist_far = np.where(exists[:, :, None], dist[np.maximum(topology.nbr_of, 0)], 0)  # (R, Dt, T)
         static = np.zeros((r, r, spec.n_features), np.float32)
-        static[:, :, 3] = dist / spec.dist_scale
-        static[:, :, 4] = np.eye(r)
-        slots = static[:, :, OWN_FEATURES : OWN_FEATURES + SLOT_FEATURES * d].reshape(r, r, d, SLOT_FEATURES)
-        slots[:, :, :dt, 0] = exists[:, None, :]
-        slots[:, :, :dt, 2] = (lengths / spec.length_scale)[:, None, :]
-        slots[:, :, :dt, 3] = dist_far.transpose(0, 2, 1) / spec.dist_scale
-        slots[:, :, :dt, 4] = exists[:, None, :] & (np.arange(dt)[None, None, :] + 1 == best[:, :, None])
+        static[:, :, Own.TARGET_DIST] = dist / spec.dist_scale
+        static[:, :, Own.AT_TARGET] = np.eye(r)
+        slots = static[:, :, OWN_FEATURES : ids_start(d)].reshape(r, r, d, SLOT_FEATURES)
+        slots[:, :, :dt, Slot.EXISTS] = exists[:, None, :]
+        slots[:, :, :dt, Slot.LENGTH] = (lengths / spec.length_scale)[:, None, :]
+        slots[:, :, :dt, Slot.FAR_DIST] = dist_far.transpose(0, 2, 1) / spec.dist_scale
+        slots[:, :, :dt, Slot.ON_PATH] = exists[:, None, :] & (np.arange(dt)[None, None, :] + 1 == best[:, :, None])
         if spec.router_ids:
-            base = OWN_FEATURES + SLOT_FEATURES * d
+            base = ids_start(d)
             here, target = np.indices((r, r))
             static[here, target, base + here] = 1.0
             static[here, target, base + r + target] = 1.0
@@ -269,10 +269,10 @@ class Observer:
         in_transit = sim.remaining > 0
         r = self.topology.n_routers
         feats = np.take(self.static_flat, (node * r + target).reshape(-1), axis=0).reshape(b, p, -1)
-        feats[:, :, 0] = in_transit
-        feats[:, :, 1] = sim.remaining * (1.0 / self.spec.length_scale)
-        feats[:, :, 2] = sim.size
-        feats[:, :, 5] = np.arange(p) / p
+        feats[:, :, Own.IN_TRANSIT] = in_transit
+        feats[:, :, Own.TRANSIT_LEFT] = sim.remaining * (1.0 / self.spec.length_scale)
+        feats[:, :, Own.SIZE] = sim.size
+        feats[:, :, Own.PRIORITY] = np.arange(p) / p
         n_links = self.topology.n_links
         load_ext = np.concatenate([sim.load, np.zeros((b, 1))], axis=1)
         # load leaving each link in the coming step: packets one step from the end, and ghosts
@@ -290,9 +290,8 @@ class Observer:
         slot_load = per_packet(load_ext)
         slot_rel = per_packet(releasing)
         dt = slot_load.shape[2]
-        end = OWN_FEATURES + SLOT_FEATURES * dt
-        feats[:, :, OWN_FEATURES + 1 : end : SLOT_FEATURES] = slot_load * (1.0 / self.capacity)
-        feats[:, :, OWN_FEATURES + 5 : end : SLOT_FEATURES] = slot_rel * (1.0 / self.capacity)
+        feats[:, :, slot_columns(dt, Slot.LOAD)] = slot_load * (1.0 / self.capacity)
+        feats[:, :, slot_columns(dt, Slot.RELEASING)] = slot_rel * (1.0 / self.capacity)
         vacant = getattr(sim, "vacant", None)
         present = None if vacant is None or not vacant.any() else ~vacant
         nb, nb_mask = neighbourhoods(node, self.topology, self.spec.neighbours, present)
@@ -312,7 +311,8 @@ class Observer:
             topo = self.topology
             self._kernel_tables = (self.static_flat, self._link_of, self._allowed, self.next_action.reshape(-1),
                                    topo.degree, topo.closed_nbhd, topo.n_routers, topo.max_degree,
-                                   1.0 / self.spec.length_scale, 1.0 / self.capacity, self.spec.neighbours)
+                                   1.0 / self.spec.length_scale, 1.0 / self.capacity, self.spec.neighbours,
+                                   feature_columns())
         k, d, n_features = self.spec.neighbours, self.spec.max_degree, self._n_features
         feats = np.empty((b, p, n_features), np.float32)
         nb = np.empty((b, p, k), np.int64)
@@ -367,9 +367,9 @@ def embed(features: np.ndarray, action_mask: np.ndarray, spec: ObsSpec,
         return features, action_mask
     lead = features.shape[:-1]
     out = np.zeros(lead + (model_spec.n_features,), np.float32)
-    out[..., : OWN_FEATURES + SLOT_FEATURES * d] = features[..., : OWN_FEATURES + SLOT_FEATURES * d]
+    out[..., : ids_start(d)] = features[..., : ids_start(d)]
     if spec.router_ids:
-        out[..., OWN_FEATURES + SLOT_FEATURES * big :] = features[..., OWN_FEATURES + SLOT_FEATURES * d :]
+        out[..., ids_start(big) :] = features[..., ids_start(d) :]
     mask = np.zeros(lead + (model_spec.n_actions,), bool)
     mask[..., : 1 + d] = action_mask
     return out, mask

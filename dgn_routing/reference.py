@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .observation import OWN_FEATURES, SLOT_FEATURES, ObsSpec
+from .features import Own, Slot, ids_start, slot_column
+from .observation import ObsSpec
 from .sim import Scenario
 from .topology import Topology
 
@@ -83,27 +84,28 @@ class ReferenceLoopSim:
                 releasing[e] = releasing.get(e, 0.0) + s
         for i, p in enumerate(self.packets):
             f = [0.0] * spec.n_features
-            f[0] = float(p.edge != -1)
-            f[1] = p.time / spec.length_scale
-            f[2] = p.size
-            f[3] = topo.dist[p.now, p.target] / spec.dist_scale
-            f[4] = float(p.now == p.target)
-            f[5] = i / len(self.packets)
+            f[Own.IN_TRANSIT] = float(p.edge != -1)
+            f[Own.TRANSIT_LEFT] = p.time / spec.length_scale
+            f[Own.SIZE] = p.size
+            f[Own.TARGET_DIST] = topo.dist[p.now, p.target] / spec.dist_scale
+            f[Own.AT_TARGET] = float(p.now == p.target)
+            f[Own.PRIORITY] = i / len(self.packets)
             best = topo.next_action[p.now, p.target]
             for k, e in enumerate(self.router_edges[p.now]):
                 edge = self.edges[e]
                 far = edge.b if edge.a == p.now else edge.a
-                base = OWN_FEATURES + SLOT_FEATURES * k
-                f[base : base + SLOT_FEATURES] = [
-                    1.0,
-                    edge.load / self.sc.capacity,
-                    edge.length / spec.length_scale,
-                    topo.dist[far, p.target] / spec.dist_scale,
-                    float(best == k + 1),
-                    releasing.get(e, 0.0) / self.sc.capacity,
-                ]
+                block = {
+                    Slot.EXISTS: 1.0,
+                    Slot.LOAD: edge.load / self.sc.capacity,
+                    Slot.LENGTH: edge.length / spec.length_scale,
+                    Slot.FAR_DIST: topo.dist[far, p.target] / spec.dist_scale,
+                    Slot.ON_PATH: float(best == k + 1),
+                    Slot.RELEASING: releasing.get(e, 0.0) / self.sc.capacity,
+                }
+                for field, value in block.items():
+                    f[slot_column(k, field)] = value
             if spec.router_ids:
-                base = OWN_FEATURES + SLOT_FEATURES * d
+                base = ids_start(d)
                 f[base + p.now] = 1.0
                 f[base + spec.router_ids + p.target] = 1.0
             feats.append(f)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .observation import OWN_FEATURES, SLOT_FEATURES
+from .features import Slot, slot_columns
 
 __all__ = ["ReplaySample", "StepReplay"]
 
@@ -91,7 +91,7 @@ class StepReplay:
         nb = self.neighbours[idx].astype(np.int64)
         mask = nb >= 0
         nb[~mask] = 0
-        exists = f[:, :, OWN_FEATURES : OWN_FEATURES + SLOT_FEATURES * self.max_degree : SLOT_FEATURES] > 0.5
+        exists = f[:, :, slot_columns(self.max_degree, Slot.EXISTS)] > 0.5
         am = np.concatenate([np.ones(exists.shape[:2] + (1,), bool), exists], axis=2)
         return f, nb, mask, am
 

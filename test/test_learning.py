@@ -235,7 +235,7 @@ def test_slot_head_scores_identical_links_the_same():
     model = RoutingQNet(ModelConfig(n_features=spec.n_features, n_actions=spec.n_actions, hidden=16, heads=2,
                                     slot_head=True))
     f = torch.rand(1, 5, spec.n_features)
-    from dgn_routing.observation import OWN_FEATURES, SLOT_FEATURES
+    from dgn_routing.features import OWN_FEATURES, SLOT_FEATURES
 
     a, b = OWN_FEATURES + SLOT_FEATURES, OWN_FEATURES + 2 * SLOT_FEATURES  # slots 1 and 2
     f[..., b : b + SLOT_FEATURES] = f[..., a : a + SLOT_FEATURES]

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from dgn_routing.features import OWN_FEATURES, SLOT_FEATURES, Own, Slot, ids_start, slot_columns
 from dgn_routing.kernels import ENGINE_VARIABLE, ENGINES
 from dgn_routing.observation import ObsSpec, observe
 from dgn_routing.reference import ReferenceLoopSim
@@ -256,3 +257,21 @@ def test_sources_and_targets_drawn_at_once_are_the_stream_of_two_draws(n_routers
             assert np.array_equal(target, theirs.integers(0, n_routers, n))
             assert np.array_equal(size, theirs.random(n))
         assert ours.bit_generator.state == theirs.bit_generator.state
+
+
+def test_feature_columns_read_by_name_are_what_they_say():
+    topo = dgn20()
+    sim = BatchedRoutingSim(topo, Scenario(30), batch=2, seed=4)
+    for _ in range(15):
+        sim.step(topo.next_action[sim.node, sim.target])
+    obs = observe(sim)
+    f, d = obs.features, topo.max_degree
+    assert np.array_equal(f[..., Own.IN_TRANSIT] > 0.5, sim.remaining > 0)
+    assert np.allclose(f[..., Own.SIZE], sim.size)
+    assert np.array_equal(f[..., Own.AT_TARGET] > 0.5, sim.node == sim.target)
+    assert np.array_equal(f[..., slot_columns(d, Slot.EXISTS)] > 0.5, obs.action_mask[..., 1:])
+    assert np.allclose(f[..., slot_columns(d, Slot.LOAD)], obs.slot_load / sim.scenario.capacity)
+    on_path = f[..., slot_columns(d, Slot.ON_PATH)] > 0.5
+    at_router = ~obs.in_transit & (sim.node != sim.target)
+    assert np.array_equal((1 + on_path.argmax(-1))[at_router], obs.next_hop[at_router])
+    assert f.shape[-1] == ids_start(d) == OWN_FEATURES + SLOT_FEATURES * d

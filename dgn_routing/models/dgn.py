@@ -33,8 +33,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from ..observation import OWN_FEATURES as OWN_FEATURES_IN
-from ..observation import SLOT_FEATURES as SLOT_FEATURES_IN
+from ..features import OWN_FEATURES as OWN_FEATURES_IN
+from ..features import SLOT_FEATURES as SLOT_FEATURES_IN
 
 __all__ = ["MASKED_Q", "MODEL_KINDS", "ModelConfig", "RoutingQNet", "gather_neighbourhood"]
 

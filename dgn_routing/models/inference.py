@@ -19,7 +19,7 @@ import math
 import numpy as np
 import torch
 
-from ..observation import OWN_FEATURES
+from ..features import OWN_FEATURES
 from .dgn import MASKED_Q, AttentionRelation, CommRelation, RoutingQNet, SlotQHead
 
 __all__ = ["NumpyQNet"]

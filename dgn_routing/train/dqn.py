@@ -34,7 +34,8 @@ from ..checkpoint import (
 )
 from ..learned import QNetPolicy
 from ..models import ModelConfig, RoutingQNet
-from ..observation import OWN_FEATURES, SLOT_FEATURES, ObsSpec, observe
+from ..features import Own, Slot, slot_columns
+from ..observation import ObsSpec, observe
 from ..policies import ShortestPathPolicy
 from ..replay import StepReplay
 from ..rollout import run_policy
@@ -377,22 +378,21 @@ def _meta(cfg, eval_topo, scenario, step, n_envs, wall_s, row, baseline, matched
 def _guide_actions(features: np.ndarray, spec: ObsSpec, wait_when_full: bool = True) -> np.ndarray:
     """Shortest path (waiting while its link looks full, if asked): read from the features
     alone (the on-shortest-path flag and the load of each slot), so it works on any graph."""
-    base = OWN_FEATURES
-    slots = features[..., base : base + SLOT_FEATURES * spec.max_degree].reshape(*features.shape[:-1], spec.max_degree,
-                                                                                  SLOT_FEATURES)
-    on_path = slots[..., 4] > 0.5
+    on_path = features[..., slot_columns(spec.max_degree, Slot.ON_PATH)] > 0.5
     a = np.where(on_path.any(-1), 1 + on_path.argmax(-1), 0)
     if not wait_when_full:
         return a
-    load = np.take_along_axis(slots[..., 1], np.maximum(a - 1, 0)[..., None], -1)[..., 0]
-    full = load + features[..., 2] > 1.0
+    loads = features[..., slot_columns(spec.max_degree, Slot.LOAD)]
+    load = np.take_along_axis(loads, np.maximum(a - 1, 0)[..., None], -1)[..., 0]
+    full = load + features[..., Own.SIZE] > 1.0
     return np.where((a > 0) & ~full, a, 0)
 
 
 def _potential(features: torch.Tensor, spec: ObsSpec, weight: float) -> torch.Tensor:
     """-weight * (remaining transit steps + shortest distance to the target), read back
-    from the own-state features (columns 1 and 3)."""
-    return -weight * (features[..., 1] * spec.length_scale + features[..., 3] * spec.dist_scale)
+    from the own-state features."""
+    return -weight * (features[..., Own.TRANSIT_LEFT] * spec.length_scale
+                      + features[..., Own.TARGET_DIST] * spec.dist_scale)
 
 
 def _selection_score(row: dict, baseline: dict) -> tuple:

@@ -48,6 +48,7 @@ import torch
 from torch import nn
 
 from ..checkpoint import atomic_write_bytes, save_checkpoint
+from ..features import Own
 from ..learned import QNetPolicy
 from ..models import RoutingQNet
 from ..observation import Observation, ObsSpec
@@ -325,7 +326,7 @@ class _A2CMember:
         adv = returns - values
         logp = torch.log_softmax(logits, -1)
         taken = logp.gather(-1, torch.from_numpy(actions).long().unsqueeze(-1)).squeeze(-1)
-        deciding = torch.from_numpy(feats[..., 0] < 0.5).float()  # packets in transit choose nothing
+        deciding = torch.from_numpy(feats[..., Own.IN_TRANSIT] < 0.5).float()  # packets in transit choose nothing
         pg = -(taken * adv.detach() * deciding).sum() / deciding.sum().clamp(min=1.0)
         entropy = -(logp.exp() * logp.clamp(min=-30)).sum(-1)
         ent = (entropy * deciding).sum() / deciding.sum().clamp(min=1.0)
