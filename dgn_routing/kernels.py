@@ -34,7 +34,7 @@ numba = None  # imported on first need: every process imports this module, few s
 _IMPORT_ERROR: str | None = None
 _tried = False
 _warned: set[str] = set()
-_HELPERS = ("_pairwise_block", "_pairwise_sum")  # callees first
+_HELPERS = ("_pairwise_block", "_pairwise_sum", "_refusal")  # callees first
 
 
 def _load():
@@ -166,6 +166,20 @@ def _pairwise_sum(a, start, n):
     return values[0]
 
 
+def _refusal(b, i, actions, node, target, remaining, vacant, degree, usable, max_degree, faulty):
+    """Why packet ``i`` of network ``b`` may not take its action: 0 it may (or it does not
+    act), 1 beyond its router's degree, 2 on a link that is down (read only for a packet
+    that acts, so any action value is safe)."""
+    a = actions[b, i]
+    here = node[b, i]
+    acting = (a > 0) & (remaining[b, i] == 0) & (not vacant[b, i]) & (here != target[b, i])
+    over = a - 1 >= degree[here]
+    refused = 1 if acting & over else 0
+    if faulty and acting and not over:  # faulty is the same for the whole pass
+        refused = 0 if usable[here * max_degree + a - 1] else 2
+    return refused
+
+
 def _step_core(t, ring, actions, node, target, size, born, remaining, link, hops, load, count, ghost_load,
                ghost_count, vacant, lost_release, lost_link, link_of, nbr_of, degree, usable, lengths, max_degree,
                true_arrival, ttl, capacity, enforce, reward_delivered, reward_blocked,
@@ -185,32 +199,24 @@ def _step_core(t, ring, actions, node, target, size, born, remaining, link, hops
     b_n, p_n = node.shape
     n_links = load.shape[1]
     faulty = usable.size > 0
-    # actions first, as the NumPy engine raises before it settles anything
+    # actions first, as the NumPy engine raises before it settles anything: a pass without
+    # a branch on the (random) actions, then, only if one is refused, a search for the first
     any_bad = False
     for b in range(b_n):
         for i in range(p_n):
-            a = actions[b, i]
-            here = node[b, i]
-            acting = (a > 0) & (remaining[b, i] == 0) & (not vacant[b, i]) & (here != target[b, i])
-            over = a - 1 >= degree[here]
-            down = False
-            if faulty and not over:
-                down = not usable[here * max_degree + a - 1]
-            any_bad |= acting & (over | down)
+            any_bad |= _refusal(b, i, actions, node, target, remaining, vacant, degree, usable, max_degree,
+                                faulty) > 0
     if any_bad:
-        for kind in (1, 2):
+        for kind in (1, 2):  # one beyond the degree comes first, as in the NumPy engine
             for b in range(b_n):
                 for i in range(p_n):
-                    a = actions[b, i]
-                    here = node[b, i]
-                    if a > 0 and remaining[b, i] == 0 and not vacant[b, i] and here != target[b, i]:
-                        over = a - 1 >= degree[here]
-                        if (kind == 1 and over) or (kind == 2 and not over and not usable[here * max_degree + a - 1]):
-                            error[0] = kind
-                            error[1] = b
-                            error[2] = i
-                            error[3] = a
-                            return -1
+                    if _refusal(b, i, actions, node, target, remaining, vacant, degree, usable, max_degree,
+                                faulty) == kind:
+                        error[0] = kind
+                        error[1] = b
+                        error[2] = i
+                        error[3] = actions[b, i]
+                        return -1
     slot = t % ring
     current = np.empty(n_links, np.float64)
     change = np.empty(n_links, np.float64)
@@ -358,8 +364,8 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
     n_act = allowed.shape[1]
     width = closed_nbhd.shape[1]
     releasing = np.empty(n_links + 1, np.float64)
-    bucket = np.empty((n_routers, 1), np.uint64)
-    near = np.empty((n_routers, 1), np.uint64)
+    bucket = np.empty(n_routers, np.uint64)
+    near = np.empty(n_routers, np.uint64)
     start = np.empty(n_routers + 1, np.int64)
     fill = np.empty(n_routers, np.int64)
     order = np.empty(p_n, np.int64)
@@ -408,19 +414,19 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
             # OR over its closed neighbourhood; a packet takes the k lowest set bits of its
             # router's set without its own, without a branch on the (random) bits
             for r in range(n_routers):
-                bucket[r, 0] = zero
+                bucket[r] = zero
             for i in range(p_n):
                 if not vacant[b, i]:
-                    bucket[node[b, i], 0] |= one << np.uint64(i)
+                    bucket[node[b, i]] |= one << np.uint64(i)
             for r in range(n_routers):
                 acc = zero
                 for j in range(1 + degree_of[r]):
                     q = closed_nbhd[r, j]
                     if q >= 0:
-                        acc |= bucket[q, 0]
-                near[r, 0] = acc
+                        acc |= bucket[q]
+                near[r] = acc
             for i in range(p_n):
-                m = near[node[b, i], 0] & ~(one << np.uint64(i))
+                m = near[node[b, i]] & ~(one << np.uint64(i))
                 if vacant[b, i]:
                     m = zero
                 for c in range(k_nbrs):

@@ -94,16 +94,12 @@ class ReferenceLoopSim:
             for k, e in enumerate(self.router_edges[p.now]):
                 edge = self.edges[e]
                 far = edge.b if edge.a == p.now else edge.a
-                block = {
-                    Slot.EXISTS: 1.0,
-                    Slot.LOAD: edge.load / self.sc.capacity,
-                    Slot.LENGTH: edge.length / spec.length_scale,
-                    Slot.FAR_DIST: topo.dist[far, p.target] / spec.dist_scale,
-                    Slot.ON_PATH: float(best == k + 1),
-                    Slot.RELEASING: releasing.get(e, 0.0) / self.sc.capacity,
-                }
-                for field, value in block.items():
-                    f[slot_column(k, field)] = value
+                f[slot_column(k, Slot.EXISTS)] = 1.0
+                f[slot_column(k, Slot.LOAD)] = edge.load / self.sc.capacity
+                f[slot_column(k, Slot.LENGTH)] = edge.length / spec.length_scale
+                f[slot_column(k, Slot.FAR_DIST)] = topo.dist[far, p.target] / spec.dist_scale
+                f[slot_column(k, Slot.ON_PATH)] = float(best == k + 1)
+                f[slot_column(k, Slot.RELEASING)] = releasing.get(e, 0.0) / self.sc.capacity
             if spec.router_ids:
                 base = ids_start(d)
                 f[base + p.now] = 1.0

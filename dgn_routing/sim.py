@@ -527,17 +527,9 @@ class BatchedRoutingSim:
         if n_done < 0:
             self.t -= 1  # the kernel checks the actions before it changes anything
             kind, net, packet, action = (int(x) for x in error)
-            error[:] = 0
             raise self._action_error(kind, net, packet, action)
         st.steps += 1
-        lost = None
-        newly_down = None
-        if self.faults:
-            lost = np.where(vacant, self._lost_code, 0).astype(np.int8)
-            self.vacant = np.zeros_like(vacant)
-            self._lost_release[:] = 0
-            self._lost_link[:] = -1
-            newly_down = self._enter_faults(t + 1)
+        lost, newly_down = self._end_vacancies(t)
         if n_done:
             node, target, size = draw_packets(self.rng, n_done, self.topology.n_routers, self.parts)
             inject_core.get()(t, delivered, dropped, vacant, node, target, size, self.node, self.target, self.size,
@@ -563,18 +555,25 @@ class BatchedRoutingSim:
         st.load_sum += self.load.mean(axis=1) / self.scenario.capacity
         st.reward_sum += rewards.sum(axis=1)
         done = delivered | dropped
-        lost = None
-        newly_down = None
         if self.faults:
-            lost = np.where(vacant, self._lost_code, 0).astype(np.int8)
             done |= vacant
-            self.vacant = np.zeros_like(vacant)
-            self._lost_release[:] = 0
-            self._lost_link[:] = -1
-            newly_down = self._enter_faults(t + 1)
+        lost, newly_down = self._end_vacancies(t)
         self._inject(done)
         self._lose_to_faults(t + 1, newly_down)
         return StepResult(rewards, delivered, dropped, blocked, delays, lost)
+
+    def _end_vacancies(self, t: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """At the end of step ``t`` with a fault schedule: the codes of the packets lost to
+        faults (the step reports them), their slots cleared for refilling, and the fault
+        state of step ``t + 1`` entered. Returns (lost codes, routers newly down); (None,
+        None) without a schedule."""
+        if not self.faults:
+            return None, None
+        lost = np.where(self.vacant, self._lost_code, 0).astype(np.int8)
+        self.vacant = np.zeros_like(self.vacant)
+        self._lost_release[:] = 0
+        self._lost_link[:] = -1
+        return lost, self._enter_faults(t + 1)
 
     def _settle(
         self, arrived: np.ndarray, acting: np.ndarray, ci: np.ndarray, claimer: np.ndarray, claim_links: np.ndarray
