@@ -45,7 +45,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .features import Own, Slot, slot_columns
-from .observation import Observation, ObsSpec, Observer
+from .observation import Observation, ObsSpec, Observer, write_dynamic_features
 from .sim import Scenario, draw_packets
 from .topology import Topology
 
@@ -265,16 +265,12 @@ class RouterCore:
         r, p_total = self.topology.n_routers, self.scenario.packets
         feats = obs.static_flat[[self.router * r + p.target for p in own]].copy() if own else \
             np.zeros((0, self.spec.n_features), np.float32)
-        deg = len(self.links)
         slot_load = np.array([0.0 if lk in self.down_links else load.get(lk, 0.0) for lk in self.links], np.float64)
         slot_rel = np.array([0.0 if lk in self.down_links else releasing[lk] for lk in self.links], np.float64)
-        for i, p in enumerate(own):
-            feats[i, Own.IN_TRANSIT] = p.remaining > 0
-            feats[i, Own.TRANSIT_LEFT] = p.remaining * (1.0 / self.spec.length_scale)
-            feats[i, Own.SIZE] = p.size
-            feats[i, Own.PRIORITY] = p.slot / p_total
-        feats[:, slot_columns(deg, Slot.LOAD)] = slot_load * (1.0 / self.scenario.capacity)
-        feats[:, slot_columns(deg, Slot.RELEASING)] = slot_rel * (1.0 / self.scenario.capacity)
+        write_dynamic_features(feats, np.array([p.remaining for p in own], np.int64),
+                               np.array([p.size for p in own], np.float64),
+                               np.array([p.slot for p in own], np.int64) / p_total, slot_load, slot_rel, self.spec,
+                               self.scenario.capacity)
         cand = sorted(candidates)
         k = self.spec.neighbours
         rows = []

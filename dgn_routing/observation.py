@@ -34,7 +34,8 @@ from .kernels import feature_columns, observe_core
 from .sim import BatchedRoutingSim
 from .topology import Topology, shortest_path_tables
 
-__all__ = ["OBS_VERSION", "ObsSpec", "Observation", "Observer", "compatible", "embed", "neighbourhoods", "observe"]
+__all__ = ["OBS_VERSION", "ObsSpec", "Observation", "Observer", "compatible", "embed", "neighbourhoods", "observe",
+           "write_dynamic_features"]
 
 OBS_VERSION = 1
 
@@ -216,6 +217,22 @@ def _neighbourhoods_bitmask(node: np.ndarray, topology: Topology, k: int,
     return nb, mask
 
 
+def write_dynamic_features(feats: np.ndarray, remaining: np.ndarray, size: np.ndarray, priority: np.ndarray,
+                           slot_load: np.ndarray, slot_releasing: np.ndarray, spec: ObsSpec, capacity: float) -> None:
+    """Write the columns that change every step into rows whose static part is set (the
+    observer's batch, a router's own packets in the protocol): transit state, size and
+    priority per row, and the load and releasing load of the current router's first
+    ``slot_load.shape[-1]`` link slots (one value per slot, for every row alike or per row).
+    The compiled kernel writes the same columns in its own loop."""
+    feats[..., Own.IN_TRANSIT] = remaining > 0
+    feats[..., Own.TRANSIT_LEFT] = remaining * (1.0 / spec.length_scale)
+    feats[..., Own.SIZE] = size
+    feats[..., Own.PRIORITY] = priority
+    degree = slot_load.shape[-1]
+    feats[..., slot_columns(degree, Slot.LOAD)] = slot_load * (1.0 / capacity)
+    feats[..., slot_columns(degree, Slot.RELEASING)] = slot_releasing * (1.0 / capacity)
+
+
 class Observer:
     """Builds observations for one (topology, spec, capacity). Everything that depends
     only on (current router, target) is precomputed in one table, so a step costs one
@@ -269,10 +286,6 @@ class Observer:
         in_transit = sim.remaining > 0
         r = self.topology.n_routers
         feats = np.take(self.static_flat, (node * r + target).reshape(-1), axis=0).reshape(b, p, -1)
-        feats[:, :, Own.IN_TRANSIT] = in_transit
-        feats[:, :, Own.TRANSIT_LEFT] = sim.remaining * (1.0 / self.spec.length_scale)
-        feats[:, :, Own.SIZE] = sim.size
-        feats[:, :, Own.PRIORITY] = np.arange(p) / p
         n_links = self.topology.n_links
         load_ext = np.concatenate([sim.load, np.zeros((b, 1))], axis=1)
         # load leaving each link in the coming step: packets one step from the end, and ghosts
@@ -290,8 +303,8 @@ class Observer:
         slot_load = per_packet(load_ext)
         slot_rel = per_packet(releasing)
         dt = slot_load.shape[2]
-        feats[:, :, slot_columns(dt, Slot.LOAD)] = slot_load * (1.0 / self.capacity)
-        feats[:, :, slot_columns(dt, Slot.RELEASING)] = slot_rel * (1.0 / self.capacity)
+        write_dynamic_features(feats, sim.remaining, sim.size, np.arange(p) / p, slot_load, slot_rel, self.spec,
+                               self.capacity)
         vacant = getattr(sim, "vacant", None)
         present = None if vacant is None or not vacant.any() else ~vacant
         nb, nb_mask = neighbourhoods(node, self.topology, self.spec.neighbours, present)
