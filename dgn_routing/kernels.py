@@ -24,7 +24,7 @@ import numpy as np
 
 from .features import SLOT_FEATURES, Own, Slot, slot_column
 
-__all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "feature_columns", "inject_core", "observe_core",
+__all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "inject_core", "observe_core",
            "random_allowed", "resolve_engine", "step_core", "warm"]
 
 ENGINES = ("compiled", "numpy")
@@ -343,6 +343,19 @@ inject_core = _Kernel(_inject_core)
 
 # ---------------------------------------------------------------------------- observation
 
+# The columns the observation kernel writes, compiled into it as constants (measurably
+# faster than passing them). Numba's cache follows this file's stamp, not features.py's, so
+# they are stated here and checked against the layout on import: a layout change must edit
+# this line, which renews the cache, instead of running a stale kernel.
+_IN_TRANSIT_COL, _TRANSIT_LEFT_COL, _SIZE_COL, _PRIORITY_COL = 0, 1, 2, 5
+_LOAD_COL, _RELEASING_COL, _SLOT_WIDTH = 7, 11, 6  # slot 0's load and releasing, a slot block's width
+if (_IN_TRANSIT_COL, _TRANSIT_LEFT_COL, _SIZE_COL, _PRIORITY_COL, _LOAD_COL, _RELEASING_COL, _SLOT_WIDTH) != (
+        Own.IN_TRANSIT, Own.TRANSIT_LEFT, Own.SIZE, Own.PRIORITY, slot_column(0, Slot.LOAD),
+        slot_column(0, Slot.RELEASING), SLOT_FEATURES):
+    raise ImportError("dgn_routing.kernels: the observation kernel's feature columns differ from "
+                      "dgn_routing.features; update them in kernels.py")
+
+
 def _trailing_zeros(m):
     """Index of the lowest set bit of a nonzero uint64 (64 for zero); replaced by the CPU's
     instruction (Numba's intrinsic) when the kernels compile."""
@@ -352,12 +365,8 @@ def _trailing_zeros(m):
 
 def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, static_flat, link_of_obs, allowed,
                   next_action, degree_of, closed_nbhd, n_routers, dt, inv_length_scale, inv_capacity, k_nbrs,
-                  columns, feats, nb, nb_mask, action_mask, slot_load_out, degree_out, next_hop):
-    """The per-step part of :class:`~dgn_routing.observation.Observer`, in place.
-    ``columns``: :func:`feature_columns` (the layout is an argument, not a compiled-in
-    constant, so a cached kernel cannot outlive a change of it)."""
-    in_transit_col, transit_left_col, size_col, priority_col = columns[0], columns[1], columns[2], columns[3]
-    load_col, releasing_col, slot_width = columns[4], columns[5], columns[6]
+                  feats, nb, nb_mask, action_mask, slot_load_out, degree_out, next_hop):
+    """The per-step part of :class:`~dgn_routing.observation.Observer`, in place."""
     b_n, p_n = node.shape
     n_links = load.shape[1]
     n_feat = static_flat.shape[1]
@@ -390,10 +399,10 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
             row = here * n_routers + target[b, i]
             for f in range(n_feat):
                 feats[b, i, f] = static_flat[row, f]
-            feats[b, i, in_transit_col] = 1.0 if remaining[b, i] > 0 else 0.0
-            feats[b, i, transit_left_col] = remaining[b, i] * inv_length_scale
-            feats[b, i, size_col] = size[b, i]
-            feats[b, i, priority_col] = i / p_n
+            feats[b, i, _IN_TRANSIT_COL] = 1.0 if remaining[b, i] > 0 else 0.0
+            feats[b, i, _TRANSIT_LEFT_COL] = remaining[b, i] * inv_length_scale
+            feats[b, i, _SIZE_COL] = size[b, i]
+            feats[b, i, _PRIORITY_COL] = i / p_n
             for k in range(slot_load_out.shape[2]):
                 slot_load_out[b, i, k] = 0.0
             # slots beyond the degree read the padding column (load 0) over zeros already
@@ -401,8 +410,8 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
                 lk = link_of_obs[here, k]
                 ld = load[b, lk] if lk < n_links else 0.0
                 slot_load_out[b, i, k] = ld
-                feats[b, i, load_col + slot_width * k] = ld * inv_capacity
-                feats[b, i, releasing_col + slot_width * k] = releasing[lk] * inv_capacity
+                feats[b, i, _LOAD_COL + _SLOT_WIDTH * k] = ld * inv_capacity
+                feats[b, i, _RELEASING_COL + _SLOT_WIDTH * k] = releasing[lk] * inv_capacity
             for a in range(n_act):
                 action_mask[b, i, a] = allowed[here, a]
             degree_out[b, i] = degree_of[here]
@@ -488,13 +497,6 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
 
 
 observe_core = _Kernel(_observe_core)
-
-
-def feature_columns() -> np.ndarray:
-    """The columns :func:`_observe_core` writes: in transit, transit left, size, priority,
-    slot 0's load and releasing, and a slot block's width."""
-    return np.array([Own.IN_TRANSIT, Own.TRANSIT_LEFT, Own.SIZE, Own.PRIORITY, slot_column(0, Slot.LOAD),
-                     slot_column(0, Slot.RELEASING), SLOT_FEATURES], np.int64)
 
 
 # ---------------------------------------------------------------------------- policies

@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .features import OWN_FEATURES, SLOT_FEATURES, Own, Slot, ids_start, slot_columns
-from .kernels import feature_columns, observe_core
+from .kernels import observe_core
 from .sim import BatchedRoutingSim
 from .topology import Topology, shortest_path_tables
 
@@ -324,8 +324,7 @@ class Observer:
             topo = self.topology
             self._kernel_tables = (self.static_flat, self._link_of, self._allowed, self.next_action.reshape(-1),
                                    topo.degree, topo.closed_nbhd, topo.n_routers, topo.max_degree,
-                                   1.0 / self.spec.length_scale, 1.0 / self.capacity, self.spec.neighbours,
-                                   feature_columns())
+                                   1.0 / self.spec.length_scale, 1.0 / self.capacity, self.spec.neighbours)
         k, d, n_features = self.spec.neighbours, self.spec.max_degree, self._n_features
         feats = np.empty((b, p, n_features), np.float32)
         nb = np.empty((b, p, k), np.int64)
