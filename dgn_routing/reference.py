@@ -11,10 +11,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from .features import Own, Slot, ids_start, slot_column
+from .features import SLOT_FEATURES, Own, Slot, ids_start, slot_column
 from .observation import ObsSpec
 from .sim import Scenario
 from .topology import Topology
+
+# a slot block as the loop writes it; checked against the layout once, here
+_SLOT_ORDER = (Slot.EXISTS, Slot.LOAD, Slot.LENGTH, Slot.FAR_DIST, Slot.ON_PATH, Slot.RELEASING)
+if _SLOT_ORDER != tuple(Slot):
+    raise ImportError("dgn_routing.reference: its slot block's order differs from dgn_routing.features.Slot")
 
 __all__ = ["ReferenceLoopSim"]
 
@@ -94,12 +99,15 @@ class ReferenceLoopSim:
             for k, e in enumerate(self.router_edges[p.now]):
                 edge = self.edges[e]
                 far = edge.b if edge.a == p.now else edge.a
-                f[slot_column(k, Slot.EXISTS)] = 1.0
-                f[slot_column(k, Slot.LOAD)] = edge.load / self.sc.capacity
-                f[slot_column(k, Slot.LENGTH)] = edge.length / spec.length_scale
-                f[slot_column(k, Slot.FAR_DIST)] = topo.dist[far, p.target] / spec.dist_scale
-                f[slot_column(k, Slot.ON_PATH)] = float(best == k + 1)
-                f[slot_column(k, Slot.RELEASING)] = releasing.get(e, 0.0) / self.sc.capacity
+                base = slot_column(k, _SLOT_ORDER[0])
+                f[base : base + SLOT_FEATURES] = [  # in _SLOT_ORDER: one slice, this loop's hot spot
+                    1.0,
+                    edge.load / self.sc.capacity,
+                    edge.length / spec.length_scale,
+                    topo.dist[far, p.target] / spec.dist_scale,
+                    float(best == k + 1),
+                    releasing.get(e, 0.0) / self.sc.capacity,
+                ]
             if spec.router_ids:
                 base = ids_start(d)
                 f[base + p.now] = 1.0
