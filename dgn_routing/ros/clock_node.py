@@ -171,11 +171,11 @@ class ClockNode(Node):
 
     def _on_liveliness(self, router: int, event) -> None:
         """A router is gone when its liveliness lease (``LIVELINESS_LEASE_S``) has lapsed, has
-        stayed lapsed for ``LAPSE_GRACE_S``, *and* nothing came from it for ``SILENCE_S``
-        (:meth:`_check_suspects`): a process on a starved machine can miss its lease while it
-        runs (seen: live routers taken for dead under load) and has it back at its next
-        assertion, while a killed one stops for good, so a SIGKILL is still told within the
-        lease and the grace."""
+        stayed lapsed for ``LAPSE_GRACE_S`` (lockstep), *and* nothing came from it for
+        ``SILENCE_S`` (:meth:`_check_suspects`): a process on a starved machine can miss its
+        lease while it runs (seen: live routers taken for dead under load) and has it back at
+        its next assertion, while a killed one stops for good, so a SIGKILL is still told
+        within the lease (and the grace, in lockstep)."""
         # a restarted process's writer can join before the dead one's lease lapses: a writer
         # lost (alive_count_change < 0) is a loss even while another one is alive
         if event.alive_count > 0 and event.alive_count_change >= 0:
@@ -193,13 +193,16 @@ class ClockNode(Node):
             self._check_suspects()
 
     def _check_suspects(self) -> None:
-        """Gone: the lease lapsed ``LAPSE_GRACE_S`` ago and is still lapsed, and nothing came
-        from it for ``SILENCE_S``. In lockstep every router falls silent while a tick waits
-        for a dead one, so silence alone does not tell a starved process from a dead one."""
+        """Gone: the lease lapsed and is still lapsed, and nothing came from it for
+        ``SILENCE_S``; in lockstep the lapse must also have lasted ``LAPSE_GRACE_S``. There
+        every router falls silent while a tick waits for a dead one, so silence alone does
+        not tell a starved process from a dead one; free-running, a live router reports every
+        tick, and the grace would only delay telling a kill."""
         now = time.monotonic()
+        grace = 0.0 if self.params.mode == "free-running" else LAPSE_GRACE_S
         for router, since in sorted(self.suspects.items()):
             quiet = now - self.heard.get(router, 0.0)
-            if now - since < LAPSE_GRACE_S or quiet < SILENCE_S:
+            if now - since < grace or quiet < SILENCE_S:
                 continue
             del self.suspects[router]
             if router not in self.down_routers and not self.finished:
