@@ -24,8 +24,8 @@ from rclpy.node import Node
 
 from ..authority import ReplayGuard, request_payload
 from ..distributed import Ended, TrafficSource
-from .common import (ALIVE, LAPSE_GRACE_S, LIVELINESS_LEASE_S, RELIABLE, SILENCE_S, TOPIC_FAULT_REQUEST, TOPIC_FAULTS,
-                     TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, alive_topic, init_ros, spin, subscribe)
+from .common import (LAPSE_GRACE_S, LIVELINESS_LEASE_S, RELIABLE, SILENCE_S, TOPIC_FAULT_REQUEST, TOPIC_FAULTS,
+                     TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, alive_qos, alive_topic, init_ros, spin, subscribe)
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, report_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
@@ -74,10 +74,11 @@ class ClockNode(Node):
         self.alive_seen: set[int] = set()
         self.heard: dict[int, float] = {}  # router -> when its last report came (monotonic)
         self.suspects: dict[int, float] = {}  # router -> when its lease lapsed (not regained since)
-        self.create_timer(0.25, self._check_suspects)
+        self.create_timer(0.1, self._check_suspects)
         for r in range(self.n):
             events = SubscriptionEventCallbacks(liveliness=lambda e, r=r: self._on_liveliness(r, e))
-            self.create_subscription(Empty, alive_topic(r), lambda m: None, ALIVE, event_callbacks=events)
+            self.create_subscription(Empty, alive_topic(r), lambda m: None, alive_qos(params.mode),
+                                     event_callbacks=events)
         self.live: dict[int, object] = {}  # slot -> Packet msg of every packet in the network
         self.died_in_tick: set[int] = set()
         self.pending_up: set[int] = set()
@@ -171,11 +172,11 @@ class ClockNode(Node):
 
     def _on_liveliness(self, router: int, event) -> None:
         """A router is gone when its liveliness lease (``LIVELINESS_LEASE_S``) has lapsed, has
-        stayed lapsed for ``LAPSE_GRACE_S`` (lockstep), *and* nothing came from it for
+        stayed lapsed for its mode's ``LAPSE_GRACE_S``, *and* nothing came from it for
         ``SILENCE_S`` (:meth:`_check_suspects`): a process on a starved machine can miss its
         lease while it runs (seen: live routers taken for dead under load) and has it back at
         its next assertion, while a killed one stops for good, so a SIGKILL is still told
-        within the lease (and the grace, in lockstep)."""
+        within the lease and the grace."""
         # a restarted process's writer can join before the dead one's lease lapses: a writer
         # lost (alive_count_change < 0) is a loss even while another one is alive
         if event.alive_count > 0 and event.alive_count_change >= 0:
@@ -186,20 +187,19 @@ class ClockNode(Node):
                                        f"{quiet:.2f} s ago): not gone")
             return
         since_announced = time.monotonic() - self.announced.get(router, -1e9)
-        if event.alive_count > 0 and since_announced < LIVELINESS_LEASE_S + SILENCE_S:
+        if event.alive_count > 0 and since_announced < LIVELINESS_LEASE_S[self.params.mode] + SILENCE_S:
             return  # the old process's lease lapsing after the new one announced itself (counted gone then)
         if router in self.alive_seen and router not in self.down_routers and self.tick > 0 and not self.finished:
             self.suspects.setdefault(router, time.monotonic())
             self._check_suspects()
 
     def _check_suspects(self) -> None:
-        """Gone: the lease lapsed and is still lapsed, and nothing came from it for
-        ``SILENCE_S``; in lockstep the lapse must also have lasted ``LAPSE_GRACE_S``. There
-        every router falls silent while a tick waits for a dead one, so silence alone does
-        not tell a starved process from a dead one; free-running, a live router reports every
-        tick, and the grace would only delay telling a kill."""
+        """Gone: the lease lapsed, is still lapsed after the mode's grace, and nothing came
+        from it for ``SILENCE_S``. In lockstep every router falls silent while a tick waits for
+        a dead one, so silence alone does not tell a starved process from a dead one, and the
+        grace is longer there; free-running, a live router reports every tick."""
         now = time.monotonic()
-        grace = 0.0 if self.params.mode == "free-running" else LAPSE_GRACE_S
+        grace = LAPSE_GRACE_S[self.params.mode]
         for router, since in sorted(self.suspects.items()):
             quiet = now - self.heard.get(router, 0.0)
             if now - since < grace or quiet < SILENCE_S:

@@ -15,7 +15,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
-           "LATCHED", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S",
+           "LATCHED", "spin", "BadMessageLog", "init_ros", "ANSWERS", "alive_qos", "alive_topic", "LIVELINESS_LEASE_S",
            "LAPSE_GRACE_S", "SILENCE_S", "take_waiting"]
 
 TOPIC_TICK = "/dgn/tick"
@@ -53,15 +53,24 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Relia
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-# A router's "I am alive" topic: no messages, DDS asserts liveliness for the process; a
-# subscriber learns within the lease that the process is gone (SIGKILL included).
-LIVELINESS_LEASE_S = 2.0  # 1 s missed leases on a starved 2-core machine (a live router taken for dead)
-# a lapse under load is regained at the process's next assertion; a killed process's never is
-LAPSE_GRACE_S = 0.6
+# A router's "I am alive" topic: no messages, DDS asserts liveliness for the process (at 2/3
+# of the lease, so a SIGKILL lapses within 1/3 to 1 lease); a subscriber learns that the
+# process is gone. A lapse under load is regained at the next assertion, a killed process's
+# never is, so a lapse counts only once it has lasted the grace (clock_node._check_suspects).
+# Lockstep: 2 s and 0.6 s (1 s missed leases on a starved 2-core machine, and in lockstep
+# silence cannot tell a starved router from a dead one: all wait while a tick waits).
+# Free-running: 1 s and 0.5 s, for a kill told within 3 s on a starved machine (2 s took
+# 3.0-3.3 s in CI); a live router reports every tick, so silence guards it as well.
+LIVELINESS_LEASE_S = {"lockstep": 2.0, "free-running": 1.0}
+LAPSE_GRACE_S = {"lockstep": 0.6, "free-running": 0.5}
 SILENCE_S = 1.0  # ... and gone only when nothing came from it for this long either (clock_node._on_liveliness)
-ALIVE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                   liveliness=LivelinessPolicy.AUTOMATIC,
-                   liveliness_lease_duration=Duration(seconds=LIVELINESS_LEASE_S))
+
+
+def alive_qos(mode: str) -> QoSProfile:
+    """The "I am alive" topics' QoS in ``mode`` (writers and the clock's reader alike)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                      liveliness=LivelinessPolicy.AUTOMATIC,
+                      liveliness_lease_duration=Duration(seconds=LIVELINESS_LEASE_S[mode]))
 
 
 def alive_topic(router: int) -> str:

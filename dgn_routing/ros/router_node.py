@@ -30,7 +30,6 @@ from rclpy.node import Node
 from ..distributed import PHASES, LocalTable, RouterCore
 from ..observation import Observer, ObsSpec
 from .common import (
-    ALIVE,
     ANSWERS,
     RELIABLE,
     TOPIC_FAULTS,
@@ -40,6 +39,7 @@ from .common import (
     TOPIC_TICK,
     TOPIC_TRANSITIONS,
     BadMessageLog,
+    alive_qos,
     alive_topic,
     exchange_topic,
     subscribe,
@@ -180,7 +180,7 @@ class RouterNode(Node):
             self.placeholder = self.create_subscription(Tick, TOPIC_TICK, lambda raw: None, RELIABLE, raw=True)
         from std_msgs.msg import Empty
 
-        self.alive_pub = self.create_publisher(Empty, alive_topic(router), ALIVE)  # liveliness only
+        self.alive_pub = self.create_publisher(Empty, alive_topic(router), alive_qos(params.mode))  # liveliness only
         subscribe(self, FaultEvent, TOPIC_FAULTS, self._on_fault, RELIABLE, self.bad)
         self.joined = False
         self.asked: dict[int, tuple[list, float]] = {}  # leader: request id -> ([(router, own packets)], sent at)
