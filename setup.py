@@ -62,9 +62,10 @@ setup(
         # Ed25519 signatures on weights, swaps and fault requests (the wheels' Fast DDS has no SROS2)
         "cryptography>=42",
     ],
-    # mcap-ros2-support: a second, independent reader of the recordings in the tests
+    # mcap-ros2-support: a second, independent reader of the recordings in the tests;
+    # import-linter: the layers' import contracts (.importlinter)
     extras_require={"test": ["pytest>=8", "pytest-xdist>=3", "mcap-ros2-support>=0.5", "ruff>=0.6",
-                             "colcon-common-extensions>=0.3"]},
+                             "colcon-common-extensions>=0.3", "import-linter>=2.1"]},
     zip_safe=True,
     maintainer="dgn_routing maintainers",
     maintainer_email="maintainers@dgn-routing.dev",

@@ -19,8 +19,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from dgn_routing.train.dqn import config_from
-from dgn_routing.train.evolution import EvoConfig, train_population
+from dgn_routing.learn.evolution import EvoConfig, train_population
+from dgn_routing.learn.hparams import config_from
 
 SETTINGS = {"sequential, torch 1 thread": (1, 1), "sequential, torch 2 threads": (1, 2), "2 worker threads": (2, 1)}
 

@@ -41,9 +41,9 @@ def main() -> int:
     from bench_ros import isolated_ros_workdir
     from test_router_faults import busy_cores, kill_detected_after
 
-    from dgn_routing.analyze import analyze_recording, read_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import load_network_params
+    from dgn_routing.tools.analyze import analyze_recording, read_recording
 
     work = isolated_ros_workdir("bench_false_death_", 180)
     params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(work / "bag"))
@@ -75,7 +75,7 @@ def main() -> int:
     downs = [(int(f.router), int(f.tick)) for f in faults if f.kind == "router_down"]
     told = kill_detected_after(work / "bag", kill_ns, VICTIMS) if kill_ns else {}
     false = sorted({r for r, _ in downs if r not in VICTIMS})
-    from dgn_routing.bag import read_messages, typestore
+    from dgn_routing.tools.bag import read_messages, typestore
 
     store, stamps = typestore(), []
     for _, topic, msgtype, stamp, raw in read_messages(work / "bag", []):

@@ -48,7 +48,7 @@ VICTIM = 10  # the router whose process is killed
 
 def _events(bag: Path):
     """(stamp_ns, topic, message) of the recording, in order."""
-    from dgn_routing.bag import read_messages, typestore
+    from dgn_routing.tools.bag import read_messages, typestore
 
     store = typestore()
     for _, topic, msgtype, stamp, raw in read_messages(bag, []):
@@ -123,9 +123,9 @@ def one_run(mode: str, group: int, case: str, seconds: float, work: Path) -> dic
     from test_faults import busiest_link
     from test_ros import send_fault_requests
 
+    from dgn_routing.core.topology import load_topology
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
-    from dgn_routing.topology import load_topology
 
     tag = f"{mode}_{group}_{case}"
     bag = work / f"bag_{tag}"

@@ -56,9 +56,9 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/overload.json")
     args = ap.parse_args()
     work = isolated_ros_workdir("bench_overload_", 100)
-    from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
+    from dgn_routing.tools.analyze import analyze_recording
 
     params = NetworkParams(policy="shortest-bl", packets=args.packets, mode="free-running", tick_period_ms=20.0,
                            traffic="poisson", arrival_rate=args.rate, routers_per_process=5,

@@ -129,7 +129,7 @@ def publish_weights(version: int, result: dict, checkpoint: str, go: threading.E
     while not (go.is_set() and pub.get_subscription_count() >= 1) and not done.is_set():
         time.sleep(0.01)
     if not done.is_set():
-        from dgn_routing.authority import Signer
+        from dgn_routing.protocol.authority import Signer
 
         msg = weights_message(checkpoint, version, network, Signer.from_file(keys / "trainer.key"))
         result["published_ns"] = time.time_ns()
@@ -152,7 +152,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
 
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
-    from dgn_routing.bag import typestore
+    from dgn_routing.tools.bag import typestore
 
     tag = f"{Path(topology).stem}_{group}{'c' if colocated else ''}{'m' if markers else ''}_{mode}_v{version}"
     bag = work / f"bag_{tag}"

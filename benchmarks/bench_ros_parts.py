@@ -57,10 +57,10 @@ def protocol_and_forward(ticks: int = 100) -> dict:
     import numpy as np
     import torch
 
-    from dgn_routing.distributed import run_lockstep
-    from dgn_routing.learned import load_policy
-    from dgn_routing.sim import Scenario
-    from dgn_routing.topology import load_topology
+    from dgn_routing.core.sim import Scenario
+    from dgn_routing.core.topology import load_topology
+    from dgn_routing.learn.policy import load_policy
+    from dgn_routing.protocol.distributed import run_lockstep
 
     torch.set_num_threads(1)
     topo = load_topology("dgn20")
@@ -94,7 +94,7 @@ def protocol_and_forward(ticks: int = 100) -> dict:
         "protocol_ms_per_tick_20_routers_40_packets": round(protocol_ms, 2),
         "rows_per_tick": int(f.shape[0]), "own_rows_per_tick": int(rows.shape[0]),
         "forward_ms": round(timed(lambda: model(f[None], nb[None], m[None], a[None])), 2),
-        # what the policy nodes run: the same values in NumPy (dgn_routing.models.inference)
+        # what the policy nodes run: the same values in NumPy (dgn_routing.learn.inference)
         "numpy_q_rows_ms": round(timed(lambda: fast.q_rows(*arrays)), 2),
     }
 
@@ -106,11 +106,11 @@ def inference_agreement(ticks: int = 400) -> dict:
     import numpy as np
     import torch
 
-    from dgn_routing.distributed import run_lockstep
-    from dgn_routing.learned import load_policy
-    from dgn_routing.observation import ObsSpec, embed
-    from dgn_routing.sim import Scenario
-    from dgn_routing.topology import load_topology
+    from dgn_routing.core.observation import ObsSpec, embed
+    from dgn_routing.core.sim import Scenario
+    from dgn_routing.core.topology import load_topology
+    from dgn_routing.learn.policy import load_policy
+    from dgn_routing.protocol.distributed import run_lockstep
 
     topo = load_topology("dgn20")
     spec = ObsSpec.for_topology(topo, neighbours=3)
@@ -144,11 +144,11 @@ def policy_round_trip(count: int = 400) -> dict:
     import rclpy
     from dgn_routing_msgs.msg import InferenceRequest, InferenceResponse
 
-    from dgn_routing.distributed import run_lockstep
+    from dgn_routing.core.sim import Scenario
+    from dgn_routing.core.topology import load_topology
+    from dgn_routing.protocol.distributed import run_lockstep
     from dgn_routing.ros.common import ANSWERS, RELIABLE, TOPIC_REQUEST, make_executor, response_topic
     from dgn_routing.ros.convert import request_msg
-    from dgn_routing.sim import Scenario
-    from dgn_routing.topology import load_topology
 
     tables: dict[int, list] = {}
     run_lockstep(load_topology("dgn20"), Scenario(packets=40), lambda r, t: tables.setdefault(r, []).append(t) and None,

@@ -52,7 +52,7 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/scale.json")
     args = ap.parse_args()
     work = isolated_ros_workdir("bench_scale_", 100)
-    from dgn_routing.topology import load_topology
+    from dgn_routing.core.topology import load_topology
 
     train_args = ["--algo", "dgn", "--topology", "mix:12-60", "--max-degree", "9", "--packets", "60", "--slot-head",
                   "true", "--steps", "2000", "--eval-every", "1000", "--threads", "2", "--seed", "0"]

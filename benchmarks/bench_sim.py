@@ -1,6 +1,6 @@
 """Simulator speed: full steps (observation + neighbourhoods + random actions + step) on
 dgn20 at 20/40/60 packets and batch 1..1024, pinned to one core, for both engines, against
-the original code's loop (:class:`dgn_routing.bench.OriginalLoop`) measured in the same run;
+the original code's loop (:class:`dgn_routing.tools.bench.OriginalLoop`) measured in the same run;
 the project's richer reference loop is a second row. Also: Cogentco at 400 packets, memory
 as steps grow, and the compiled engine's compile time and first-call cost (fresh processes).
 
@@ -25,9 +25,9 @@ from pathlib import Path
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(var, "1")
 
-from dgn_routing.bench import bench_original, bench_reference, bench_sim  # noqa: E402
-from dgn_routing.sim import Scenario  # noqa: E402
-from dgn_routing.topology import dgn20, load_topology  # noqa: E402
+from dgn_routing.core.sim import Scenario  # noqa: E402
+from dgn_routing.core.topology import dgn20, load_topology  # noqa: E402
+from dgn_routing.tools.bench import bench_original, bench_reference, bench_sim  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 COGENTCO = REPO.parent / "shared" / "topologies" / "topology-zoo" / "Cogentco.graphml"
@@ -36,9 +36,9 @@ TARGETS = {"best_vs_original_60": 100.0, "batch1_vs_original_60": 5.0, "original
 
 FIRST_CALL = """
 import time; t0 = time.perf_counter()
-from dgn_routing.sim import BatchedRoutingSim, Scenario
-from dgn_routing.observation import observe
-from dgn_routing.topology import dgn20
+from dgn_routing.core.sim import BatchedRoutingSim, Scenario
+from dgn_routing.core.observation import observe
+from dgn_routing.core.topology import dgn20
 import numpy as np
 sim = BatchedRoutingSim(dgn20(), Scenario(60), batch=4, seed=0, engine="compiled")
 t1 = time.perf_counter(); observe(sim); t2 = time.perf_counter()
@@ -67,9 +67,9 @@ def memory_growth(engine: str) -> dict:
     """Peak RSS after 200 and after 2000 full steps at 60 packets, batch 256."""
     code = f"""
 import resource
-from dgn_routing.bench import bench_sim
-from dgn_routing.sim import Scenario
-from dgn_routing.topology import dgn20
+from dgn_routing.tools.bench import bench_sim
+from dgn_routing.core.sim import Scenario
+from dgn_routing.core.topology import dgn20
 rss = []
 for steps in (200, 1800):
     bench_sim(dgn20(), Scenario(60), batch=256, steps=steps, min_seconds=0.0, engine={engine!r})

@@ -48,11 +48,11 @@ def main() -> int:
     args = ap.parse_args()
     from bench_ros import isolated_ros_workdir
 
-    from dgn_routing.analyze import analyze_recording
-    from dgn_routing.authority import Signer
-    from dgn_routing.bag import read_messages, typestore
+    from dgn_routing.protocol.authority import Signer
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import load_network_params
+    from dgn_routing.tools.analyze import analyze_recording
+    from dgn_routing.tools.bag import read_messages, typestore
 
     work = isolated_ros_workdir("bench_soak_", 170)
     seconds = args.minutes * 60

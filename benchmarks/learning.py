@@ -55,7 +55,7 @@ def main() -> int:
             if proc.poll() is not None:
                 procs.remove(item)
                 print(f"{algo}: exit {proc.returncode} after {time.time() - t0:.0f} s", file=sys.stderr)
-    from dgn_routing.figures import draw_learning_curves
+    from dgn_routing.tools.figures import draw_learning_curves
 
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)

@@ -13,9 +13,10 @@ import shutil
 import sys
 from dataclasses import fields
 
-from dgn_routing.checkpoint import checkpoint_paths, load_checkpoint
-from dgn_routing.learned import SHIPPED_DIR
-from dgn_routing.train.dqn import DQNConfig, _equivalent_command
+from dgn_routing.core.files import checkpoint_paths
+from dgn_routing.learn.checkpoint import load_checkpoint
+from dgn_routing.learn.dqn import DQNConfig, equivalent_command
+from dgn_routing.learn.registry import SHIPPED_DIR
 
 
 def main() -> int:
@@ -29,7 +30,7 @@ def main() -> int:
     if not meta.get("command"):
         known = {f.name for f in fields(DQNConfig)}
         cfg = DQNConfig(**{k: v for k, v in meta["training"]["config"].items() if k in known})
-        meta["command"] = _equivalent_command(cfg)
+        meta["command"] = equivalent_command(cfg)
     SHIPPED_DIR.mkdir(exist_ok=True)
     shutil.copyfile(weights, SHIPPED_DIR / f"{name}.safetensors")
     (SHIPPED_DIR / f"{name}.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")

@@ -16,12 +16,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .config import ConfigError, load_params
-from .kernels import ENGINE_VARIABLE, ENGINES
-from .policies import BASELINES, make_policy
-from .rollout import RunResult, run_policy
-from .sim import ARRIVAL_RULES, Scenario, check_faults
-from .topology import DEFAULT_LENGTH, Topology, TopologyError, load_topology
+from .core.config import ConfigError, load_params
+from .core.kernels import ENGINE_VARIABLE, ENGINES
+from .core.policies import BASELINES
+from .core.rollout import RunResult, run_policy
+from .core.sim import ARRIVAL_RULES, Scenario, check_faults
+from .core.topology import DEFAULT_LENGTH, Topology, TopologyError, load_topology
+from .learn.registry import make_policy
 
 __all__ = ["main"]
 
@@ -235,8 +236,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.policies:
         policies = args.policies.split(",")
     else:
-        from .checkpoint import CheckpointError
-        from .learned import shipped_checkpoints
+        from .core.files import CheckpointError
+        from .learn.registry import shipped_checkpoints
 
         policies = list(BASELINES) + ["q-routing"]
         for name in shipped_checkpoints():
@@ -253,7 +254,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_draw(args: argparse.Namespace) -> int:
     v = _resolve(args)
     topo = _topology(v)
-    from .figures import draw_steps
+    from .tools.figures import draw_steps
 
     draw_steps(topo, _scenario(v), make_policy(v["policy"], topo), v["steps"], v["seed"], args.out)
     print(f"wrote {args.out}")
@@ -279,7 +280,7 @@ def cmd_topology(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from .bench import bench_sim
+    from .tools.bench import bench_sim
 
     if args.what != "sim":
         raise UsageError(f"unknown benchmark {args.what!r}; available: sim")
@@ -307,7 +308,7 @@ def _add_config_flags(p: argparse.ArgumentParser) -> None:
     """One flag per training hyperparameter (``--eps-start``, ...), typed from the dataclass."""
     from dataclasses import fields
 
-    from .train.hparams import DQNConfig
+    from .learn.hparams import DQNConfig
 
     counts = {"packets", "steps", "envs", "minibatch", "buffer_size", "eval_every", "eval_steps", "eval_envs",
               "threads", "hidden", "heads", "topology_every"}
@@ -322,7 +323,8 @@ def _add_config_flags(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train.dqn import ALGOS, DQNConfig, config_from, train
+    from .learn.dqn import ALGOS, DQNConfig, train
+    from .learn.hparams import config_from
 
     overrides = {}
     for key in DQNConfig.keys():
@@ -333,13 +335,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         extra = load_params(args.config, DQNConfig.keys())
         overrides = {**extra, **overrides}
     if args.algo == "q-routing":
-        from .train.q_routing import train_q_routing
+        from .core.q_routing import train_q_routing
 
         cfg = config_from(args.preset, **overrides)
         summary = train_q_routing(load_topology(cfg.topology), cfg.packets, cfg.steps, cfg.envs, cfg.seed, args.out)
         print(json.dumps(summary, indent=2))
         return 0
-    from .train.evolution import EVO_ALGOS, EvoConfig, train_population
+    from .learn.evolution import EVO_ALGOS, EvoConfig, train_population
 
     evo_flags = {k: getattr(args, k) for k in ("population", "interval", "episode_steps", "eta", "workers")
                  if getattr(args, k, None) is not None}
@@ -381,7 +383,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_experiment(args: argparse.Namespace) -> int:
     if args.which != "evolution":
         raise UsageError(f"unknown experiment {args.which!r}; there is: evolution")
-    from .experiment import run_evolution_experiment
+    from .tools.experiment import run_evolution_experiment
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     report = run_evolution_experiment(variants, args.seeds, args.population, args.steps, args.packets,
@@ -397,7 +399,7 @@ def cmd_build_interfaces(args: argparse.Namespace) -> int:
     print(f"dgn_routing_msgs installed under {stamp.parents[2]}")
     # the other one-off build: the compiled engine's kernels, cached, so that the first ROS
     # process that simulates (the trainer's evaluation) does not spend seconds compiling
-    from .kernels import compiled_unavailable, warm
+    from .core.kernels import compiled_unavailable, warm
 
     if compiled_unavailable() is None:
         print(f"simulator kernels compiled and cached ({warm():.1f} s)")
@@ -424,7 +426,7 @@ def _operator_key(args: argparse.Namespace) -> str:
 
 
 def cmd_keygen(args: argparse.Namespace) -> int:
-    from .authority import keygen
+    from .protocol.authority import keygen
 
     for name, (private, public) in keygen(Path(args.out)).items():
         print(f"{name}: private {private} (mode 0600), public {public}")
@@ -454,7 +456,7 @@ def cmd_fault(args: argparse.Namespace) -> int:
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from .analyze import analyze_recording, write_analysis
+    from .tools.analyze import analyze_recording, write_analysis
 
     result = analyze_recording(args.bag)
     if args.out:
@@ -475,7 +477,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def cmd_reindex(args: argparse.Namespace) -> int:
-    from .bag import reindex
+    from .tools.bag import reindex
 
     files = reindex(Path(args.bag))
     for f in files:
@@ -494,7 +496,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluate import evaluate, parse_scenarios, write_report
+    from .tools.evaluate import evaluate, parse_scenarios, write_report
 
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     scenarios = parse_scenarios(args.scenarios)
@@ -515,7 +517,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_figure(args: argparse.Namespace) -> int:
-    from . import figures
+    from .tools import figures
 
     if args.kind == "curves":
         runs = {}

@@ -11,7 +11,7 @@ import pytest
 from conftest import run_cli
 from test_ros import NO_VIEW, PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
-from dgn_routing.authority import ReplayGuard, Signer, Trust, keygen, weights_payload
+from dgn_routing.protocol.authority import ReplayGuard, Signer, Trust, keygen, weights_payload
 
 pytestmark = pytest.mark.ros  # starts ROS processes
 
@@ -78,13 +78,13 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
     from dgn_routing_msgs.srv import SwapPolicy
     from rclpy.node import Node
 
-    from dgn_routing.analyze import read_recording
     from dgn_routing.ros.common import LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_FAULT_REQUEST, TOPIC_WEIGHTS
     from dgn_routing.ros.convert import SCHEMA_VERSION
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
     from dgn_routing.ros.policy_node import weights_message
     from dgn_routing.ros.swap import fault_request
+    from dgn_routing.tools.analyze import read_recording
 
     stranger = Signer.from_file(keygen(tmp_path / "stranger", names=("trainer",))["trainer"][0])
     params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW, policy="dgn:dgn20", packets=30, ticks=500,

@@ -3,11 +3,12 @@ import math
 import numpy as np
 import pytest
 
-from dgn_routing.metrics import mean_ci, t_quantile_975
-from dgn_routing.policies import RandomPolicy, make_policy
-from dgn_routing.rollout import run_policy
-from dgn_routing.sim import Scenario
-from dgn_routing.topology import dgn20
+from dgn_routing.core.metrics import mean_ci, t_quantile_975
+from dgn_routing.core.policies import RandomPolicy
+from dgn_routing.core.rollout import run_policy
+from dgn_routing.core.sim import Scenario
+from dgn_routing.core.topology import dgn20
+from dgn_routing.learn.registry import make_policy
 
 
 @pytest.mark.parametrize(
@@ -35,9 +36,9 @@ def test_bandwidth_limit_costs_delay_and_random_is_worst():
 
 
 def test_random_policy_respects_the_mask_and_covers_it():
-    from dgn_routing.observation import observe
-    from dgn_routing.sim import BatchedRoutingSim
-    from dgn_routing.topology import load_topology
+    from dgn_routing.core.observation import observe
+    from dgn_routing.core.sim import BatchedRoutingSim
+    from dgn_routing.core.topology import load_topology
 
     topo = load_topology("waxman:n=40,alpha=0.4,beta=0.4,seed=0")
     sim = BatchedRoutingSim(topo, Scenario(200), batch=4, seed=0)
@@ -63,7 +64,7 @@ def test_mean_ci_uses_student_t():
 
 
 def test_q_routing_learns_online_and_saves_its_table(tmp_path):
-    from dgn_routing.train.q_routing import QRoutingPolicy, load_q_policy, save_q_table
+    from dgn_routing.core.q_routing import QRoutingPolicy, load_q_policy, save_q_table
 
     topo = dgn20()
     policy = make_policy("q-routing", topo)
@@ -77,8 +78,8 @@ def test_q_routing_learns_online_and_saves_its_table(tmp_path):
     path = save_q_table(tmp_path / "qr", policy, {"steps": 1500})
     loaded = make_policy(f"q-routing:{path}", topo)
     assert np.allclose(loaded.q, policy.q.astype(np.float32))
-    from dgn_routing.topology import load_topology
-    from dgn_routing.checkpoint import CheckpointError
+    from dgn_routing.core.files import CheckpointError
+    from dgn_routing.core.topology import load_topology
 
     with pytest.raises(CheckpointError, match="not for"):
         load_q_policy(str(path), load_topology("regular:n=20,degree=3,seed=0"))
@@ -88,10 +89,10 @@ def test_q_routing_learns_online_and_saves_its_table(tmp_path):
 def test_q_routing_update_follows_the_rule():
     """One packet, line 0-(2)-1-(1)-2, target 2: after it leaves router 1 after waiting 0
     steps, Q[1, 2, slot to 2] moves eta of the way to (1 + 1) + 0."""
-    from dgn_routing.sim import BatchedRoutingSim
-    from dgn_routing.topology import Topology
-    from dgn_routing.train.q_routing import QRoutingPolicy
-    from dgn_routing.observation import observe
+    from dgn_routing.core.observation import observe
+    from dgn_routing.core.q_routing import QRoutingPolicy
+    from dgn_routing.core.sim import BatchedRoutingSim
+    from dgn_routing.core.topology import Topology
 
     topo = Topology([(0, 1), (1, 2)], [2, 1], [(0, 0), (0.5, 0), (1, 0)])
     policy = QRoutingPolicy(topo, eta=0.5)

@@ -10,17 +10,17 @@ import sys
 import time
 
 import numpy as np
-
 from conftest import REPO
-from dgn_routing.checkpoint import load_checkpoint, resume_generation, tensors_from_bytes
+
+from dgn_routing.learn.checkpoint import load_checkpoint, resume_generation, tensors_from_bytes
 
 WRITER = """
 import sys
 from pathlib import Path
 import torch
-from dgn_routing.checkpoint import resume_generation, save_generation
-from dgn_routing.learned import load_policy
-from dgn_routing.topology import load_topology
+from dgn_routing.learn.checkpoint import resume_generation, save_generation
+from dgn_routing.learn.policy import load_policy
+from dgn_routing.core.topology import load_topology
 
 out = Path(sys.argv[1])
 base = load_policy("dgn20", load_topology("dgn20"))

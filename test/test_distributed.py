@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from dgn_routing.distributed import run_lockstep
-from dgn_routing.kernels import ENGINE_VARIABLE
-from dgn_routing.observation import observe
-from dgn_routing.policies import make_policy
-from dgn_routing.rollout import policy_rng
-from dgn_routing.sim import LOSS_REASONS, BatchedRoutingSim, Scenario
-from dgn_routing.topology import load_topology
+from dgn_routing.core.kernels import ENGINE_VARIABLE
+from dgn_routing.core.observation import observe
+from dgn_routing.core.rollout import policy_rng
+from dgn_routing.core.sim import LOSS_REASONS, BatchedRoutingSim, Scenario
+from dgn_routing.core.topology import load_topology
+from dgn_routing.learn.registry import make_policy
+from dgn_routing.protocol.distributed import run_lockstep
 
 
 def sim_ended(topo, scenario, policy, ticks, seed, spec=None, faults=None, reasons=False):

@@ -4,11 +4,12 @@ fallback. The oracle tests in test_sim.py run on both engines as well."""
 import numpy as np
 import pytest
 
-from dgn_routing import kernels
-from dgn_routing.observation import ObsSpec, observe
-from dgn_routing.policies import RandomPolicy, make_policy
-from dgn_routing.sim import BatchedRoutingSim, Scenario
-from dgn_routing.topology import load_topology
+from dgn_routing.core import kernels
+from dgn_routing.core.observation import ObsSpec, observe
+from dgn_routing.core.policies import RandomPolicy
+from dgn_routing.core.sim import BatchedRoutingSim, Scenario
+from dgn_routing.core.topology import load_topology
+from dgn_routing.learn.registry import make_policy
 
 OBS_FIELDS = ("features", "neighbours", "neighbour_mask", "action_mask", "node", "target", "in_transit", "size",
               "slot_load", "degree", "next_hop")
@@ -112,14 +113,14 @@ def test_the_random_policy_picks_the_same_allowed_action_compiled_and_in_numpy(m
     mask[..., 0] = True  # stay is always allowed
     obs = type("Obs", (), {"action_mask": mask})()
     compiled = RandomPolicy().act(obs, np.random.default_rng(1))
-    monkeypatch.setattr("dgn_routing.policies.compiled_unavailable", lambda: "off for this test")
+    monkeypatch.setattr("dgn_routing.core.policies.compiled_unavailable", lambda: "off for this test")
     plain = RandomPolicy().act(obs, np.random.default_rng(1))
     assert np.array_equal(compiled, plain) and np.take_along_axis(mask, plain[..., None], axis=2).all()
     assert len(np.unique(plain)) == 7
 
 
 def test_the_pettingzoo_env_and_rollouts_run_on_the_compiled_engine_by_default(monkeypatch):
-    from dgn_routing import rollout
+    from dgn_routing.core import rollout
     from dgn_routing.envs.pettingzoo_env import RoutingParallelEnv
 
     monkeypatch.delenv(kernels.ENGINE_VARIABLE, raising=False)

@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 import torch
 
-from dgn_routing.checkpoint import load_checkpoint
 from dgn_routing.cli import main
-from dgn_routing.rollout import run_policy
-from dgn_routing.policies import make_policy
-from dgn_routing.sim import Scenario
-from dgn_routing.topology import load_topology
-from dgn_routing.train.dqn import config_from
-from dgn_routing.train.evolution import EvoConfig, build_population, select, train_population
+from dgn_routing.core.rollout import run_policy
+from dgn_routing.core.sim import Scenario
+from dgn_routing.core.topology import load_topology
+from dgn_routing.learn.checkpoint import load_checkpoint
+from dgn_routing.learn.evolution import EvoConfig, build_population, select, train_population
+from dgn_routing.learn.hparams import config_from
+from dgn_routing.learn.registry import make_policy
 
 
 def small(algo, steps=300, **kw):
@@ -97,13 +97,13 @@ def test_mutation_copies_submodules_independently_with_target_and_adam_state():
     assert torch.equal(_flat(parts_a["encoder"]), _flat(parts_b["encoder"]))
     assert torch.equal(_flat(parts_a["q_head"]), _flat(parts_b["q_head"]))
     assert not torch.equal(_flat(parts_a["relations.0"]), _flat(parts_b["relations.0"]))
-    assert torch.equal(_flat(a.target.encoder), _flat(b.target.encoder))
-    assert not torch.equal(_flat(a.target.relations[0]), _flat(b.target.relations[0]))
+    assert torch.equal(_flat(a.learner.target.encoder), _flat(b.learner.target.encoder))
+    assert not torch.equal(_flat(a.learner.target.relations[0]), _flat(b.learner.target.relations[0]))
     pa, pb = next(a.model.encoder.parameters()), next(b.model.encoder.parameters())
-    assert torch.equal(a.opt.state[pa]["exp_avg"], b.opt.state[pb]["exp_avg"])
-    assert a.opt.state[pa]["exp_avg"] is not b.opt.state[pb]["exp_avg"]  # a copy, not an alias
+    assert torch.equal(a.learner.opt.state[pa]["exp_avg"], b.learner.opt.state[pb]["exp_avg"])
+    assert a.learner.opt.state[pa]["exp_avg"] is not b.learner.opt.state[pb]["exp_avg"]  # a copy, not an alias
     ra, rb = next(a.model.relations[0].parameters()), next(b.model.relations[0].parameters())
-    assert not torch.equal(a.opt.state[ra]["exp_avg"], b.opt.state[rb]["exp_avg"])
+    assert not torch.equal(a.learner.opt.state[ra]["exp_avg"], b.learner.opt.state[rb]["exp_avg"])
 
 
 def test_generations_are_logged_with_who_copied_from_whom(tmp_path):

@@ -5,10 +5,10 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from dgn_routing.distributed import run_lockstep
-from dgn_routing.policies import make_policy
-from dgn_routing.sim import Scenario
-from dgn_routing.topology import load_topology
+from dgn_routing.core.sim import Scenario
+from dgn_routing.core.topology import load_topology
+from dgn_routing.learn.registry import make_policy
+from dgn_routing.protocol.distributed import run_lockstep
 
 
 def busiest_link(topo):
@@ -86,7 +86,7 @@ def test_link_cut_and_router_down_every_packet_accounted_and_routed_around(polic
 
 def test_shortest_paths_under_a_dead_router_never_pass_through_it():
     topo = load_topology("dgn20")
-    from dgn_routing.topology import shortest_path_tables
+    from dgn_routing.core.topology import shortest_path_tables
 
     for dead in range(topo.n_routers):
         usable = (topo.link_of >= 0) & (topo.nbr_of != dead)  # what a router sees: its dead neighbour's slots

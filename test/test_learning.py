@@ -3,15 +3,15 @@ import json
 import numpy as np
 import pytest
 import torch
-
-from dgn_routing.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint, save_checkpoint
-from dgn_routing.models import MASKED_Q, ModelConfig, RoutingQNet
-from dgn_routing.observation import ObsSpec, observe
-from dgn_routing.replay import StepReplay
-from dgn_routing.sim import BatchedRoutingSim, Scenario
-from dgn_routing.topology import dgn20, load_topology
-
 from conftest import run_cli
+
+from dgn_routing.core.files import CheckpointError, atomic_write_bytes
+from dgn_routing.core.observation import ObsSpec, observe
+from dgn_routing.core.sim import BatchedRoutingSim, Scenario
+from dgn_routing.core.topology import dgn20, load_topology
+from dgn_routing.learn.checkpoint import load_checkpoint, save_checkpoint
+from dgn_routing.learn.dgn import MASKED_Q, ModelConfig, RoutingQNet
+from dgn_routing.learn.replay import StepReplay
 
 
 def batch_obs(topo_spec="waxman:n=30,alpha=0.4,beta=0.4,seed=0", packets=25, batch=3, seed=0):
@@ -54,7 +54,7 @@ def test_models_mask_actions_and_handle_variable_degree(kind):
 def test_numpy_inference_equals_the_full_forward_at_those_rows(kind, slot_head, layers):
     # the policy nodes compute only their requests' own packets, in NumPy; it must give what
     # the torch forward gives at those rows
-    from dgn_routing.models.inference import NumpyQNet
+    from dgn_routing.learn.inference import NumpyQNet
 
     spec, (f, nb, m, am), _ = batch_obs(packets=40, batch=1)
     torch.manual_seed(1)
@@ -235,7 +235,7 @@ def test_slot_head_scores_identical_links_the_same():
     model = RoutingQNet(ModelConfig(n_features=spec.n_features, n_actions=spec.n_actions, hidden=16, heads=2,
                                     slot_head=True))
     f = torch.rand(1, 5, spec.n_features)
-    from dgn_routing.features import OWN_FEATURES, SLOT_FEATURES
+    from dgn_routing.core.features import OWN_FEATURES, SLOT_FEATURES
 
     a, b = OWN_FEATURES + SLOT_FEATURES, OWN_FEATURES + 2 * SLOT_FEATURES  # slots 1 and 2
     f[..., b : b + SLOT_FEATURES] = f[..., a : a + SLOT_FEATURES]

@@ -10,14 +10,14 @@ import subprocess
 import sys
 
 import pytest
-
 from conftest import REPO
-from dgn_routing.policies import make_policy
-from dgn_routing.ros.params import NetworkParams
-from dgn_routing.sim import Scenario
-from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
 from test_ros import NO_VIEW, recorded_ended
+
+from dgn_routing.core.sim import Scenario
+from dgn_routing.core.topology import load_topology
+from dgn_routing.learn.registry import make_policy
+from dgn_routing.ros.params import NetworkParams
 
 pytestmark = pytest.mark.ros  # starts ROS processes
 

@@ -1,9 +1,9 @@
 import numpy as np
 from pettingzoo.test import parallel_api_test
 
+from dgn_routing.core.sim import Scenario
+from dgn_routing.core.topology import load_topology
 from dgn_routing.envs.pettingzoo_env import RoutingParallelEnv
-from dgn_routing.sim import Scenario
-from dgn_routing.topology import load_topology
 
 
 def test_parallel_api_dgn20():

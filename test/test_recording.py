@@ -13,9 +13,9 @@ from conftest import run_cli
 from test_distributed import sim_ended
 from test_ros import NO_VIEW, PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
-from dgn_routing.policies import make_policy
-from dgn_routing.sim import Scenario
-from dgn_routing.topology import load_topology
+from dgn_routing.core.sim import Scenario
+from dgn_routing.core.topology import load_topology
+from dgn_routing.learn.registry import make_policy
 
 pytestmark = pytest.mark.ros  # starts ROS processes
 
@@ -28,7 +28,7 @@ def _tick_bytes(store, i: int) -> bytes:
 
 
 def _read_ticks(bag):
-    from dgn_routing.bag import read_messages, typestore
+    from dgn_routing.tools.bag import read_messages, typestore
 
     store, coverage = typestore(), []
     ticks = [store.deserialize_cdr(raw, t).tick for _, _, t, _, raw in read_messages(bag, coverage)]
@@ -39,7 +39,7 @@ def test_a_file_cut_anywhere_reads_to_its_last_flush_and_reindex_makes_it_whole(
     from mcap.reader import make_reader
     from rosbags.rosbag2 import Reader
 
-    from dgn_routing.bag import BagWriter, qos_yaml, reindex, typestore
+    from dgn_routing.tools.bag import BagWriter, qos_yaml, reindex, typestore
 
     store = typestore()
     writer = BagWriter(tmp_path / "whole")
@@ -116,8 +116,8 @@ def test_recorder_killed_mid_run_reindexed_reads_with_two_readers_and_equals_the
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
+    from dgn_routing.tools.analyze import analyze_recording
 
     bag, when = tmp_path / "bag", {}
     run = launch(_network(tmp_path, bag), duration=240, workdir=tmp_path / "logs", quiet=False,
@@ -153,8 +153,8 @@ def test_recorder_killed_mid_run_reindexed_reads_with_two_readers_and_equals_the
 
 
 def test_recorder_killed_and_respawned_the_record_covers_the_run_but_a_reported_gap(tmp_path):
-    from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
+    from dgn_routing.tools.analyze import analyze_recording
 
     bag, when = tmp_path / "bag", {}
     run = launch(_network(tmp_path, bag, respawn=True), duration=240, workdir=tmp_path / "logs", quiet=False,
@@ -198,8 +198,8 @@ def small_disk(tmp_path):
 
 def test_recording_disk_full_mid_run_the_network_finishes_the_launcher_says_why_the_record_reads(
         tmp_path, small_disk, capsys):
-    from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
+    from dgn_routing.tools.analyze import analyze_recording
 
     bag = small_disk / "bag"
     run = launch(_network(tmp_path, bag, respawn=True), duration=240, workdir=tmp_path / "logs", quiet=True)

@@ -10,13 +10,13 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import REPO, run_cli
-from dgn_routing.policies import make_policy
-from dgn_routing.sim import Scenario
-from dgn_routing.topology import load_topology
 from test_distributed import sim_ended
 from test_faults import busiest_link
+
+from dgn_routing.core.sim import Scenario
+from dgn_routing.core.topology import load_topology
+from dgn_routing.learn.registry import make_policy
 
 pytestmark = pytest.mark.ros  # starts ROS processes
 
@@ -76,7 +76,7 @@ def send_fault_requests(run, topo, changes, gap_s: float = 0.5) -> list[int]:
     from dgn_routing_msgs.msg import FaultRequest
     from rclpy.node import Node
 
-    from dgn_routing.authority import Signer
+    from dgn_routing.protocol.authority import Signer
     from dgn_routing.ros.common import RELIABLE, TOPIC_FAULT_REQUEST
     from dgn_routing.ros.swap import fault_request
 
@@ -114,7 +114,7 @@ def run_network(tmp_path, name, **kw):
 
 
 def recorded_ended(bag):
-    from dgn_routing.analyze import read_recording
+    from dgn_routing.tools.analyze import read_recording
 
     reports = [m for m in read_recording(bag)["/dgn/reports"] if m.tick > 0]
     ended = sorted((int(e.tick), int(e.slot), int(e.pid), int(e.delay) if e.reason == "delivered" else -1)
@@ -146,9 +146,9 @@ def test_lockstep_network_delivers_exactly_what_the_simulator_delivers(tmp_path,
 # the policy node apart from the routers / in the routers' process
 @pytest.mark.parametrize("per_process,colocated", [(10, False), (20, True)])
 def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_process, colocated):
-    from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
+    from dgn_routing.tools.analyze import analyze_recording
 
     params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW,
                            policy="dgn:dgn20", packets=40, ticks=300, routers_per_process=per_process,
@@ -273,7 +273,7 @@ def test_bad_launch_input_fails_before_anything_starts(tmp_path):
 
 def _keys(folder):
     """(trust: the trainer's key for weights, the operator's for swaps; trainer signer; a stranger's signer)"""
-    from dgn_routing.authority import Signer, Trust, keygen
+    from dgn_routing.protocol.authority import Signer, Trust, keygen
 
     keys = keygen(folder / "keys")
     stranger = keygen(folder / "stranger", names=("trainer",))
@@ -432,7 +432,7 @@ def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones
     import rclpy
     from dgn_routing_msgs.msg import InferenceRequest
 
-    from dgn_routing.observation import ObsSpec
+    from dgn_routing.core.observation import ObsSpec
     from dgn_routing.ros.convert import request_msg
 
     node = _policy_node()
@@ -475,7 +475,7 @@ def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones
 
 
 def _random_table(rng, spec, rows: int = 9):
-    from dgn_routing.distributed import LocalTable
+    from dgn_routing.protocol.distributed import LocalTable
 
     n = rows
     feats = rng.random((n, spec.n_features)).astype(np.float32)
@@ -486,7 +486,7 @@ def _random_table(rng, spec, rows: int = 9):
 
 
 def test_trainer_learns_online_from_transitions_and_the_policy_node_swaps_its_weights(tmp_path):
-    from dgn_routing.checkpoint import load_checkpoint
+    from dgn_routing.learn.checkpoint import load_checkpoint
 
     bag = run_network(tmp_path, "tr", lockstep_tick_ms=PACE_MS, policy="dgn:dgn20", routers_per_process=20,
                       packets=30, ticks=200, trainer=True, trainer_episode_ticks=30, trainer_eval_steps=100,
@@ -505,9 +505,9 @@ def test_trainer_learns_online_from_transitions_and_the_policy_node_swaps_its_we
 
 @pytest.mark.parametrize("config", ["dgn20_free.yaml", "dgn20_free_fast.yaml"])  # 20 ms timers / chained, co-located
 def test_free_running_routers_on_their_own_timers_route_and_account_for_every_packet(tmp_path, config):
-    from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import load_network_params
+    from dgn_routing.tools.analyze import analyze_recording
 
     params = load_network_params(REPO / "config" / config, record=str(tmp_path / "bag"))
     run = launch(params, duration=12, workdir=tmp_path / "logs", quiet=True)
@@ -635,7 +635,7 @@ def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
 def test_poisson_arrivals_bounded_by_the_slots_refusals_counted(tmp_path):
     bag = run_network(tmp_path, "poisson", policy="shortest-bl", routers_per_process=20, packets=30, ticks=120,
                       traffic="poisson", arrival_rate=0.3, seed=2)
-    from dgn_routing.analyze import analyze_recording, read_recording
+    from dgn_routing.tools.analyze import analyze_recording, read_recording
 
     t = analyze_recording(bag)["totals"]
     assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
@@ -654,10 +654,10 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
     other half are unreachable), then all come back."""
     import networkx as nx
 
-    from dgn_routing.analyze import read_recording
-    from dgn_routing.distributed import run_lockstep
+    from dgn_routing.protocol.distributed import run_lockstep
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
+    from dgn_routing.tools.analyze import read_recording
 
     TICKS = 640  # room for slow CLI calls on a loaded machine: the faults land where they land
     topo = load_topology("dgn20")
@@ -768,9 +768,9 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
 def test_trainer_killed_respawned_resumes_from_its_last_checkpoint(tmp_path):
     import signal
 
-    from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
+    from dgn_routing.tools.analyze import analyze_recording
 
     out = tmp_path / "trainer"
     params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW,

@@ -24,9 +24,9 @@ def _per_tick(bag, ticks):
 # (without respawn: the free-running test below at ROS level, and the protocol tests)
 @pytest.mark.parametrize("respawn", [True])
 def test_shipped_lockstep_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path, respawn):
-    from dgn_routing.analyze import analyze_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import load_network_params
+    from dgn_routing.tools.analyze import analyze_recording
 
     params = load_network_params(REPO / "config" / "dgn20_lockstep.yaml", ticks=TICKS, record=str(tmp_path / "bag"))
     assert params.respawn and params.routers_per_process == 5  # shipped with respawn on
@@ -55,7 +55,7 @@ def test_shipped_lockstep_config_loses_routers_0_to_4_and_keeps_delivering(tmp_p
         ups = sorted(e["tick"] for e in faults if e["kind"] == "router_up")
         assert len(ups) == 5 and ups[-1] < 2 * TICKS // 3
         assert last >= 0.8 * before, (before, last)
-        from dgn_routing.analyze import read_recording
+        from dgn_routing.tools.analyze import read_recording
 
         dead = set(range(5))
         ticks = [m for m in read_recording(tmp_path / "bag")["/dgn/tick"] if not m.stop]
@@ -76,9 +76,9 @@ def test_lockstep_process_frozen_past_its_lease_is_taken_for_dead_rejoins_and_th
     runs again its routers drop their state and rejoin as restarted ones. (Taken for dead while
     they ran and still waited on neighbours that had stopped waiting for them, such routers
     once stalled a lockstep network for good.)"""
-    from dgn_routing.analyze import analyze_recording, read_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
+    from dgn_routing.tools.analyze import analyze_recording, read_recording
 
     ticks, freeze_at, frozen = 300, 80, set(range(5, 10))
     params = NetworkParams(lockstep_tick_ms=PACE_MS, policy="shortest-bl", packets=40, ticks=ticks, seed=2,
@@ -110,9 +110,9 @@ def test_lockstep_process_frozen_past_its_lease_is_taken_for_dead_rejoins_and_th
 
 
 def test_free_running_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path):
-    from dgn_routing.analyze import analyze_recording, read_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import load_network_params
+    from dgn_routing.tools.analyze import analyze_recording, read_recording
 
     params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
     params = params.with_(respawn=False, status_every=50)
@@ -142,9 +142,9 @@ def test_free_running_all_in_one_process_killed_and_respawned_comes_back_to_its_
     announce themselves one by one; the clock takes them back together, at one tick ahead of
     every router (taken back one at a time, the first started its rejoin tick seeing the
     others down, waited for them for good, and the network never delivered again)."""
-    from dgn_routing.analyze import analyze_recording, read_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import load_network_params
+    from dgn_routing.tools.analyze import analyze_recording, read_recording
 
     params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
     params = params.with_(respawn=True, routers_per_process=20, status_every=50)
@@ -181,7 +181,7 @@ def busy_cores(n: int = 2):
 
 def kill_detected_after(bag, killed_ns: int, routers) -> dict[int, float]:
     """Seconds from the kill to each router's recorded ``router_down`` (by recording stamp)."""
-    from dgn_routing.bag import read_messages, typestore
+    from dgn_routing.tools.bag import read_messages, typestore
 
     store, out = typestore(), {}
     for _, topic, msgtype, stamp, raw in read_messages(bag, []):
@@ -193,9 +193,9 @@ def kill_detected_after(bag, killed_ns: int, routers) -> dict[int, float]:
 
 
 def test_starved_machine_no_live_router_taken_for_dead_a_kill_still_told_within_3_s(tmp_path):
-    from dgn_routing.analyze import read_recording
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import load_network_params
+    from dgn_routing.tools.analyze import read_recording
 
     params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
     params = params.with_(respawn=False, status_every=100)
@@ -230,11 +230,11 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
     import networkx as nx
     from test_ros import send_fault_requests
 
-    from dgn_routing.analyze import analyze_recording
-    from dgn_routing.bag import read_messages, typestore
+    from dgn_routing.core.topology import load_topology
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
-    from dgn_routing.topology import load_topology
+    from dgn_routing.tools.analyze import analyze_recording
+    from dgn_routing.tools.bag import read_messages, typestore
 
     topo = load_topology("dgn20")
     half, _ = nx.algorithms.community.kernighan_lin_bisection(topo.to_networkx(), seed=0)

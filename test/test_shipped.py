@@ -4,11 +4,11 @@ import json
 
 import pytest
 
-from dgn_routing.learned import SHIPPED_DIR, shipped_checkpoints
-from dgn_routing.policies import make_policy
-from dgn_routing.rollout import run_policy
-from dgn_routing.sim import Scenario
-from dgn_routing.topology import dgn20, load_topology
+from dgn_routing.core.rollout import run_policy
+from dgn_routing.core.sim import Scenario
+from dgn_routing.core.topology import dgn20, load_topology
+from dgn_routing.learn.registry import SHIPPED_DIR, shipped_checkpoints
+from dgn_routing.learn.registry import make_policy
 
 
 def test_both_shipped_policies_are_there():

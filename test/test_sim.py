@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from dgn_routing.features import OWN_FEATURES, SLOT_FEATURES, Own, Slot, ids_start, slot_columns
-from dgn_routing.kernels import ENGINE_VARIABLE, ENGINES
-from dgn_routing.observation import ObsSpec, observe
-from dgn_routing.reference import ReferenceLoopSim
-from dgn_routing.sim import BatchedRoutingSim, Scenario, draw_packets
-from dgn_routing.topology import Topology, dgn20, load_topology
+from dgn_routing.core.features import OWN_FEATURES, SLOT_FEATURES, Own, Slot, ids_start, slot_columns
+from dgn_routing.core.kernels import ENGINE_VARIABLE, ENGINES
+from dgn_routing.core.observation import ObsSpec, observe
+from dgn_routing.core.reference import ReferenceLoopSim
+from dgn_routing.core.sim import BatchedRoutingSim, Scenario, draw_packets
+from dgn_routing.core.topology import Topology, dgn20, load_topology
 
 
 @pytest.fixture(autouse=True, params=ENGINES)

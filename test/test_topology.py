@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from dgn_routing.topology import (
+from dgn_routing.core.topology import (
     DEFAULT_LENGTH,
     TopologyError,
     dgn20,

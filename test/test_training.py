@@ -5,8 +5,11 @@ import numpy as np
 import pytest
 import torch
 
-from dgn_routing.checkpoint import CheckpointError, load_checkpoint
-from dgn_routing.train.dqn import attention_kl, config_from, train
+from dgn_routing.core.files import CheckpointError
+from dgn_routing.learn.checkpoint import load_checkpoint
+from dgn_routing.learn.dqn import train
+from dgn_routing.learn.hparams import config_from
+from dgn_routing.learn.learner import attention_kl
 
 
 def tiny(**kw):
@@ -93,10 +96,10 @@ def test_cli_train_then_simulate(tmp_path):
 
 
 def test_guide_actions_are_shortest_path_with_wait():
-    from dgn_routing.observation import ObsSpec, observe
-    from dgn_routing.sim import BatchedRoutingSim, Scenario
-    from dgn_routing.topology import load_topology
-    from dgn_routing.train.dqn import _guide_actions
+    from dgn_routing.core.observation import ObsSpec, observe
+    from dgn_routing.core.sim import BatchedRoutingSim, Scenario
+    from dgn_routing.core.topology import load_topology
+    from dgn_routing.learn.dqn import guide_actions
 
     topo = load_topology("waxman:n=30,alpha=0.4,beta=0.4,seed=0")
     sim = BatchedRoutingSim(topo, Scenario(60), batch=3, seed=1)
@@ -107,16 +110,16 @@ def test_guide_actions_are_shortest_path_with_wait():
     expected = topo.next_action[sim.node, sim.target]
     load = np.take_along_axis(o.slot_load, np.maximum(expected - 1, 0)[..., None], -1)[..., 0]
     expected = np.where(load + sim.size > 1.0, 0, expected)
-    got = _guide_actions(o.features, spec)
+    got = guide_actions(o.features, spec)
     assert np.array_equal(got, expected)
     assert (got == 0).any() and (got > 0).any()
 
 
 def test_router_ids_train_a_topology_tied_model_that_routes(tmp_path):
-    from dgn_routing.policies import make_policy
-    from dgn_routing.rollout import run_policy
-    from dgn_routing.sim import Scenario
-    from dgn_routing.topology import load_topology
+    from dgn_routing.core.rollout import run_policy
+    from dgn_routing.core.sim import Scenario
+    from dgn_routing.core.topology import load_topology
+    from dgn_routing.learn.registry import make_policy
 
     r = train(tiny(router_ids=True, steps=60), tmp_path / "ids", progress=False)
     _, spec, _ = load_checkpoint(r.final_checkpoint)

@@ -10,13 +10,13 @@ import pytest
 from conftest import run_cli
 from test_ros import PACE_MS, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
-from dgn_routing.animation import draw_markers, frame_tick, marker_frames
-from dgn_routing.figures import sim_scene
-from dgn_routing.policies import make_policy
-from dgn_routing.rollout import policy_rng
-from dgn_routing.scene import DOWN_RGB, make_scene
-from dgn_routing.sim import BatchedRoutingSim, Scenario
-from dgn_routing.topology import load_topology
+from dgn_routing.core.rollout import policy_rng
+from dgn_routing.core.scene import DOWN_RGB, make_scene
+from dgn_routing.core.sim import BatchedRoutingSim, Scenario
+from dgn_routing.core.topology import load_topology
+from dgn_routing.learn.registry import make_policy
+from dgn_routing.tools.animation import draw_markers, frame_tick, marker_frames
+from dgn_routing.tools.figures import sim_scene
 
 pytestmark = pytest.mark.ros  # starts ROS processes
 
@@ -58,7 +58,7 @@ def test_markers_of_a_running_network_equal_the_simulator_a_cut_shows_next_refre
     from mcap_ros2.decoder import DecoderFactory
     from PIL import Image
 
-    from dgn_routing.authority import Signer
+    from dgn_routing.protocol.authority import Signer
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
     from dgn_routing.ros.viz_node import scene_markers
@@ -107,7 +107,7 @@ def test_markers_of_a_running_network_equal_the_simulator_a_cut_shows_next_refre
     policy = make_policy("shortest-bl", topo)
     sim = BatchedRoutingSim(topo, Scenario(packets=30), batch=1, seed=3)
     rng = policy_rng(3)
-    from dgn_routing.observation import observe
+    from dgn_routing.core.observation import observe
 
     checked = 0
     for m in markers:

@@ -6,7 +6,7 @@ a delivered packet's slot immediately holds a new packet and the agent stays ali
 All agents are truncated together after ``max_cycles`` steps.
 
 Observation of an agent: a dict with ``observation`` (the feature vector of
-:mod:`dgn_routing.observation`), ``action_mask`` (int8, 1 + max degree) and
+:mod:`dgn_routing.core.observation`), ``action_mask`` (int8, 1 + max degree) and
 ``neighbours`` (K packet-slot indices, -1 where absent). An action outside the mask
 is treated as "stay" and flagged in ``infos[agent]["invalid_action"]``.
 """
@@ -17,9 +17,9 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from ..observation import ObsSpec, observe
-from ..sim import BatchedRoutingSim, Scenario
-from ..topology import Topology, dgn20
+from ..core.observation import ObsSpec, observe
+from ..core.sim import BatchedRoutingSim, Scenario
+from ..core.topology import Topology, dgn20
 
 __all__ = ["RoutingParallelEnv"]
 

@@ -18,14 +18,27 @@ import sys
 import time
 
 import numpy as np
-
 from dgn_routing_msgs.msg import FaultEvent, FaultRequest, Tick, TickReport, TickReports
 from rclpy.node import Node
 
-from ..authority import ReplayGuard, request_payload
-from ..distributed import Ended, TrafficSource
-from .common import (LAPSE_GRACE_S, LIVELINESS_LEASE_S, RELIABLE, SILENCE_S, TOPIC_FAULT_REQUEST, TOPIC_FAULTS,
-                     TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, alive_qos, alive_topic, init_ros, spin, subscribe)
+from ..protocol.authority import ReplayGuard, request_payload
+from ..protocol.distributed import Ended, TrafficSource
+from .common import (
+    LAPSE_GRACE_S,
+    LIVELINESS_LEASE_S,
+    RELIABLE,
+    SILENCE_S,
+    TOPIC_FAULT_REQUEST,
+    TOPIC_FAULTS,
+    TOPIC_REPORTS,
+    TOPIC_TICK,
+    BadMessageLog,
+    alive_qos,
+    alive_topic,
+    init_ros,
+    spin,
+    subscribe,
+)
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, report_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 

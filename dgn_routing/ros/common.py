@@ -9,8 +9,8 @@ import time
 from collections import defaultdict
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",

@@ -8,8 +8,8 @@ nodes count, log once per sender, and drop such a message.
 from __future__ import annotations
 
 import array
-from dataclasses import dataclass
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from dgn_routing_msgs.msg import (
@@ -25,8 +25,8 @@ from dgn_routing_msgs.msg import (
     TickReport,
 )
 
-from ..distributed import Ended, LocalTable, PacketState
-from ..observation import OBS_VERSION
+from ..core.observation import OBS_VERSION
+from ..protocol.distributed import Ended, LocalTable, PacketState
 
 __all__ = ["BadMessage", "SCHEMA_VERSION", "exchange_msg", "exchange_payload", "packet_msg", "packet_state",
            "request_msg", "RequestRows", "request_rows", "table_rows", "report_msg", "check_version"]

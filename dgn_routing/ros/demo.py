@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..analyze import analyze_recording, write_analysis
+from ..tools.analyze import analyze_recording, write_analysis
 from .params import NetworkParams
 
 __all__ = ["run_demo", "isolate_ros"]

@@ -26,7 +26,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..config import ConfigError
+from ..core.config import ConfigError
 from .params import NetworkParams
 
 __all__ = ["Launch", "launch"]
@@ -172,7 +172,7 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
     workdir.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("ROS_LOG_DIR", str(workdir / "ros_logs"))
     if not params.keys_configured and not routers_only:  # signed end to end with no set-up step
-        from ..authority import keygen
+        from ..protocol.authority import keygen
 
         folder = workdir / "keys"
         pairs = {n: (folder / f"{n}.key", folder / f"{n}.pub") for n in ("operator", "trainer")}

@@ -6,9 +6,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
-from ..config import ConfigError, load_params
-from ..sim import ARRIVAL_RULES, Scenario
-from ..topology import Topology, load_topology
+from ..core.config import ConfigError, load_params
+from ..core.sim import ARRIVAL_RULES, Scenario
+from ..core.topology import Topology, load_topology
 
 __all__ = ["MODES", "NetworkParams", "config_from_args", "load_network_params"]
 
@@ -49,7 +49,7 @@ class NetworkParams:
     respawn: bool = False  # the launcher restarts a router, policy, trainer or recorder process that dies
     status_every: int = 50  # ticks between status lines
     markers_hz: float = 10.0  # /dgn/markers (RViz, Foxglove) refreshes a second, from a node of its own; 0: none
-    # Authority (dgn_routing.authority): the public key files (PEM, Ed25519) this network
+    # Authority (dgn_routing.protocol.authority): the public key files (PEM, Ed25519) this network
     # trusts for each right; all empty: `launch` makes an operator and a trainer key pair in
     # its work folder and trusts those
     trust_weights: tuple[str, ...] = ()  # weights broadcasts (the trainer)
@@ -73,7 +73,7 @@ class NetworkParams:
 
     def trust(self):
         """The keys this network trusts, by right (each file loaded: AuthorityError if one is not a key)."""
-        from ..authority import Trust
+        from ..protocol.authority import Trust
 
         return Trust.from_files(weights=self.trust_weights, swaps=self.trust_swaps, faults=self.trust_faults)
 
@@ -111,7 +111,7 @@ class NetworkParams:
         if self.trainer and self.keys_configured:  # (none configured: launch makes them)
             if not self.trainer_key:
                 raise ConfigError("trainer: true needs trainer_key (its private key; its public key in trust_weights)")
-            from ..authority import load_private_key
+            from ..protocol.authority import load_private_key
 
             load_private_key(self.trainer_key)
         topo = self.load_topology()
@@ -120,8 +120,8 @@ class NetworkParams:
         if self.policy != "shortest-bl" and not self.policy.startswith("dgn:"):
             raise ConfigError(f"policy {self.policy!r}: the network runs shortest-bl or dgn:<name>")
         if self.policy.startswith("dgn:"):  # the checkpoint's sidecar only: no torch in router processes
-            from ..observation import ObsSpec, compatible
-            from ..shipped import read_sidecar
+            from ..core.observation import ObsSpec, compatible
+            from ..learn.registry import read_sidecar
 
             try:
                 spec = ObsSpec(**read_sidecar(self.policy[4:])["obs_spec"])
@@ -168,7 +168,7 @@ def guarded(main):
     import functools
     import sys
 
-    from ..topology import TopologyError
+    from ..core.topology import TopologyError
 
     @functools.wraps(main)
     def wrapper(argv=None):

@@ -4,7 +4,7 @@
   the ones still in the subscription taken too) are answered from
   one forward pass over all their tables joined as one network (each row attends only to
   its own table's rows, so nothing mixes and nothing is padded), run in NumPy on the
-  weights copied out (:mod:`dgn_routing.models.inference`: torch's values, less per-operation
+  weights copied out (:mod:`dgn_routing.learn.inference`: torch's values, less per-operation
   overhead). The node keeps no state between requests, so several instances give identical
   answers. With ``policy_colocated`` a router process holds one and calls :meth:`actions_for`.
 - Weights: a :class:`WeightsBroadcast` on ``/dgn/weights`` (reliable, transient-local:
@@ -16,7 +16,7 @@
   answered half by one policy and half by another. Every accepted swap is re-broadcast
   (latched), so every policy node follows it, and the latest weights outlive the node
   that first had them while any policy node (or the trainer) lives.
-- Authority (:mod:`dgn_routing.authority`): a broadcast is taken only if it is signed by a
+- Authority (:mod:`dgn_routing.protocol.authority`): a broadcast is taken only if it is signed by a
   key the network trusts for weights (the trainer) or swaps (the operator), for this
   network, and newer than the running version; a swap request only if the operator
   signed its weights. The signature is checked before anything else; a rejection is
@@ -42,12 +42,27 @@ from dgn_routing_msgs.msg import FaultEvent, InferenceRequest, InferenceResponse
 from dgn_routing_msgs.srv import SwapPolicy
 from rclpy.node import Node
 
-from ..authority import Signer, Trust, weights_payload
-from ..checkpoint import CheckpointError, atomic_write_files, checkpoint_from_bytes, checkpoint_paths
-from ..learned import QNetPolicy, load_policy, resolve_checkpoint
-from ..observation import ObsSpec, compatible, embed
-from .common import (ANSWERS, LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_FAULTS, TOPIC_REQUEST, TOPIC_WEIGHTS,
-                     BadMessageLog, init_ros, response_topic, spin, subscribe, take_waiting)
+from ..core.files import CheckpointError, atomic_write_files, checkpoint_paths
+from ..core.observation import ObsSpec, compatible, embed
+from ..learn.checkpoint import checkpoint_from_bytes
+from ..learn.policy import QNetPolicy, load_policy
+from ..learn.registry import resolve_checkpoint
+from ..protocol.authority import Signer, Trust, weights_payload
+from .common import (
+    ANSWERS,
+    LATCHED,
+    RELIABLE,
+    SERVICE_SWAP,
+    TOPIC_FAULTS,
+    TOPIC_REQUEST,
+    TOPIC_WEIGHTS,
+    BadMessageLog,
+    init_ros,
+    response_topic,
+    spin,
+    subscribe,
+    take_waiting,
+)
 from .convert import SCHEMA_VERSION, BadMessage, RequestRows, request_rows
 from .params import config_from_args, guarded, load_network_params
 

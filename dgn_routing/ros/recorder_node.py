@@ -2,7 +2,7 @@
 ``metadata.yaml``, the Jazzy default), written from the raw CDR bytes rclpy delivers
 (nothing is decoded and re-encoded). ``ros2 bag info``/``play`` and Foxglove open it.
 
-It is built to lose little and never to hold the network up (:mod:`dgn_routing.bag`):
+It is built to lose little and never to hold the network up (:mod:`dgn_routing.tools.bag`):
 
 - every ``FLUSH_S`` the open chunk is closed and handed to the operating system, so a
   SIGKILL loses at most that much; ``dgn-routing reindex`` (or ``analyze``) then rebuilds
@@ -26,7 +26,7 @@ from pathlib import Path
 
 from rclpy.node import Node
 
-from ..bag import FLUSH_S, BagWriter, qos_yaml
+from ..tools.bag import FLUSH_S, BagWriter, qos_yaml
 from .common import (
     ANSWERS,
     LATCHED,

@@ -23,28 +23,35 @@ from collections import deque
 from dataclasses import replace
 
 import numpy as np
-from dgn_routing_msgs.msg import (FaultEvent, InferenceRequest, InferenceResponse, RouterExchange, Tick, TickReports,
-                                  Transition)
+from dgn_routing_msgs.msg import (
+    FaultEvent,
+    InferenceRequest,
+    InferenceResponse,
+    RouterExchange,
+    Tick,
+    TickReports,
+    Transition,
+)
 from rclpy.node import Node
 
-from ..distributed import PHASES, LocalTable, RouterCore
-from ..observation import Observer, ObsSpec
+from ..core.observation import Observer, ObsSpec
+from ..protocol.distributed import PHASES, LocalTable, RouterCore
 from .common import (
     ANSWERS,
     RELIABLE,
     TOPIC_FAULTS,
     TOPIC_REPORTS,
     TOPIC_REQUEST,
-    response_topic,
     TOPIC_TICK,
     TOPIC_TRANSITIONS,
     BadMessageLog,
     alive_qos,
     alive_topic,
     exchange_topic,
-    subscribe,
     init_ros,
+    response_topic,
     spin,
+    subscribe,
     take_waiting,
 )
 from .convert import BadMessage, exchange_msg, exchange_payload, packet_state, report_msg, request_msg, table_rows

@@ -1,5 +1,5 @@
 """The operator's tools: ``dgn-routing swap`` and ``dgn-routing fault``, signed with the
-operator's key (:mod:`dgn_routing.authority`).
+operator's key (:mod:`dgn_routing.protocol.authority`).
 
 - ``swap --policy dgn:<name>``: asks a policy node (``/dgn/swap_policy``) for the running
   version and the network's name, signs the checkpoint's weights as the next version for
@@ -18,7 +18,7 @@ import time
 import rclpy
 from dgn_routing_msgs.srv import SwapPolicy
 
-from ..authority import Signer, request_payload
+from ..protocol.authority import Signer, request_payload
 from .common import SERVICE_SWAP
 
 __all__ = ["swap_policy", "request_link_fault", "fault_request"]
@@ -37,7 +37,7 @@ def fault_request(kind: str, link: int, network: str, signer: Signer, reason: st
 
 
 def swap_policy(policy: str, key: str, timeout: float = 10.0) -> tuple[bool, str, int]:
-    from ..checkpoint import CheckpointError
+    from ..core.files import CheckpointError
     from .policy_node import weights_message
 
     signer = Signer.from_file(key)  # a bad key file fails here, before ROS starts
@@ -95,7 +95,7 @@ def request_link_fault(a: int, b: int, state: str, key: str, topology: str = "dg
     """Ask the clock to cut (``down``) or restore (``up``) the link between routers a and b."""
     from dgn_routing_msgs.msg import FaultRequest
 
-    from ..topology import load_topology
+    from ..core.topology import load_topology
     from .common import RELIABLE, TOPIC_FAULT_REQUEST
 
     signer = Signer.from_file(key)

@@ -32,29 +32,22 @@ import torch
 from dgn_routing_msgs.msg import Transition, WeightsBroadcast
 from rclpy.node import Node
 
-from ..authority import Signer
-from ..checkpoint import resume_generation, save_generation
-from ..learned import QNetPolicy, load_policy
-from ..models import RoutingQNet
-from ..observation import ObsSpec, embed
-from ..replay import StepReplay
-from ..rollout import run_policy
-from ..train.dqn import _update, config_from, soft_update
-from ..train.evolution import _copy_params, select
+from ..core.observation import ObsSpec, embed
+from ..core.rollout import run_policy
+from ..learn.checkpoint import resume_generation, save_generation
+from ..learn.dgn import RoutingQNet
+from ..learn.evolution import select
+from ..learn.hparams import config_from
+from ..learn.learner import DQNLearner
+from ..learn.policy import QNetPolicy, load_policy
+from ..learn.replay import StepReplay
+from ..protocol.authority import Signer
 from .common import LATCHED, RELIABLE, TOPIC_TRANSITIONS, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin, subscribe
 from .convert import BadMessage
-from .policy_node import weights_authority, weights_message
 from .params import NetworkParams, config_from_args, guarded, load_network_params
+from .policy_node import weights_authority, weights_message
 
 __all__ = ["TrainerNode", "main"]
-
-
-class _Member:
-    def __init__(self, model: RoutingQNet, lr: float) -> None:
-        self.model = model
-        self.target = RoutingQNet(model.config)
-        self.target.load_state_dict(model.state_dict())
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=lr)
 
 
 class TrainerNode(Node):
@@ -85,7 +78,7 @@ class TrainerNode(Node):
             model = RoutingQNet(base.model.config)
             model.load_state_dict(base.model.state_dict())
             model.train()
-            self.members.append(_Member(model, self.cfg.lr))
+            self.members.append(DQNLearner(self.cfg, self.spec, model))
         self.replay = StepReplay(self.cfg.buffer_size, params.packets, self.spec.n_features, self.spec.neighbours,
                                  self.spec.max_degree)  # the one shared buffer
         self.rng = np.random.default_rng([params.seed, 21])
@@ -99,7 +92,7 @@ class TrainerNode(Node):
         self.updates = 0
         self.gaps = 0
         self.log_path = out / "generations.jsonl"
-        self.signer = Signer.from_file(params.trainer_key)  # every broadcast is signed (dgn_routing.authority)
+        self.signer = Signer.from_file(params.trainer_key)  # every broadcast is signed (dgn_routing.protocol.authority)
         self.trust = params.trust()
         self.pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
         subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad)
@@ -174,10 +167,9 @@ class TrainerNode(Node):
         if self.replay.size < self.cfg.learning_starts or not self.replay.valid().size:
             return
         for m in self.members:
-            self.losses.append(_update(self.cfg, m.model, m.target, m.opt, self.replay, self.rng, self.spec))
-            soft_update(m.target, m.model, self.cfg.tau)
+            self.losses.append(m.update(self.replay, self.rng))
 
-    def _fitness(self, member: _Member) -> float:
+    def _fitness(self, member: DQNLearner) -> float:
         member.model.eval()
         res = run_policy(self.topology, self.params.scenario(), QNetPolicy(member.model, self.spec, "member"),
                          self.params.trainer_eval_steps, self.params.trainer_eval_steps // 5, 2,
@@ -193,8 +185,7 @@ class TrainerNode(Node):
         best = self.members[g.best]
         for i, row in enumerate(g.copies):
             if row[0]:
-                _copy_params(self.members[i].model, best.model, self.members[i].opt, best.opt)
-                _copy_params(self.members[i].target, best.target)
+                self.members[i].take_from(best)
         self.version += 1
         name = f"trainer:gen{self.generation}"
         meta = {"algo": "evo-shared (online, ROS trainer)", "generation": self.generation, "tick": self.last_tick,

@@ -3,7 +3,7 @@ on ``/dgn/markers``, for RViz and Foxglove, drawn from the tick reports that alr
 (so no router pays for it) at ``markers_hz`` (default 10 Hz).
 
 What it draws (frame ``map``; the topology's positions scaled to about 20 m across), the
-geometry of :mod:`dgn_routing.scene`:
+geometry of :mod:`dgn_routing.core.scene`:
 
 - ``routers``: one sphere list, a router grey when down; ``labels``: each router's id;
 - ``links``: one line list, each link coloured by its load against capacity, grey when cut
@@ -31,7 +31,7 @@ from rclpy.node import Node
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from ..scene import DOWN_RGB, Scene, age_rgb, load_rgb, make_scene
+from ..core.scene import DOWN_RGB, Scene, age_rgb, load_rgb, make_scene
 from .common import RELIABLE, TOPIC_MARKERS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe
 from .params import config_from_args, guarded, load_network_params
 

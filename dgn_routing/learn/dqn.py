@@ -1,0 +1,388 @@
+"""DQN training of the shared-weight routing models (DGN, DGN-R, DGN-M, DQN, CommNet).
+
+One readable loop, CleanRL style: a dataclass of hyperparameters, the batched simulator
+filling a compact replay of network-steps, a target network with soft updates, an
+epsilon schedule, periodic greedy evaluation on held-out seeds against
+shortest-path-with-bandwidth-limit, TensorBoard with fixed tags plus a CSV, and
+checkpoints (safetensors + sidecar) that a resumed run continues exactly.
+
+TensorBoard tags: ``eval/delay``, ``eval/throughput``, ``train/reward``,
+``train/td_loss``, ``train/epsilon``, ``perf/steps_per_s`` (x axis: environment steps,
+i.e. network-steps summed over the parallel networks).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import save as st_save
+
+from ..core.features import Own, Slot, slot_columns
+from ..core.files import CheckpointError, atomic_write_bytes
+from ..core.observation import ObsSpec, observe
+from ..core.sim import BatchedRoutingSim, Scenario
+from ..core.topology import Topology, TopologyError, load_topology, nearest_neighbour, random_regular, waxman
+from .checkpoint import save_checkpoint, tensors_from_bytes
+from .dgn import RoutingQNet
+from .eval_log import EvalLog
+from .hparams import ALGOS, PRESETS, DQNConfig
+from .learner import DQNLearner
+from .policy import QNetPolicy
+from .replay import StepReplay
+
+__all__ = ["ALGOS", "PRESETS", "DQNConfig", "ParallelNetworks", "TopologyPool", "TrainResult", "networks_for",
+           "parse_mix", "select_actions", "train"]
+
+
+class TopologyPool:
+    """Seeded random graphs of varying size and degree for training models that generalise:
+    nearest-neighbour (degree cap 2..4), random regular (degree 3..4) and Waxman graphs of
+    ``lo``..``hi`` routers, largest component kept, max degree at most ``max_degree``."""
+
+    def __init__(self, lo: int, hi: int, max_degree: int, seed: int) -> None:
+        self.lo, self.hi, self.max_degree = lo, hi, max_degree
+        self.rng = np.random.default_rng([seed, 7])
+
+    def draw(self) -> Topology:
+        for _ in range(200):
+            n = int(self.rng.integers(self.lo, self.hi + 1))
+            kind = int(self.rng.integers(3))
+            s = int(self.rng.integers(2**31))
+            try:
+                if kind == 0:
+                    t = nearest_neighbour(n, int(self.rng.integers(2, 5)), s, largest_component=True)
+                elif kind == 1:
+                    d = int(self.rng.integers(3, 5))
+                    t = random_regular(n + (n * d) % 2, d, s, largest_component=True)
+                else:
+                    t = waxman(n, float(self.rng.uniform(0.3, 0.6)), float(self.rng.uniform(0.3, 0.6)), s,
+                               largest_component=True)
+            except TopologyError:
+                continue
+            if t.max_degree <= self.max_degree and t.n_routers >= max(4, self.lo // 2):
+                return t
+        raise TopologyError(f"could not draw a graph of {self.lo}..{self.hi} routers with degree <= {self.max_degree}")
+
+
+def parse_mix(spec: str) -> tuple[int, int] | None:
+    if not spec.startswith("mix:"):
+        return None
+    try:
+        lo, hi = (int(x) for x in spec[4:].split("-"))
+    except ValueError:
+        raise TopologyError(f"{spec!r}: expected mix:LO-HI, e.g. mix:12-40") from None
+    if not 4 <= lo <= hi:
+        raise TopologyError(f"{spec!r}: need 4 <= LO <= HI")
+    return lo, hi
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    final_checkpoint: Path
+    history: list[dict] = field(default_factory=list)
+    baseline: dict = field(default_factory=dict)
+    matched_at: dict | None = None
+
+
+class ParallelNetworks:
+    """The parallel networks: one batched sim on a fixed topology, or one sim per network
+    on graphs drawn from a pool (replaced every ``topology_every`` steps)."""
+
+    def __init__(self, cfg: DQNConfig, scenario: Scenario, spec: ObsSpec, fixed: Topology | None,
+                 pool: TopologyPool | None):
+        self.cfg, self.scenario, self.spec, self.pool = cfg, scenario, spec, pool
+        if fixed is not None:
+            self.sims = [BatchedRoutingSim(fixed, scenario, batch=cfg.envs, seed=cfg.seed)]
+        else:
+            self.sims = [BatchedRoutingSim(pool.draw(), scenario, batch=1, seed=cfg.seed * 1000 + i)
+                         for i in range(cfg.envs)]
+        self.generation = 0
+
+    def maybe_redraw(self, step: int) -> list[int]:
+        """Replace pool graphs on schedule; returns the env indices whose stream restarted."""
+        if self.pool is None or step == 0 or step % self.cfg.topology_every:
+            return []
+        self.generation += 1
+        seed = self.cfg.seed * 1000 + self.generation * self.cfg.envs
+        self.sims = [BatchedRoutingSim(self.pool.draw(), self.scenario, batch=1, seed=seed + i)
+                     for i in range(self.cfg.envs)]
+        return list(range(self.cfg.envs))
+
+    def observe(self):
+        obs = [observe(sim, self.spec) for sim in self.sims]
+        cat = lambda name: np.concatenate([getattr(o, name) for o in obs], axis=0)
+        return cat("features"), cat("neighbours"), cat("neighbour_mask"), cat("action_mask"), cat("degree")
+
+    def step(self, actions: np.ndarray):
+        out, start = [], 0
+        for sim in self.sims:
+            out.append(sim.step(actions[start : start + sim.batch]))
+            start += sim.batch
+        return (np.concatenate([r.rewards for r in out]), np.concatenate([r.done for r in out]),
+                np.concatenate([r.delivered for r in out]), np.concatenate([r.delays for r in out]))
+
+
+def _epsilon(cfg: DQNConfig, step: int) -> float:
+    return max(cfg.eps_min, cfg.eps_start * cfg.eps_decay ** (step // cfg.eps_decay_every))
+
+
+def select_actions(cfg: DQNConfig, model: RoutingQNet, obs: tuple, rng: np.random.Generator, step: int,
+                   spec: ObsSpec) -> np.ndarray:
+    """Epsilon-greedy actions (plus the decaying shortest-path guide, if set) for the
+    observation arrays ``(features, neighbours, neighbour_mask, action_mask, degree)``."""
+    feats, nbrs, nmask, amask, degree = obs
+    eps = _epsilon(cfg, step)
+    with torch.no_grad():
+        q, _ = model(torch.from_numpy(feats), torch.from_numpy(nbrs), torch.from_numpy(nmask), torch.from_numpy(amask))
+    greedy = q.argmax(-1).numpy()
+    u = rng.random(greedy.shape)
+    if cfg.allow_stay:
+        random_a = (rng.random(greedy.shape) * (degree + 1)).astype(np.int64)
+    else:
+        random_a = 1 + (rng.random(greedy.shape) * degree).astype(np.int64)
+    actions = np.where(u < eps, random_a, greedy)
+    p_guide = cfg.guide * max(0.0, 1.0 - step / cfg.guide_steps) if cfg.guide_steps else 0.0
+    if p_guide:
+        guided = (u >= eps) & (u < eps + p_guide)
+        actions = np.where(guided, guide_actions(feats, spec, wait_when_full=cfg.allow_stay), actions)
+    return actions
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
+    out = {}
+    for i, st in enumerate(opt.state.values()):  # Adam creates state in parameter order
+        for k, v in st.items():
+            out[f"{i}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
+    return out
+
+
+def _load_optimizer_tensors(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], tensors: dict) -> None:
+    for i, p in enumerate(params):
+        st = {k.split(".", 1)[1]: v for k, v in tensors.items() if k.split(".", 1)[0] == str(i)}
+        if st:
+            opt.state[p] = st
+
+
+def networks_for(cfg: DQNConfig, scenario: Scenario, spec: ObsSpec) -> ParallelNetworks:
+    """The parallel networks ``cfg`` trains on: its topology, or its graph pool (``mix:LO-HI``)."""
+    mix = parse_mix(cfg.topology)
+    fixed = None if mix else load_topology(cfg.topology)
+    pool = TopologyPool(mix[0], mix[1], spec.max_degree, cfg.seed) if mix else None
+    return ParallelNetworks(cfg, scenario, spec, fixed, pool)
+
+
+def train(
+    cfg: DQNConfig,
+    out: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+    command: str | None = None,
+) -> TrainResult:
+    """Train ``cfg.algo`` and write checkpoints, logs and the learning curve under ``out``.
+
+    ``resume=True`` continues the run saved in ``out/state`` (the same config) exactly
+    where it stopped: weights, target, optimiser, replay, simulators and generators.
+    """
+    if cfg.algo not in ALGOS:
+        raise ValueError(f"unknown algo {cfg.algo!r}; DQN trains one of {ALGOS}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+
+    mix = parse_mix(cfg.topology)
+    fixed = None if mix else load_topology(cfg.topology)
+    max_degree = cfg.max_degree or (6 if mix else fixed.max_degree)
+    eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
+    if cfg.router_ids and (mix or eval_topo.n_routers != fixed.n_routers):
+        raise ValueError("router_ids needs one fixed topology (it one-hot encodes that topology's routers)")
+    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours,
+                   router_ids=eval_topo.n_routers if cfg.router_ids else 0)
+    spec.check(eval_topo, cfg.neighbours)
+    scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
+
+    learner = DQNLearner(cfg, spec)
+    envs = networks_for(cfg, scenario, spec)
+    n_envs = cfg.envs
+    replay = StepReplay(cfg.buffer_size, cfg.packets, spec.n_features, cfg.neighbours, spec.max_degree)
+    rng = np.random.default_rng([cfg.seed, 3])
+    state_dir = out / "state"
+    start_step, wall_before, history, prev_idx, matched_at = 0, 0.0, [], None, None
+    if resume:
+        (start_step, wall_before, history, prev_idx, matched_at) = _load_state(state_dir, cfg, learner, replay, envs,
+                                                                               rng)
+        log(f"resumed {out} at step {start_step}")
+    else:
+        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+    evals = EvalLog(out, cfg, eval_topo, scenario, "epsilon", history, matched_at,
+                    purge_step=start_step * n_envs if resume else None)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=start_step, desc=cfg.algo, unit="step", file=sys.stderr, leave=False)
+    t0 = time.perf_counter()
+    reward_acc, loss_acc, n_loss, rate_t, rate_step = 0.0, 0.0, 0, time.perf_counter(), start_step
+    last_eval: dict = history[-1] if history else {}
+
+    def wall() -> float:
+        return wall_before + time.perf_counter() - t0
+
+    step = start_step
+    while step < cfg.steps:
+        if envs.maybe_redraw(step):
+            prev_idx = None
+        feats, nbrs, nmask, amask, degree = envs.observe()
+        eps = _epsilon(cfg, step)
+        actions = select_actions(cfg, learner.model, (feats, nbrs, nmask, amask, degree), rng, step, spec)
+        rewards, done, delivered, delays = envs.step(actions)
+        idx = replay.add(feats, nbrs, nmask, actions, rewards, done)
+        if prev_idx is not None:
+            replay.link(prev_idx, idx)
+        prev_idx = idx
+        reward_acc += float(rewards.mean())
+        step += 1
+
+        if step >= cfg.learning_starts and step % cfg.train_every == 0 and replay.valid().size:
+            loss_acc += learner.update(replay, rng)
+            n_loss += 1
+
+        if bar is not None:
+            bar.update(1)
+        if step % cfg.eval_every == 0 or step == cfg.steps:
+            now = time.perf_counter()
+            rate = (step - rate_step) * n_envs / max(now - rate_t, 1e-9)
+            rate_t, rate_step = now, step
+            learner.model.eval()
+            row = evals.evaluate(QNetPolicy(learner.model, spec, cfg.algo), step=step, env_steps=step * n_envs,
+                                 wall_s=round(wall(), 2), epsilon=eps, reward=reward_acc / cfg.eval_every,
+                                 td_loss=loss_acc / max(n_loss, 1), steps_per_s=rate)
+            learner.model.train()
+            last_eval = row
+            reward_acc, loss_acc, n_loss = 0.0, 0.0, 0
+            if bar is not None:
+                bar.set_postfix(delay=f"{row['delay']:.2f}", thr=f"{row['throughput']:.2f}",
+                                bl=f"{evals.baseline['mean_delay']:.2f}")
+            meta = _meta(cfg, eval_topo, scenario, step, n_envs, wall(), evals.metrics(row), command)
+            evals.checkpoint(lambda path: save_checkpoint(path, learner.model, spec, meta))
+            _save_state(state_dir, cfg, step, wall(), evals.history, prev_idx, evals.matched_at, learner, replay,
+                        envs, rng)
+    if bar is not None:
+        bar.close()
+    meta = _meta(cfg, eval_topo, scenario, step, n_envs, wall(), evals.metrics(last_eval), command)
+    final = save_checkpoint(out / "final", learner.model, spec, meta)
+    evals.close()
+    return TrainResult(out, final, evals.history, evals.baseline, evals.matched_at)
+
+
+def _meta(cfg, eval_topo, scenario, step, n_envs, wall_s, metrics: dict, command=None) -> dict:
+    return {
+        "algo": cfg.algo,
+        "command": command or equivalent_command(cfg),
+        "topology": cfg.topology,
+        "eval_topology": eval_topo.name,
+        "scenario": {"packets": scenario.packets, "arrival": scenario.arrival, "neighbours": scenario.neighbours},
+        "training": {"steps": step, "env_steps": step * n_envs, "wall_s": round(wall_s, 2), "seed": cfg.seed,
+                     "config": asdict(cfg)},
+        "metrics": metrics,
+    }
+
+
+def guide_actions(features: np.ndarray, spec: ObsSpec, wait_when_full: bool = True) -> np.ndarray:
+    """Shortest path (waiting while its link looks full, if asked): read from the features
+    alone (the on-shortest-path flag and the load of each slot), so it works on any graph."""
+    on_path = features[..., slot_columns(spec.max_degree, Slot.ON_PATH)] > 0.5
+    a = np.where(on_path.any(-1), 1 + on_path.argmax(-1), 0)
+    if not wait_when_full:
+        return a
+    loads = features[..., slot_columns(spec.max_degree, Slot.LOAD)]
+    load = np.take_along_axis(loads, np.maximum(a - 1, 0)[..., None], -1)[..., 0]
+    full = load + features[..., Own.SIZE] > 1.0
+    return np.where((a > 0) & ~full, a, 0)
+
+
+def equivalent_command(cfg: DQNConfig) -> str:
+    """The ``dgn-routing train`` line that reproduces this config (non-default keys)."""
+    default = DQNConfig()
+    parts = ["dgn-routing", "train", "--algo", cfg.algo]
+    for f in fields(cfg):
+        if f.name != "algo" and getattr(cfg, f.name) != getattr(default, f.name):
+            parts += [f"--{f.name.replace('_', '-')}", str(getattr(cfg, f.name))]
+    return " ".join(parts + ["--out", "RUN_FOLDER"])
+
+
+def _save_state(state_dir: Path, cfg, step, wall_s, history, prev_idx, matched_at, learner: DQNLearner, replay,
+                envs, rng):
+    """Everything a resumed run needs, without pickle: tensors in safetensors, arrays in
+    .npy files inside an uncompressed .npz (read back with allow_pickle=False), the rest JSON."""
+    state_dir.mkdir(parents=True, exist_ok=True)
+    for name, net in (("model", learner.model), ("target", learner.target)):
+        atomic_write_bytes(state_dir / f"{name}.safetensors",
+                           st_save({k: v.contiguous() for k, v in net.state_dict().items()}))
+    atomic_write_bytes(state_dir / "optimizer.safetensors", st_save(_optimizer_tensors(learner.opt)))
+    arrays = {f"replay.{k}": v for k, v in replay.state_arrays().items()}
+    sim_rng = []
+    for i, sim in enumerate(envs.sims):
+        sim_arrays, sim_state = sim.state()
+        arrays.update({f"sim{i}.{k}": v for k, v in sim_arrays.items()})
+        arrays.update({f"topo{i}.edges": sim.topology.edges, f"topo{i}.lengths": sim.topology.lengths,
+                       f"topo{i}.positions": sim.topology.positions})
+        sim_rng.append(sim_state)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(state_dir / "arrays.npz", buf.getvalue())
+    meta = {
+        "config": asdict(cfg), "step": step, "wall_s": wall_s, "history": history,
+        "prev_idx": None if prev_idx is None else [int(x) for x in prev_idx],
+        "matched_at": matched_at, "rng": rng.bit_generator.state, "sim_rng": sim_rng,
+        "pool_generation": envs.generation,
+        "pool_rng": envs.pool.rng.bit_generator.state if envs.pool is not None else None,
+        "topology_names": [sim.topology.name for sim in envs.sims],
+    }
+    atomic_write_bytes(state_dir / "state.json", (json.dumps(meta) + "\n").encode())
+
+
+def _load_state(state_dir: Path, cfg, learner: DQNLearner, replay, envs, rng):
+    if not (state_dir / "state.json").is_file():
+        raise CheckpointError(f"nothing to resume: {state_dir / 'state.json'} does not exist")
+    meta = json.loads((state_dir / "state.json").read_text())
+    saved = meta["config"]
+    differs = {k: (saved.get(k), v) for k, v in asdict(cfg).items() if k != "steps" and saved.get(k) != v}
+    if differs:
+        raise CheckpointError(f"cannot resume with a different config: {differs}")
+    for name, module in (("model", learner.model), ("target", learner.target)):
+        tensors = tensors_from_bytes((state_dir / f"{name}.safetensors").read_bytes(), f"{name}.safetensors")
+        module.load_state_dict(tensors)
+    _load_optimizer_tensors(learner.opt, list(learner.model.parameters()),
+                            tensors_from_bytes((state_dir / "optimizer.safetensors").read_bytes(), "optimizer"))
+    with np.load(state_dir / "arrays.npz", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    replay.load_state_arrays({k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith("replay.")})
+    if envs.pool is not None:  # the graphs in use are restored as saved, later draws continue
+        envs.pool.rng.bit_generator.state = meta["pool_rng"]
+        envs.generation = meta["pool_generation"]
+        envs.sims = [
+            BatchedRoutingSim(
+                Topology(arrays[f"topo{i}.edges"], arrays[f"topo{i}.lengths"], arrays[f"topo{i}.positions"],
+                         name=meta["topology_names"][i]),
+                envs.scenario, batch=1, seed=0)
+            for i in range(len(envs.sims))
+        ]
+    for i, sim in enumerate(envs.sims):
+        sim.set_state({k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(f"sim{i}.")},
+                      meta["sim_rng"][i])
+    rng.bit_generator.state = meta["rng"]
+    prev = None if meta["prev_idx"] is None else np.array(meta["prev_idx"], np.int64)
+    return meta["step"], meta["wall_s"], meta["history"], prev, meta["matched_at"]

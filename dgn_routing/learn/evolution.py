@@ -1,0 +1,470 @@
+"""MAPPER-style evolutionary population training (Liu et al., IROS 2020, as the seed uses it).
+
+A population of M members trains side by side in lockstep. At every simulator step each
+member acts on its own parallel networks (its own traffic), stores the step, and makes one
+update. **An episode** of the continuing task is a fixed window of ``episode_steps`` (T)
+simulator steps; **a generation** is ``interval`` (K) episodes. At the end of a generation:
+
+- R_i = member i's reward accumulated over the generation (sum over steps of the mean,
+  over its parallel networks, of the packets' summed rewards: +10 per delivery, -0.2 per
+  refused claim; exploration included, the same schedule for every member);
+- Rn_i = R_i / (R_max - R_min) (all Rn_i = 0 when R_max == R_min);
+- j = argmax R (ties: the lowest index); member i != j takes j's weights with probability
+  p_i = 1 - exp(eta * (Rn_i - Rn_j)), one draw from the run's seeded generator
+  (``evo-mutation``: one draw per sub-module: encoder, each relation layer, Q head).
+
+A member that takes weights takes, for the same parameters, **the target network and the
+Adam state too**: the target is the bootstrap of those weights (keeping the old one would
+regress the new weights towards the replaced model's values) and Adam's moments are
+scaled to the copied parameters' gradient history (keeping them would give the first
+updates after a copy step sizes meant for another model). Its replay buffer, traffic
+and random stream stay its own.
+
+Variants: ``evo-independent`` (one replay per member), ``evo-shared`` (one
+:class:`~dgn_routing.learn.replay.StepReplay` object that every member writes to, in member
+order, and samples from), ``evo-mutation`` (independent buffers, per-sub-module copy),
+``mapper-a2c`` (MAPPER's own scheme: independent learners, one small actor-critic per
+agent, i.e. per packet slot, trained with advantage actor-critic, same evolutionary step).
+
+``workers`` = 2 runs the members' act and update phases in two threads (PyTorch and
+NumPy release the GIL in their kernels); writes to a shared buffer happen between the
+phases in member order, so the result does not depend on thread timing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..core.features import Own
+from ..core.files import atomic_write_bytes
+from ..core.observation import Observation, ObsSpec
+from ..core.sim import Scenario
+from ..core.topology import Topology, load_topology
+from .checkpoint import save_checkpoint
+from .dqn import networks_for, parse_mix, select_actions
+from .eval_log import EvalLog
+from .hparams import DQNConfig
+from .learner import DQNLearner, copy_params, potential
+from .policy import QNetPolicy
+from .replay import StepReplay
+
+__all__ = ["EVO_ALGOS", "AgentActorCritic", "EvoConfig", "Generation", "build_population", "select", "train_population"]
+
+EVO_ALGOS = ("evo-independent", "evo-shared", "evo-mutation", "mapper-a2c")
+
+
+@dataclass
+class EvoConfig:
+    algo: str = "evo-shared"
+    population: int = 4  # M
+    interval: int = 2  # K: episodes per generation
+    episode_steps: int = 100  # T: simulator steps per episode of the continuing task
+    eta: float = 1.0  # evolution rate
+    workers: int = 2  # 1: members one at a time (PyTorch may use both cores); 2: two threads
+    a2c_rollout: int = 5  # mapper-a2c: steps per update (n-step returns)
+    a2c_lr: float = 3e-3  # measured: 7e-4 had not left zero throughput after 1200 steps, 1e-2 unstable
+    a2c_hidden: int = 64
+    a2c_entropy: float = 0.01
+    a2c_value: float = 0.5
+    dqn: DQNConfig = field(default_factory=DQNConfig)  # the members' own hyperparameters (algo dgn)
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls) if f.name != "dqn")
+
+    def __post_init__(self) -> None:
+        if self.algo not in EVO_ALGOS:
+            raise ValueError(f"unknown evolutionary algo {self.algo!r}; choose one of {EVO_ALGOS}")
+        for name in ("population", "interval", "episode_steps", "workers", "a2c_rollout"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.population < 2:
+            raise ValueError(f"a population needs at least 2 members, got {self.population}")
+        if self.eta < 0:
+            raise ValueError(f"eta must be >= 0, got {self.eta}")
+
+
+@dataclass
+class Generation:
+    """One evolutionary step: inputs, probabilities, draws and who copied what from whom."""
+
+    rewards: list[float]
+    normalised: list[float]
+    best: int
+    probabilities: list[float]
+    draws: list[list[float]]  # (M, parts)
+    copies: list[list[bool]]  # (M, parts): member i takes part k from the best
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def select(rewards, eta: float, rng: np.random.Generator, parts: int = 1) -> Generation:
+    """The evolutionary step on accumulated rewards (see the module docstring)."""
+    r = np.asarray(rewards, np.float64)
+    if r.ndim != 1 or r.size < 2 or not np.isfinite(r).all():
+        raise ValueError(f"rewards must be a finite vector of >= 2 members, got {rewards!r}")
+    span = r.max() - r.min()
+    rn = r / span if span > 0 else np.zeros_like(r)
+    best = int(np.argmax(r))
+    p = 1.0 - np.exp(eta * (rn - rn[best]))
+    p[best] = 0.0  # the best never replaces itself
+    draws = rng.random((r.size, parts))
+    copies = draws < p[:, None]
+    copies[best] = False
+    return Generation(r.tolist(), rn.tolist(), best, p.tolist(), draws.tolist(), copies.tolist())
+
+
+class _DQNMember:
+    """One DGN learner (:class:`DQNLearner`) with its own networks, random stream and
+    replay (its own, or the population's shared one)."""
+
+    def __init__(self, index: int, cfg: DQNConfig, spec: ObsSpec, scenario: Scenario, replay: StepReplay) -> None:
+        self.index, self.cfg, self.spec = index, cfg, spec
+        torch.manual_seed(cfg.seed)
+        self.learner = DQNLearner(cfg, spec)
+        self.model = self.learner.model
+        self.envs = networks_for(cfg, scenario, spec)
+        self.rng = np.random.default_rng([cfg.seed, 3])
+        self.replay = replay
+        self.prev_idx = None
+        self.pending = None
+        self.reward = 0.0  # accumulated over the current generation
+        self.losses: list[float] = []
+
+    def parts(self) -> list[str]:
+        return self.learner.parts()
+
+    def act(self, step: int) -> None:
+        if self.envs.maybe_redraw(step):
+            self.prev_idx = None
+        obs = self.envs.observe()
+        actions = select_actions(self.cfg, self.model, obs, self.rng, step, self.spec)
+        rewards, done, _, _ = self.envs.step(actions)
+        self.pending = (obs[0], obs[1], obs[2], actions, rewards, done)
+        self.reward += float(rewards.sum(axis=1).mean())
+
+    def store(self) -> None:
+        idx = self.replay.add(*self.pending)
+        if self.prev_idx is not None:
+            self.replay.link(self.prev_idx, idx)
+        self.prev_idx = idx
+        self.pending = None
+
+    def update(self, step: int) -> None:
+        if step >= self.cfg.learning_starts and self.replay.valid().size:
+            self.losses.append(self.learner.update(self.replay, self.rng))
+
+    def take_from(self, best: _DQNMember, names: list[str]) -> None:
+        self.learner.take_from(best.learner, names)
+
+    def policy(self, name: str):
+        return QNetPolicy(self.model, self.spec, name)
+
+    def save(self, path: Path, meta: dict) -> Path:
+        return save_checkpoint(path, self.model, self.spec, meta)
+
+
+class AgentActorCritic(nn.Module):
+    """One small actor-critic per agent (packet slot), as MAPPER's independent learners:
+    the weights of all P agents are stacked, so every agent runs in one batched op, but no
+    weight is shared. Input: the packet's own observation (no communication)."""
+
+    def __init__(self, agents: int, n_features: int, n_actions: int, hidden: int) -> None:
+        super().__init__()
+
+        def stack(*shape: int, fan_in: int) -> nn.Parameter:
+            bound = 1.0 / math.sqrt(fan_in)
+            return nn.Parameter(torch.empty(agents, *shape).uniform_(-bound, bound))
+
+        self.w1, self.b1 = stack(n_features, hidden, fan_in=n_features), stack(hidden, fan_in=n_features)
+        self.w2, self.b2 = stack(hidden, hidden, fan_in=hidden), stack(hidden, fan_in=hidden)
+        self.wp, self.bp = stack(hidden, n_actions, fan_in=hidden), stack(n_actions, fan_in=hidden)
+        self.wv, self.bv = stack(hidden, 1, fan_in=hidden), stack(1, fan_in=hidden)
+
+    def submodules(self) -> dict[str, nn.Module]:
+        return {"agents": self}
+
+    def forward(self, features: torch.Tensor, action_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = torch.relu(torch.einsum("npf,pfh->nph", features, self.w1) + self.b1)
+        h = torch.relu(torch.einsum("nph,phk->npk", h, self.w2) + self.b2)
+        logits = torch.einsum("nph,pha->npa", h, self.wp) + self.bp
+        value = (torch.einsum("nph,pho->npo", h, self.wv) + self.bv).squeeze(-1)
+        return logits.masked_fill(~action_mask, -1e9), value
+
+
+class _A2CPolicy:
+    ignores_capacity = False
+
+    def __init__(self, net: AgentActorCritic, spec: ObsSpec, name: str, allow_stay: bool) -> None:
+        self.net, self.spec, self.name, self.allow_stay = net, spec, name, allow_stay
+
+    def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray:
+        am = torch.from_numpy(obs.action_mask).clone()
+        if not self.allow_stay:
+            am[..., 0] = False
+        with torch.no_grad():
+            logits, _ = self.net(torch.from_numpy(obs.features), am)
+        return logits.argmax(-1).numpy()
+
+
+class _A2CMember:
+    """MAPPER's learner: P independent actor-critics (one per packet slot), n-step A2C."""
+
+    def __init__(self, index: int, cfg: DQNConfig, evo: EvoConfig, spec: ObsSpec, scenario: Scenario) -> None:
+        self.index, self.cfg, self.evo, self.spec = index, cfg, evo, spec
+        torch.manual_seed(cfg.seed)
+        self.model = AgentActorCritic(cfg.packets, spec.n_features, spec.n_actions, evo.a2c_hidden)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=evo.a2c_lr)
+        self.envs = networks_for(cfg, scenario, spec)
+        self.rng = np.random.default_rng([cfg.seed, 3])
+        self.rollout: list[tuple] = []
+        self.reward = 0.0
+        self.losses: list[float] = []
+
+    def parts(self) -> list[str]:
+        return ["agents"]
+
+    def _mask(self, amask: np.ndarray) -> torch.Tensor:
+        am = torch.from_numpy(amask).clone()
+        if not self.cfg.allow_stay:
+            am[..., 0] = False
+        return am
+
+    def act(self, step: int) -> None:
+        if self.envs.maybe_redraw(step):
+            self.rollout = []
+        feats, _, _, amask, _ = self.envs.observe()
+        am = self._mask(amask)
+        with torch.no_grad():
+            logits, _ = self.model(torch.from_numpy(feats), am)
+        probs = torch.softmax(logits, -1).numpy().astype(np.float64)
+        u = self.rng.random(probs.shape[:-1] + (1,))
+        actions = np.minimum((probs.cumsum(-1) < u).sum(-1), probs.shape[-1] - 1)
+        rewards, done, _, _ = self.envs.step(actions)
+        self.reward += float(rewards.sum(axis=1).mean())
+        self.rollout.append((feats, am, actions, rewards, done))
+
+    def store(self) -> None:  # on-policy: nothing to share
+        pass
+
+    def update(self, step: int) -> None:
+        if len(self.rollout) < self.evo.a2c_rollout:
+            return
+        cfg = self.cfg
+        feats, am, actions, rewards, done = (np.stack(x) for x in zip(*self.rollout))  # (T, N, P, ...)
+        t_n, n, p = actions.shape
+        nxt, _, _, next_am, _ = self.envs.observe()
+        f = torch.from_numpy(feats.reshape(t_n * n, p, -1))
+        logits, values = self.model(f, torch.from_numpy(am.reshape(t_n * n, p, -1)))
+        logits, values = logits.view(t_n, n, p, -1), values.view(t_n, n, p)
+        with torch.no_grad():
+            _, v_last = self.model(torch.from_numpy(nxt), self._mask(next_am))
+        r = torch.from_numpy(rewards)
+        not_done = 1.0 - torch.from_numpy(done).float()
+        if cfg.shaping:  # the same potential-based shaping as the DQN learners
+            phi = potential(torch.from_numpy(feats), self.spec, cfg.shaping)
+            phi_next = torch.cat([phi[1:], potential(torch.from_numpy(nxt), self.spec, cfg.shaping)[None]]) * not_done
+            r = r + cfg.gamma * phi_next - phi
+        returns = torch.empty_like(r)
+        running = v_last
+        for t in reversed(range(t_n)):
+            running = r[t] + cfg.gamma * not_done[t] * running
+            returns[t] = running
+        adv = returns - values
+        logp = torch.log_softmax(logits, -1)
+        taken = logp.gather(-1, torch.from_numpy(actions).long().unsqueeze(-1)).squeeze(-1)
+        deciding = torch.from_numpy(feats[..., Own.IN_TRANSIT] < 0.5).float()  # packets in transit choose nothing
+        pg = -(taken * adv.detach() * deciding).sum() / deciding.sum().clamp(min=1.0)
+        entropy = -(logp.exp() * logp.clamp(min=-30)).sum(-1)
+        ent = (entropy * deciding).sum() / deciding.sum().clamp(min=1.0)
+        loss = pg + self.evo.a2c_value * adv.pow(2).mean() - self.evo.a2c_entropy * ent
+        self.opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), 10.0)
+        self.opt.step()
+        self.losses.append(float(loss.item()))
+        self.rollout = []
+
+    def take_from(self, best: _A2CMember, names: list[str]) -> None:
+        if names:
+            copy_params(self.model, best.model, self.opt, best.opt)
+
+    def policy(self, name: str):
+        return _A2CPolicy(self.model, self.spec, name, self.cfg.allow_stay)
+
+    def save(self, path: Path, meta: dict) -> Path:
+        from safetensors.torch import save as st_save
+
+        weights = Path(str(path) + ".safetensors")
+        atomic_write_bytes(weights, st_save({k: v.detach().contiguous() for k, v in self.model.state_dict().items()}))
+        atomic_write_bytes(Path(str(path) + ".json"),
+                           (json.dumps({"kind": "mapper-a2c", "agents": self.cfg.packets,
+                                        "obs_spec": self.spec.to_dict(), **meta}, indent=2) + "\n").encode())
+        return weights
+
+
+@dataclass
+class PopulationResult:
+    out: Path
+    final_checkpoint: Path
+    history: list[dict]
+    generations: list[dict]
+    baseline: dict
+    matched_at: dict | None
+
+
+def _member_config(evo: EvoConfig, i: int) -> DQNConfig:
+    # members differ in initial weights, traffic and exploration: seed*1000 + i (member 0
+    # of seed s shares the single-model run's traffic and initialisation)
+    return replace(evo.dqn, algo="dgn", seed=evo.dqn.seed * 1000 + i)
+
+
+def build_population(evo: EvoConfig) -> tuple[list, ObsSpec, Scenario, Topology]:
+    """The members (with their replay buffers: one shared object for ``evo-shared``),
+    the observation spec, the scenario and the evaluation topology."""
+    cfg = evo.dqn
+    mix = parse_mix(cfg.topology)
+    fixed = None if mix else load_topology(cfg.topology)
+    max_degree = cfg.max_degree or (6 if mix else fixed.max_degree)
+    eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
+    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours)
+    spec.check(eval_topo, cfg.neighbours)
+    scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
+    m = evo.population
+
+    def new_replay() -> StepReplay:
+        return StepReplay(cfg.buffer_size, cfg.packets, spec.n_features, cfg.neighbours, spec.max_degree)
+
+    if evo.algo == "mapper-a2c":
+        members = [_A2CMember(i, _member_config(evo, i), evo, spec, scenario) for i in range(m)]
+    else:
+        shared = new_replay() if evo.algo == "evo-shared" else None
+        members = [_DQNMember(i, _member_config(evo, i), spec, scenario, shared or new_replay()) for i in range(m)]
+    return members, spec, scenario, eval_topo
+
+
+def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
+                     log: Callable[[str], None] | None = None) -> PopulationResult:
+    """Train a population; writes ``log.csv``, ``generations.jsonl``, TensorBoard (the
+    DQN trainer's tags) and the best member's checkpoints ``best``/``latest``/``final``
+    (DGN variants: loadable as ``dgn:<out>/final``)."""
+    cfg = evo.dqn
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    torch.set_num_threads(1 if evo.workers > 1 else cfg.threads)
+    members, spec, scenario, eval_topo = build_population(evo)
+    m = evo.population
+    evo_rng = np.random.default_rng([cfg.seed, 11])
+    n_parts = len(members[0].parts()) if evo.algo == "evo-mutation" else 1
+    (out / "config.json").write_text(json.dumps({**asdict(evo), "dqn": asdict(cfg)}, indent=2) + "\n")
+
+    evals = EvalLog(out, cfg, eval_topo, scenario, "best_member")
+    gen_path = out / "generations.jsonl"
+    gen_path.write_text("")
+
+    pool = ThreadPoolExecutor(evo.workers) if evo.workers > 1 else None
+
+    def each(fn: Callable) -> None:
+        if pool is None:
+            for mb in members:
+                fn(mb)
+        else:
+            list(pool.map(fn, members))  # list(): re-raises a member's exception here
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, desc=evo.algo, unit="step", file=sys.stderr, leave=False)
+    generations: list[dict] = []
+    best_member = 0
+    gen_steps = evo.interval * evo.episode_steps
+    t0 = rate_t = time.perf_counter()
+    rate_step, reward_acc = 0, 0.0
+    step = 0
+    try:
+        while step < cfg.steps:
+            each(lambda mb, s=step: mb.act(s))
+            for mb in members:  # member order: a shared buffer's content is independent of threads
+                mb.store()
+            each(lambda mb, s=step: mb.update(s))
+            step += 1
+            reward_acc += float(np.mean([mb.reward for mb in members]))
+            if step % gen_steps == 0:
+                g = select([mb.reward for mb in members], evo.eta, evo_rng, n_parts)
+                names = members[0].parts()
+                copied = {}
+                for i, row in enumerate(g.copies):
+                    take = [names[k] for k in range(n_parts) if row[k]] if n_parts > 1 else (names if row[0] else [])
+                    if take:
+                        members[i].take_from(members[g.best], take)
+                        copied[i] = take
+                best_member = g.best
+                entry = {"generation": len(generations) + 1, "step": step, **g.as_dict(),
+                         "copied_from_best": {str(i): v for i, v in copied.items()}}
+                generations.append(entry)
+                with gen_path.open("a") as f:
+                    f.write(json.dumps(entry) + "\n")
+                for mb in members:
+                    mb.reward = 0.0
+            if bar is not None:
+                bar.update(1)
+            if step % cfg.eval_every == 0 or step == cfg.steps:
+                now = time.perf_counter()
+                rate = (step - rate_step) * cfg.envs * m / max(now - rate_t, 1e-9)
+                rate_t, rate_step = now, step
+                if not generations:  # before the first generation: the best reward so far
+                    best_member = int(np.argmax([mb.reward for mb in members]))
+                mb = members[best_member]
+                losses = [x for member in members for x in member.losses]
+                for member in members:
+                    member.losses = []
+                mb.model.eval()
+                row = evals.evaluate(mb.policy(evo.algo), step=step, env_steps=step * cfg.envs * m,
+                                     wall_s=round(now - t0, 2), best_member=best_member,
+                                     reward=reward_acc / cfg.eval_every,
+                                     td_loss=float(np.mean(losses)) if losses else float("nan"), steps_per_s=rate)
+                mb.model.train()
+                reward_acc = 0.0
+                if bar is not None:
+                    bar.set_postfix(delay=f"{row['delay']:.2f}", thr=f"{row['throughput']:.2f}",
+                                    bl=f"{evals.baseline['mean_delay']:.2f}", best=best_member)
+                meta = _meta(evo, eval_topo, scenario, step, evals.metrics(row))
+                evals.checkpoint(lambda path, mb=mb, meta=meta: mb.save(path, meta))
+    finally:
+        if pool is not None:
+            pool.shutdown()
+        if bar is not None:
+            bar.close()
+    meta = _meta(evo, eval_topo, scenario, step, evals.metrics(evals.history[-1] if evals.history else {}))
+    final = members[best_member].save(out / "final", meta)
+    evals.close(generations=len(generations))
+    return PopulationResult(out, final, evals.history, generations, evals.baseline, evals.matched_at)
+
+
+def _meta(evo: EvoConfig, eval_topo, scenario: Scenario, step: int, metrics: dict) -> dict:
+    cfg = evo.dqn
+    return {
+        "algo": evo.algo,
+        "command": None,
+        "topology": cfg.topology,
+        "eval_topology": eval_topo.name,
+        "scenario": {"packets": scenario.packets, "arrival": scenario.arrival, "neighbours": scenario.neighbours},
+        "training": {"steps": step, "env_steps": step * cfg.envs * evo.population, "seed": cfg.seed,
+                     "population": evo.population, "interval": evo.interval, "episode_steps": evo.episode_steps,
+                     "eta": evo.eta, "config": {**asdict(evo), "dqn": asdict(cfg)}},
+        "metrics": metrics,
+    }

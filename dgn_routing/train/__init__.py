@@ -1,1 +1,0 @@
-"""Training: DQN for the shared-weight models (dqn.py)."""

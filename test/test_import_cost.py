@@ -1,0 +1,22 @@
+"""What a process pays at start-up: the layers' import rules are contracts (.importlinter,
+test_lint.py); this checks what a router process and the command line load at run time."""
+
+import subprocess
+import sys
+
+
+def test_router_processes_and_the_command_line_import_no_torch():
+    """A router process does no inference (torch alone adds ~190 MB and seconds of start-up);
+    the command line must start fast (a live swap is one command)."""
+    code = (
+        "import sys\n"
+        "import dgn_routing.ros.router_node, dgn_routing.ros.clock_node, dgn_routing.ros.recorder_node\n"
+        "import dgn_routing.cli, dgn_routing.ros.swap, dgn_routing.ros.launch\n"
+        "from dgn_routing.cli import build_parser\n"
+        "build_parser()\n"
+        "from dgn_routing.ros.params import NetworkParams\n"
+        "NetworkParams(policy='dgn:dgn20').validate()\n"
+        "print('torch' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
