@@ -17,7 +17,37 @@ def zoo() -> Path:
 
 
 def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    """Run the installed command line as a user would (python -m keeps it on this venv)."""
+    """The command line in this process, as its entry point runs it (``main(argv)``, from the
+    repository folder), its output captured: a test pays torch's import once, not once a
+    command. The environment and torch's thread count are restored after it. (``timeout``:
+    the process variant's; here a command runs to its end.)"""
+    import contextlib
+    import io
+
+    import torch
+
+    from dgn_routing.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    env, cwd, threads = dict(os.environ), os.getcwd(), torch.get_num_threads()
+    try:
+        os.chdir(REPO)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(list(args))
+            except SystemExit as exc:  # argparse's usage errors
+                code = exc.code if isinstance(exc.code, int) else 2
+    finally:
+        os.chdir(cwd)
+        os.environ.clear()
+        os.environ.update(env)
+        torch.set_num_threads(threads)
+    return subprocess.CompletedProcess(["dgn-routing", *args], code, out.getvalue(), err.getvalue())
+
+
+def spawn_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run the installed command line as a user would, in its own process (python -m keeps
+    it on this venv): for commands that talk to a running ROS network."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
     return subprocess.run(
         [sys.executable, "-m", "dgn_routing.cli", *args],

@@ -8,7 +8,7 @@ import threading
 import time
 
 import pytest
-from conftest import run_cli
+from conftest import spawn_cli
 from test_ros import NO_VIEW, PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
 from dgn_routing.protocol.authority import ReplayGuard, Signer, Trust, keygen, weights_payload
@@ -17,12 +17,12 @@ pytestmark = pytest.mark.ros  # starts ROS processes
 
 
 def test_keygen_writes_owner_only_private_keys_and_never_overwrites(tmp_path):
-    proc = run_cli("keygen", str(tmp_path / "k"))
+    proc = spawn_cli("keygen", str(tmp_path / "k"))
     assert proc.returncode == 0, proc.stderr
     for name in ("operator", "trainer"):
         assert stat.S_IMODE((tmp_path / "k" / f"{name}.key").stat().st_mode) == 0o600
         Signer.from_file(tmp_path / "k" / f"{name}.key")
-    again = run_cli("keygen", str(tmp_path / "k"))
+    again = spawn_cli("keygen", str(tmp_path / "k"))
     assert again.returncode == 2 and "never overwritten" in again.stderr
 
 
@@ -63,12 +63,12 @@ def test_bad_key_files_one_line_exit_2_nothing_started(tmp_path, what):
     config = tmp_path / "net.yaml"
     config.write_text("dgn_routing:\n  ros__parameters:\n    policy: shortest-bl\n    ticks: 5\n"
                       f"    trust_swaps: [{keys['operator'][1]}]\n    trust_faults: [{bad}]\n")
-    proc = run_cli("launch", str(config), "--workdir", str(tmp_path / "work"))
+    proc = spawn_cli("launch", str(config), "--workdir", str(tmp_path / "work"))
     assert proc.returncode == 2 and str(bad) in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
     assert not (tmp_path / "work").exists()  # nothing started
-    proc = run_cli("swap", "--policy", "dgn:general", "--key", str(bad))
+    proc = spawn_cli("swap", "--policy", "dgn:general", "--key", str(bad))
     assert proc.returncode == 2 and str(bad) in proc.stderr and proc.stderr.count("\n") == 1
-    proc = run_cli("fault", "link", "0", "1", "down", "--key", str(keys["operator"][1]))  # a public key: wrong kind
+    proc = spawn_cli("fault", "link", "0", "1", "down", "--key", str(keys["operator"][1]))  # a public key: wrong kind
     assert proc.returncode == 2 and "private key" in proc.stderr
 
 
@@ -162,7 +162,7 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
             with lock:
                 weights_pub.publish(gen1)
             # the operator's signed swap, then the trainer's next generation on top of it
-            events["swap"] = run_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60)
+            events["swap"] = spawn_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60)
             events["swapped_at"] = run_tick(run)
             events["done"] = True
         except Exception as exc:  # noqa: BLE001 - said by the assertion below

@@ -9,7 +9,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import spawn_cli
 from test_distributed import sim_ended
 from test_ros import NO_VIEW, PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
@@ -73,9 +73,9 @@ def test_a_file_cut_anywhere_reads_to_its_last_flush_and_reindex_makes_it_whole(
 
 
 def test_reindex_of_a_folder_without_recordings_is_one_line_exit_2(tmp_path):
-    proc = run_cli("reindex", str(tmp_path))
+    proc = spawn_cli("reindex", str(tmp_path))
     assert proc.returncode == 2 and "no .mcap file" in proc.stderr and proc.stderr.count("\n") == 1
-    proc = run_cli("analyze", str(tmp_path / "nothing_here"))
+    proc = spawn_cli("analyze", str(tmp_path / "nothing_here"))
     assert proc.returncode == 2 and "no such recording folder" in proc.stderr
 
 
@@ -125,7 +125,7 @@ def test_recorder_killed_mid_run_reindexed_reads_with_two_readers_and_equals_the
     assert run.procs["clock"].returncode == 0 and when["tick"] == KILL_AT  # the network went on to its last tick
     assert run.procs["recorder"].returncode == -signal.SIGKILL and not run.respawned
     assert not (bag / "metadata.yaml").exists()
-    proc = run_cli("reindex", str(bag))
+    proc = spawn_cli("reindex", str(bag))
     assert proc.returncode == 0 and "rebuilt from its complete chunks" in proc.stdout, proc.stderr
     t = analyze_recording(bag)["totals"]
     rec = t["record"]
@@ -161,7 +161,7 @@ def test_recorder_killed_and_respawned_the_record_covers_the_run_but_a_reported_
                  on_started=_kill_recorder_at(KILL_AT, when))
     assert run.procs["clock"].returncode == 0 and run.respawned == {"recorder": 1}
     assert sorted(p.name for p in bag.glob("*.mcap")) == ["bag_0.mcap", "bag_1.mcap"]  # split: one file a start
-    proc = run_cli("analyze", str(bag), "--json")
+    proc = spawn_cli("analyze", str(bag), "--json")
     assert proc.returncode == 0, proc.stderr
     t = analyze_recording(bag)["totals"]
     rec = t["record"]
@@ -216,5 +216,5 @@ def test_recording_disk_full_mid_run_the_network_finishes_the_launcher_says_why_
     assert rec["partial"] and rec["repaired"].startswith("read as it is")
     # once there is room (a copy elsewhere), reindex makes it whole
     shutil.copytree(bag, tmp_path / "copy")
-    assert run_cli("reindex", str(tmp_path / "copy")).returncode == 0
+    assert spawn_cli("reindex", str(tmp_path / "copy")).returncode == 0
     assert recorded_ended(tmp_path / "copy")[0] == got

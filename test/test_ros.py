@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import REPO, run_cli
+from conftest import REPO, spawn_cli
 from test_distributed import sim_ended
 from test_faults import busiest_link
 
@@ -158,7 +158,7 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_pr
     def swap_when_running(run):
         if not wait_for_tick(run, 100):
             return
-        swap_result.append(run_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60))
+        swap_result.append(spawn_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60))
 
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=swap_when_running)
     assert_clean(run)
@@ -243,7 +243,7 @@ def test_recording_reads_back_with_another_reader_mcap_ros2(tmp_path):
 
 def test_analyze_json_totals_account_for_every_packet(tmp_path):
     bag = run_network(tmp_path, "acc", policy="shortest-bl", routers_per_process=20, packets=30, ticks=60, ttl=15)
-    proc = run_cli("analyze", str(bag), "--json", "--out", str(tmp_path / "report"))
+    proc = spawn_cli("analyze", str(bag), "--json", "--out", str(tmp_path / "report"))
     assert proc.returncode == 0, proc.stderr
     t = json.loads(proc.stdout)
     assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
@@ -257,11 +257,11 @@ def test_analyze_json_totals_account_for_every_packet(tmp_path):
 def test_bad_launch_input_fails_before_anything_starts(tmp_path):
     bad_key = tmp_path / "bad_key.yaml"
     bad_key.write_text("dgn_routing:\n  ros__parameters:\n    topology: dgn20\n    packetz: 20\n")
-    proc = run_cli("launch", str(bad_key))
+    proc = spawn_cli("launch", str(bad_key))
     assert proc.returncode == 2 and "'packetz' do not exist" in proc.stderr
     bad_policy = tmp_path / "bad_policy.yaml"
     bad_policy.write_text("dgn_routing:\n  ros__parameters:\n    policy: dgn:no_such_model\n")
-    proc = run_cli("launch", str(bad_policy))
+    proc = spawn_cli("launch", str(bad_policy))
     assert proc.returncode == 2 and "no_such_model" in proc.stderr
     ok = tmp_path / "ok.yaml"
     ok.write_text("dgn_routing:\n  ros__parameters:\n    policy: shortest-bl\n")
@@ -682,11 +682,11 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
             for when, links, state in schedule:
                 if not wait_for_tick(run, when):
                     return
-                calls = [pool.submit(run_cli, "fault", "link", *(str(int(x)) for x in topo.edges[lk]), state,
+                calls = [pool.submit(spawn_cli, "fault", "link", *(str(int(x)) for x in topo.edges[lk]), state,
                                      "--key", key, timeout=60) for lk in links]
                 if when == 60:  # bad requests, alongside: refused with one line, and nothing changes
-                    bad = [pool.submit(run_cli, "fault", "link", a, b, "down", "--key", key, timeout=60),
-                           pool.submit(run_cli, "fault", "link", a, "99", "down", "--key", key, timeout=60)]
+                    bad = [pool.submit(spawn_cli, "fault", "link", a, b, "down", "--key", key, timeout=60),
+                           pool.submit(spawn_cli, "fault", "link", a, "99", "down", "--key", key, timeout=60)]
                     refused.extend(c.result() for c in bad)
                 results.extend(c.result() for c in calls)
 
@@ -735,7 +735,7 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
     def swap_then_kill(run):
         if not wait_for_tick(run, 60):
             return
-        events["swap"] = run_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60)
+        events["swap"] = spawn_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60)
         if not wait_for_tick(run, 150):
             return
         last_status = next(line for line in reversed(run.lines) if line.startswith("tick "))

@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import spawn_cli
 from test_ros import PACE_MS, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
 from dgn_routing.core.rollout import policy_rng
@@ -139,7 +139,7 @@ def test_markers_of_a_running_network_equal_the_simulator_a_cut_shows_next_refre
     assert [link_grey(m) for m in markers] == [t >= cut_tick for t in ticks]
 
     # the analysis animates the recorded markers, a frame every few ticks
-    proc = run_cli("analyze", str(tmp_path / "bag"), "--out", str(tmp_path / "report"))
+    proc = spawn_cli("analyze", str(tmp_path / "bag"), "--out", str(tmp_path / "report"))
     assert proc.returncode == 0, proc.stderr
     gif = Image.open(tmp_path / "report.gif")
     assert gif.n_frames == len(marker_frames(markers)) and 10 <= gif.n_frames <= 40

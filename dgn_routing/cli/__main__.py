@@ -1,0 +1,7 @@
+"""``python -m dgn_routing.cli``."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
