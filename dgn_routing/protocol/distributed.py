@@ -48,6 +48,8 @@ from ..core.features import Own, Slot, slot_columns
 from ..core.observation import Observation, Observer, ObsSpec, write_dynamic_features
 from ..core.sim import Scenario, draw_packets
 from ..core.topology import Topology
+from .payloads import (EventsPayload, ForwardPayload, GhostLoad, GrantAnswer, GrantsPayload, LinkEvent, LinkLoad,
+                       LinksPayload, ObsRow, PacketSummary, RowsPayload)
 
 __all__ = [
     "PacketState",
@@ -142,11 +144,11 @@ class RouterCore:
         self.live_neighbours = list(self.neighbours)
         self.down_links: set[int] = set()  # links of this router that carry no packets now
         self._faults: tuple[frozenset, frozenset] = (frozenset(), frozenset())
-        self._fault_ghosts: list[tuple[int, int, int, float]] = []  # lost on live links at a fault: see apply_faults
+        self._fault_ghosts: list[GhostLoad] = []  # lost on live links at a fault: see apply_faults
         self._observers: dict = {}
         self.t = 0
         self._own_rows: dict = {}
-        self._obs_from: dict[int, dict] = {}
+        self._obs_from: dict[int, RowsPayload] = {}
         self._claims: list[tuple[int, int, float]] = []  # (slot, link, size) of this tick's claims
         self._releases: list[tuple[int, int, float]] = []
         self._blocked: list[int] = []
@@ -168,10 +170,10 @@ class RouterCore:
             total += s
         return total, len(sizes)
 
-    def add_ghosts(self, ghosts: list[tuple[int, int, int, float]]) -> None:
-        """(slot, link, release tick, size), for links this router arbitrates."""
-        for slot, link, tick, size in sorted(ghosts):
-            self.ghosts.setdefault(tick, {}).setdefault(link, []).append(size)
+    def add_ghosts(self, ghosts: list[GhostLoad]) -> None:
+        """Ghost loads for links this router arbitrates."""
+        for g in sorted(ghosts):
+            self.ghosts.setdefault(g.release_tick, {}).setdefault(g.link, []).append(g.size)
 
     def apply_faults(self, t: int, down_links: set[int], down_routers: set[int]) -> list[Ended]:
         """At the start of tick ``t``: the network's current faults (every router gets the
@@ -212,7 +214,7 @@ class RouterCore:
                     # lost on a live link: its load leaves when its transit would have (a ghost,
                     # sent to the arbiter with this tick's forward); it used to stay for good and
                     # shut big packets out of the link
-                    self._fault_ghosts.append((p.slot, p.link, t + p.remaining, p.size))
+                    self._fault_ghosts.append(GhostLoad(p.slot, p.link, t + p.remaining, p.size))
         for lk in self.arbitrated:  # nothing is on a down link any more
             if lk in self.down_links:
                 self.load[lk], self.count[lk] = 0.0, 0
@@ -228,16 +230,14 @@ class RouterCore:
 
     # ------------------------------------------------------------------ phases
 
-    def links_payload(self, t: int) -> dict:
+    def links_payload(self, t: int) -> LinksPayload:
         """Phase 1: own packets, and arbitrated links' load and ghost load leaving at ``t``."""
         self.t = t
-        return {
-            "packets": [(p.slot, p.target, p.size, p.remaining, p.link) for p in sorted(self.packets.values(),
-                                                                                     key=lambda q: q.slot)],
-            "links": [(lk, self.load[lk], self._ghost_sum(t, lk)[0]) for lk in self.arbitrated],
-        }
+        own = sorted(self.packets.values(), key=lambda q: q.slot)
+        return LinksPayload([PacketSummary(p.slot, p.target, p.size, p.remaining, p.link) for p in own],
+                            [LinkLoad(lk, self.load[lk], self._ghost_sum(t, lk)[0]) for lk in self.arbitrated])
 
-    def obs_payload(self, t: int, links_from: dict[int, dict]) -> dict:
+    def obs_payload(self, t: int, links_from: dict[int, LinksPayload]) -> RowsPayload:
         """Phase 2: own packets' features and neighbourhoods (slots, -1 where masked)."""
         load = {lk: self.load[lk] for lk in self.arbitrated}
         ghost_next = {lk: self._ghost_sum(t, lk)[0] for lk in self.arbitrated}
@@ -247,13 +247,13 @@ class RouterCore:
                 ending[p.link].append((p.slot, p.size))
         candidates = list(self.packets)
         for n, payload in links_from.items():
-            for lk, ld, gh in payload["links"]:
-                if lk in self.far:
-                    load[lk], ghost_next[lk] = ld, gh
-            for slot, _target, size, remaining, link in payload["packets"]:
-                candidates.append(slot)
-                if remaining == 1 and link in ending:
-                    ending[link].append((slot, size))
+            for ls in payload.links:
+                if ls.link in self.far:
+                    load[ls.link], ghost_next[ls.link] = ls.load, ls.ghost_release
+            for q in payload.packets:
+                candidates.append(q.slot)
+                if q.remaining == 1 and q.link in ending:
+                    ending[q.link].append((q.slot, q.size))
         releasing = {}
         for lk in self.links:  # bincount order: slots ascending, summed from 0, then the ghosts
             total = 0.0
@@ -276,20 +276,20 @@ class RouterCore:
         rows = []
         for i, p in enumerate(own):
             nb = [s for s in cand if s != p.slot][:k]
-            rows.append((p.slot, feats[i], nb + [-1] * (k - len(nb))))
-        self._own_rows = {slot: (f, nb) for slot, f, nb in rows}
+            rows.append(ObsRow(p.slot, feats[i], nb + [-1] * (k - len(nb))))
+        self._own_rows = {row.slot: (row.features, row.neighbours) for row in rows}
         self._own_targets = [p.target for p in own]
-        return {"rows": rows}
+        return RowsPayload(rows)
 
-    def relay_payload(self, t: int, obs_from: dict[int, dict]) -> dict:
+    def relay_payload(self, t: int, obs_from: dict[int, RowsPayload]) -> RowsPayload:
         """Phase 3: what the neighbours sent in phase 2."""
         self._obs_from = obs_from
         rows = []
         for n in sorted(obs_from):
-            rows.extend(obs_from[n]["rows"])
-        return {"rows": rows}
+            rows.extend(obs_from[n].rows)
+        return RowsPayload(rows)
 
-    def local_table(self, relay_from: dict[int, dict]) -> LocalTable:
+    def local_table(self, relay_from: dict[int, RowsPayload]) -> LocalTable:
         """The inference input (own, one-hop, two-hop rows) after phase 3."""
         f_dim, k = self.spec.n_features, self.spec.neighbours
         table: dict[int, tuple[np.ndarray, list[int] | None]] = {}
@@ -298,15 +298,15 @@ class RouterCore:
             table[slot] = self._own_rows[slot]
             order.append(slot)
         for n in sorted(self._obs_from):
-            for slot, f, nb in self._obs_from[n]["rows"]:
-                if slot not in table:
-                    table[slot] = (f, nb)
-                    order.append(slot)
+            for row in self._obs_from[n].rows:
+                if row.slot not in table:
+                    table[row.slot] = (row.features, row.neighbours)
+                    order.append(row.slot)
         for n in sorted(relay_from):
-            for slot, f, _nb in relay_from[n]["rows"]:
-                if slot not in table:
-                    table[slot] = (f, None)  # two hops: features only (its own layer 1 is not used)
-                    order.append(slot)
+            for row in relay_from[n].rows:
+                if row.slot not in table:
+                    table[row.slot] = (row.features, None)  # two hops: features only (its own layer 1 is not used)
+                    order.append(row.slot)
         index = {s: i for i, s in enumerate(order)}
         n_rows = len(order)
         feats = np.zeros((n_rows, f_dim), np.float32)
@@ -330,7 +330,7 @@ class RouterCore:
         """Shortest path with bandwidth limit for the own packets (no policy needed)."""
         return self.observer.next_action[self.router, table.own_targets].astype(np.int64)
 
-    def events_payload(self, t: int, own_slots: np.ndarray, actions: np.ndarray) -> dict:
+    def events_payload(self, t: int, own_slots: np.ndarray, actions: np.ndarray) -> EventsPayload:
         """Phase 5: countdown, arrivals, deliveries at the target, claims. Events for links
         the other end arbitrates go out; this router's own arbitrated events stay here."""
         sc = self.scenario
@@ -364,13 +364,13 @@ class RouterCore:
         out = []
         for slot, lk, size in self._releases:
             if lk not in self.load:
-                out.append((lk, slot, size, False))
+                out.append(LinkEvent(lk, slot, size, False))
         for slot, lk, size in self._claims:
             if lk not in self.load:
-                out.append((lk, slot, size, True))
-        return {"events": out}
+                out.append(LinkEvent(lk, slot, size, True))
+        return EventsPayload(out)
 
-    def grants_payload(self, t: int, events_from: dict[int, dict]) -> dict:
+    def grants_payload(self, t: int, events_from: dict[int, EventsPayload]) -> GrantsPayload:
         """Phase 6: settle every arbitrated link; answer the other ends' claims."""
         cap = self.scenario.capacity
         per_link: dict[int, list[tuple[int, float, bool, int]]] = {lk: [] for lk in self.arbitrated}
@@ -381,9 +381,9 @@ class RouterCore:
             if lk in per_link:
                 per_link[lk].append((slot, size, True, self.router))
         for n, payload in events_from.items():
-            for lk, slot, size, is_claim in payload["events"]:
-                if lk in per_link and self.far[lk] == n:
-                    per_link[lk].append((slot, size, bool(is_claim), n))
+            for e in payload.events:
+                if e.link in per_link and self.far[e.link] == n:
+                    per_link[e.link].append((e.slot, e.size, bool(e.is_claim), n))
         self._granted: dict[int, bool] = {}
         answers = []
         for lk in self.arbitrated:
@@ -410,7 +410,7 @@ class RouterCore:
                     if owner == self.router:
                         self._granted[slot] = ok
                     else:
-                        answers.append((lk, slot, ok))
+                        answers.append(GrantAnswer(lk, slot, ok))
             delta = 0.0  # the simulator adds the accepted deltas' bincount sum, from 0, in slot order
             for (slot, size, is_claim, owner), ok in zip(events, oks):
                 if ok:
@@ -422,19 +422,20 @@ class RouterCore:
             if self.count[lk] == 0:
                 self.load[lk] = 0.0
         self.ghosts.pop(t, None)
-        return {"grants": answers}
+        return GrantsPayload(answers)
 
-    def forward_payload(self, t: int, grants_from: dict[int, dict]) -> tuple[dict[int, dict], list[Ended], dict]:
+    def forward_payload(self, t: int, grants_from: dict[int, GrantsPayload]
+                        ) -> tuple[dict[int, ForwardPayload], list[Ended], dict]:
         """Phase 7: move granted packets, drop by TTL, report ended ones.
         Returns (payload per neighbour, ended packets, step info: rewards and blocked)."""
         sc = self.scenario
         for n, payload in grants_from.items():
-            for lk, slot, ok in payload["grants"]:
-                if self.far.get(lk) == n:
-                    self._granted[slot] = bool(ok)
+            for g in payload.grants:
+                if self.far.get(g.link) == n:
+                    self._granted[g.slot] = bool(g.ok)
         rewards: dict[int, float] = {}
         moved: dict[int, list[PacketState]] = {n: [] for n in self.neighbours}
-        ghosts: dict[int, list[tuple[int, int, int, float]]] = {n: [] for n in self.neighbours}
+        ghosts: dict[int, list[GhostLoad]] = {n: [] for n in self.neighbours}
         ended: list[Ended] = []
         own_ghosts = []
         delivered_slots = {p.slot for p in self._delivered}
@@ -464,10 +465,10 @@ class RouterCore:
                 if slot not in delivered_slots and t - p.born >= sc.ttl:
                     dropped.append(p)
                     ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, "ttl", self.router))
-        lost_on_links = [(p.slot, p.link, t + p.remaining, p.size)
+        lost_on_links = [GhostLoad(p.slot, p.link, t + p.remaining, p.size)
                          for p in self._delivered + dropped if p.remaining > 0]
         for ghost in lost_on_links + self._fault_ghosts:  # its load stays on the link until the transit would end
-            link = ghost[1]
+            link = ghost.link
             if min(self.router, self.far[link]) == self.router:  # arbiter: the lower-id end
                 own_ghosts.append(ghost)
             else:
@@ -483,16 +484,16 @@ class RouterCore:
                 self.packets.pop(p.slot, None)
         self._pending_own_ghosts = own_ghosts
         ended.sort(key=lambda e: e.slot)
-        payloads = {n: {"packets": moved[n], "ghosts": ghosts[n]} for n in self.live_neighbours}
+        payloads = {n: ForwardPayload(moved[n], ghosts[n]) for n in self.live_neighbours}
         return payloads, ended, {"rewards": rewards, "blocked": sorted(self._blocked)}
 
-    def receive_forward(self, forward_from: dict[int, dict]) -> None:
+    def receive_forward(self, forward_from: dict[int, ForwardPayload]) -> None:
         """After phase 7: packets now heading here, and ghosts for links arbitrated here."""
         ghosts = list(self._pending_own_ghosts)
         for n in sorted(forward_from):
             payload = forward_from[n]
-            self.add_packets(payload["packets"])
-            ghosts.extend(payload["ghosts"])
+            self.add_packets(payload.packets)
+            ghosts.extend(payload.ghosts)
         self.add_ghosts(ghosts)
         self._pending_own_ghosts = []
 

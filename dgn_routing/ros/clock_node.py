@@ -14,7 +14,9 @@ or on Ctrl-C.
 from __future__ import annotations
 
 import argparse
+import queue
 import sys
+import threading
 import time
 
 import numpy as np
@@ -24,6 +26,7 @@ from rclpy.node import Node
 from ..protocol.authority import ReplayGuard, request_payload
 from ..protocol.distributed import Ended, TrafficSource
 from .common import (
+    ALIVE,
     LAPSE_GRACE_S,
     LIVELINESS_LEASE_S,
     RELIABLE,
@@ -33,7 +36,6 @@ from .common import (
     TOPIC_REPORTS,
     TOPIC_TICK,
     BadMessageLog,
-    alive_qos,
     alive_topic,
     init_ros,
     spin,
@@ -46,8 +48,9 @@ __all__ = ["ClockNode", "main"]
 
 
 class ClockNode(Node):
-    def __init__(self, params: NetworkParams, topology) -> None:
+    def __init__(self, params: NetworkParams, topology, exits: queue.SimpleQueue | None = None) -> None:
         super().__init__("dgn_clock", start_parameter_services=False)
+        self.exits = exits  # router ids whose process its launcher saw exit (main: --supervised)
         self.params, self.topology = params, topology
         self.n = topology.n_routers
         self.traffic = TrafficSource(topology, params.scenario(), params.seed)
@@ -90,8 +93,7 @@ class ClockNode(Node):
         self.create_timer(0.1, self._check_suspects)
         for r in range(self.n):
             events = SubscriptionEventCallbacks(liveliness=lambda e, r=r: self._on_liveliness(r, e))
-            self.create_subscription(Empty, alive_topic(r), lambda m: None, alive_qos(params.mode),
-                                     event_callbacks=events)
+            self.create_subscription(Empty, alive_topic(r), lambda m: None, ALIVE, event_callbacks=events)
         self.live: dict[int, object] = {}  # slot -> Packet msg of every packet in the network
         self.died_in_tick: set[int] = set()
         self.pending_up: set[int] = set()
@@ -200,7 +202,7 @@ class ClockNode(Node):
                                        f"{quiet:.2f} s ago): not gone")
             return
         since_announced = time.monotonic() - self.announced.get(router, -1e9)
-        if event.alive_count > 0 and since_announced < LIVELINESS_LEASE_S[self.params.mode] + SILENCE_S:
+        if event.alive_count > 0 and since_announced < LIVELINESS_LEASE_S + SILENCE_S:
             return  # the old process's lease lapsing after the new one announced itself (counted gone then)
         if router in self.alive_seen and router not in self.down_routers and self.tick > 0 and not self.finished:
             self.suspects.setdefault(router, time.monotonic())
@@ -211,6 +213,10 @@ class ClockNode(Node):
         from it for ``SILENCE_S``. In lockstep every router falls silent while a tick waits for
         a dead one, so silence alone does not tell a starved process from a dead one, and the
         grace is longer there; free-running, a live router reports every tick."""
+        while self.exits is not None and not self.exits.empty():
+            router = self.exits.get()
+            if router in range(self.n) and router not in self.down_routers and self.tick > 0 and not self.finished:
+                self._gone(router, "its process exited, its launcher says")
         now = time.monotonic()
         grace = LAPSE_GRACE_S[self.params.mode]
         for router, since in sorted(self.suspects.items()):
@@ -221,7 +227,7 @@ class ClockNode(Node):
             if router not in self.down_routers and not self.finished:
                 self._gone(router)
 
-    def _gone(self, router: int) -> None:
+    def _gone(self, router: int, why: str = "liveliness lost: process gone") -> None:
         """Declare a router down: told to every router, its packets counted lost."""
         self.alive_seen.discard(router)
         self.suspects.pop(router, None)  # its lapse is spent: a rejoined process's silence must not find it
@@ -229,9 +235,9 @@ class ClockNode(Node):
         self.died_in_tick.add(router)
         # free-running: the clock's own tick is its first; the routers' newest is when it happened
         tick = max(self.router_tick.values(), default=self.tick) if self.params.mode == "free-running" else self.tick
-        self.get_logger().warning(f"router {router} is gone (liveliness lost) at tick {tick}")
+        self.get_logger().warning(f"router {router} is gone ({why}) at tick {tick}")
         self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, tick=tick, kind="router_down",
-                                          router=router, link=-1, reason="liveliness lost: process gone"))
+                                          router=router, link=-1, reason=why))
         if self.params.mode == "free-running":  # (the lockstep rules below would send a tick of their own)
             self.died_in_tick.discard(router)
             self._free_router_lost(router)
@@ -357,7 +363,7 @@ class ClockNode(Node):
                 self.heard[int(msg.router)] = time.monotonic()
             if (int(msg.router) in self.ran and int(msg.router) not in self.down_routers and self.tick > 0
                     and not self.finished):  # it ran, and announces itself again: a new process, the old one gone
-                self._gone(int(msg.router))
+                self._gone(int(msg.router), "announced itself again: a new process, the old one gone")
             self.ran.discard(int(msg.router))
             self.ready.add(int(msg.router))
             if (int(msg.router) in self.down_routers and int(msg.router) not in self.pending_up
@@ -495,15 +501,31 @@ class ClockNode(Node):
               f"fallback decisions {self.fallbacks}", flush=True)
 
 
+def read_exits(lines, exits: queue.SimpleQueue) -> None:
+    """The launcher's notices, ``exited 10,11,12``: each id goes to ``exits`` (the node drains
+    it on its executor, in :meth:`ClockNode._check_suspects`); anything else is ignored."""
+    for line in lines:
+        word, _, ids = line.strip().partition(" ")
+        if word == "exited":
+            for x in ids.split(","):
+                if x.strip().isdigit():
+                    exits.put(int(x))
+
+
 @guarded
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="dgn_routing lockstep clock and traffic source")
     ap.add_argument("--config", help="the network parameters file (or --ros-args --params-file FILE)")
+    ap.add_argument("--supervised", action="store_true",
+                    help="read 'exited R,R,...' lines on stdin: its launcher saw those routers' process exit")
     args, ros_args = ap.parse_known_args(argv)
     params = load_network_params(config_from_args(args.config, ros_args))
     topo = params.validate()
     init_ros(ros_args)
-    node = ClockNode(params, topo)
+    exits = queue.SimpleQueue() if args.supervised else None
+    if exits is not None:
+        threading.Thread(target=read_exits, args=(sys.stdin, exits), daemon=True).start()
+    node = ClockNode(params, topo, exits)
     # after the stop tick, linger a moment so reliable delivery of it completes
     stop_at = []
 

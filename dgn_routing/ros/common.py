@@ -15,7 +15,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
-           "LATCHED", "spin", "BadMessageLog", "init_ros", "ANSWERS", "alive_qos", "alive_topic", "LIVELINESS_LEASE_S",
+           "LATCHED", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S",
            "LAPSE_GRACE_S", "SILENCE_S", "take_waiting"]
 
 TOPIC_TICK = "/dgn/tick"
@@ -54,23 +54,18 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Relia
 
 
 # A router's "I am alive" topic: no messages, DDS asserts liveliness for the process (at 2/3
-# of the lease, so a SIGKILL lapses within 1/3 to 1 lease); a subscriber learns that the
-# process is gone. A lapse under load is regained at the next assertion, a killed process's
-# never is, so a lapse counts only once it has lasted the grace (clock_node._check_suspects).
-# Lockstep: 2 s and 0.6 s (1 s missed leases on a starved 2-core machine, and in lockstep
-# silence cannot tell a starved router from a dead one: all wait while a tick waits).
-# Free-running: 1 s and 0.5 s, for a kill told within 3 s on a starved machine (2 s took
-# 3.0-3.3 s in CI); a live router reports every tick, so silence guards it as well.
-LIVELINESS_LEASE_S = {"lockstep": 2.0, "free-running": 1.0}
-LAPSE_GRACE_S = {"lockstep": 0.6, "free-running": 0.5}
+# of the lease); a subscriber learns that the process is gone, SIGKILL included. 2 s: at 1 s a
+# starved 2-core machine missed leases of live routers (taken for dead, in both modes). A lapse
+# under load is regained at the next assertion, a killed process's never is. The launcher tells
+# the clock at once when a process it started exits (clock_node); the lease covers the rest.
+LIVELINESS_LEASE_S = 2.0
+# in lockstep a lapse counts once it has lasted this long: silence there cannot tell a starved
+# router from a dead one (all wait while a tick waits); free-running, a live router reports every tick
+LAPSE_GRACE_S = {"lockstep": 0.6, "free-running": 0.0}
 SILENCE_S = 1.0  # ... and gone only when nothing came from it for this long either (clock_node._on_liveliness)
-
-
-def alive_qos(mode: str) -> QoSProfile:
-    """The "I am alive" topics' QoS in ``mode`` (writers and the clock's reader alike)."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                      liveliness=LivelinessPolicy.AUTOMATIC,
-                      liveliness_lease_duration=Duration(seconds=LIVELINESS_LEASE_S[mode]))
+ALIVE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                   liveliness=LivelinessPolicy.AUTOMATIC,
+                   liveliness_lease_duration=Duration(seconds=LIVELINESS_LEASE_S))
 
 
 def alive_topic(router: int) -> str:

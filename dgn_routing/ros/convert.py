@@ -26,16 +26,37 @@ from dgn_routing_msgs.msg import (
 )
 
 from ..core.observation import OBS_VERSION
+from ..protocol import payloads
 from ..protocol.distributed import Ended, LocalTable, PacketState
+from ..protocol.payloads import (
+    EventsPayload,
+    GhostLoad,
+    GrantAnswer,
+    GrantsPayload,
+    LinkLoad,
+    LinksPayload,
+    ObsRow,
+    PacketSummary,
+    RowsPayload,
+)
 
-__all__ = ["BadMessage", "SCHEMA_VERSION", "exchange_msg", "exchange_payload", "packet_msg", "packet_state",
-           "request_msg", "RequestRows", "request_rows", "table_rows", "report_msg", "check_version"]
+__all__ = ["BadMessage", "SCHEMA_VERSION", "ForwardBroadcast", "exchange_msg", "exchange_payload", "packet_msg",
+           "packet_state", "request_msg", "RequestRows", "request_rows", "table_rows", "report_msg", "check_version"]
 
 SCHEMA_VERSION = RouterExchange.SCHEMA_VERSION
 
 
 class BadMessage(ValueError):
     """A message that cannot be used (the reason is the text)."""
+
+
+@dataclass(frozen=True)
+class ForwardBroadcast:
+    """Phase ``forward`` as the one message a router sends all its neighbours: each packet
+    with its receiver, and the ghosts (each receiver keeps those of the links it arbitrates)."""
+
+    packets: list[tuple[int, PacketState]]  # (receiver, packet)
+    ghosts: list[GhostLoad]
 
 
 def check_version(msg, what: str) -> None:
@@ -59,31 +80,36 @@ def packet_state(m: Packet, n_routers: int, n_links: int, packets: int) -> Packe
                        int(m.remaining), int(m.link), int(m.hops))
 
 
-def exchange_msg(phase: int, tick: int, sender: int, payload: dict) -> RouterExchange:
+def exchange_msg(phase: int, tick: int, sender: int, payload) -> RouterExchange:
+    """The message for one phase's payload, field by field."""
     msg = RouterExchange(schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, tick=tick, phase=phase, sender=sender)
     if phase == RouterExchange.PHASE_LINKS:
-        msg.packets = [Packet(slot=s, target=t, size=float(z), remaining=r, link=lk)
-                       for s, t, z, r, lk in payload["packets"]]
-        msg.links = [LinkState(link=lk, load=float(ld), ghost_release=float(g)) for lk, ld, g in payload["links"]]
+        msg.packets = [Packet(slot=q.slot, target=q.target, size=float(q.size), remaining=q.remaining, link=q.link)
+                       for q in payload.packets]
+        msg.links = [LinkState(link=ls.link, load=float(ls.load), ghost_release=float(ls.ghost_release))
+                     for ls in payload.links]
     elif phase in (RouterExchange.PHASE_OBS, RouterExchange.PHASE_RELAY):
-        msg.rows = [ObservationRow(slot=s, features=np.asarray(f, np.float32), neighbours=np.asarray(nb, np.int32))
-                    for s, f, nb in payload["rows"]]
+        msg.rows = [ObservationRow(slot=r.slot, features=np.asarray(r.features, np.float32),
+                                   neighbours=np.asarray(r.neighbours, np.int32)) for r in payload.rows]
     elif phase == RouterExchange.PHASE_EVENTS:
-        msg.events = [LinkEvent(link=lk, slot=s, size=float(z), is_claim=bool(c)) for lk, s, z, c in payload["events"]]
+        msg.events = [LinkEvent(link=e.link, slot=e.slot, size=float(e.size), is_claim=bool(e.is_claim))
+                      for e in payload.events]
     elif phase == RouterExchange.PHASE_GRANTS:
-        msg.grants = [Grant(link=lk, slot=s, ok=bool(ok)) for lk, s, ok in payload["grants"]]
+        msg.grants = [Grant(link=g.link, slot=g.slot, ok=bool(g.ok)) for g in payload.grants]
     elif phase == RouterExchange.PHASE_FORWARD:
-        msg.packets = [packet_msg(p) for p in payload["packets"]]
-        msg.packet_to = [int(x) for x in payload.get("packet_to", [])]
-        msg.ghosts = [Ghost(slot=s, link=lk, release_tick=t, size=float(z)) for s, lk, t, z in payload["ghosts"]]
+        msg.packets = [packet_msg(p) for _, p in payload.packets]
+        msg.packet_to = [int(to) for to, _ in payload.packets]
+        msg.ghosts = [Ghost(slot=g.slot, link=g.link, release_tick=g.release_tick, size=float(g.size))
+                      for g in payload.ghosts]
     else:
         raise ValueError(f"unknown phase {phase}")
     return msg
 
 
 def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets: int, n_features: int,
-                     k: int) -> dict:
-    """Decode and validate one exchange message into the core's payload for its phase."""
+                     k: int):
+    """Decode and validate one exchange message into the core's payload for its phase
+    (:class:`ForwardBroadcast` for ``forward``)."""
     check_version(msg, f"exchange from router {msg.sender}")
     if msg.obs_version != OBS_VERSION:
         raise BadMessage(f"exchange from router {msg.sender}: observation spec version {msg.obs_version}, "
@@ -106,9 +132,9 @@ def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets:
         return float(z)
 
     if ph == RouterExchange.PHASE_LINKS:
-        return {"packets": [(slot_ok(p.slot), int(p.target), size_ok(p.size), int(p.remaining), int(p.link))
-                            for p in msg.packets],
-                "links": [(link_ok(s.link), size_ok(s.load), size_ok(s.ghost_release)) for s in msg.links]}
+        return LinksPayload([PacketSummary(slot_ok(p.slot), int(p.target), size_ok(p.size), int(p.remaining),
+                                           int(p.link)) for p in msg.packets],
+                            [LinkLoad(link_ok(s.link), size_ok(s.load), size_ok(s.ghost_release)) for s in msg.links])
     if ph in (RouterExchange.PHASE_OBS, RouterExchange.PHASE_RELAY):
         rows = []
         for r in msg.rows:
@@ -119,20 +145,21 @@ def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets:
             nb = [int(x) for x in r.neighbours]
             if len(nb) != k or any(x >= packets or x < -1 for x in nb):
                 raise BadMessage(f"exchange from router {msg.sender}: bad neighbourhood for slot {r.slot}")
-            rows.append((slot_ok(r.slot), f, nb))
-        return {"rows": rows}
+            rows.append(ObsRow(slot_ok(r.slot), f, nb))
+        return RowsPayload(rows)
     if ph == RouterExchange.PHASE_EVENTS:
-        return {"events": [(link_ok(e.link), slot_ok(e.slot), size_ok(e.size), bool(e.is_claim)) for e in msg.events]}
+        return EventsPayload([payloads.LinkEvent(link_ok(e.link), slot_ok(e.slot), size_ok(e.size), bool(e.is_claim))
+                              for e in msg.events])
     if ph == RouterExchange.PHASE_GRANTS:
-        return {"grants": [(link_ok(g.link), slot_ok(g.slot), bool(g.ok)) for g in msg.grants]}
+        return GrantsPayload([GrantAnswer(link_ok(g.link), slot_ok(g.slot), bool(g.ok)) for g in msg.grants])
     if ph == RouterExchange.PHASE_FORWARD:
         if len(msg.packet_to) != len(msg.packets):
             raise BadMessage(f"exchange from router {msg.sender}: {len(msg.packets)} packets, "
                              f"{len(msg.packet_to)} receivers")
-        return {"packets": [(int(to), packet_state(p, n_routers, n_links, packets))
-                            for p, to in zip(msg.packets, msg.packet_to)],
-                "ghosts": [(slot_ok(g.slot), link_ok(g.link), int(g.release_tick), size_ok(g.size))
-                           for g in msg.ghosts]}
+        return ForwardBroadcast([(int(to), packet_state(p, n_routers, n_links, packets))
+                                 for p, to in zip(msg.packets, msg.packet_to)],
+                                [GhostLoad(slot_ok(g.slot), link_ok(g.link), int(g.release_tick), size_ok(g.size))
+                                 for g in msg.ghosts])
     raise BadMessage(f"exchange from router {msg.sender}: unknown phase {ph}")
 
 

@@ -44,15 +44,18 @@ class Launch:
     killed: set = field(default_factory=set)  # did not stop within the grace period: SIGKILL
     commands: dict[str, tuple] = field(default_factory=dict)
     respawned: dict[str, int] = field(default_factory=dict)  # name -> restarts
+    routers: dict[str, list[int]] = field(default_factory=dict)  # a router process's name -> its router ids
 
     def start(self, name: str, module: str, *args: str, echo: bool = False,
-              again: tuple[str, ...] = ()) -> subprocess.Popen:
-        """``again``: arguments added when the process is restarted (the recorder's ``--append``)."""
+              again: tuple[str, ...] = (), stdin: bool = False) -> subprocess.Popen:
+        """``again``: arguments added when the process is restarted (the recorder's ``--append``);
+        ``stdin``: a pipe the launcher writes to (the clock's exit notices)."""
         self.commands[name] = (module, args, echo, again)
         log = open(self.workdir / f"{name}.log", "a")  # noqa: SIM115 - closed with the process
         cmd = [sys.executable, "-m", module, "--config", str(self.config), *args]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE if echo else log, stderr=log if echo else subprocess.STDOUT,
-                                start_new_session=True, env=dict(os.environ), text=True)
+                                stdin=subprocess.PIPE if stdin else None, start_new_session=True,
+                                env=dict(os.environ), text=True)
         proc._log = log  # type: ignore[attr-defined]
         self.procs[name] = proc
         if echo:
@@ -77,6 +80,8 @@ class Launch:
             if p.poll() not in (None, 0) and n not in self.exited and n != "clock":
                 again = (self.params.respawn and n in self.commands and p.returncode != 2
                          and self.respawned.get(n, 0) < MAX_RESPAWNS)
+                if n in self.routers:
+                    self.tell_clock(self.routers[n])
                 said = self.last_line(n)
                 print(f"dgn-routing launch: {n} exited with code {p.returncode}" + (f" ({said})" if said else "")
                       + "; the network goes on" + ("; restarting it" if again else "") + f" (logs in {self.workdir})",
@@ -85,6 +90,18 @@ class Launch:
                     self.respawn(n)
                 else:
                     self.exited.add(n)
+
+    def tell_clock(self, routers: list[int]) -> None:
+        """Tell the clock (if this host runs it) that these routers' process exited: it takes
+        them for gone at once, without waiting for their liveliness lease to lapse."""
+        clock = self.procs.get("clock")
+        if clock is None or clock.poll() is not None or clock.stdin is None:
+            return
+        try:
+            clock.stdin.write(f"exited {','.join(map(str, routers))}\n")
+            clock.stdin.flush()
+        except (BrokenPipeError, OSError):
+            pass
 
     def last_line(self, name: str) -> str:
         """The last line a process wrote to its log (its error, where it said one)."""
@@ -194,8 +211,9 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
                 run.start(f"policy_{i}", "dgn_routing.ros.policy_node", "--name", f"dgn_policy_{i}",
                           "--state", str(workdir / "policy_state" / f"policy_{i}"))
         for group in router_groups(routers, params.routers_per_process):
-            run.start(f"routers_{group[0]}-{group[-1]}", "dgn_routing.ros.router_node",
-                      "--routers", ",".join(map(str, group)))
+            name = f"routers_{group[0]}-{group[-1]}"
+            run.start(name, "dgn_routing.ros.router_node", "--routers", ",".join(map(str, group)))
+            run.routers[name] = group
         if routers_only:  # a worker host: until its routers end on the stop tick
             run.wait(lambda: any(p.poll() is None for p in run.procs.values()), on_started, duration, t0)
             return run
@@ -206,7 +224,7 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
             run.start("viz", "dgn_routing.ros.viz_node")
         if params.record:
             run.start("recorder", "dgn_routing.ros.recorder_node", "--out", str(params.record), again=("--append",))
-        clock = run.start("clock", "dgn_routing.ros.clock_node", echo=not quiet)
+        clock = run.start("clock", "dgn_routing.ros.clock_node", "--supervised", echo=not quiet, stdin=True)
         run.wait(lambda: clock.poll() is None, on_started, duration, t0)
         # the routers stop on the clock's stop tick; give them a moment, then stop the rest
         end = time.time() + 3.0

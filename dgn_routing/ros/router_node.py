@@ -36,7 +36,9 @@ from rclpy.node import Node
 
 from ..core.observation import Observer, ObsSpec
 from ..protocol.distributed import PHASES, LocalTable, RouterCore
+from ..protocol.payloads import ForwardPayload
 from .common import (
+    ALIVE,
     ANSWERS,
     RELIABLE,
     TOPIC_FAULTS,
@@ -45,7 +47,6 @@ from .common import (
     TOPIC_TICK,
     TOPIC_TRANSITIONS,
     BadMessageLog,
-    alive_qos,
     alive_topic,
     exchange_topic,
     init_ros,
@@ -54,7 +55,16 @@ from .common import (
     subscribe,
     take_waiting,
 )
-from .convert import BadMessage, exchange_msg, exchange_payload, packet_state, report_msg, request_msg, table_rows
+from .convert import (
+    BadMessage,
+    ForwardBroadcast,
+    exchange_msg,
+    exchange_payload,
+    packet_state,
+    report_msg,
+    request_msg,
+    table_rows,
+)
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
 __all__ = ["LocalExchange", "RouterNode", "main"]
@@ -143,13 +153,12 @@ class LocalExchange:
         return bool(self.starting) or (decided and bool(self.asking))
 
 
-def local_payload(phase: int, payload: dict) -> dict:
+def local_payload(phase: int, payload):
     """The sender's payload as the receiver decodes it from the message (see
     :func:`convert.exchange_payload`); forwarded packets are copies, as off the wire."""
     if phase != P_FORWARD:
         return payload
-    return {"packets": [(int(to), replace(p)) for p, to in zip(payload["packets"], payload["packet_to"])],
-            "ghosts": payload["ghosts"]}
+    return ForwardBroadcast([(to, replace(p)) for to, p in payload.packets], payload.ghosts)
 
 
 class RouterNode(Node):
@@ -187,7 +196,7 @@ class RouterNode(Node):
             self.placeholder = self.create_subscription(Tick, TOPIC_TICK, lambda raw: None, RELIABLE, raw=True)
         from std_msgs.msg import Empty
 
-        self.alive_pub = self.create_publisher(Empty, alive_topic(router), alive_qos(params.mode))  # liveliness only
+        self.alive_pub = self.create_publisher(Empty, alive_topic(router), ALIVE)  # liveliness only
         subscribe(self, FaultEvent, TOPIC_FAULTS, self._on_fault, RELIABLE, self.bad)
         self.joined = False
         self.asked: dict[int, tuple[list, float]] = {}  # leader: request id -> ([(router, own packets)], sent at)
@@ -536,7 +545,7 @@ class RouterNode(Node):
             return {n: got[n] for n in live}
         return None
 
-    def _publish(self, phase: int, payload: dict) -> None:
+    def _publish(self, phase: int, payload) -> None:
         if self.local_neighbours:
             local = local_payload(phase, payload)
             for n in self.local_neighbours:
@@ -583,13 +592,8 @@ class RouterNode(Node):
                 self._publish(P_GRANTS, self.core.grants_payload(t, got))
             elif self.waiting_for == P_GRANTS:
                 per_nbr, ended, info = self.core.forward_payload(t, got)
-                packets, to, ghosts = [], [], []
-                for n in per_nbr:
-                    for p in per_nbr[n]["packets"]:
-                        packets.append(p)
-                        to.append(n)
-                    ghosts.extend(per_nbr[n]["ghosts"])
-                self._publish(P_FORWARD, {"packets": packets, "packet_to": to, "ghosts": ghosts})
+                self._publish(P_FORWARD, ForwardBroadcast([(n, p) for n in per_nbr for p in per_nbr[n].packets],
+                                                          [g for n in per_nbr for g in per_nbr[n].ghosts]))
                 self.ended = sorted(self.lost + ended, key=lambda e: e.slot)
                 self.lost = []
                 if self.params.trainer:
@@ -598,9 +602,9 @@ class RouterNode(Node):
             elif self.waiting_for == P_FORWARD:
                 mine = {}
                 for n, payload in got.items():
-                    mine[n] = {"packets": [p for to, p in payload["packets"] if to == self.router],
-                               "ghosts": [g for g in payload["ghosts"] if g[1] in self.core.load
-                                          and self.core.far[g[1]] == n]}
+                    mine[n] = ForwardPayload([p for to, p in payload.packets if to == self.router],
+                                             [g for g in payload.ghosts if g.link in self.core.load
+                                              and self.core.far[g.link] == n])
                 try:
                     self.core.receive_forward(mine)
                 except ValueError as exc:
