@@ -9,6 +9,12 @@ REPO = Path(__file__).resolve().parents[1]
 ZOO = REPO.parent / "shared" / "topologies" / "topology-zoo"
 
 
+if os.environ.get("PYTEST_XDIST_WORKER"):  # two workers on two cores: one torch thread each, not two
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
 @pytest.fixture(scope="session")
 def zoo() -> Path:
     if not ZOO.is_dir():  # outside the repository: used if you have it

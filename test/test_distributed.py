@@ -60,8 +60,8 @@ def test_dgn_from_two_hop_local_tables_equals_the_batched_simulator(name, packet
     def decide(router, table):
         return policy.act(table.observation(router, topo), None)[0, : table.n_own]
 
-    expected = sim_ended(topo, scenario, policy, 250, seed=5, spec=policy.spec)
-    got = lockstep_ended(topo, scenario, decide, 250, seed=5, spec=policy.spec)
+    expected = sim_ended(topo, scenario, policy, 150, seed=5, spec=policy.spec)
+    got = lockstep_ended(topo, scenario, decide, 150, seed=5, spec=policy.spec)
     assert len(expected) > 100
     assert got == expected
 

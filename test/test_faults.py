@@ -24,6 +24,13 @@ def busiest_link(topo):
     return usage.most_common(1)[0][0]
 
 
+def policy_node_decide(policy):
+    """A router's decision as the policy node makes it: the NumPy inference on its local table."""
+    net = policy.numpy_net
+    return lambda r, t: net.q_rows(t.features, t.neighbours, t.neighbour_mask, t.action_mask,
+                                   np.arange(t.n_own)).argmax(-1)
+
+
 @pytest.mark.parametrize("policy", ["shortest-bl", "dgn:dgn20"])
 def test_link_cut_and_router_down_every_packet_accounted_and_routed_around(policy):
     topo = load_topology("dgn20")
@@ -66,7 +73,7 @@ def test_link_cut_and_router_down_every_packet_accounted_and_routed_around(polic
     else:
         pol = make_policy(policy, topo)
         spec = pol.spec
-        decide = lambda r, table: pol.act(table.observation(r, topo), None)[0, : table.n_own]  # noqa: E731
+        decide = policy_node_decide(pol)
     res = run_lockstep(topo, scenario.with_(neighbours=3), decide, 300, seed=4, spec=spec, faults=faults,
                        on_tick=on_tick)
     reasons = Counter(e.reason for e in res.ended)
@@ -114,7 +121,7 @@ def test_routers_die_the_network_keeps_delivering_unreachable_dropped_traffic_st
     else:
         pol = make_policy(policy, topo)
         spec = pol.spec
-        decide = lambda r, table: pol.act(table.observation(r, topo), None)[0, : table.n_own]  # noqa: E731
+        decide = policy_node_decide(pol)
     seen = {"hops": 0, "load_gap": 0.0}
 
     def on_tick(t, routers):
