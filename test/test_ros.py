@@ -151,13 +151,15 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_pr
     from dgn_routing.tools.analyze import analyze_recording
 
     params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW,
-                           policy="dgn:dgn20", packets=40, ticks=300, routers_per_process=per_process,
+                           policy="dgn:dgn20", packets=40, ticks=450, routers_per_process=per_process,
                            policy_colocated=colocated, record=str(tmp_path / "bag"), status_every=20)
     swap_result = []
 
     def swap_when_running(run):
         if not wait_for_tick(run, 100):
             return
+        # (a swap is a new process: python, rclpy, discovery; on a loaded machine that took over 6 s,
+        # 200 ticks here, so the run goes on for 350 ticks after the swap starts)
         swap_result.append(spawn_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60))
 
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=swap_when_running)
