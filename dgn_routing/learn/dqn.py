@@ -1,14 +1,11 @@
 """DQN training of the shared-weight routing models (DGN, DGN-R, DGN-M, DQN, CommNet).
 
-One readable loop, CleanRL style: a dataclass of hyperparameters, the batched simulator
-filling a compact replay of network-steps, a target network with soft updates, an
-epsilon schedule, periodic greedy evaluation on held-out seeds against
-shortest-path-with-bandwidth-limit, TensorBoard with fixed tags plus a CSV, and
-checkpoints (safetensors + sidecar) that a resumed run continues exactly.
-
-TensorBoard tags: ``eval/delay``, ``eval/throughput``, ``train/reward``,
-``train/td_loss``, ``train/epsilon``, ``perf/steps_per_s`` (x axis: environment steps,
-i.e. network-steps summed over the parallel networks).
+One readable loop, CleanRL style: a dataclass of hyperparameters (:mod:`.hparams`), the
+batched simulator filling a compact replay of network-steps, epsilon-greedy actions, one
+:class:`~dgn_routing.learn.learner.DQNLearner` update (target network, soft updates), and
+periodic greedy evaluation on held-out seeds against shortest-path-with-bandwidth-limit
+through :class:`~dgn_routing.learn.eval_log.EvalLog` (CSV, TensorBoard, ``latest``/``best``
+checkpoints, summary). ``out/state`` holds everything a resumed run needs to continue exactly.
 """
 
 from __future__ import annotations
