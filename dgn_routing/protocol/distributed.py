@@ -48,8 +48,19 @@ from ..core.features import Own, Slot, slot_columns
 from ..core.observation import Observation, Observer, ObsSpec, write_dynamic_features
 from ..core.sim import Scenario, draw_packets
 from ..core.topology import Topology
-from .payloads import (EventsPayload, ForwardPayload, GhostLoad, GrantAnswer, GrantsPayload, LinkEvent, LinkLoad,
-                       LinksPayload, ObsRow, PacketSummary, RowsPayload)
+from .payloads import (
+    EventsPayload,
+    ForwardPayload,
+    GhostLoad,
+    GrantAnswer,
+    GrantsPayload,
+    LinkEvent,
+    LinkLoad,
+    LinksPayload,
+    ObsRow,
+    PacketSummary,
+    RowsPayload,
+)
 
 __all__ = [
     "PacketState",
@@ -58,10 +69,8 @@ __all__ = [
     "LocalTable",
     "Ended",
     "run_lockstep",
-    "PHASES",
 ]
 
-PHASES = ("links", "obs", "relay", "events", "grants", "forward")
 
 
 @dataclass

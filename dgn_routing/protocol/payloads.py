@@ -5,11 +5,24 @@ built from it field by field (``ros/convert.py``)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import IntEnum
 
 import numpy as np
 
 __all__ = ["EventsPayload", "ForwardPayload", "GhostLoad", "GrantAnswer", "GrantsPayload", "LinkEvent", "LinkLoad",
-           "LinksPayload", "ObsRow", "PacketSummary", "RowsPayload"]
+           "LinksPayload", "ObsRow", "PacketSummary", "Phase", "RowsPayload"]
+
+
+class Phase(IntEnum):
+    """A tick's exchange phases, in order; the values are the messages' ``PHASE_*``
+    constants (``ros/convert.py`` checks that they agree)."""
+
+    LINKS = 1  # packets, and the links the sender arbitrates
+    OBS = 2  # its packets' observations and neighbourhoods
+    RELAY = 3  # what its neighbours sent in OBS (two hops of context)
+    EVENTS = 4  # releases and claims, to each link's arbiter
+    GRANTS = 5  # the arbiter's answers
+    FORWARD = 6  # packets handed over, ghosts for the arbiters
 
 
 @dataclass(frozen=True, slots=True)

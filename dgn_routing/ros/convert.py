@@ -37,6 +37,7 @@ from ..protocol.payloads import (
     LinksPayload,
     ObsRow,
     PacketSummary,
+    Phase,
     RowsPayload,
 )
 
@@ -44,6 +45,8 @@ __all__ = ["BadMessage", "SCHEMA_VERSION", "ForwardBroadcast", "exchange_msg", "
            "packet_state", "request_msg", "RequestRows", "request_rows", "table_rows", "report_msg", "check_version"]
 
 SCHEMA_VERSION = RouterExchange.SCHEMA_VERSION
+if any(getattr(RouterExchange, f"PHASE_{ph.name}") != ph for ph in Phase):  # one numbering: the protocol's
+    raise ImportError("dgn_routing_msgs' RouterExchange.PHASE_* constants differ from protocol.payloads.Phase")
 
 
 class BadMessage(ValueError):
@@ -83,20 +86,20 @@ def packet_state(m: Packet, n_routers: int, n_links: int, packets: int) -> Packe
 def exchange_msg(phase: int, tick: int, sender: int, payload) -> RouterExchange:
     """The message for one phase's payload, field by field."""
     msg = RouterExchange(schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, tick=tick, phase=phase, sender=sender)
-    if phase == RouterExchange.PHASE_LINKS:
+    if phase == Phase.LINKS:
         msg.packets = [Packet(slot=q.slot, target=q.target, size=float(q.size), remaining=q.remaining, link=q.link)
                        for q in payload.packets]
         msg.links = [LinkState(link=ls.link, load=float(ls.load), ghost_release=float(ls.ghost_release))
                      for ls in payload.links]
-    elif phase in (RouterExchange.PHASE_OBS, RouterExchange.PHASE_RELAY):
+    elif phase in (Phase.OBS, Phase.RELAY):
         msg.rows = [ObservationRow(slot=r.slot, features=np.asarray(r.features, np.float32),
                                    neighbours=np.asarray(r.neighbours, np.int32)) for r in payload.rows]
-    elif phase == RouterExchange.PHASE_EVENTS:
+    elif phase == Phase.EVENTS:
         msg.events = [LinkEvent(link=e.link, slot=e.slot, size=float(e.size), is_claim=bool(e.is_claim))
                       for e in payload.events]
-    elif phase == RouterExchange.PHASE_GRANTS:
+    elif phase == Phase.GRANTS:
         msg.grants = [Grant(link=g.link, slot=g.slot, ok=bool(g.ok)) for g in payload.grants]
-    elif phase == RouterExchange.PHASE_FORWARD:
+    elif phase == Phase.FORWARD:
         msg.packets = [packet_msg(p) for _, p in payload.packets]
         msg.packet_to = [int(to) for to, _ in payload.packets]
         msg.ghosts = [Ghost(slot=g.slot, link=g.link, release_tick=g.release_tick, size=float(g.size))
@@ -131,11 +134,11 @@ def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets:
             raise BadMessage(f"exchange from router {msg.sender}: non-finite or negative quantity {z}")
         return float(z)
 
-    if ph == RouterExchange.PHASE_LINKS:
+    if ph == Phase.LINKS:
         return LinksPayload([PacketSummary(slot_ok(p.slot), int(p.target), size_ok(p.size), int(p.remaining),
                                            int(p.link)) for p in msg.packets],
                             [LinkLoad(link_ok(s.link), size_ok(s.load), size_ok(s.ghost_release)) for s in msg.links])
-    if ph in (RouterExchange.PHASE_OBS, RouterExchange.PHASE_RELAY):
+    if ph in (Phase.OBS, Phase.RELAY):
         rows = []
         for r in msg.rows:
             f = np.asarray(r.features, np.float32)
@@ -147,12 +150,12 @@ def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets:
                 raise BadMessage(f"exchange from router {msg.sender}: bad neighbourhood for slot {r.slot}")
             rows.append(ObsRow(slot_ok(r.slot), f, nb))
         return RowsPayload(rows)
-    if ph == RouterExchange.PHASE_EVENTS:
+    if ph == Phase.EVENTS:
         return EventsPayload([payloads.LinkEvent(link_ok(e.link), slot_ok(e.slot), size_ok(e.size), bool(e.is_claim))
                               for e in msg.events])
-    if ph == RouterExchange.PHASE_GRANTS:
+    if ph == Phase.GRANTS:
         return GrantsPayload([GrantAnswer(link_ok(g.link), slot_ok(g.slot), bool(g.ok)) for g in msg.grants])
-    if ph == RouterExchange.PHASE_FORWARD:
+    if ph == Phase.FORWARD:
         if len(msg.packet_to) != len(msg.packets):
             raise BadMessage(f"exchange from router {msg.sender}: {len(msg.packets)} packets, "
                              f"{len(msg.packet_to)} receivers")

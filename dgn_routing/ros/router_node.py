@@ -35,8 +35,8 @@ from dgn_routing_msgs.msg import (
 from rclpy.node import Node
 
 from ..core.observation import Observer, ObsSpec
-from ..protocol.distributed import PHASES, LocalTable, RouterCore
-from ..protocol.payloads import ForwardPayload
+from ..protocol.distributed import LocalTable, RouterCore
+from ..protocol.payloads import ForwardPayload, Phase
 from .common import (
     ALIVE,
     ANSWERS,
@@ -69,8 +69,6 @@ from .params import NetworkParams, config_from_args, guarded, load_network_param
 
 __all__ = ["LocalExchange", "RouterNode", "main"]
 
-P_LINKS, P_OBS, P_RELAY, P_EVENTS, P_GRANTS, P_FORWARD = range(1, 7)
-assert len(PHASES) == 6
 
 
 def network_spec(params: NetworkParams, topology) -> ObsSpec:
@@ -156,7 +154,7 @@ class LocalExchange:
 def local_payload(phase: int, payload):
     """The sender's payload as the receiver decodes it from the message (see
     :func:`convert.exchange_payload`); forwarded packets are copies, as off the wire."""
-    if phase != P_FORWARD:
+    if phase != Phase.FORWARD:
         return payload
     return ForwardBroadcast([(to, replace(p)) for to, p in payload.packets], payload.ghosts)
 
@@ -569,7 +567,7 @@ class RouterNode(Node):
                 self.latency_ms, self.fallback = 0.0, False
                 self.lost = self.core.apply_faults(t, {int(x) for x in msg.down_links},
                                                    {int(x) for x in msg.down_routers})
-                self._publish(P_LINKS, self.core.links_payload(t))
+                self._publish(Phase.LINKS, self.core.links_payload(t))
                 continue
             if self.waiting_for == "decide":
                 return
@@ -577,29 +575,29 @@ class RouterNode(Node):
             if got is None:
                 return
             t = self.tick
-            if self.waiting_for == P_LINKS:
-                self._publish(P_OBS, self.core.obs_payload(t, got))
-            elif self.waiting_for == P_OBS:
-                self._publish(P_RELAY, self.core.relay_payload(t, got))
-            elif self.waiting_for == P_RELAY:
+            if self.waiting_for == Phase.LINKS:
+                self._publish(Phase.OBS, self.core.obs_payload(t, got))
+            elif self.waiting_for == Phase.OBS:
+                self._publish(Phase.RELAY, self.core.relay_payload(t, got))
+            elif self.waiting_for == Phase.RELAY:
                 self.table = self.core.local_table(got)
                 if self.use_policy and self.table.n_own > 0:
                     self.waiting_for = "decide"
                     self.local.ask(self.router, self.table)  # asked with the process's others
                     return
                 self._send_events(self.core.fallback_actions(self.table))
-            elif self.waiting_for == P_EVENTS:
-                self._publish(P_GRANTS, self.core.grants_payload(t, got))
-            elif self.waiting_for == P_GRANTS:
+            elif self.waiting_for == Phase.EVENTS:
+                self._publish(Phase.GRANTS, self.core.grants_payload(t, got))
+            elif self.waiting_for == Phase.GRANTS:
                 per_nbr, ended, info = self.core.forward_payload(t, got)
-                self._publish(P_FORWARD, ForwardBroadcast([(n, p) for n in per_nbr for p in per_nbr[n].packets],
+                self._publish(Phase.FORWARD, ForwardBroadcast([(n, p) for n in per_nbr for p in per_nbr[n].packets],
                                                           [g for n in per_nbr for g in per_nbr[n].ghosts]))
                 self.ended = sorted(self.lost + ended, key=lambda e: e.slot)
                 self.lost = []
                 if self.params.trainer:
                     self._publish_transition(t, info["rewards"], {e.slot for e in self.ended})
                 self.step_info = info
-            elif self.waiting_for == P_FORWARD:
+            elif self.waiting_for == Phase.FORWARD:
                 mine = {}
                 for n, payload in got.items():
                     mine[n] = ForwardPayload([p for to, p in payload.packets if to == self.router],
@@ -640,7 +638,7 @@ class RouterNode(Node):
 
     def _send_events(self, actions: np.ndarray) -> None:
         self.last_actions = dict(zip((int(x) for x in self.table.slots[: self.table.n_own]), (int(a) for a in actions)))
-        self._publish(P_EVENTS, self.core.events_payload(self.tick, self.table.slots[: self.table.n_own], actions))
+        self._publish(Phase.EVENTS, self.core.events_payload(self.tick, self.table.slots[: self.table.n_own], actions))
 
     def _count_fallback(self, problem: str) -> None:
         self.fallbacks += 1
