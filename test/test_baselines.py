@@ -104,3 +104,48 @@ def test_q_routing_update_follows_the_rule():
     sim_result = sim.step(policy.act(observe(sim), np.random.default_rng(0)))
     policy.after_step(sim, sim_result)
     assert policy.q[1, 2, 1] == pytest.approx(10.0 + 0.5 * (2.0 - 10.0))
+
+
+def test_adaptive_without_its_wait_term_routes_exactly_as_shortest_bl():
+    """Its cost without the wait is the shortest path's (hop length + the far end's distance),
+    read from the observation alone: the same run, packet for packet."""
+    topo = dgn20()
+    runs = [run_policy(topo, Scenario(packets=40), make_policy(name, topo), 400, 50, 4, 3).as_dict()
+            for name in ("shortest-bl", "adaptive:0")]
+    for key in ("delivered", "mean_delay", "throughput", "blocked_per_step"):
+        assert runs[0][key] == runs[1][key], key
+
+
+def test_adaptive_leaves_a_full_link_for_an_equally_short_free_one():
+    """Packets at routers of two or more links: make another link a quarter step longer than
+    the shortest path's and free, and the shortest one full with nothing leaving it.
+    ``adaptive`` leaves the full one (it costs its expected wait, at least half a step), for
+    that free one or one cheaper still; with no wait weight it keeps to the shortest path."""
+    from dgn_routing.core.features import Own, Slot, slot_column
+    from dgn_routing.core.observation import observe
+    from dgn_routing.core.sim import BatchedRoutingSim
+
+    topo = dgn20()
+    policy = make_policy("adaptive", topo)
+    spec = policy.spec
+    sim = BatchedRoutingSim(topo, Scenario(packets=40), batch=2, seed=1)
+    for _ in range(30):
+        sim.step(policy.act(observe(sim, spec), None))
+    obs = observe(sim, spec)
+    f = obs.features
+    shortest = make_policy("shortest-bl", topo).act(obs, None)
+    column = lambda i, field: slot_column(i, field)  # noqa: E731
+    rewired = []
+    for b, p in zip(*np.nonzero((f[..., Own.IN_TRANSIT] < 0.5) & (obs.degree >= 2) & (shortest > 0))):
+        k = int(shortest[b, p]) - 1
+        j = next(i for i in range(int(obs.degree[b, p])) if i != k and obs.action_mask[b, p, i + 1])
+        cost = {i: f[b, p, column(i, Slot.LENGTH)] * spec.length_scale
+                + f[b, p, column(i, Slot.FAR_DIST)] * spec.dist_scale for i in (j, k)}
+        f[b, p, column(j, Slot.FAR_DIST)] += (cost[k] - cost[j] + 0.25) / spec.dist_scale
+        f[b, p, column(j, Slot.LOAD)] = f[b, p, column(j, Slot.RELEASING)] = 0.0
+        f[b, p, column(k, Slot.LOAD)], f[b, p, column(k, Slot.RELEASING)] = 1.0, 0.0
+        rewired.append((b, p, j + 1, k + 1))
+    assert len(rewired) > 5
+    adaptive, no_wait = policy.act(obs, None), make_policy("adaptive:0", topo).act(obs, None)
+    assert all(adaptive[b, p] not in (0, k) for b, p, _, k in rewired)  # not the full link, and no waiting
+    assert [no_wait[b, p] for b, p, _, _ in rewired] == [k for _, _, _, k in rewired]
