@@ -776,9 +776,11 @@ def test_trainer_killed_respawned_resumes_from_its_last_checkpoint(tmp_path):
 
     out = tmp_path / "trainer"
     params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW,
-                           policy="dgn:dgn20", packets=30, ticks=420, routers_per_process=20, status_every=10,
+                           policy="dgn:dgn20", packets=30, ticks=600, routers_per_process=20, status_every=10,
                            trainer=True, trainer_episode_ticks=40, trainer_eval_steps=60, trainer_out=str(out),
                            respawn=True, record=str(tmp_path / "bag"))
+    # (600 ticks: in CI the restarted trainer, starting torch on a loaded machine, recorded again
+    # only from about tick 340 and its first generation came at tick 380 of 420, too late for use)
 
     def kill_after_first_generation(run):  # once the policy node runs generation 1's weights
         policy_log = tmp_path / "logs" / "policy_0.log"
