@@ -35,8 +35,8 @@ from .learner import DQNLearner
 from .policy import QNetPolicy
 from .replay import StepReplay
 
-__all__ = ["ALGOS", "PRESETS", "DQNConfig", "ParallelNetworks", "TopologyPool", "TrainResult", "networks_for",
-           "parse_mix", "select_actions", "train"]
+__all__ = ["ALGOS", "PRESETS", "DQNConfig", "ParallelNetworks", "TopologyPool", "TrainResult", "parse_mix",
+           "select_actions", "train"]
 
 
 class TopologyPool:
@@ -169,14 +169,6 @@ def _load_optimizer_tensors(opt: torch.optim.Optimizer, params: list[torch.nn.Pa
             opt.state[p] = st
 
 
-def networks_for(cfg: DQNConfig, scenario: Scenario, spec: ObsSpec) -> ParallelNetworks:
-    """The parallel networks ``cfg`` trains on: its topology, or its graph pool (``mix:LO-HI``)."""
-    mix = parse_mix(cfg.topology)
-    fixed = None if mix else load_topology(cfg.topology)
-    pool = TopologyPool(mix[0], mix[1], spec.max_degree, cfg.seed) if mix else None
-    return ParallelNetworks(cfg, scenario, spec, fixed, pool)
-
-
 def train(
     cfg: DQNConfig,
     out: str | Path,
@@ -210,7 +202,8 @@ def train(
     scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
 
     learner = DQNLearner(cfg, spec)
-    envs = networks_for(cfg, scenario, spec)
+    pool = TopologyPool(mix[0], mix[1], max_degree, cfg.seed) if mix else None
+    envs = ParallelNetworks(cfg, scenario, spec, fixed, pool)
     n_envs = cfg.envs
     replay = StepReplay(cfg.buffer_size, cfg.packets, spec.n_features, cfg.neighbours, spec.max_degree)
     rng = np.random.default_rng([cfg.seed, 3])

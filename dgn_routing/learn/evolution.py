@@ -52,7 +52,7 @@ from ..core.observation import Observation, ObsSpec
 from ..core.sim import Scenario
 from ..core.topology import Topology, load_topology
 from .checkpoint import save_checkpoint
-from .dqn import networks_for, parse_mix, select_actions
+from .dqn import ParallelNetworks, TopologyPool, parse_mix, select_actions
 from .eval_log import EvalLog
 from .hparams import DQNConfig
 from .learner import DQNLearner, copy_params, potential
@@ -126,6 +126,15 @@ def select(rewards, eta: float, rng: np.random.Generator, parts: int = 1) -> Gen
     return Generation(r.tolist(), rn.tolist(), best, p.tolist(), draws.tolist(), copies.tolist())
 
 
+def _member_networks(cfg: DQNConfig, scenario: Scenario, spec: ObsSpec) -> ParallelNetworks:
+    """A member's own parallel networks: its topology, or its graph pool (``mix:LO-HI``) of
+    graphs up to the spec's degree, with its traffic seed."""
+    mix = parse_mix(cfg.topology)
+    fixed = None if mix else load_topology(cfg.topology)
+    pool = TopologyPool(mix[0], mix[1], spec.max_degree, cfg.seed) if mix else None
+    return ParallelNetworks(cfg, scenario, spec, fixed, pool)
+
+
 class _DQNMember:
     """One DGN learner (:class:`DQNLearner`) with its own networks, random stream and
     replay (its own, or the population's shared one)."""
@@ -135,7 +144,7 @@ class _DQNMember:
         torch.manual_seed(cfg.seed)
         self.learner = DQNLearner(cfg, spec)
         self.model = self.learner.model
-        self.envs = networks_for(cfg, scenario, spec)
+        self.envs = _member_networks(cfg, scenario, spec)
         self.rng = np.random.default_rng([cfg.seed, 3])
         self.replay = replay
         self.prev_idx = None
@@ -227,7 +236,7 @@ class _A2CMember:
         torch.manual_seed(cfg.seed)
         self.model = AgentActorCritic(cfg.packets, spec.n_features, spec.n_actions, evo.a2c_hidden)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=evo.a2c_lr)
-        self.envs = networks_for(cfg, scenario, spec)
+        self.envs = _member_networks(cfg, scenario, spec)
         self.rng = np.random.default_rng([cfg.seed, 3])
         self.rollout: list[tuple] = []
         self.reward = 0.0
