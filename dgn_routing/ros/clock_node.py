@@ -209,7 +209,8 @@ class ClockNode(Node):
             self._check_suspects()
 
     def _check_suspects(self) -> None:
-        """Gone: the lease lapsed, is still lapsed after the mode's grace, and nothing came
+        """Every 0.1 s: routers whose process the launcher saw exit are gone at once; a lease
+        suspect is gone when the lease lapsed, is still lapsed after the mode's grace, and nothing came
         from it for ``SILENCE_S``. In lockstep every router falls silent while a tick waits for
         a dead one, so silence alone does not tell a starved process from a dead one, and the
         grace is longer there; free-running, a live router reports every tick."""
