@@ -98,6 +98,13 @@ def send_fault_requests(run, topo, changes, gap_s: float = 0.5) -> list[int]:
     return sent
 
 
+def assert_books_balance(t: dict) -> None:
+    """Every injected packet delivered, in flight or lost, each once (analyze's totals)."""
+    assert not t["ended_twice"], t["ended_twice"]  # a packet that ended twice names where
+    assert t["unaccounted"] == 0, t["unaccounted"]
+    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()), t
+
+
 def run_network(tmp_path, name, **kw):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
@@ -183,7 +190,7 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_pr
                 assert (r.policy_name, r.policy_version) == expected
     assert totals["fallback_decisions"] == 0  # every request was answered
     assert len(reports) == 20 * params.ticks
-    assert totals["injected"] == totals["delivered"] + totals["in_flight"] + sum(totals["lost"].values())
+    assert_books_balance(totals)
     assert [w["version"] for w in totals["weights_broadcasts"]] == [2]
 
 
@@ -248,7 +255,7 @@ def test_analyze_json_totals_account_for_every_packet(tmp_path):
     proc = spawn_cli("analyze", str(bag), "--json", "--out", str(tmp_path / "report"))
     assert proc.returncode == 0, proc.stderr
     t = json.loads(proc.stdout)
-    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
+    assert_books_balance(t)
     assert t["lost"].get("ttl", 0) > 0 and t["unaccounted"] == 0
     assert 0 < t["mean_delay"] < 15 and t["throughput"] > 0.5
     assert (tmp_path / "report.md").is_file() and (tmp_path / "report.png").stat().st_size > 1000
@@ -519,7 +526,7 @@ def test_free_running_routers_on_their_own_timers_route_and_account_for_every_pa
     # the injections keep up, so the network stays loaded (about 3 a tick at 40 packets; a
     # process that fell behind the clock's ticks once ran nearly empty at 0.1-0.2 a tick)
     assert t["throughput"] > 2.0, t["throughput"]
-    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
+    assert_books_balance(t)
     assert t["in_flight"] <= params.packets  # replacement traffic: never more than P in the network
     by = t["decisions_by_policy"]  # DGN decides; under load a late answer may fall back (and says so)
     assert set(by) <= {"dgn:dgn20 v1", "shortest-bl v0 (fallback)"}
@@ -640,7 +647,7 @@ def test_poisson_arrivals_bounded_by_the_slots_refusals_counted(tmp_path):
     from dgn_routing.tools.analyze import analyze_recording, read_recording
 
     t = analyze_recording(bag)["totals"]
-    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
+    assert_books_balance(t)
     assert t["refused_at_entry"] > 0  # 6 arrivals a tick on average cannot all fit 30 slots
     ticks = [m for m in read_recording(bag)["/dgn/tick"] if not m.stop]
     sources = [p.source for m in ticks for p in m.injected]
@@ -755,6 +762,9 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
     assert swapped < events["killed_at"]
     outage = [r.tick for r in deciding if r.fallback and r.tick >= events["killed_at"]]
     assert outage and all(r.policy_name == "shortest-bl" for r in deciding if r.fallback)
+    # one missed deadline a process takes the policy for silent: the other outage ticks fall back at once
+    waited = {r.tick for r in deciding if r.latency_ms >= params.policy_deadline_ms}
+    assert 1 <= len(waited) <= 4 and len(set(outage)) > len(waited) + 5, (sorted(waited), sorted(set(outage)))
     back = [r for r in deciding if r.tick > max(outage) and not r.fallback]
     assert back  # DGN decisions resumed ...
     # ... with the latest weights (restored from its state, v2), never the config's v1 again

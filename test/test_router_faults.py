@@ -9,7 +9,13 @@ import time
 import numpy as np
 import pytest
 from conftest import REPO
-from test_ros import PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
+from test_ros import (  # noqa: F401 - ros_env: autouse fixture
+    PACE_MS,
+    assert_books_balance,
+    recorded_ended,
+    ros_env,
+    wait_for_tick,
+)
 
 pytestmark = pytest.mark.ros  # starts ROS processes
 
@@ -41,7 +47,7 @@ def test_shipped_lockstep_config_loses_routers_0_to_4_and_keeps_delivering(tmp_p
     assert run.respawned == ({"routers_0-4": 1} if respawn else {})
     t = analyze_recording(tmp_path / "bag")["totals"]
     assert t["unaccounted"] == 0 and not t["record"]["partial"]
-    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
+    assert_books_balance(t)
     assert t["lost"].get("router_down", 0) > 0
     faults = t["timeline"]["faults"]
     down_at = min(e["tick"] for e in faults if e["kind"] == "router_down")
@@ -94,7 +100,7 @@ def test_lockstep_process_frozen_past_its_lease_is_taken_for_dead_rejoins_and_th
     run = launch(params, duration=200, workdir=tmp_path / "logs", quiet=False, on_started=freeze)
     assert run.procs["clock"].returncode == 0 and run.respawned == {}  # every tick ran; nothing restarted
     t = analyze_recording(tmp_path / "bag")["totals"]
-    assert t["unaccounted"] == 0 and t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values())
+    assert_books_balance(t)
     faults = read_recording(tmp_path / "bag")["/dgn/faults"]
     downs = {int(f.router): int(f.tick) for f in faults if f.kind == "router_down"}
     ups = {int(f.router): int(f.tick) for f in faults if f.kind == "router_up"}
@@ -115,16 +121,19 @@ def test_free_running_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path)
     from dgn_routing.tools.analyze import analyze_recording, read_recording
 
     params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
-    params = params.with_(respawn=False, status_every=50)
+    # the run ends at its last tick, counted over the live routers (the dead ones' last
+    # tick once held the status lines and the end back for good)
+    params = params.with_(respawn=False, status_every=50, ticks=440)
     main_part = range(6, 20)  # without 0-4, router 5 is alone: its ticks run ahead, so rates are the others'
 
     def kill(run):
         if wait_for_tick(run, 120):
             os.killpg(run.procs["routers_0-4"].pid, signal.SIGKILL)
 
-    launch(params, duration=42, workdir=tmp_path / "logs", quiet=False, on_started=kill)  # (CI ticks at 11 a second)
+    run = launch(params, duration=60, workdir=tmp_path / "logs", quiet=False, on_started=kill)
+    assert run.procs["clock"].returncode == 0 and wait_for_tick(run, 440)  # it reached its end
     t = analyze_recording(tmp_path / "bag")["totals"]
-    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
+    assert_books_balance(t)
     assert t["lost"].get("router_down", 0) > 0
     down_at = min(e["tick"] for e in t["timeline"]["faults"] if e["kind"] == "router_down")
     reports = [r for r in read_recording(tmp_path / "bag")["/dgn/reports"] if r.tick > 0]
@@ -156,7 +165,7 @@ def test_free_running_all_in_one_process_killed_and_respawned_comes_back_to_its_
     run = launch(params, duration=30, workdir=tmp_path / "logs", quiet=False, on_started=kill)
     assert run.respawned.get("routers_0-19", 0) >= 1
     t = analyze_recording(tmp_path / "bag")["totals"]
-    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
+    assert_books_balance(t)
     msgs = read_recording(tmp_path / "bag")
     ups = [f for f in msgs["/dgn/faults"] if f.kind == "router_up"]
     assert {int(f.router) for f in ups} == set(range(20))
@@ -254,7 +263,7 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
     launch(params, duration=90, workdir=tmp_path / "logs", quiet=False, on_started=faults)
     assert len(sent) == len(changes)
     t = analyze_recording(tmp_path / "bag")["totals"]
-    assert t["injected"] == t["delivered"] + t["in_flight"] + sum(t["lost"].values()) and t["unaccounted"] == 0
+    assert_books_balance(t)
     store, newest, switches, last_tick, delivered = typestore(), 0, [], {}, []
     for _, topic, msgtype, stamp, raw in read_messages(tmp_path / "bag", []):
         if topic == "/dgn/reports":

@@ -485,7 +485,10 @@ class ClockNode(Node):
             self.free_slots.update(ended)
         else:
             self.refill.extend((s, int(rep.tick)) for s in ended)  # sent by _on_reports
-        low = min(self.router_tick.values()) if len(self.router_tick) == self.n else 0
+        # the live routers' slowest tick: a dead router's last tick would stop the status lines
+        # and the run's end (``ticks``) until it came back, and without respawn for good
+        live = [t for r, t in self.router_tick.items() if r not in self.down_routers]
+        low = min(live) if len(self.router_tick) == self.n and live else 0
         if low >= self.next_status:
             self.next_status += self.params.status_every
             self._status(low)

@@ -32,6 +32,12 @@ from .params import NetworkParams
 __all__ = ["Launch", "launch"]
 
 MAX_RESPAWNS = 10  # a process that keeps dying (a bad checkpoint, say) is not restarted forever
+# Fast DDS's shared-memory transport is off between the processes started here (UDP on
+# loopback instead, unless FASTDDS_BUILTIN_TRANSPORTS says otherwise): a process restarted
+# after SIGKILL can take the dead one's port, and peers went on writing to the old one
+# (Fast DDS issues 5053, 5469; seen: a respawned policy node matched and never got a request).
+# UDP measured no slower here (benchmarks/results/ros_transports.json).
+TRANSPORTS = "UDPv4"
 
 
 @dataclass
@@ -55,7 +61,7 @@ class Launch:
         cmd = [sys.executable, "-m", module, "--config", str(self.config), *args]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE if echo else log, stderr=log if echo else subprocess.STDOUT,
                                 stdin=subprocess.PIPE if stdin else None, start_new_session=True,
-                                env=dict(os.environ), text=True)
+                                env={"FASTDDS_BUILTIN_TRANSPORTS": TRANSPORTS, **os.environ}, text=True)
         proc._log = log  # type: ignore[attr-defined]
         self.procs[name] = proc
         if echo:
@@ -227,7 +233,8 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
         clock = run.start("clock", "dgn_routing.ros.clock_node", "--supervised", echo=not quiet, stdin=True)
         run.wait(lambda: clock.poll() is None, on_started, duration, t0)
         # the routers stop on the clock's stop tick; give them a moment, then stop the rest
-        end = time.time() + 3.0
+        # (more for more processes: 20 tearing down DDS at once on 2 cores took over 8 s)
+        end = time.time() + 3.0 + 0.3 * len(run.routers)
         while time.time() < end and any(p.poll() is None for n, p in run.procs.items() if n.startswith("routers")):
             time.sleep(0.05)
     except KeyboardInterrupt:

@@ -8,8 +8,10 @@ computed as soon as every neighbour's message for the phase before it is in; the
 lockstep clock only starts ticks. Decisions: an :class:`InferenceRequest` with the
 two-hop local table to the policy node(s), one for all the process's routers that are
 ready; no answer within ``policy_deadline_ms``: shortest path with bandwidth limit,
-reported as a fallback. With ``policy_colocated`` the process runs its own policy node and
-calls it directly instead (no request message, no deadline).
+reported as a fallback, and the process's routers fall back at once from then on, until the
+policy answers a probe (a request about no packet, sent every 0.2 s meanwhile). With
+``policy_colocated`` the process runs its own policy node and calls it directly instead (no
+request message, no deadline).
 
     python -m dgn_routing.ros.router_node --config NET.yaml --routers 0,1,2
 """
@@ -201,6 +203,10 @@ class RouterNode(Node):
         if self.use_policy and self.is_leader and local.policy is None:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
             self.probe_id, self.probe_sent, self.probe_answered = router << 40, -1.0, False  # see policy_matched
+            # a request past its deadline: the policy is taken for silent, the routers decide by
+            # the fallback at once, and probes go out until one is answered (a dead policy node
+            # would otherwise cost every tick the deadline: DDS lists it until its lease ends)
+            self.silent_since: int | None = None
             # one request in flight per process (see LocalExchange.drain), so its topic never
             # holds two answers at once: the EventsExecutor here now and then leaves a message
             # that arrived right behind another unread until a third comes (measured, bursts on
@@ -274,15 +280,21 @@ class RouterNode(Node):
             return False
         if self.probe_answered:
             return True
-        now = time.perf_counter()
-        if now - self.probe_sent >= 0.2:
-            self.probe_sent = now
-            empty = LocalTable(np.zeros((0, self.spec.n_features), np.float32),
-                               np.zeros((0, self.spec.neighbours), np.int64),
-                               np.zeros((0, self.spec.neighbours), bool), np.zeros((0, self.spec.n_actions), bool),
-                               np.zeros(0, np.int64), 0, np.zeros(0, np.int64))
-            self.req_pub.publish(request_msg([(self.router, empty)], self.probe_id, self.router, 0))
+        self._probe()
         return False
+
+    def _probe(self) -> None:
+        """(The leader) ask the policy about no packet, at most every 0.2 s: an answer says
+        it takes this process's requests and its answers reach it."""
+        now = time.perf_counter()
+        if now - self.probe_sent < 0.2:
+            return
+        self.probe_sent = now
+        empty = LocalTable(np.zeros((0, self.spec.n_features), np.float32),
+                           np.zeros((0, self.spec.neighbours), np.int64),
+                           np.zeros((0, self.spec.neighbours), bool), np.zeros((0, self.spec.n_actions), bool),
+                           np.zeros(0, np.int64), 0, np.zeros(0, np.int64))
+        self.req_pub.publish(request_msg([(self.router, empty)], self.probe_id, self.router, self.tick))
 
     def _announce_ready(self) -> None:
         # tick 0 reports say "ready"; the clock starts when every router has sent one
@@ -464,6 +476,9 @@ class RouterNode(Node):
     def _send_request(self, batch: list) -> None:
         """One request for the process's routers that are ready to decide."""
         nodes = [self.local.nodes[r] for r, _ in batch]
+        t0 = time.perf_counter()
+        for node in nodes:
+            node.request_t0 = t0  # (a fallback decided here at once reports its real latency)
         if self.local.policy is not None:
             self._decide_colocated(batch, nodes)
             return
@@ -472,11 +487,15 @@ class RouterNode(Node):
             for node in nodes:
                 node._decided(None, "no policy node is running")
             return
+        if self.silent_since is not None:
+            self._probe()
+            for node in nodes:
+                node._decided(None, f"the policy has not answered since tick {self.silent_since}")
+            return
         self.request_id += 1
         rid = (self.router << 40) | self.request_id
-        t0 = time.perf_counter()
         for node in nodes:
-            node.pending_request, node.request_t0 = rid, t0
+            node.pending_request = rid
         self.asked[rid] = ([(r, table.n_own) for r, table in batch], t0)
         self.req_pub.publish(request_msg(batch, rid, self.router, nodes[0].tick))
 
@@ -484,9 +503,6 @@ class RouterNode(Node):
         """The process's own policy node decides, called directly: the same joined forward
         pass as over DDS, with no request message, no answer message, and no deadline."""
         policy = self.local.policy
-        t0 = time.perf_counter()
-        for node in nodes:
-            node.request_t0 = t0
         try:
             actions = policy.actions_for([table_rows(batch)])[0].astype(np.int64)
         except Exception as exc:  # noqa: BLE001 - as a failed answer: the routers fall back
@@ -509,6 +525,10 @@ class RouterNode(Node):
             return
         if msg.request_id == self.probe_id:
             self.probe_answered = True
+            if self.silent_since is not None:
+                self.get_logger().info(f"tick {self.tick}: the policy answers again (silent since tick "
+                                       f"{self.silent_since}); it decides from the next request")
+                self.silent_since = None
             return
         routers = self._answered(msg.request_id)
         if routers is None:
@@ -528,6 +548,12 @@ class RouterNode(Node):
     def _on_deadline(self) -> None:
         now = time.perf_counter()
         late = [rid for rid, (_, t0) in self.asked.items() if (now - t0) * 1000.0 >= self.params.policy_deadline_ms]
+        if late and self.silent_since is None:
+            self.silent_since = self.tick
+            self.get_logger().warning(f"tick {self.tick}: no policy answer within {self.params.policy_deadline_ms:.0f}"
+                                      " ms; the routers decide by the fallback until it answers a probe")
+        if self.silent_since is not None:
+            self._probe()
         for rid in late:
             for r, _ in self._answered(rid) or []:
                 node = self.local.nodes[r]

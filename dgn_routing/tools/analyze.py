@@ -143,6 +143,12 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
     gap_ticks = sum(g["ticks"][1] - g["ticks"][0] + 1 for g in record["gaps"] if g["ticks"])
     recorded_ticks = last_tick - first + 1 - gap_ticks if last_tick else 0
     unknown_ended = sum(1 for e in ended if int(e.pid) not in injected)
+    # a packet ends once: more than one recorded end is a fault of the run, named here
+    ends_of = defaultdict(list)
+    for r in reports:
+        for e in r.ended:
+            ends_of[int(e.pid)].append(f"{e.reason} at router {int(r.router)} tick {int(r.tick)}")
+    ended_twice = {pid: where for pid, where in sorted(ends_of.items()) if len(where) > 1}
     timeline = _timeline(ended, msgs.get("/dgn/faults", []), last_tick)
     link_load: dict[int, list[float]] = defaultdict(list)
     for r in reports:
@@ -157,6 +163,7 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
         "in_flight": len(open_pids) - ended_unrecorded,
         "ended_unrecorded": ended_unrecorded,  # ended in a gap of the record
         "unaccounted": unknown_ended,  # ended, injected while nothing was recorded
+        "ended_twice": ended_twice,  # pid -> its recorded ends, for every packet that ended more than once
         "record": record,
         "mean_delay": float(delays.mean()) if delays.size else float("nan"),
         "throughput": len(delivered) / recorded_ticks if recorded_ticks else 0.0,  # per recorded tick
@@ -246,6 +253,7 @@ def write_analysis(result: dict, out_stem: Path, title: str = "Recorded run") ->
                 "throughput", "blocked", "fallback_decisions", "decision_latency_ms"):
         v = t[key]
         lines.append(f"| {key} | {v:.3f} |" if isinstance(v, float) else f"| {key} | {v} |")
+    lines.append(f"| ended_twice | {len(t['ended_twice'])} |")
     rec = t["record"]
     if rec["partial"]:
         lines += ["", f"**Partial record** (ticks {rec['ticks'][0]}-{rec['ticks'][1]} recorded): "
