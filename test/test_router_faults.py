@@ -108,7 +108,8 @@ def test_lockstep_process_frozen_past_its_lease_is_taken_for_dead_rejoins_and_th
     assert "counts this router as down although it runs" in (tmp_path / "logs" / "routers_5-9.log").read_text()
     per_tick = _per_tick(tmp_path / "bag", ticks)
     back = max(ups.values())
-    assert back < ticks - 100 and per_tick[back:].sum() > 0
+    # (the clock's own count in its last status lines: a network that stalled, or a record short of reports)
+    assert back < ticks - 100 and per_tick[back:].sum() > 0, (back, per_tick[back - 20:back].tolist(), run.lines[-4:])
     assert all(per_tick[i:i + 100].sum() > 0 for i in range(min(downs.values()), ticks - 100))
     _, reports = recorded_ended(tmp_path / "bag")
     assert any(e.source in frozen for r in reports for e in r.ended  # their own packets delivered again
