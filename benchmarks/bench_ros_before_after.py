@@ -13,6 +13,7 @@ in turn, ``--pairs`` times, so both see the same machine drift; each tree runs w
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import statistics
@@ -24,7 +25,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def one_run(repo: Path, python: str, packets: int, seconds: int, group: int = 20) -> dict:
+def one_run(repo: Path, python: str, packets: int, seconds: int, group: str = "20") -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_ab_") as tmp:
         out = Path(tmp) / "ros.json"
         # the ROS wheels' start-up sets LD_LIBRARY_PATH to its own environment once per
@@ -51,7 +52,8 @@ def main() -> int:
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--packets", type=int, default=40)
     ap.add_argument("--seconds", type=int, default=10)
-    ap.add_argument("--group", type=int, default=20, help="routers per process")
+    ap.add_argument("--group", default="20", help="routers per process (bench_ros's groups: a trailing c co-locates "
+                                                  "a policy node in each router process)")
     ap.add_argument("--out", default="benchmarks/results/ros_before_after.json")
     args = ap.parse_args()
     old_repo = Path(args.old_repo).resolve()
@@ -74,12 +76,14 @@ def main() -> int:
                       "decision_p50_ms": median(side, "decision_latency_ms", "p50"),
                       "decision_p99_ms": median(side, "decision_latency_ms", "p99"),
                       "recorder_cores": median(side, "recorder_cores"),
-                      "recorder_cpu_ms_per_tick": median(side, "recorder_cpu_ms_per_tick")} for side in runs}
+                      "recorder_cpu_ms_per_tick": median(side, "recorder_cpu_ms_per_tick"),
+                      "swap_latency_ms": median(side, "swap_latency_ms")} for side in runs}
     result = {
         "command": f"python benchmarks/bench_ros_before_after.py --old-repo OLD --old-python PY --pairs {args.pairs} "
                    f"--packets {args.packets} --group {args.group}",
         "setup": f"bench_ros.py --seconds {args.seconds} --groups {args.group} --packets {args.packets} from each tree "
                  "in turn",
+        "date": datetime.datetime.now().strftime("%Y-%m-%d %H:%M"),
         "old": old_rev, "new": new_rev, "runs": runs, "median": summary,
         "ratio_packet_hops": round(summary["new"]["packet_hops_per_s"] / summary["old"]["packet_hops_per_s"], 2),
     }

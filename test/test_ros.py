@@ -300,6 +300,54 @@ def _policy_node(trust=None):
     return PolicyNode("test_policy_node", "dgn:dgn20", load_topology("dgn20"), 3, trust=trust)
 
 
+def test_one_keeper_re_broadcasts_weights_the_others_follow_and_a_late_node_gets_them(tmp_path):
+    """N policy nodes each re-broadcasting what they took made a swap O(N²) deliveries: only
+    the keeper does, so the weights still outlive the node that first sent them."""
+    import rclpy
+    from dgn_routing_msgs.msg import WeightsBroadcast
+
+    from dgn_routing.ros.common import LATCHED, TOPIC_WEIGHTS, make_executor
+    from dgn_routing.ros.policy_node import PolicyNode, weights_message
+
+    trust, trainer, _ = _keys(tmp_path)
+    if not rclpy.ok():
+        rclpy.init()
+    topo = load_topology("dgn20")
+    nodes = [PolicyNode(f"policy_{i}", "dgn:dgn20", topo, 3, serve_requests=False, trust=trust, keeper=i == 0)
+             for i in range(3)]
+    sender = rclpy.create_node("test_trainer")
+    seen = []
+    listener = rclpy.create_node("test_listener")
+    listener.create_subscription(WeightsBroadcast, TOPIC_WEIGHTS, lambda m: seen.append(int(m.version)), LATCHED)
+    pub = sender.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
+    ex = make_executor()
+    for n in [*nodes, sender, listener]:
+        ex.add_node(n)
+
+    def spin_until(done, seconds=20.0):
+        end = time.time() + seconds
+        while time.time() < end and not done():
+            ex.spin_once(timeout_sec=0.05)
+        return done()
+
+    try:
+        assert spin_until(lambda: pub.get_subscription_count() >= 4)
+        pub.publish(weights_message("general", 5, "dgn20", trainer))
+        assert spin_until(lambda: all(n.version == 5 for n in nodes))
+        spin_until(lambda: False, 1.5)  # whatever else would come
+        assert seen == [5, 5]  # the trainer's, and the keeper's: no other node sent it again
+        ex.remove_node(sender)
+        sender.destroy_node()  # its first publisher gone ...
+        late = PolicyNode("policy_late", "dgn:dgn20", topo, 3, serve_requests=False, trust=trust)
+        nodes.append(late)
+        ex.add_node(late)
+        assert spin_until(lambda: late.version == 5) and late.policy_name == "dgn:general"  # ... the keeper's copy
+    finally:
+        ex.shutdown()
+        for n in [*nodes, listener]:
+            n.destroy_node()
+
+
 def test_take_waiting_hands_unread_messages_to_the_callback_without_the_executor():
     # the fallback for a message the EventsExecutor leaves unread (router_node._unstick)
     import rclpy

@@ -215,7 +215,7 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
         if params.policy.startswith("dgn:") and not routers_only and not params.policy_colocated:
             for i in range(params.policy_nodes):  # its state folder: the latest weights survive a restart
                 run.start(f"policy_{i}", "dgn_routing.ros.policy_node", "--name", f"dgn_policy_{i}",
-                          "--state", str(workdir / "policy_state" / f"policy_{i}"))
+                          "--state", str(workdir / "policy_state" / f"policy_{i}"), *(("--keeper",) if i == 0 else ()))
         for group in router_groups(routers, params.routers_per_process):
             name = f"routers_{group[0]}-{group[-1]}"
             run.start(name, "dgn_routing.ros.router_node", "--routers", ",".join(map(str, group)))

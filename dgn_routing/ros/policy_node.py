@@ -13,9 +13,12 @@
   observation spec and model sizes equal to the running ones; shapes; finite values) and
   logged with its version; a rejected one keeps the policy in force and says why. A swap
   happens between two batches (one executor thread), so no request is dropped or
-  answered half by one policy and half by another. Every accepted swap is re-broadcast
-  (latched), so every policy node follows it, and the latest weights outlive the node
-  that first had them while any policy node (or the trainer) lives.
+  answered half by one policy and half by another. A swap by service call is broadcast
+  (latched) by the node that took it, so every policy node follows it. One node, the
+  keeper (``--keeper``: the launcher's ``policy_0``, or the co-located policy of the
+  process with router 0), also re-broadcasts every broadcast it accepts, and what it
+  restores after a restart, so the latest weights outlive the node that first had them;
+  the others do not (each re-broadcasting made a swap cost O(nodes²) deliveries).
 - Authority (:mod:`dgn_routing.protocol.authority`): a broadcast is taken only if it is signed by a
   key the network trusts for weights (the trainer) or swaps (the operator), for this
   network, and newer than the running version; a swap request only if the operator
@@ -99,11 +102,12 @@ def weights_authority(msg: WeightsBroadcast, trust: Trust, rights: tuple[str, ..
 
 class PolicyNode(Node):
     def __init__(self, name: str, policy: str, topology, neighbours: int, state: Path | None = None,
-                 serve_requests: bool = True, trust: Trust | None = None) -> None:
+                 serve_requests: bool = True, trust: Trust | None = None, keeper: bool = False) -> None:
         """``serve_requests=False``: a policy in the routers' own process (``policy_colocated``),
         asked by direct calls of :meth:`actions_for`: no request topic, no answer topics; its
         weights and swap service are those of any policy node. ``trust``: the keys whose
-        weights and swaps it takes (none: it takes none)."""
+        weights and swaps it takes (none: it takes none). ``keeper``: this node re-broadcasts
+        the weights it takes from others and restores (see the module's docstring)."""
         super().__init__(name, start_parameter_services=False)
         self.topology = topology
         # what the routers send: the topology's degree; a model built for a higher degree
@@ -140,6 +144,7 @@ class PolicyNode(Node):
         self.answered = 0
         self.batches = 0
         self.state = state
+        self.keeper = keeper
         if state is not None and (state / "swap.json").is_file():
             self._restore(state)
         self._warm_up()
@@ -163,6 +168,8 @@ class PolicyNode(Node):
         name, version = msg.name, int(msg.version)
         if self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, name, version, persist=None)[0]:
             self.get_logger().info(f"restored {name} v{version} from {state}")
+            if self.keeper:  # latched again: its first publisher may be gone
+                self.weights_pub.publish(msg)
 
     def _persist(self, msg: WeightsBroadcast) -> None:
         if self.state is None:
@@ -310,7 +317,9 @@ class PolicyNode(Node):
         if msg.version <= self.version:  # a replay, or one overtaken by a newer one
             self.get_logger().warning(f"ignored weights {msg.name} v{msg.version}: not newer than v{self.version}")
             return
-        if self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, int(msg.version), msg)[0]:
+        accepted = self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, int(msg.version),
+                                 msg)[0]
+        if accepted and self.keeper:
             self.weights_pub.publish(msg)  # latched here too: it outlives its first publisher
 
     def _on_swap(self, request, response):
@@ -339,6 +348,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", help="the network parameters file (or --ros-args --params-file FILE)")
     ap.add_argument("--name", default="dgn_policy")
     ap.add_argument("--state", help="folder that keeps the latest accepted weights across a restart")
+    ap.add_argument("--keeper", action="store_true",
+                    help="re-broadcast the weights taken from others and restored (one node of a network)")
     args, ros_args = ap.parse_known_args(argv)
     params = load_network_params(config_from_args(args.config, ros_args))
     topo = params.validate()
@@ -348,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     init_ros(ros_args)
     node = PolicyNode(args.name, params.policy, topo, params.neighbours, Path(args.state) if args.state else None,
-                      trust=params.trust())
+                      trust=params.trust(), keeper=args.keeper)
     spin([node], after_callback=node.flush)
     return 0
 

@@ -712,7 +712,7 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(1)  # the other core is for the other processes
         local.policy = PolicyNode(f"dgn_policy_r{local.leader}", params.policy, topo, params.neighbours,
-                                  serve_requests=False, trust=params.trust())
+                                  serve_requests=False, trust=params.trust(), keeper=0 in ids)
         extra = [local.policy]
     nodes = [RouterNode(r, params, topo, spec, observer, local) for r in ids]
     from rclpy.duration import Duration
