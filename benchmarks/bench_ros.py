@@ -141,24 +141,28 @@ def publish_weights(version: int, result: dict, checkpoint: str, go: threading.E
 
 def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", packets: int = 40,
             policy: str = "dgn:dgn20", swap_to: str | None = "dgn20", mode: str = "free-running",
-            colocated: bool = False, version: int = 70, markers: bool = False) -> dict:
+            colocated: bool = False, version: int = 70, markers: bool = False,
+            assignment: str = "partition") -> dict:
     """One network for ``seconds``, free-running (1 ms timers: as fast as the protocol
     allows) or lockstep (the clock's next tick as soon as every router reported);
     ``swap_to``: a checkpoint broadcast half way (None: no swap); ``colocated``: each router
     process runs its own policy node, called directly (``policy_colocated``); ``version``: the
     swap's, each run its own, so nothing of another run's swap can be counted; ``markers``:
-    the live view's node on (/dgn/markers at 10 Hz)."""
+    the live view's node on (/dgn/markers at 10 Hz); ``assignment``: how routers are grouped
+    into processes (``router_assignment``)."""
     from rosbags.rosbag2 import Reader
 
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
     from dgn_routing.tools.bag import typestore
 
-    tag = f"{Path(topology).stem}_{group}{'c' if colocated else ''}{'m' if markers else ''}_{mode}_v{version}"
+    tag = (f"{Path(topology).stem}_{group}{'c' if colocated else ''}{'m' if markers else ''}_{mode}_{assignment}"
+           f"_v{version}")
     bag = work / f"bag_{tag}"
     params = NetworkParams(topology=topology, policy=policy, packets=packets, mode=mode, tick_period_ms=1.0,
                            routers_per_process=group, record=str(bag), status_every=50,
-                           policy_deadline_ms=500.0, policy_colocated=colocated, markers_hz=10.0 if markers else 0.0)
+                           policy_deadline_ms=500.0, policy_colocated=colocated, markers_hz=10.0 if markers else 0.0,
+                           router_assignment=assignment)
     stats: dict[str, dict] = {}
     swap: dict = {}
     swap_go, swap_done = threading.Event(), threading.Event()

@@ -272,6 +272,10 @@ def test_bad_launch_input_fails_before_anything_starts(tmp_path):
     bad_policy.write_text("dgn_routing:\n  ros__parameters:\n    policy: dgn:no_such_model\n")
     proc = spawn_cli("launch", str(bad_policy))
     assert proc.returncode == 2 and "no_such_model" in proc.stderr
+    bad_groups = tmp_path / "bad_groups.yaml"
+    bad_groups.write_text("dgn_routing:\n  ros__parameters:\n    router_assignment: random\n")
+    proc = spawn_cli("launch", str(bad_groups))
+    assert proc.returncode == 2 and "router_assignment 'random': choose partition or consecutive" in proc.stderr
     ok = tmp_path / "ok.yaml"
     ok.write_text("dgn_routing:\n  ros__parameters:\n    policy: shortest-bl\n")
     proc = subprocess.run([sys.executable, "-m", "dgn_routing.ros.router_node", "--config", str(ok),

@@ -36,7 +36,8 @@ def test_shipped_lockstep_config_loses_routers_0_to_4_and_keeps_delivering(tmp_p
 
     params = load_network_params(REPO / "config" / "dgn20_lockstep.yaml", ticks=TICKS, record=str(tmp_path / "bag"))
     assert params.respawn and params.routers_per_process == 5  # shipped with respawn on
-    params = params.with_(lockstep_tick_ms=PACE_MS, status_every=10, respawn=respawn)
+    # (consecutive: the process of routers 0-4 is the one that dies)
+    params = params.with_(lockstep_tick_ms=PACE_MS, status_every=10, respawn=respawn, router_assignment="consecutive")
 
     def kill(run):
         if wait_for_tick(run, KILL_AT):
@@ -88,7 +89,8 @@ def test_lockstep_process_frozen_past_its_lease_is_taken_for_dead_rejoins_and_th
 
     ticks, freeze_at, frozen = 300, 80, set(range(5, 10))
     params = NetworkParams(lockstep_tick_ms=PACE_MS, policy="shortest-bl", packets=40, ticks=ticks, seed=2,
-                           routers_per_process=5, status_every=10, record=str(tmp_path / "bag"))
+                           routers_per_process=5, status_every=10, record=str(tmp_path / "bag"),
+                           router_assignment="consecutive")
 
     def freeze(run):
         if wait_for_tick(run, freeze_at):
@@ -124,7 +126,7 @@ def test_free_running_config_loses_routers_0_to_4_and_keeps_delivering(tmp_path)
     params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
     # the run ends at its last tick, counted over the live routers (the dead ones' last
     # tick once held the status lines and the end back for good)
-    params = params.with_(respawn=False, status_every=50, ticks=440)
+    params = params.with_(respawn=False, status_every=50, ticks=440, router_assignment="consecutive")
     main_part = range(6, 20)  # without 0-4, router 5 is alone: its ticks run ahead, so rates are the others'
 
     def kill(run):
@@ -208,7 +210,7 @@ def test_starved_machine_no_live_router_taken_for_dead_a_kill_still_told_within_
     from dgn_routing.tools.analyze import read_recording
 
     params = load_network_params(REPO / "config" / "dgn20_free.yaml", record=str(tmp_path / "bag"))
-    params = params.with_(respawn=False, status_every=100)
+    params = params.with_(respawn=False, status_every=100, router_assignment="consecutive")
     hogs = busy_cores(2)
     killed = {}
 
@@ -250,7 +252,8 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
     half, _ = nx.algorithms.community.kernighan_lin_bisection(topo.to_networkx(), seed=0)
     cut = [k for k, (x, y) in enumerate(topo.edges.tolist()) if (x in half) != (y in half)]
     params = NetworkParams(mode="free-running", policy="shortest-bl", packets=40, routers_per_process=5, seed=3,
-                           tick_period_ms=20.0, record=str(tmp_path / "bag"), status_every=50, markers_hz=0.0)
+                           tick_period_ms=20.0, record=str(tmp_path / "bag"), status_every=50, markers_hz=0.0,
+                           router_assignment="consecutive")
     changes = [("link_down", lk) for lk in cut] + [("link_up", lk) for lk in cut]
     sent = []
 

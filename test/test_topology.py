@@ -195,3 +195,38 @@ def test_every_topology_zoo_network_loads(zoo):
         assert t.n_routers >= 2
         assert (t.dist < 10**9).all(), f.name  # connected
         assert t.lengths.min() >= 1
+
+
+@pytest.mark.parametrize("name,size", [("dgn20", 5), ("dgn20", 10), ("dgn20", 3), ("Cogentco", 20), ("Colt", 8),
+                                       ("Janetbackbone", 6)])
+def test_router_groups_cut_fewer_links_than_consecutive_ids_each_router_once(zoo, name, size):
+    t = load_topology(name if name == "dgn20" else str(zoo / f"{name}.graphml"), largest_component=True)
+
+    def cut(groups):
+        where = {r: i for i, g in enumerate(groups) for r in g}
+        return sum(where[int(a)] != where[int(b)] for a, b in t.edges)
+
+    part = t.router_groups(range(t.n_routers), size)
+    assert sorted(r for g in part for r in g) == list(range(t.n_routers))
+    assert sorted(len(g) for g in part)[1:] == [size] * (len(part) - 1) and all(g == sorted(g) for g in part)
+    assert part == t.router_groups(range(t.n_routers), size)  # the same groups every time
+    consecutive = t.router_groups(range(t.n_routers), size, "consecutive")
+    assert consecutive[0] == list(range(size))
+    assert cut(part) < cut(consecutive), (cut(part), cut(consecutive))
+
+
+def test_router_groups_of_one_hosts_routers_and_bad_assignment():
+    t = load_topology("dgn20")
+    mine = [3, 4, 5, 11, 12, 17, 18, 19]  # one host's share, not connected among themselves
+    groups = t.router_groups(mine, 3)
+    assert sorted(r for g in groups for r in g) == mine and sorted(map(len, groups)) == [2, 3, 3]
+    with pytest.raises(ValueError, match="router assignment 'random'"):
+        t.router_groups(range(20), 5, "random")
+
+
+def test_router_process_names_say_their_routers():
+    from dgn_routing.ros.launch import process_name
+
+    assert process_name([0, 1, 2, 3, 4]) == "routers_0-4"
+    assert process_name([10, 2, 4, 11, 12, 13]) == "routers_2,4,10-13"
+    assert process_name([7]) == "routers_7"

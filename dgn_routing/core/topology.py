@@ -166,6 +166,38 @@ class Topology:
             graph.add_edge(int(a), int(b), length=int(length), link=link)
         return graph
 
+    def router_groups(self, routers, size: int, assignment: str = "partition") -> list[list[int]]:
+        """``routers`` (ids) in groups of ``size`` (the last may be smaller), each sorted.
+        ``consecutive``: in id order. ``partition``: groups that cut as few links between
+        them as recursive Kernighan-Lin bisection finds (each message over a cut link crosses
+        processes; inside a group it is a handover), the same groups for the same input."""
+        ids = sorted(int(r) for r in routers)
+        if assignment == "consecutive" or len(ids) <= size:
+            return [ids[i:i + size] for i in range(0, len(ids), size)]
+        if assignment != "partition":
+            raise ValueError(f"router assignment {assignment!r}: choose partition or consecutive")
+        graph = self.to_networkx()
+        groups: list[list[int]] = []
+
+        def split(part: list[int]) -> None:
+            n_groups = -(-len(part) // size)
+            if n_groups <= 1:
+                groups.append(sorted(part))
+                return
+            sub = graph.subgraph(part)
+            # a start of the wanted sizes (full groups on the left) in breadth-first order, so
+            # each side starts near one piece; the swaps keep the sizes
+            order = [r for comp in sorted(nx.connected_components(sub), key=min)
+                     for r in nx.bfs_tree(sub, min(comp)) if r in comp]
+            left = (n_groups // 2) * size
+            a, b = nx.algorithms.community.kernighan_lin_bisection(
+                sub, partition=(set(order[:left]), set(order[left:])), weight=None, seed=0)
+            split(sorted(a) if len(a) == left else sorted(b))
+            split(sorted(b) if len(a) == left else sorted(a))
+
+        split(ids)
+        return sorted(groups, key=min)
+
     def describe(self) -> str:
         return (
             f"{self.name}: {self.n_routers} routers, {self.n_links} links, degree "

@@ -36,7 +36,7 @@ MAX_RESPAWNS = 10  # a process that keeps dying (a bad checkpoint, say) is not r
 # loopback instead, unless FASTDDS_BUILTIN_TRANSPORTS says otherwise): a process restarted
 # after SIGKILL can take the dead one's port, and peers went on writing to the old one
 # (Fast DDS issues 5053, 5469; seen: a respawned policy node matched and never got a request).
-# UDP measured no slower here (benchmarks/results/ros_transports.json).
+# UDP measured no slower here (benchmarks/results/ros_transports.json, bench_ros_ab.py).
 TRANSPORTS = "UDPv4"
 
 
@@ -155,10 +155,15 @@ class Launch:
             proc._log.close()  # type: ignore[attr-defined]
 
 
-def router_groups(routers: int | list[int], per_process: int) -> list[list[int]]:
-    """Routers (a count, or this host's ids in order) in groups of ``per_process``."""
-    ids = list(range(routers)) if isinstance(routers, int) else list(routers)
-    return [ids[i:i + per_process] for i in range(0, len(ids), per_process)]
+def process_name(group: list[int]) -> str:
+    """A router process's name from its routers: ``routers_0-4``, ``routers_2,4,10-13``."""
+    runs: list[list[int]] = []
+    for r in sorted(group):
+        if runs and r == runs[-1][-1] + 1:
+            runs[-1].append(r)
+        else:
+            runs.append([r])
+    return "routers_" + ",".join(f"{x[0]}-{x[-1]}" if len(x) > 1 else f"{x[0]}" for x in runs)
 
 
 def parse_routers(spec: str, n_routers: int) -> list[int]:
@@ -216,8 +221,8 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
             for i in range(params.policy_nodes):  # its state folder: the latest weights survive a restart
                 run.start(f"policy_{i}", "dgn_routing.ros.policy_node", "--name", f"dgn_policy_{i}",
                           "--state", str(workdir / "policy_state" / f"policy_{i}"), *(("--keeper",) if i == 0 else ()))
-        for group in router_groups(routers, params.routers_per_process):
-            name = f"routers_{group[0]}-{group[-1]}"
+        for group in topo.router_groups(routers, params.routers_per_process, params.router_assignment):
+            name = process_name(group)
             run.start(name, "dgn_routing.ros.router_node", "--routers", ",".join(map(str, group)))
             run.routers[name] = group
         if routers_only:  # a worker host: until its routers end on the stop tick

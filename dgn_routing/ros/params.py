@@ -46,6 +46,9 @@ class NetworkParams:
     trainer_out: str = ""  # checkpoints (default: the launch's work folder)
     record: str = ""  # rosbag2 folder (MCAP) to write; empty: no recording
     routers_per_process: int = 1  # 1: one process per router; N: groups of N routers share a process's executor
+    # partition: the groups cut as few links as they can (Kernighan-Lin), so fewer messages
+    # cross processes; consecutive: routers 0..N-1, N..2N-1, ...
+    router_assignment: str = "partition"
     respawn: bool = False  # the launcher restarts a router, policy, trainer or recorder process that dies
     status_every: int = 50  # ticks between status lines
     markers_hz: float = 10.0  # /dgn/markers (RViz, Foxglove) refreshes a second, from a node of its own; 0: none
@@ -96,6 +99,8 @@ class NetworkParams:
         for name in ("packets", "routers_per_process", "policy_nodes", "status_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.router_assignment not in ("partition", "consecutive"):
+            raise ConfigError(f"router_assignment {self.router_assignment!r}: choose partition or consecutive")
         if self.traffic not in ("replacement", "poisson"):
             raise ConfigError(f"traffic {self.traffic!r}: choose replacement or poisson")
         if self.arrival_rate < 0:
