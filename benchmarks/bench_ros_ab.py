@@ -38,8 +38,7 @@ def cut_links(group: int, assignment: str) -> int:
     from dgn_routing.core.topology import load_topology
 
     t = load_topology("dgn20")
-    where = {r: i for i, g in enumerate(t.router_groups(range(t.n_routers), group, assignment)) for r in g}
-    return sum(where[int(a)] != where[int(b)] for a, b in t.edges)
+    return t.links_between(t.router_groups(range(t.n_routers), group, assignment))
 
 
 def main() -> int:

@@ -135,6 +135,22 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
             wait_matched(weights_pub, TOPIC_WEIGHTS)
             wait_matched(fault_pub, TOPIC_FAULT_REQUEST)
             swap.wait_for_service(timeout_sec=20)
+            # the network's parameters: shown by the clock's standard services, and read-only
+            from rclpy.parameter import Parameter
+            from rclpy.parameter_client import AsyncParameterClient
+
+            with lock:
+                params_client = AsyncParameterClient(node, "/dgn_clock")
+            params_client.wait_for_services(timeout_sec=20)
+
+            def result(future):
+                while not future.done():
+                    time.sleep(0.02)
+                return future.result()
+
+            got = result(params_client.get_parameters(["ticks", "policy", "trust_faults"])).values
+            events["params"] = [got[0].integer_value, got[1].string_value, list(got[2].string_array_value)]
+            events["set_params"] = result(params_client.set_parameters([Parameter("ticks", value=5)])).results[0]
             # well-formed weights of the right shapes: unsigned, and signed by an unknown key, at the top version
             weights_pub.publish(weights_message("general", 4294967295, "dgn20"))
             time.sleep(0.3)
@@ -183,6 +199,8 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
     assert "error" not in events, events.get("error")
     assert events.get("done"), events  # every step ran while the network did
     assert events["unsigned_swap"].ok is False and "not signed" in events["unsigned_swap"].message
+    assert events["params"] == [500, "dgn:dgn20", list(run.params.trust_faults)]
+    assert not events["set_params"].successful and "read-only" in events["set_params"].reason
     assert "swapped to dgn:general" in events["swap"].stdout, events["swap"]
     msgs = read_recording(tmp_path / "bag")
     faults = msgs["/dgn/faults"]

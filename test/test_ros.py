@@ -200,8 +200,11 @@ def test_policy_node_paused_routers_fall_back_then_resume_dgn(tmp_path):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
 
+    # (the routers fall back at once while the policy is silent, so ticks go on at the pace;
+    # a paused reader hears again only at its writers' next heartbeat, up to 3 s after it
+    # runs again, so the run goes on for 12 s of ticks after the pause)
     params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW,
-                           policy="dgn:dgn20", packets=20, ticks=160, routers_per_process=20, status_every=10,
+                           policy="dgn:dgn20", packets=20, ticks=450, routers_per_process=20, status_every=10,
                            policy_deadline_ms=300, record=str(tmp_path / "bag"))
 
     def pause_policy(run):
@@ -215,14 +218,18 @@ def test_policy_node_paused_routers_fall_back_then_resume_dgn(tmp_path):
     run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=pause_policy)
     assert_clean(run)
     _, reports = recorded_ended(tmp_path / "bag")
-    assert len(reports) == 20 * 160  # nothing got stuck
+    assert len(reports) == 20 * params.ticks  # nothing got stuck
     deciding = sorted((r for r in reports if r.decisions), key=lambda r: r.tick)
     # (a first decision can miss the deadline on a loaded machine; the pause starts after tick 30)
     fallback_ticks = [r.tick for r in deciding if r.fallback and r.tick >= 30]
     assert fallback_ticks and all(r.policy_name == "shortest-bl" for r in deciding if r.fallback)
     dgn_ticks = [r.tick for r in deciding if not r.fallback]
     assert min(dgn_ticks) < min(fallback_ticks) and max(dgn_ticks) > max(fallback_ticks)  # DGN resumed
-    assert "shortest-path-with-bandwidth-limit decides" in (tmp_path / "logs" / "routers_0-19.log").read_text()
+    log = (tmp_path / "logs" / "routers_0-19.log").read_text()
+    assert "shortest-path-with-bandwidth-limit decides" in log and "the policy answers again" in log
+    # taken for silent at the first miss: the other fallback ticks did not wait out the deadline
+    waited = {r.tick for r in deciding if r.latency_ms >= params.policy_deadline_ms}
+    assert 1 <= len(waited) <= 2 and len(set(fallback_ticks)) > len(waited) + 5, (sorted(waited), fallback_ticks)
 
 
 def test_recording_reads_back_with_another_reader_mcap_ros2(tmp_path):
@@ -309,6 +316,7 @@ def test_one_keeper_re_broadcasts_weights_the_others_follow_and_a_late_node_gets
     the keeper does, so the weights still outlive the node that first sent them."""
     import rclpy
     from dgn_routing_msgs.msg import WeightsBroadcast
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     from dgn_routing.ros.common import LATCHED, TOPIC_WEIGHTS, make_executor
     from dgn_routing.ros.policy_node import PolicyNode, weights_message
@@ -322,7 +330,9 @@ def test_one_keeper_re_broadcasts_weights_the_others_follow_and_a_late_node_gets
     sender = rclpy.create_node("test_trainer")
     seen = []
     listener = rclpy.create_node("test_listener")
-    listener.create_subscription(WeightsBroadcast, TOPIC_WEIGHTS, lambda m: seen.append(int(m.version)), LATCHED)
+    deep = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)  # (LATCHED keeps one: two close ones count once)
+    listener.create_subscription(WeightsBroadcast, TOPIC_WEIGHTS, lambda m: seen.append(int(m.version)), deep)
     pub = sender.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
     ex = make_executor()
     for n in [*nodes, sender, listener]:
@@ -350,6 +360,7 @@ def test_one_keeper_re_broadcasts_weights_the_others_follow_and_a_late_node_gets
         ex.shutdown()
         for n in [*nodes, listener]:
             n.destroy_node()
+        rclpy.try_shutdown()  # no writer of this test may outlive it: later networks share the domain
 
 
 def test_take_waiting_hands_unread_messages_to_the_callback_without_the_executor():
@@ -661,9 +672,9 @@ def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
     from dgn_routing.ros.params import NetworkParams
 
     ticks = 240  # the fuzzing is done within a few seconds of tick 20
-    params = NetworkParams(lockstep_tick_ms=PACE_MS,
+    params = NetworkParams(lockstep_tick_ms=PACE_MS,  # (consecutive: router 3's neighbours in other processes)
                            policy="dgn:dgn20", packets=30, ticks=ticks, routers_per_process=5, seed=3,
-                           record=str(tmp_path / "bag"), status_every=10)
+                           record=str(tmp_path / "bag"), status_every=10, router_assignment="consecutive")
     sent: list = []
     errors: list = []
 
@@ -782,7 +793,7 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
     assert {"delivered", "link_down", "unreachable"} <= reasons
 
 
-def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_weights(tmp_path):
+def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_weights(tmp_path, capsys):
     import signal
 
     from dgn_routing.ros.launch import launch
@@ -804,6 +815,11 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
         os.killpg(run.procs["policy_0"].pid, signal.SIGKILL)
 
     run = launch(params, duration=280, workdir=tmp_path / "logs", quiet=False, on_started=swap_then_kill)
+    topo = load_topology("dgn20")
+    groups = topo.router_groups(range(20), 10)  # (the default assignment: partition)
+    assert sorted(run.routers.values()) == sorted(groups) and groups != [list(range(10)), list(range(10, 20))]
+    assert (f"2 router process(es) (partition): {' '.join(run.routers)}; {topo.links_between(groups)} of 30 links "
+            "cross processes") in capsys.readouterr().out
     assert run.procs["clock"].returncode == 0  # nothing got stuck: all its ticks ran
     assert "swapped to dgn:general v2" in events["swap"].stdout, events
     assert run.respawned == {"policy_0": 1}

@@ -202,7 +202,7 @@ def test_every_topology_zoo_network_loads(zoo):
 def test_router_groups_cut_fewer_links_than_consecutive_ids_each_router_once(zoo, name, size):
     t = load_topology(name if name == "dgn20" else str(zoo / f"{name}.graphml"), largest_component=True)
 
-    def cut(groups):
+    def cut(groups):  # (what links_between counts, here by hand)
         where = {r: i for i, g in enumerate(groups) for r in g}
         return sum(where[int(a)] != where[int(b)] for a, b in t.edges)
 
@@ -213,6 +213,7 @@ def test_router_groups_cut_fewer_links_than_consecutive_ids_each_router_once(zoo
     consecutive = t.router_groups(range(t.n_routers), size, "consecutive")
     assert consecutive[0] == list(range(size))
     assert cut(part) < cut(consecutive), (cut(part), cut(consecutive))
+    assert t.links_between(part) == cut(part) and t.links_between(consecutive) == cut(consecutive)
 
 
 def test_router_groups_of_one_hosts_routers_and_bad_assignment():
@@ -220,6 +221,11 @@ def test_router_groups_of_one_hosts_routers_and_bad_assignment():
     mine = [3, 4, 5, 11, 12, 17, 18, 19]  # one host's share, not connected among themselves
     groups = t.router_groups(mine, 3)
     assert sorted(r for g in groups for r in g) == mine and sorted(map(len, groups)) == [2, 3, 3]
+    # a link to another host's router crosses processes too; one among neither host's does not
+    mine_set = set(mine)
+    expected = sum(1 for a, b in t.edges.tolist() if (a in mine_set or b in mine_set)
+                   and not any(a in g and b in g for g in groups))
+    assert t.links_between(groups) == expected > 0
     with pytest.raises(ValueError, match="router assignment 'random'"):
         t.router_groups(range(20), 5, "random")
 

@@ -198,6 +198,12 @@ class Topology:
         split(ids)
         return sorted(groups, key=min)
 
+    def links_between(self, groups) -> int:
+        """How many links join two groups, or a group to a router in none (on another host)."""
+        where = {int(r): i for i, g in enumerate(groups) for r in g}
+        return sum(int(a) in where or int(b) in where for a, b in self.edges
+                   if where.get(int(a), -1) != where.get(int(b), -2))
+
     def describe(self) -> str:
         return (
             f"{self.name}: {self.n_routers} routers, {self.n_links} links, degree "

@@ -37,6 +37,7 @@ from .common import (
     TOPIC_TICK,
     BadMessageLog,
     alive_topic,
+    declare_read_only,
     init_ros,
     spin,
     subscribe,
@@ -49,7 +50,8 @@ __all__ = ["ClockNode", "main"]
 
 class ClockNode(Node):
     def __init__(self, params: NetworkParams, topology, exits: queue.SimpleQueue | None = None) -> None:
-        super().__init__("dgn_clock", start_parameter_services=False)
+        super().__init__("dgn_clock")  # its parameter services show the network's (read-only) parameters
+        declare_read_only(self, params)
         self.exits = exits  # router ids whose process its launcher saw exit (main: --supervised)
         self.params, self.topology = params, topology
         self.n = topology.n_routers

@@ -29,6 +29,21 @@ SERVICE_SWAP = "/dgn/swap_policy"
 TOPIC_MARKERS = "/dgn/markers"  # visualization_msgs/MarkerArray for RViz and Foxglove (viz_node)
 
 
+def declare_read_only(node, params) -> None:
+    """Declare every network parameter on ``node``, read-only, so the standard parameter
+    services show them (``ros2 param dump /dgn_clock``) and a set request is refused: the
+    file stays the one place they are set. A list that is empty is declared as ``[""]``
+    (a parameter's type is taken from its value, and an empty list has none)."""
+    from dataclasses import asdict
+
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    for name, value in asdict(params).items():
+        if isinstance(value, (list, tuple)):
+            value = [str(v) for v in value] or [""]
+        node.declare_parameter(name, value, ParameterDescriptor(read_only=True))
+
+
 def exchange_topic(router: int) -> str:
     return f"/dgn/router_{router}/exchange"
 
