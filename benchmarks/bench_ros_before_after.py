@@ -68,8 +68,13 @@ def main() -> int:
         print(f"pair {i + 1}: old {runs['old'][-1]['ticks_per_s']} ticks/s, new {runs['new'][-1]['ticks_per_s']}",
               file=sys.stderr)
 
-    def median(side: str, key: str, sub: str | None = None) -> float:
-        return round(statistics.median(r[key][sub] if sub else r[key] for r in runs[side]), 2)
+    def median(side: str, key: str, sub: str | None = None) -> float | None:
+        """Over the runs that measured it (a run too short for its swap has none); None if none did."""
+        values = [v for v in (r[key][sub] if sub else r[key] for r in runs[side]) if v is not None]
+        if not values:
+            print(f"no {side} run measured {key}: give it more --seconds", file=sys.stderr)
+            return None
+        return round(statistics.median(values), 2)
 
     summary = {side: {"ticks_per_s": median(side, "ticks_per_s"),
                       "packet_hops_per_s": median(side, "packet_hops_per_s"),
