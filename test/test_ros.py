@@ -265,6 +265,11 @@ def test_analyze_json_totals_account_for_every_packet(tmp_path):
     assert_books_balance(t)
     assert t["lost"].get("ttl", 0) > 0 and t["unaccounted"] == 0
     assert 0 < t["mean_delay"] < 15 and t["throughput"] > 0.5
+    # lockstep: a replacement enters the tick after its packet ends, so after a tick the network
+    # holds every slot but the ones that ended in it; Little's law (lambda * W) says about as many
+    lit = t["little"]
+    assert lit["ticks"] == 60 and abs(lit["in_network_mean"] - (30 - lit["ended_per_tick"])) < 1e-6, lit
+    assert abs(lit["lambda_times_w"] - lit["in_network_mean"]) < 0.1 * lit["in_network_mean"], lit
     assert (tmp_path / "report.md").is_file() and (tmp_path / "report.png").stat().st_size > 1000
 
 
@@ -591,6 +596,10 @@ def test_free_running_routers_on_their_own_timers_route_and_account_for_every_pa
     assert t["throughput"] > 2.0, t["throughput"]
     assert_books_balance(t)
     assert t["in_flight"] <= params.packets  # replacement traffic: never more than P in the network
+    # a replacement enters at its source router's next tick after the clock hears of the end,
+    # so fewer packets are in the network than lockstep's P less the ends of a tick
+    lit = t["little"]
+    assert lit["ticks"] > 20 and 0.5 * params.packets < lit["in_network_mean"] < params.packets - lit["ended_per_tick"]
     by = t["decisions_by_policy"]  # DGN decides; under load a late answer may fall back (and says so)
     assert set(by) <= {"dgn:dgn20 v1", "shortest-bl v0 (fallback)"}
     assert by["dgn:dgn20 v1"] >= 0.9 * sum(by.values())

@@ -149,6 +149,7 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
         for e in r.ended:
             ends_of[int(e.pid)].append(f"{e.reason} at router {int(r.router)} tick {int(r.tick)}")
     ended_twice = {pid: where for pid, where in sorted(ends_of.items()) if len(where) > 1}
+    little = _little(reports, ended, len(routers))
     timeline = _timeline(ended, msgs.get("/dgn/faults", []), last_tick)
     link_load: dict[int, list[float]] = defaultdict(list)
     for r in reports:
@@ -164,6 +165,7 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
         "ended_unrecorded": ended_unrecorded,  # ended in a gap of the record
         "unaccounted": unknown_ended,  # ended, injected while nothing was recorded
         "ended_twice": ended_twice,  # pid -> its recorded ends, for every packet that ended more than once
+        "little": little,  # packets really in the network, and Little's law's lambda * W
         "record": record,
         "mean_delay": float(delays.mean()) if delays.size else float("nan"),
         "throughput": len(delivered) / recorded_ticks if recorded_ticks else 0.0,  # per recorded tick
@@ -184,6 +186,29 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
     }
     return {"totals": totals, "delivered": delivered, "per_tick": per_tick, "delays": delays,
             "markers": msgs.get("/dgn/markers", [])}
+
+
+def _little(reports, ended, n_routers: int) -> dict:
+    """How many packets are in the network, two ways: ``in_network_mean``, the packets the
+    routers hold after each tick (at them or heading to them), summed over the routers and
+    averaged over the ticks every router reported; and Little's law, ``ended_per_tick``
+    (lambda) times ``mean_sojourn_ticks`` (W, injection to end). In lockstep a replacement
+    enters the tick after its packet ends, so the mean is ``packets`` less the ends a tick; a
+    free-running replacement enters at its source router's next tick after the clock hears of
+    the end, later still."""
+    held: dict[int, int] = defaultdict(int)
+    seen: dict[int, int] = defaultdict(int)
+    for r in reports:
+        held[int(r.tick)] += len(r.holding)
+        seen[int(r.tick)] += 1
+    full = [t for t in held if seen[t] == n_routers]
+    ticks = (max(full) - min(full) + 1) if full else 0
+    in_window = [e for e in ended if full and min(full) <= e.tick <= max(full)]
+    rate = len(in_window) / ticks if ticks else 0.0
+    sojourn = float(np.mean([e.tick - e.injected_at for e in in_window])) if in_window else 0.0
+    return {"in_network_mean": float(np.mean([held[t] for t in full])) if full else 0.0,
+            "ended_per_tick": rate, "mean_sojourn_ticks": sojourn, "lambda_times_w": rate * sojourn,
+            "ticks": len(full)}
 
 
 def _timeline(ended: list, faults: list, last_tick: int) -> dict:
@@ -254,6 +279,9 @@ def write_analysis(result: dict, out_stem: Path, title: str = "Recorded run") ->
         v = t[key]
         lines.append(f"| {key} | {v:.3f} |" if isinstance(v, float) else f"| {key} | {v} |")
     lines.append(f"| ended_twice | {len(t['ended_twice'])} |")
+    lit = t["little"]
+    lines.append(f"| packets in the network (held after a tick / Little's lambda*W) | {lit['in_network_mean']:.2f} / "
+                 f"{lit['lambda_times_w']:.2f} |")
     rec = t["record"]
     if rec["partial"]:
         lines += ["", f"**Partial record** (ticks {rec['ticks'][0]}-{rec['ticks'][1]} recorded): "
