@@ -32,13 +32,6 @@ from .params import NetworkParams
 __all__ = ["Launch", "launch"]
 
 MAX_RESPAWNS = 10  # a process that keeps dying (a bad checkpoint, say) is not restarted forever
-# A process restarted after SIGKILL talks UDP on loopback only (unless FASTDDS_BUILTIN_TRANSPORTS
-# says otherwise): with Fast DDS's shared memory it can take the dead one's port while peers go
-# on writing to the old one (Fast DDS issues 5053, 5469; seen once: a respawned policy node
-# matched and never got a request). Not every process: a reader paused on UDP (SIGSTOP) lost
-# datagrams and got them again only at the writer's next heartbeat, seconds later, where shared
-# memory kept them (the paused-policy test). bench_ros_ab.py --setting transports measures both.
-RESPAWN_TRANSPORTS = "UDPv4"
 
 
 @dataclass
@@ -54,16 +47,15 @@ class Launch:
     routers: dict[str, list[int]] = field(default_factory=dict)  # a router process's name -> its router ids
 
     def start(self, name: str, module: str, *args: str, echo: bool = False,
-              again: tuple[str, ...] = (), stdin: bool = False, env: dict | None = None) -> subprocess.Popen:
+              again: tuple[str, ...] = (), stdin: bool = False) -> subprocess.Popen:
         """``again``: arguments added when the process is restarted (the recorder's ``--append``);
-        ``stdin``: a pipe the launcher writes to (the clock's exit notices); ``env``: defaults
-        for its environment (ours wins)."""
+        ``stdin``: a pipe the launcher writes to (the clock's exit notices)."""
         self.commands[name] = (module, args, echo, again)
         log = open(self.workdir / f"{name}.log", "a")  # noqa: SIM115 - closed with the process
         cmd = [sys.executable, "-m", module, "--config", str(self.config), *args]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE if echo else log, stderr=log if echo else subprocess.STDOUT,
                                 stdin=subprocess.PIPE if stdin else None, start_new_session=True,
-                                env={**(env or {}), **os.environ}, text=True)
+                                env=dict(os.environ), text=True)
         proc._log = log  # type: ignore[attr-defined]
         self.procs[name] = proc
         if echo:
@@ -75,8 +67,7 @@ class Launch:
         self.procs[name]._log.close()  # type: ignore[attr-defined]
         self.respawned[name] = self.respawned.get(name, 0) + 1
         module, args, echo, again = self.commands[name]
-        proc = self.start(name, module, *args, *again, echo=echo,
-                          env={"FASTDDS_BUILTIN_TRANSPORTS": RESPAWN_TRANSPORTS})
+        proc = self.start(name, module, *args, *again, echo=echo)
         self.commands[name] = (module, args, echo, again)
         return proc
 
