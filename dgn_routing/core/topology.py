@@ -16,6 +16,8 @@ from pathlib import Path
 import networkx as nx
 import numpy as np
 
+ROUTER_ASSIGNMENTS = ("partition", "consecutive")  # how Topology.router_groups groups routers into processes
+
 __all__ = [
     "DEFAULT_LENGTH",
     "GENERATORS",
@@ -171,11 +173,11 @@ class Topology:
         ``consecutive``: in id order. ``partition``: groups that cut as few links between
         them as recursive Kernighan-Lin bisection finds (each message over a cut link crosses
         processes; inside a group it is a handover), the same groups for the same input."""
+        if assignment not in ROUTER_ASSIGNMENTS:
+            raise ValueError(f"router assignment {assignment!r}: choose {' or '.join(ROUTER_ASSIGNMENTS)}")
         ids = sorted(int(r) for r in routers)
         if assignment == "consecutive" or len(ids) <= size:
             return [ids[i:i + size] for i in range(0, len(ids), size)]
-        if assignment != "partition":
-            raise ValueError(f"router assignment {assignment!r}: choose partition or consecutive")
         graph = self.to_networkx()
         groups: list[list[int]] = []
 
@@ -530,6 +532,7 @@ def _build(
 
 
 # --------------------------------------------------------------------------- specs
+
 
 
 @dataclass(frozen=True)

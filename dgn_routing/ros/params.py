@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..core.config import ConfigError, load_params
 from ..core.sim import ARRIVAL_RULES, Scenario
-from ..core.topology import Topology, load_topology
+from ..core.topology import ROUTER_ASSIGNMENTS, Topology, load_topology
 
 __all__ = ["MODES", "NetworkParams", "config_from_args", "load_network_params"]
 
@@ -99,8 +99,8 @@ class NetworkParams:
         for name in ("packets", "routers_per_process", "policy_nodes", "status_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.router_assignment not in ("partition", "consecutive"):
-            raise ConfigError(f"router_assignment {self.router_assignment!r}: choose partition or consecutive")
+        if self.router_assignment not in ROUTER_ASSIGNMENTS:
+            raise ConfigError(f"router_assignment {self.router_assignment!r}: choose {' or '.join(ROUTER_ASSIGNMENTS)}")
         if self.traffic not in ("replacement", "poisson"):
             raise ConfigError(f"traffic {self.traffic!r}: choose replacement or poisson")
         if self.arrival_rate < 0:
