@@ -148,3 +148,31 @@ def test_routers_die_the_network_keeps_delivering_unreachable_dropped_traffic_st
     for e in res.ended:  # traffic after the fault: live sources, targets they can reach
         if e.born > at:
             assert parts[e.source] >= 0 and parts[e.source] == parts[e.target], e
+
+
+def test_free_running_fault_schedule_keeps_every_named_switch_in_order():
+    """A slow router hears a link cut named for tick 225 and, before it gets there, the
+    restore named for 325 (seen: the restore replaced the cut, this end cut the link at once
+    and alone, and the network stalled). It must cut at 225 and restore at 325, as the far
+    end does; a router back up rejoins at its named tick; one taken down is down at once."""
+    from dgn_routing.protocol.distributed import FaultSchedule
+
+    near, far = FaultSchedule(), FaultSchedule()
+    near.note(10, [], [], running=False)
+    far.note(10, [], [], running=False)
+    for sched in (near, far):
+        sched.note(225, [17], [], running=True)
+    assert near.at(200) == ([], [])
+    near.note(325, [], [], running=True)  # the near end hears the restore at tick 220, before the cut
+    views = {t: near.at(t) for t in (220, 224, 225, 300, 324)}
+    far.note(325, [], [], running=True)  # the far end hears it at tick 240, after the cut
+    far_views = {t: far.at(t) for t in (220, 224, 225, 300, 324)}
+    assert views == far_views == {220: ([], []), 224: ([], []), 225: ([17], []), 300: ([17], []), 324: ([17], [])}
+    assert near.at(325) == far.at(325) == ([], [])
+    near.note(330, [], [4], running=True)  # router 4 taken down: at once
+    assert near.at(326) == ([], [4])
+    near.note(400, [], [], running=True)  # back up: from the named tick
+    assert near.at(399) == ([], [4]) and near.at(400) == ([], [])
+    late = FaultSchedule()  # a router that starts on a message takes its state at once
+    late.note(500, [3, 17], [], running=False)
+    assert late.at(500) == ([3, 17], [])

@@ -268,7 +268,7 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
     assert len(sent) == len(changes)
     t = analyze_recording(tmp_path / "bag")["totals"]
     assert_books_balance(t)
-    store, newest, switches, last_tick, delivered = typestore(), 0, [], {}, []
+    store, newest, switches, last_tick, delivered, clock_last = typestore(), 0, [], {}, [], 0
     for _, topic, msgtype, stamp, raw in read_messages(tmp_path / "bag", []):
         if topic == "/dgn/reports":
             for r in store.deserialize_cdr(raw, msgtype).reports:
@@ -276,6 +276,8 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
                     newest = max(newest, int(r.tick))
                     last_tick[int(r.router)] = int(r.tick)
                     delivered.extend(int(e.tick) for e in r.ended if e.reason == "delivered")
+        elif topic == "/dgn/tick":  # the clock's last message: its stop, give or take a report's lag
+            clock_last = int(store.deserialize_cdr(raw, msgtype).tick)
         elif topic == "/dgn/faults":
             f = store.deserialize_cdr(raw, msgtype)
             if f.kind in ("link_down", "link_up"):
@@ -285,5 +287,9 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
     end = min(last_tick.values())
     assert len(last_tick) == topo.n_routers and end > max(at for _, _, at, _ in switches) + 100  # none stalled
     per_tick = np.bincount(delivered, minlength=end + 1)[: end + 1]
-    # never 50 ticks without a delivery (up to the stop: a stopped clock sends no new packets)
-    assert all(per_tick[i:i + 50].sum() > 0 for i in range(1, end - 150))
+    # never 50 ticks without a delivery, up to the clock's stop: after it no new packets come,
+    # and the routers run on, faster and faster as the network empties, until they are stopped
+    assert clock_last > max(at for _, _, at, _ in switches) + 100
+    gaps = [i for i in range(1, clock_last - 50) if per_tick[i:i + 50].sum() == 0]
+    assert not gaps, f"no delivery in ticks {gaps[0]}-{gaps[0] + 49}; switches (kind, link, tick): " \
+                     f"{[s[:3] for s in switches]}"

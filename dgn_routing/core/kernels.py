@@ -11,8 +11,11 @@ claim is checked against the load as it stands at its turn, and a row's ``sum`` 
 draws (new packets, random choices) stay in NumPy, so random streams are the NumPy
 engine's exactly.
 
-Numba compiles each kernel on first use (a few seconds) and caches the machine code next
-to this file, so later processes load it in well under a second.
+Numba compiles each kernel on first use (a few seconds) and caches the machine code in
+``$NUMBA_CACHE_DIR``, by default the user's cache folder (``~/.cache/dgn_routing/numba``),
+so later processes load it in well under a second. Not next to this file: an installed
+package's folder may be read-only, and cache files left there outlive an uninstall and
+make a namespace package that shadows a later editable install.
 """
 
 from __future__ import annotations
@@ -37,11 +40,21 @@ _warned: set[str] = set()
 _HELPERS = ("_pairwise_block", "_pairwise_sum", "_refusal")  # callees first
 
 
+def _cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    if base.startswith("~"):  # no home: a folder of this user's in the temporary folder
+        import tempfile
+
+        base = os.path.join(tempfile.gettempdir(), f"dgn_routing-{os.getuid()}")
+    return os.path.join(base, "dgn_routing", "numba")
+
+
 def _load():
     """Numba, imported once (None where it cannot be)."""
     global numba, _IMPORT_ERROR, _tried
     if not _tried:
         _tried = True
+        os.environ.setdefault("NUMBA_CACHE_DIR", _cache_dir())  # read when numba is imported
         try:
             import numba as nb
 

@@ -66,6 +66,7 @@ __all__ = [
     "PacketState",
     "RouterCore",
     "TrafficSource",
+    "FaultSchedule",
     "LocalTable",
     "Ended",
     "run_lockstep",
@@ -505,6 +506,48 @@ class RouterCore:
             ghosts.extend(payload.ghosts)
         self.add_ghosts(ghosts)
         self._pending_own_ghosts = []
+
+
+class FaultSchedule:
+    """A free-running router's view of the network's faults, tick by tick.
+
+    Free-running routers tick on their own clocks, so the clock names a tick ahead of
+    every router for each change that both ends of a link must make together (a link cut
+    or restored, a router back up); a router taken down is down at once. Every clock
+    message carries the newest fault state and the tick it names. Switches wait in order:
+    a link cut and restored again before a slow router got to the cut is cut *and*
+    restored at the two named ticks (keeping one pending switch a link, the restore
+    overwrote the cut and this end switched at once, alone: the network stalled)."""
+
+    def __init__(self) -> None:
+        self.latest: tuple[frozenset, frozenset] = (frozenset(), frozenset())  # the newest message's state
+        self.links_now: set[int] = set()  # the down links as of the last tick asked for
+        self.link_switches: list[tuple[int, int, int, bool]] = []  # (tick, order, link, down), in order
+        self.rejoin_at: dict[int, int] = {}  # router back up -> the tick it rejoins at
+        self._order = 0
+
+    def note(self, tick: int, down_links, down_routers, running: bool) -> None:
+        """A clock message naming ``tick`` with the network's fault state. Before the router
+        runs (``running`` False), the state holds at once: its first tick is the named one."""
+        links, routers = frozenset(int(x) for x in down_links), frozenset(int(x) for x in down_routers)
+        for r in self.latest[1] - routers:
+            self.rejoin_at[r] = tick
+        if running:
+            for lk in sorted(self.latest[0] ^ links):
+                self._order += 1
+                self.link_switches.append((tick, self._order, lk, lk in links))
+            self.link_switches.sort()
+        else:
+            self.links_now, self.link_switches = set(links), []
+        self.latest = (links, routers)
+
+    def at(self, t: int) -> tuple[list[int], list[int]]:
+        """The down links and routers of tick ``t`` (ticks asked for in increasing order)."""
+        while self.link_switches and self.link_switches[0][0] <= t:
+            _, _, lk, down = self.link_switches.pop(0)
+            (self.links_now.add if down else self.links_now.discard)(lk)
+        self.rejoin_at = {r: at for r, at in self.rejoin_at.items() if t < at}
+        return sorted(self.links_now), sorted(self.latest[1] | set(self.rejoin_at))
 
 
 class TrafficSource:

@@ -37,7 +37,7 @@ from dgn_routing_msgs.msg import (
 from rclpy.node import Node
 
 from ..core.observation import Observer, ObsSpec
-from ..protocol.distributed import LocalTable, RouterCore
+from ..protocol.distributed import FaultSchedule, LocalTable, RouterCore
 from ..protocol.payloads import ForwardPayload, Phase
 from .common import (
     ALIVE,
@@ -228,9 +228,7 @@ class RouterNode(Node):
         self.free_running = params.mode == "free-running"
         self.tick_started = 0.0
         self.started = False
-        self.fault_state: tuple[list, list] = ([], [])  # free-running: the latest from the clock
-        self.rejoin_at: dict[int, int] = {}  # free-running: router back up -> the tick it rejoins at
-        self.link_switch_at: dict[int, int] = {}  # free-running: link cut or restored -> the tick it is from
+        self.faults = FaultSchedule()  # free-running: the clock's fault states, by the tick each names
         self.first_tick = 1  # free-running: the tick this router (re)started at
         self.injections: list = []  # free-running: packets for this router, added at its next tick
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
@@ -368,19 +366,14 @@ class RouterNode(Node):
                 if self.started:
                     self._start_afresh(int(msg.tick))
                 return
-            # a router back up joins from the tick the clock names, ahead of every router's:
-            # it and its neighbours then start exchanging in the same tick
-            back = set(self.fault_state[1]) - {int(x) for x in msg.down_routers}
-            self.rejoin_at.update({r: int(msg.tick) for r in back})
-            if self.started:  # so does a link cut or restored: both its ends switch in that tick
-                switched = set(self.fault_state[0]) ^ {int(x) for x in msg.down_links}
-                self.link_switch_at.update({lk: int(msg.tick) for lk in switched})
+            # a router back up joins from the tick the clock names, ahead of every router's (it and
+            # its neighbours start exchanging in the same tick); a link's two ends switch in that tick
+            self.faults.note(int(msg.tick), msg.down_links, msg.down_routers, running=self.started)
             if not self.started and msg.tick > self.done_tick + 1:  # (re)joining a running network
                 self.done_tick = int(msg.tick) - 1
             if not self.started:
                 self.first_tick = self.done_tick + 1
             self.injections.extend(p for p in msg.injected if p.source == self.router)
-            self.fault_state = (list(msg.down_links), list(msg.down_routers))
             self.started = True
             return
         self.ticks[int(msg.tick)] = msg
@@ -396,7 +389,7 @@ class RouterNode(Node):
         self.inbox, self.ticks, self.lost = {}, {}, []
         self.waiting_for, self.pending_request, self.table, self.tick = 0, None, None, 0
         self.joined = self.started = False
-        self.injections, self.link_switch_at = [], {}
+        self.injections, self.faults = [], FaultSchedule()
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
 
     def _on_fault(self, msg: FaultEvent) -> None:
@@ -427,11 +420,7 @@ class RouterNode(Node):
         t = self.done_tick + 1
         for p in self.injections:
             p.injected_at = t - 1  # born at the end of the tick before its first
-        down_links, down_routers = self.fault_state
-        self.rejoin_at = {r: at for r, at in self.rejoin_at.items() if t < at}
-        down_routers = sorted(set(down_routers) | set(self.rejoin_at))
-        self.link_switch_at = {lk: at for lk, at in self.link_switch_at.items() if t < at}
-        down_links = sorted(set(down_links) ^ set(self.link_switch_at))  # not yet switched: as before
+        down_links, down_routers = self.faults.at(t)
         self.ticks[t] = Tick(schema_version=RouterExchange.SCHEMA_VERSION, tick=t, injected=self.injections,
                              down_links=down_links, down_routers=down_routers)
         self.injections = []
