@@ -65,7 +65,8 @@ setup(
     # mcap-ros2-support: a second, independent reader of the recordings in the tests;
     # import-linter: the layers' import contracts (.importlinter)
     extras_require={"test": ["pytest>=8", "pytest-xdist>=3", "mcap-ros2-support>=0.5", "ruff>=0.6",
-                             "colcon-common-extensions>=0.3", "import-linter>=2.1"]},
+                             "colcon-common-extensions>=0.3", "import-linter>=2.1", "ray>=2.60,<3"],
+                    "ray": ["ray>=2.60,<3"]},  # population training on a Ray cluster (train --backend ray)
     zip_safe=True,
     maintainer="dgn_routing maintainers",
     maintainer_email="maintainers@dgn-routing.dev",

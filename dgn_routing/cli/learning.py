@@ -71,6 +71,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     evo_flags = {k: getattr(args, k) for k in ("population", "interval", "episode_steps", "eta", "workers")
                  if getattr(args, k, None) is not None}
     if args.algo in EVO_ALGOS:
+        if args.address and args.backend != "ray":
+            raise UsageError("--address names a Ray cluster: it goes with --backend ray")
         if args.resume:
             raise UsageError("--resume is for the single-model algorithms; the evolution experiment resumes per run")
         if args.config:  # one file may hold both sets of keys
@@ -80,15 +82,26 @@ def cmd_train(args: argparse.Namespace) -> int:
             evo_flags = {**{k: v for k, v in both.items() if k in evo_keys}, **evo_flags}
         overrides.pop("algo", None)
         evo = EvoConfig(algo=args.algo, dqn=config_from(args.preset, **overrides), **evo_flags)
-        result = train_population(evo, args.out, progress=not args.quiet)
+        if args.backend == "ray":
+            from ..learn.population_ray import RayUnavailable
+
+            try:
+                result = train_population(evo, args.out, progress=not args.quiet, backend="ray", address=args.address)
+            except RayUnavailable as exc:
+                raise UsageError(str(exc)) from None
+        else:
+            result = train_population(evo, args.out, progress=not args.quiet)
         print(json.dumps({"checkpoint": str(result.final_checkpoint), "generations": len(result.generations),
                           "baseline_shortest_bl": {"mean_delay": result.baseline["mean_delay"],
                                                    "throughput": result.baseline["throughput"]},
                           "final": result.history[-1] if result.history else None,
                           "matched_baseline_at": result.matched_at}, indent=2))
         return 0
-    if evo_flags:
-        raise UsageError(f"--{next(iter(evo_flags)).replace('_', '-')} applies only to {', '.join(EVO_ALGOS)}")
+    if args.address and args.backend != "ray":
+        raise UsageError("--address names a Ray cluster: it goes with --backend ray")
+    if evo_flags or args.backend != "local":
+        flag = "backend" if args.backend != "local" else next(iter(evo_flags)).replace("_", "-")
+        raise UsageError(f"--{flag} applies only to {', '.join(EVO_ALGOS)}")
     if args.algo not in ALGOS:
         raise UsageError(f"--algo {args.algo!r} is not a training algorithm; choose one of {', '.join(ALGOS)}, "
                          f"q-routing, {', '.join(EVO_ALGOS)}")
@@ -171,6 +184,10 @@ def add_commands(sub) -> None:
                    help="evolution: steps T in an episode of the continuing task (default 100)")
     p.add_argument("--eta", type=float, help="evolution rate (default 1.0)")
     p.add_argument("--workers", type=positive_int, help="evolution: threads stepping members (default 2)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="evolution: members in this process (local, default) or one Ray actor each (ray)")
+    p.add_argument("--address", help="evolution, --backend ray: HOST:PORT of a running Ray cluster's head "
+                   "(default: start one on this machine)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, log.csv, tb/, state/)")
     p.add_argument("--preset", default="tuned", help="hyperparameters: tuned (default) or original")
     p.add_argument("--config", help="ros__parameters file of training keys")

@@ -55,7 +55,8 @@ from .checkpoint import save_checkpoint
 from .dqn import ParallelNetworks, TopologyPool, parse_mix, select_actions
 from .eval_log import EvalLog
 from .hparams import DQNConfig
-from .learner import DQNLearner, copy_params, potential
+from .dgn import RoutingQNet
+from .learner import DQNLearner, load_param_state, model_config, param_state, potential
 from .policy import QNetPolicy
 from .replay import StepReplay
 
@@ -147,7 +148,7 @@ class _DQNMember:
         self.envs = _member_networks(cfg, scenario, spec)
         self.rng = np.random.default_rng([cfg.seed, 3])
         self.replay = replay
-        self.prev_idx = None
+        self.prev_idx: dict[int, int] = {}  # writer -> its newest step in the replay (see record_step)
         self.pending = None
         self.reward = 0.0  # accumulated over the current generation
         self.losses: list[float] = []
@@ -156,33 +157,46 @@ class _DQNMember:
         return self.learner.parts()
 
     def act(self, step: int) -> None:
-        if self.envs.maybe_redraw(step):
-            self.prev_idx = None
+        redrawn = self.envs.maybe_redraw(step)  # new graphs: this step does not follow the last one
         obs = self.envs.observe()
         actions = select_actions(self.cfg, self.model, obs, self.rng, step, self.spec)
         rewards, done, _, _ = self.envs.step(actions)
-        self.pending = (obs[0], obs[1], obs[2], actions, rewards, done)
+        self.pending = (obs[0], obs[1], obs[2], actions, rewards, done, redrawn)
         self.reward += float(rewards.sum(axis=1).mean())
 
     def store(self) -> None:
-        idx = self.replay.add(*self.pending)
-        if self.prev_idx is not None:
-            self.replay.link(self.prev_idx, idx)
-        self.prev_idx = idx
+        record_step(self.replay, self.prev_idx, self.index, self.pending)
         self.pending = None
 
     def update(self, step: int) -> None:
         if step >= self.cfg.learning_starts and self.replay.valid().size:
             self.losses.append(self.learner.update(self.replay, self.rng))
 
+    def export_parts(self, names: list[str]) -> dict:
+        return self.learner.export_parts(names)
+
+    def take_parts(self, parts: dict) -> None:
+        self.learner.take_parts(parts)
+
     def take_from(self, best: _DQNMember, names: list[str]) -> None:
-        self.learner.take_from(best.learner, names)
+        self.take_parts(best.export_parts(names))
 
     def policy(self, name: str):
-        return QNetPolicy(self.model, self.spec, name)
+        return member_policy(self.cfg, self.spec, self.model, name)
 
     def save(self, path: Path, meta: dict) -> Path:
-        return save_checkpoint(path, self.model, self.spec, meta)
+        return save_member(self.cfg, self.spec, self.model, path, meta)
+
+
+def record_step(replay: StepReplay, prev_idx: dict[int, int], writer: int, pending: tuple) -> None:
+    """Add one member's step (``act``'s pending) to ``replay`` and link it to that member's
+    step before (unless its graphs were redrawn). A shared buffer and each Ray member's copy
+    of it get every member's steps through this, in member order, so they hold the same."""
+    *step, redrawn = pending
+    idx = replay.add(*step)
+    if writer in prev_idx and not redrawn:
+        replay.link(prev_idx[writer], idx)
+    prev_idx[writer] = idx
 
 
 class AgentActorCritic(nn.Module):
@@ -306,22 +320,49 @@ class _A2CMember:
         self.losses.append(float(loss.item()))
         self.rollout = []
 
+    def export_parts(self, names: list[str]) -> dict:
+        return {"agents": param_state(self.model, self.opt)} if names else {}
+
+    def take_parts(self, parts: dict) -> None:
+        if parts:
+            load_param_state(self.model, parts["agents"], self.opt)
+
     def take_from(self, best: _A2CMember, names: list[str]) -> None:
-        if names:
-            copy_params(self.model, best.model, self.opt, best.opt)
+        self.take_parts(best.export_parts(names))
 
     def policy(self, name: str):
-        return _A2CPolicy(self.model, self.spec, name, self.cfg.allow_stay)
+        return member_policy(self.cfg, self.spec, self.model, name)
 
     def save(self, path: Path, meta: dict) -> Path:
-        from safetensors.torch import save as st_save
+        return save_member(self.cfg, self.spec, self.model, path, meta)
 
-        weights = Path(str(path) + ".safetensors")
-        atomic_write_bytes(weights, st_save({k: v.detach().contiguous() for k, v in self.model.state_dict().items()}))
-        atomic_write_bytes(Path(str(path) + ".json"),
-                           (json.dumps({"kind": "mapper-a2c", "agents": self.cfg.packets,
-                                        "obs_spec": self.spec.to_dict(), **meta}, indent=2) + "\n").encode())
-        return weights
+
+def new_member_model(evo: EvoConfig, cfg: DQNConfig, spec: ObsSpec) -> nn.Module:
+    """A member's model, freshly initialised (the driver's copy of a member that runs elsewhere)."""
+    if evo.algo == "mapper-a2c":
+        return AgentActorCritic(cfg.packets, spec.n_features, spec.n_actions, evo.a2c_hidden)
+    return RoutingQNet(model_config(cfg, spec))
+
+
+def member_policy(cfg: DQNConfig, spec: ObsSpec, model: nn.Module, name: str):
+    if isinstance(model, AgentActorCritic):
+        return _A2CPolicy(model, spec, name, cfg.allow_stay)
+    return QNetPolicy(model, spec, name)
+
+
+def save_member(cfg: DQNConfig, spec: ObsSpec, model: nn.Module, path: Path, meta: dict) -> Path:
+    """A member's checkpoint: DGN variants as the DQN trainer's (``dgn:<path>``); mapper-a2c
+    as its stacked weights and a JSON of its shape."""
+    if not isinstance(model, AgentActorCritic):
+        return save_checkpoint(path, model, spec, meta)
+    from safetensors.torch import save as st_save
+
+    weights = Path(str(path) + ".safetensors")
+    atomic_write_bytes(weights, st_save({k: v.detach().contiguous() for k, v in model.state_dict().items()}))
+    atomic_write_bytes(Path(str(path) + ".json"),
+                       (json.dumps({"kind": "mapper-a2c", "agents": cfg.packets,
+                                    "obs_spec": spec.to_dict(), **meta}, indent=2) + "\n").encode())
+    return weights
 
 
 @dataclass
@@ -332,17 +373,17 @@ class PopulationResult:
     generations: list[dict]
     baseline: dict
     matched_at: dict | None
+    backend: dict = field(default_factory=dict)  # nodes, bytes moved, evolutionary steps' time, actor startup
 
 
-def _member_config(evo: EvoConfig, i: int) -> DQNConfig:
+def member_config(evo: EvoConfig, i: int) -> DQNConfig:
     # members differ in initial weights, traffic and exploration: seed*1000 + i (member 0
     # of seed s shares the single-model run's traffic and initialisation)
     return replace(evo.dqn, algo="dgn", seed=evo.dqn.seed * 1000 + i)
 
 
-def build_population(evo: EvoConfig) -> tuple[list, ObsSpec, Scenario, Topology]:
-    """The members (with their replay buffers: one shared object for ``evo-shared``),
-    the observation spec, the scenario and the evaluation topology."""
+def population_setup(evo: EvoConfig) -> tuple[ObsSpec, Scenario, Topology]:
+    """The observation spec every member is built for, the scenario and the evaluation topology."""
     cfg = evo.dqn
     mix = parse_mix(cfg.topology)
     fixed = None if mix else load_topology(cfg.topology)
@@ -350,49 +391,124 @@ def build_population(evo: EvoConfig) -> tuple[list, ObsSpec, Scenario, Topology]
     eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
     spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours)
     spec.check(eval_topo, cfg.neighbours)
-    scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
-    m = evo.population
+    return spec, Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours), eval_topo
 
-    def new_replay() -> StepReplay:
-        return StepReplay(cfg.buffer_size, cfg.packets, spec.n_features, cfg.neighbours, spec.max_degree)
 
+def new_replay(evo: EvoConfig, spec: ObsSpec) -> StepReplay:
+    cfg = evo.dqn
+    return StepReplay(cfg.buffer_size, cfg.packets, spec.n_features, cfg.neighbours, spec.max_degree)
+
+
+def build_member(evo: EvoConfig, i: int, spec: ObsSpec, scenario: Scenario, replay: StepReplay | None = None):
+    """Member i (DGN variants: with ``replay``, else a replay of its own)."""
     if evo.algo == "mapper-a2c":
-        members = [_A2CMember(i, _member_config(evo, i), evo, spec, scenario) for i in range(m)]
-    else:
-        shared = new_replay() if evo.algo == "evo-shared" else None
-        members = [_DQNMember(i, _member_config(evo, i), spec, scenario, shared or new_replay()) for i in range(m)]
+        return _A2CMember(i, member_config(evo, i), evo, spec, scenario)
+    return _DQNMember(i, member_config(evo, i), spec, scenario, replay or new_replay(evo, spec))
+
+
+def build_population(evo: EvoConfig) -> tuple[list, ObsSpec, Scenario, Topology]:
+    """The members (with their replay buffers: one shared object for ``evo-shared``),
+    the observation spec, the scenario and the evaluation topology."""
+    spec, scenario, eval_topo = population_setup(evo)
+    shared = new_replay(evo, spec) if evo.algo == "evo-shared" else None
+    members = [build_member(evo, i, spec, scenario, shared) for i in range(evo.population)]
     return members, spec, scenario, eval_topo
 
 
+class LocalMembers:
+    """The population in this process: ``workers`` threads step the members (see the module
+    docstring). :class:`~dgn_routing.learn.population_ray.RayMembers` is the same interface
+    over Ray actors; :func:`train_population` drives either."""
+
+    def __init__(self, evo: EvoConfig) -> None:
+        import platform
+
+        self.members, self.spec, self.scenario, self.eval_topo = build_population(evo)
+        self.pool = ThreadPoolExecutor(evo.workers) if evo.workers > 1 else None
+        self.nodes = [platform.node()] * len(self.members)  # where each member runs
+        self.bytes_moved = 0  # nothing leaves the process
+
+    def _each(self, fn: Callable) -> None:
+        if self.pool is None:
+            for mb in self.members:
+                fn(mb)
+        else:
+            list(self.pool.map(fn, self.members))  # list(): re-raises a member's exception here
+
+    def parts(self) -> list[str]:
+        return self.members[0].parts()
+
+    def run(self, start: int, stop: int) -> list[float]:
+        """Steps ``start`` to ``stop - 1``; per member, the sum over them of its generation's reward so far."""
+        sums = [0.0] * len(self.members)
+        for step in range(start, stop):
+            self._each(lambda mb, s=step: mb.act(s))
+            for mb in self.members:  # member order: a shared buffer's content is independent of threads
+                mb.store()
+            self._each(lambda mb, s=step: mb.update(s))
+            for i, mb in enumerate(self.members):
+                sums[i] += mb.reward
+        return sums
+
+    def rewards(self) -> list[float]:
+        return [mb.reward for mb in self.members]
+
+    def evolve(self, best: int, takes: dict[int, list[str]]) -> None:
+        """Member i takes sub-modules ``takes[i]`` from ``best``; every generation reward restarts."""
+        for i, names in takes.items():
+            self.members[i].take_from(self.members[best], names)
+        for mb in self.members:
+            mb.reward = 0.0
+
+    def take_restarts(self) -> list[dict]:
+        return []  # (a member here fails with the process)
+
+    def losses(self) -> list[float]:
+        out = [x for mb in self.members for x in mb.losses]
+        for mb in self.members:
+            mb.losses = []
+        return out
+
+    def member(self, i: int):
+        """Member i's model, with ``policy(name)`` and ``save(path, meta)``."""
+        return self.members[i]
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
 def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
-                     log: Callable[[str], None] | None = None) -> PopulationResult:
+                     log: Callable[[str], None] | None = None, backend: str = "local",
+                     address: str | None = None) -> PopulationResult:
     """Train a population; writes ``log.csv``, ``generations.jsonl``, TensorBoard (the
     DQN trainer's tags) and the best member's checkpoints ``best``/``latest``/``final``
-    (DGN variants: loadable as ``dgn:<out>/final``)."""
+    (DGN variants: loadable as ``dgn:<out>/final``). ``backend`` ``ray``: one Ray actor a
+    member, on the cluster at ``address`` (None: a cluster of this machine); the same seed
+    gives the same run as ``local``."""
     cfg = evo.dqn
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log = log or (lambda msg: print(msg, file=sys.stderr))
-    torch.set_num_threads(1 if evo.workers > 1 else cfg.threads)
-    members, spec, scenario, eval_topo = build_population(evo)
+    torch.set_num_threads(1 if evo.workers > 1 or backend == "ray" else cfg.threads)
+    if backend == "ray":
+        from .population_ray import RayMembers
+
+        pop = RayMembers(evo, address, log)
+    elif backend == "local":
+        pop = LocalMembers(evo)
+    else:
+        raise ValueError(f"backend must be local or ray, got {backend!r}")
+    scenario, eval_topo = pop.scenario, pop.eval_topo
     m = evo.population
     evo_rng = np.random.default_rng([cfg.seed, 11])
-    n_parts = len(members[0].parts()) if evo.algo == "evo-mutation" else 1
+    names = pop.parts()
+    n_parts = len(names) if evo.algo == "evo-mutation" else 1
     (out / "config.json").write_text(json.dumps({**asdict(evo), "dqn": asdict(cfg)}, indent=2) + "\n")
 
     evals = EvalLog(out, cfg, eval_topo, scenario, "best_member")
     gen_path = out / "generations.jsonl"
     gen_path.write_text("")
-
-    pool = ThreadPoolExecutor(evo.workers) if evo.workers > 1 else None
-
-    def each(fn: Callable) -> None:
-        if pool is None:
-            for mb in members:
-                fn(mb)
-        else:
-            list(pool.map(fn, members))  # list(): re-raises a member's exception here
-
     bar = None
     if progress:
         from tqdm import tqdm
@@ -402,45 +518,42 @@ def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
     best_member = 0
     gen_steps = evo.interval * evo.episode_steps
     t0 = rate_t = time.perf_counter()
-    rate_step, reward_acc = 0, 0.0
+    rate_step, reward_acc, evolve_s = 0, 0.0, 0.0
     step = 0
     try:
         while step < cfg.steps:
-            each(lambda mb, s=step: mb.act(s))
-            for mb in members:  # member order: a shared buffer's content is independent of threads
-                mb.store()
-            each(lambda mb, s=step: mb.update(s))
-            step += 1
-            reward_acc += float(np.mean([mb.reward for mb in members]))
+            # up to the next generation's end or evaluation: a Ray member runs that far on its own
+            stop = min(cfg.steps, (step // gen_steps + 1) * gen_steps, (step // cfg.eval_every + 1) * cfg.eval_every)
+            sums = pop.run(step, stop)
+            reward_acc += float(np.mean(sums))
+            if bar is not None:
+                bar.update(stop - step)
+            step = stop
             if step % gen_steps == 0:
-                g = select([mb.reward for mb in members], evo.eta, evo_rng, n_parts)
-                names = members[0].parts()
-                copied = {}
+                g = select(pop.rewards(), evo.eta, evo_rng, n_parts)
+                takes = {}
                 for i, row in enumerate(g.copies):
                     take = [names[k] for k in range(n_parts) if row[k]] if n_parts > 1 else (names if row[0] else [])
                     if take:
-                        members[i].take_from(members[g.best], take)
-                        copied[i] = take
+                        takes[i] = take
+                moved, evolve_t = pop.bytes_moved, time.perf_counter()
+                pop.evolve(g.best, takes)
+                evolve_s += time.perf_counter() - evolve_t
                 best_member = g.best
                 entry = {"generation": len(generations) + 1, "step": step, **g.as_dict(),
-                         "copied_from_best": {str(i): v for i, v in copied.items()}}
+                         "copied_from_best": {str(i): v for i, v in takes.items()}, "nodes": list(pop.nodes),
+                         "bytes_moved": pop.bytes_moved - moved, "restarts": pop.take_restarts()}
                 generations.append(entry)
                 with gen_path.open("a") as f:
                     f.write(json.dumps(entry) + "\n")
-                for mb in members:
-                    mb.reward = 0.0
-            if bar is not None:
-                bar.update(1)
             if step % cfg.eval_every == 0 or step == cfg.steps:
                 now = time.perf_counter()
                 rate = (step - rate_step) * cfg.envs * m / max(now - rate_t, 1e-9)
                 rate_t, rate_step = now, step
                 if not generations:  # before the first generation: the best reward so far
-                    best_member = int(np.argmax([mb.reward for mb in members]))
-                mb = members[best_member]
-                losses = [x for member in members for x in member.losses]
-                for member in members:
-                    member.losses = []
+                    best_member = int(np.argmax(pop.rewards()))
+                mb = pop.member(best_member)
+                losses = pop.losses()
                 mb.model.eval()
                 row = evals.evaluate(mb.policy(evo.algo), step=step, env_steps=step * cfg.envs * m,
                                      wall_s=round(now - t0, 2), best_member=best_member,
@@ -453,15 +566,16 @@ def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
                                     bl=f"{evals.baseline['mean_delay']:.2f}", best=best_member)
                 meta = _meta(evo, eval_topo, scenario, step, evals.metrics(row))
                 evals.checkpoint(lambda path, mb=mb, meta=meta: mb.save(path, meta))
+        meta = _meta(evo, eval_topo, scenario, step, evals.metrics(evals.history[-1] if evals.history else {}))
+        final = pop.member(best_member).save(out / "final", meta)
     finally:
-        if pool is not None:
-            pool.shutdown()
+        pop.close()
         if bar is not None:
             bar.close()
-    meta = _meta(evo, eval_topo, scenario, step, evals.metrics(evals.history[-1] if evals.history else {}))
-    final = members[best_member].save(out / "final", meta)
     evals.close(generations=len(generations))
-    return PopulationResult(out, final, evals.history, generations, evals.baseline, evals.matched_at)
+    stats = {"backend": backend, "nodes": sorted(set(pop.nodes)), "bytes_moved": pop.bytes_moved,
+             "evolve_s": round(evolve_s, 4), "startup_s": round(getattr(pop, "startup_s", 0.0), 3)}
+    return PopulationResult(out, final, evals.history, generations, evals.baseline, evals.matched_at, stats)
 
 
 def _meta(evo: EvoConfig, eval_topo, scenario: Scenario, step: int, metrics: dict) -> dict:

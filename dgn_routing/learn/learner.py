@@ -20,7 +20,8 @@ from .dgn import ModelConfig, RoutingQNet
 from .hparams import DQNConfig
 from .replay import StepReplay
 
-__all__ = ["DQNLearner", "attention_kl", "copy_params", "model_config", "potential", "soft_update"]
+__all__ = ["DQNLearner", "attention_kl", "copy_params", "load_param_state", "model_config", "param_state", "potential",
+           "soft_update"]
 
 
 def model_config(cfg: DQNConfig, spec: ObsSpec) -> ModelConfig:
@@ -36,19 +37,34 @@ def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
             t.mul_(1.0 - tau).add_(o, alpha=tau)
 
 
+def param_state(module: nn.Module, opt: torch.optim.Optimizer | None = None) -> list[tuple]:
+    """``module``'s parameters, in order, each with its Adam state (None: none yet), as copies:
+    what :func:`load_param_state` puts into another module (in this process or, through Ray's
+    object store, in another)."""
+    out = []
+    for p in module.parameters():
+        state = opt.state.get(p) if opt is not None else None
+        out.append((p.detach().clone(), {k: v.clone() for k, v in state.items()} if state else None))
+    return out
+
+
+def load_param_state(module: nn.Module, params: list[tuple], opt: torch.optim.Optimizer | None = None) -> None:
+    """Set ``module``'s parameters (and, given its optimiser, their Adam state) from :func:`param_state`."""
+    with torch.no_grad():
+        for p, (value, state) in zip(module.parameters(), params, strict=True):
+            p.copy_(value)
+            if opt is None:
+                continue
+            if state:
+                opt.state[p] = {k: v.clone() for k, v in state.items()}
+            else:
+                opt.state.pop(p, None)
+
+
 def copy_params(dst: nn.Module, src: nn.Module, dst_opt: torch.optim.Optimizer | None = None,
                 src_opt: torch.optim.Optimizer | None = None) -> None:
     """Copy ``src``'s parameters into ``dst`` (and, given optimisers, their Adam state)."""
-    with torch.no_grad():
-        for pd, ps in zip(dst.parameters(), src.parameters()):
-            pd.copy_(ps)
-            if dst_opt is None:
-                continue
-            state = src_opt.state.get(ps)
-            if state:
-                dst_opt.state[pd] = {k: v.clone() for k, v in state.items()}
-            else:
-                dst_opt.state.pop(pd, None)
+    load_param_state(dst, param_state(src, src_opt), dst_opt)
 
 
 def attention_kl(p_next: torch.Tensor, p_now: torch.Tensor) -> torch.Tensor:
@@ -120,8 +136,18 @@ class DQNLearner:
 
     def take_from(self, other: DQNLearner, names: list[str] | None = None) -> None:
         """Take ``other``'s sub-modules ``names`` (all when None): weights, target and Adam state."""
-        mine, theirs = self.model.submodules(), other.model.submodules()
-        my_target, their_target = self.target.submodules(), other.target.submodules()
-        for name in names if names is not None else list(mine):
-            copy_params(mine[name], theirs[name], self.opt, other.opt)
-            copy_params(my_target[name], their_target[name])
+        self.take_parts(other.export_parts(names))
+
+    def export_parts(self, names: list[str] | None = None) -> dict:
+        """Sub-modules ``names`` (all when None) as copies: weights with their Adam state, and the target's."""
+        mine, target = self.model.submodules(), self.target.submodules()
+        names = names if names is not None else list(mine)
+        return {"model": {n: param_state(mine[n], self.opt) for n in names},
+                "target": {n: param_state(target[n]) for n in names}}
+
+    def take_parts(self, parts: dict) -> None:
+        """Set the sub-modules :meth:`export_parts` of another learner holds."""
+        mine, target = self.model.submodules(), self.target.submodules()
+        for name, params in parts["model"].items():
+            load_param_state(mine[name], params, self.opt)
+            load_param_state(target[name], parts["target"][name])

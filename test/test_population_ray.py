@@ -1,0 +1,131 @@
+"""Population training on Ray (``train --backend ray``). Every cluster here runs inside a
+network namespace of its own with only ``lo`` (``unshare -n``): Ray left to itself binds
+and dials the machine's address, and tests send nothing past loopback."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+import torch
+
+from dgn_routing.cli import main
+from dgn_routing.learn.checkpoint import load_checkpoint
+
+REPO = Path(__file__).resolve().parent.parent
+SMALL = ["--packets", "20", "--steps", "120", "--envs", "2", "--hidden", "32", "--heads", "4", "--minibatch", "8",
+         "--buffer-size", "2000", "--learning-starts", "30", "--eval-every", "60", "--eval-steps", "100",
+         "--eval-envs", "2", "--threads", "1", "--interval", "1", "--episode-steps", "20", "--quiet"]
+
+
+def in_loopback_namespace(tmp_path: Path, nodes: int, args: list[str], kill: int | None = None) -> dict:
+    """``dgn-routing ARGS`` against a Ray cluster of ``nodes`` one-CPU nodes (1: the CLI's
+    own), in a new network namespace with only ``lo`` up; what test/ray_cluster.py saw."""
+    out = tmp_path / "cluster.json"
+    ray_tmp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
+    env = {**os.environ, "RAY_TMPDIR": ray_tmp, "RAY_USAGE_STATS_ENABLED": "0"}
+    proc = subprocess.run(["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$0" "$@"', sys.executable,
+                           str(REPO / "test" / "ray_cluster.py"), str(nodes), str(out),
+                           *([] if kill is None else [str(kill)]), "--", *args],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0 and out.is_file(), proc.stderr[-3000:]
+    seen = json.loads(out.read_text())
+    assert seen["code"] == 0, proc.stderr[-3000:]
+    return seen
+
+
+def generations(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "generations.jsonl").read_text().splitlines()]
+
+
+def evaluations(run: Path) -> list[dict]:
+    with (run / "log.csv").open() as f:
+        return [{k: v for k, v in row.items() if k not in ("wall_s", "steps_per_s")} for row in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("algo", ["evo-shared", "evo-mutation"])
+def test_ray_backend_gives_the_local_run_of_the_same_seed(tmp_path, algo):
+    """Same seed and population: the same generations (rewards, draws, who copied what), the
+    same evaluations, the same final weights, whether members are threads here or Ray actors
+    (evo-shared: every actor's copy of the shared buffer must hold what the one object holds)."""
+    common = ["train", "--algo", algo, "--population", "3", "--seed", "5", *SMALL]
+    assert main([*common, "--workers", "2", "--out", str(tmp_path / "local")]) == 0
+    seen = in_loopback_namespace(tmp_path, 1, [*common, "--backend", "ray", "--out", str(tmp_path / "ray")])
+    assert seen["code"] == 0
+    local, remote = generations(tmp_path / "local"), generations(tmp_path / "ray")
+    assert len(local) == 6 and any(g["copied_from_best"] for g in local)  # something was copied
+    moved = {"nodes", "bytes_moved"}
+    assert [{k: v for k, v in g.items() if k not in moved} for g in remote] == \
+           [{k: v for k, v in g.items() if k not in moved} for g in local]
+    assert all(g["bytes_moved"] > 0 for g in remote if g["copied_from_best"])
+    assert not any(g["bytes_moved"] for g in local)
+    assert evaluations(tmp_path / "ray") == evaluations(tmp_path / "local")
+    a, _, _ = load_checkpoint(tmp_path / "local" / "final")
+    b, _, _ = load_checkpoint(tmp_path / "ray" / "final")
+    for (k, v), w in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(v, w), k
+
+
+def test_members_spread_over_two_loopback_nodes_and_the_best_routes(tmp_path, capsys):
+    """Four members on a cluster of two one-CPU nodes (time-shared, two a node); every socket
+    the cluster listened on was in a namespace with loopback alone, and every node said
+    127.0.0.1; the best member's checkpoint routes with ``simulate``."""
+    run = tmp_path / "run"
+    seen = in_loopback_namespace(tmp_path, 2, ["train", "--algo", "evo-independent", "--population", "4",
+                                               "--seed", "2", *SMALL, "--backend", "ray", "--out", str(run)])
+    assert seen["code"] == 0
+    assert seen["interfaces"] == ["lo"], seen
+    assert seen["addresses"] == ["127.0.0.1"], seen
+    hosts = {s.rsplit(":", 1)[0] for s in seen["listening"]}
+    assert seen["listening"] and hosts <= {"127.0.0.1", "0.0.0.0", "*", "[::1]", "[::]", "[::ffff:127.0.0.1]"}, hosts
+    gens = generations(run)
+    assert len(gens) == 6 and all(len(g["nodes"]) == 4 for g in gens)
+    assert len(set(gens[0]["nodes"])) == 2  # members on both nodes
+    capsys.readouterr()
+    assert main(["simulate", "--policy", f"dgn:{run}/final", "--packets", "20", "--steps", "200", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["throughput"] > 0
+
+
+@pytest.mark.parametrize("algo", ["evo-independent", "evo-shared"])
+def test_a_member_whose_worker_is_killed_restarts_from_the_last_generation(tmp_path, algo):
+    """SIGKILL member 1's worker process after the first generation: a new actor takes its
+    weights, target and Adam of the last generation's end, the generations log says so, and
+    the run goes on to its last generation and its checkpoint."""
+    run = tmp_path / "run"
+    steps = ["--steps", "300", "--eval-every", "300"]
+    seen = in_loopback_namespace(tmp_path, 1, ["train", "--algo", algo, "--population", "3", "--seed", "4", *SMALL,
+                                               *steps, "--backend", "ray", "--out", str(run)], kill=1)
+    assert seen["code"] == 0 and len(seen["killed"]) == 1, seen
+    gens = generations(run)
+    assert len(gens) == 15  # every generation, the restart's included
+    restarts = [r for g in gens for r in g["restarts"]]
+    assert len(restarts) == 1 and restarts[0]["member"] == 1 and restarts[0]["from_generation"] >= 1, restarts
+    assert (run / "final.safetensors").is_file()
+
+
+def run_cli(args: list[str], hide_ray: bool = False) -> subprocess.CompletedProcess:
+    code = "import sys\n" + ("sys.modules['ray'] = None\n" if hide_ray else "") + \
+        "from dgn_routing.cli import main\nsys.exit(main(sys.argv[1:]))"
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("extra,hide_ray,says", [
+    (["--backend", "ray", "--address", "127.0.0.1:9"], False, "--address 127.0.0.1:9: no Ray cluster answers"),
+    (["--backend", "ray", "--address", "nowhere"], False, "expected HOST:PORT"),
+    (["--backend", "ray"], True, "pip install 'dgn_routing[ray]'"),
+    (["--address", "127.0.0.1:6379"], False, "goes with --backend ray"),
+])
+def test_bad_ray_input_is_one_line_and_exit_2(tmp_path, extra, hide_ray, says):
+    proc = run_cli(["train", "--algo", "evo-independent", "--population", "2", *SMALL, "--out", str(tmp_path / "r"),
+                    *extra], hide_ray)
+    assert proc.returncode == 2, proc.stderr
+    assert says in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_ray_backend_is_refused_for_single_model_algorithms(tmp_path):
+    proc = run_cli(["train", "--algo", "dgn", "--backend", "ray", "--steps", "10", "--out", str(tmp_path / "r")])
+    assert proc.returncode == 2 and "--backend applies only to evo-independent" in proc.stderr, proc.stderr
