@@ -26,7 +26,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 from dgn_routing.learn.evolution import EvoConfig, train_population
@@ -95,7 +94,7 @@ def main() -> int:
         for m in (int(x) for x in args.populations.split(",")):
             evo = EvoConfig(algo=algo, population=m, interval=1, episode_steps=25, workers=2, dqn=dqn)
             for setting in settings:
-                row = {"algo": algo, "population": m, "setting": setting, **one_run(replace(evo), setting)}
+                row = {"algo": algo, "population": m, "setting": setting, **one_run(evo, setting)}
                 print(json.dumps(row), flush=True)
                 rows.append(row)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()

@@ -70,9 +70,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     evo_flags = {k: getattr(args, k) for k in ("population", "interval", "episode_steps", "eta", "workers")
                  if getattr(args, k, None) is not None}
+    if args.address and args.backend != "ray":
+        raise UsageError("--address names a Ray cluster: it goes with --backend ray")
     if args.algo in EVO_ALGOS:
-        if args.address and args.backend != "ray":
-            raise UsageError("--address names a Ray cluster: it goes with --backend ray")
         if args.resume:
             raise UsageError("--resume is for the single-model algorithms; the evolution experiment resumes per run")
         if args.config:  # one file may hold both sets of keys
@@ -97,8 +97,6 @@ def cmd_train(args: argparse.Namespace) -> int:
                           "final": result.history[-1] if result.history else None,
                           "matched_baseline_at": result.matched_at}, indent=2))
         return 0
-    if args.address and args.backend != "ray":
-        raise UsageError("--address names a Ray cluster: it goes with --backend ray")
     if evo_flags or args.backend != "local":
         flag = "backend" if args.backend != "local" else next(iter(evo_flags)).replace("_", "-")
         raise UsageError(f"--{flag} applies only to {', '.join(EVO_ALGOS)}")

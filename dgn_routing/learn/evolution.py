@@ -136,7 +136,20 @@ def _member_networks(cfg: DQNConfig, scenario: Scenario, spec: ObsSpec) -> Paral
     return ParallelNetworks(cfg, scenario, spec, fixed, pool)
 
 
-class _DQNMember:
+class PopulationMember:
+    """What every member does alike with its ``model``: take another's parts, act as a policy, save."""
+
+    def take_from(self, best: PopulationMember, names: list[str]) -> None:
+        self.take_parts(best.export_parts(names))
+
+    def policy(self, name: str):
+        return member_policy(self.cfg, self.spec, self.model, name)
+
+    def save(self, path: Path, meta: dict) -> Path:
+        return save_member(self.cfg, self.spec, self.model, path, meta)
+
+
+class _DQNMember(PopulationMember):
     """One DGN learner (:class:`DQNLearner`) with its own networks, random stream and
     replay (its own, or the population's shared one)."""
 
@@ -178,14 +191,6 @@ class _DQNMember:
     def take_parts(self, parts: dict) -> None:
         self.learner.take_parts(parts)
 
-    def take_from(self, best: _DQNMember, names: list[str]) -> None:
-        self.take_parts(best.export_parts(names))
-
-    def policy(self, name: str):
-        return member_policy(self.cfg, self.spec, self.model, name)
-
-    def save(self, path: Path, meta: dict) -> Path:
-        return save_member(self.cfg, self.spec, self.model, path, meta)
 
 
 def record_step(replay: StepReplay, prev_idx: dict[int, int], writer: int, pending: tuple) -> None:
@@ -242,7 +247,7 @@ class _A2CPolicy:
         return logits.argmax(-1).numpy()
 
 
-class _A2CMember:
+class _A2CMember(PopulationMember):
     """MAPPER's learner: P independent actor-critics (one per packet slot), n-step A2C."""
 
     def __init__(self, index: int, cfg: DQNConfig, evo: EvoConfig, spec: ObsSpec, scenario: Scenario) -> None:
@@ -327,14 +332,6 @@ class _A2CMember:
         if parts:
             load_param_state(self.model, parts["agents"], self.opt)
 
-    def take_from(self, best: _A2CMember, names: list[str]) -> None:
-        self.take_parts(best.export_parts(names))
-
-    def policy(self, name: str):
-        return member_policy(self.cfg, self.spec, self.model, name)
-
-    def save(self, path: Path, meta: dict) -> Path:
-        return save_member(self.cfg, self.spec, self.model, path, meta)
 
 
 def new_member_model(evo: EvoConfig, cfg: DQNConfig, spec: ObsSpec) -> nn.Module:

@@ -44,13 +44,12 @@ import torch
 
 from .evolution import (
     EvoConfig,
-    member_config,
+    PopulationMember,
     build_member,
-    member_policy,
+    member_config,
     new_member_model,
     population_setup,
     record_step,
-    save_member,
 )
 
 __all__ = ["RayUnavailable", "RayMembers", "MemberActor", "connect"]
@@ -173,18 +172,12 @@ class MemberActor:
         return {k: v.detach().clone() for k, v in self.member.model.state_dict().items()}
 
 
-class _RemoteMember:
+class _RemoteMember(PopulationMember):
     """The driver's copy of a remote member's model, for evaluations and checkpoints."""
 
     def __init__(self, evo: EvoConfig, i: int, spec) -> None:
         self.cfg, self.spec = member_config(evo, i), spec
         self.model = new_member_model(evo, self.cfg, spec)
-
-    def policy(self, name: str):
-        return member_policy(self.cfg, self.spec, self.model, name)
-
-    def save(self, path, meta: dict):
-        return save_member(self.cfg, self.spec, self.model, path, meta)
 
 
 class RayMembers:
@@ -197,6 +190,8 @@ class RayMembers:
         ray, m = self.ray, evo.population
         self.evo = evo
         self.spec, self.scenario, self.eval_topo = population_setup(evo)
+        self.part_names = ["agents"] if evo.algo == "mapper-a2c" else \
+            list(new_member_model(evo, member_config(evo, 0), self.spec).submodules())
         cpus = float(ray.cluster_resources().get("CPU", 0.0))
         if cpus <= 0:
             self.close()
@@ -256,9 +251,7 @@ class RayMembers:
         return out
 
     def parts(self) -> list[str]:
-        if self.evo.algo == "mapper-a2c":
-            return ["agents"]
-        return list(new_member_model(self.evo, member_config(self.evo, 0), self.spec).submodules())
+        return self.part_names
 
     def run(self, start: int, stop: int) -> list[float]:
         self.stop = stop
