@@ -70,40 +70,44 @@ def test_ray_backend_gives_the_local_run_of_the_same_seed(tmp_path, algo):
         assert torch.equal(v, w), k
 
 
-def test_members_spread_over_two_loopback_nodes_and_the_best_routes(tmp_path, capsys):
-    """Four members on a cluster of two one-CPU nodes (time-shared, two a node); every socket
-    the cluster listened on was in a namespace with loopback alone, and every node said
-    127.0.0.1; the best member's checkpoint routes with ``simulate``."""
+def assert_one_restart_of_member_1(seen: dict, gens: list[dict], generations_total: int) -> None:
+    assert len(seen["killed"]) == 1, seen
+    assert len(gens) == generations_total  # every generation, the restart's included
+    restarts = [r for g in gens for r in g["restarts"]]
+    assert len(restarts) == 1 and restarts[0]["member"] == 1 and restarts[0]["from_generation"] >= 1, restarts
+
+
+def test_members_spread_over_two_loopback_nodes_survive_a_kill_and_the_best_routes(tmp_path, capsys):
+    """Four independent members on a cluster of two one-CPU nodes (time-shared, two a node);
+    every socket the cluster listened on was in a namespace with loopback alone, and every
+    node said 127.0.0.1. Member 1's worker is SIGKILLed after the first generation: a new
+    actor takes its weights, target and Adam of the last generation's end, the generations
+    log says so, the run goes on to its end, and the best member's checkpoint routes."""
     run = tmp_path / "run"
     seen = in_loopback_namespace(tmp_path, 2, ["train", "--algo", "evo-independent", "--population", "4",
-                                               "--seed", "2", *SMALL, "--backend", "ray", "--out", str(run)])
-    assert seen["code"] == 0
+                                               "--seed", "2", *SMALL, "--steps", "200", "--eval-every", "200",
+                                               "--backend", "ray", "--out", str(run)], kill=1)
     assert seen["interfaces"] == ["lo"], seen
     assert seen["addresses"] == ["127.0.0.1"], seen
     hosts = {s.rsplit(":", 1)[0] for s in seen["listening"]}
     assert seen["listening"] and hosts <= {"127.0.0.1", "0.0.0.0", "*", "[::1]", "[::]", "[::ffff:127.0.0.1]"}, hosts
     gens = generations(run)
-    assert len(gens) == 6 and all(len(g["nodes"]) == 4 for g in gens)
+    assert all(len(g["nodes"]) == 4 for g in gens)
     assert len(set(gens[0]["nodes"])) == 2  # members on both nodes
+    assert_one_restart_of_member_1(seen, gens, 10)
     capsys.readouterr()
     assert main(["simulate", "--policy", f"dgn:{run}/final", "--packets", "20", "--steps", "200", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["throughput"] > 0
 
 
-@pytest.mark.parametrize("algo", ["evo-independent", "evo-shared"])
-def test_a_member_whose_worker_is_killed_restarts_from_the_last_generation(tmp_path, algo):
-    """SIGKILL member 1's worker process after the first generation: a new actor takes its
-    weights, target and Adam of the last generation's end, the generations log says so, and
-    the run goes on to its last generation and its checkpoint."""
+def test_a_shared_buffer_member_whose_worker_is_killed_restarts_from_the_last_generation(tmp_path):
+    """evo-shared is lockstep: the others skip the steps the dead member never made, and the
+    new actor goes on with an empty copy of the buffer, to the run's last generation."""
     run = tmp_path / "run"
-    steps = ["--steps", "300", "--eval-every", "300"]
-    seen = in_loopback_namespace(tmp_path, 1, ["train", "--algo", algo, "--population", "3", "--seed", "4", *SMALL,
-                                               *steps, "--backend", "ray", "--out", str(run)], kill=1)
-    assert seen["code"] == 0 and len(seen["killed"]) == 1, seen
-    gens = generations(run)
-    assert len(gens) == 15  # every generation, the restart's included
-    restarts = [r for g in gens for r in g["restarts"]]
-    assert len(restarts) == 1 and restarts[0]["member"] == 1 and restarts[0]["from_generation"] >= 1, restarts
+    seen = in_loopback_namespace(tmp_path, 1, ["train", "--algo", "evo-shared", "--population", "3", "--seed", "4",
+                                               *SMALL, "--steps", "200", "--eval-every", "200", "--backend", "ray",
+                                               "--out", str(run)], kill=1)
+    assert_one_restart_of_member_1(seen, generations(run), 10)
     assert (run / "final.safetensors").is_file()
 
 

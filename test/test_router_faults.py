@@ -2,6 +2,7 @@
 process of routers 0-4 SIGKILLed (router 5 is cut off without them); with respawn the
 process comes back and the network's rate with it."""
 
+import math
 import os
 import signal
 import time
@@ -257,11 +258,15 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
     changes = [("link_down", lk) for lk in cut] + [("link_up", lk) for lk in cut]
     sent = []
 
-    def faults(run):  # then 250 ticks more, however fast the machine ticks
+    # each switch is named a lead past the newest tick named before (clock_node._rejoin_tick), so
+    # the last one comes up to a status line and a lead per switch past the last status line
+    lead = max(5, math.ceil(500.0 / params.tick_period_ms))
+
+    def faults(run):  # then 150 ticks past the last switch, however fast the machine ticks
         if wait_for_tick(run, 60):
             sent.extend(send_fault_requests(run, topo, changes, gap_s=0.7))
             last = int(next(line for line in reversed(run.lines) if line.startswith("tick "))[5:].split(":")[0])
-            if wait_for_tick(run, last + 250):  # (the last switch is named up to a lead and a status line ahead)
+            if wait_for_tick(run, last + params.status_every + lead * len(changes) + 150):
                 os.killpg(run.procs["clock"].pid, signal.SIGTERM)
 
     launch(params, duration=90, workdir=tmp_path / "logs", quiet=False, on_started=faults)
