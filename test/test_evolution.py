@@ -167,3 +167,59 @@ def test_train_cli_evo_shared_checkpoint_loads_as_dgn_policy(tmp_path, capsys):
 def test_train_cli_refuses_evolution_flags_for_single_models(tmp_path, capsys):
     assert main(["train", "--algo", "dgn", "--population", "3", "--out", str(tmp_path)]) == 2
     assert "--population applies only to" in capsys.readouterr().err
+
+
+# --- a driver killed and resumed ------------------------------------------------------
+
+RESUMABLE = ["train", "--algo", "evo-independent", "--population", "2", "--interval", "1", "--episode-steps", "20",
+             "--workers", "2", "--packets", "20", "--steps", "400", "--envs", "2", "--hidden", "32", "--heads", "4",
+             "--minibatch", "8", "--buffer-size", "4000", "--learning-starts", "30", "--eval-every", "100",
+             "--eval-steps", "100", "--eval-envs", "2", "--seed", "3", "--quiet"]
+
+
+def test_a_driver_killed_mid_run_resumes_from_its_last_whole_generation(tmp_path, capsys):
+    """SIGKILL the training process once it has logged a few generations; ``--resume``
+    (state every 2 generations) goes on from the newest whole state: the generations log,
+    the evaluations and the final weights are the uninterrupted run's."""
+    import csv
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    assert main([*RESUMABLE, "--out", str(tmp_path / "straight")]) == 0
+    run = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "dgn_routing.cli", *RESUMABLE, "--state-every", "2",
+                             "--out", str(run)], stderr=subprocess.PIPE, text=True)
+    gens = run / "generations.jsonl"
+    while proc.poll() is None and not (gens.is_file() and len(gens.read_text().splitlines()) >= 5):
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL, proc.stderr.read()[-2000:]
+    assert not (run / "final.safetensors").exists()  # it was killed mid-run
+    whole = sorted(p.name for p in (run / "state").glob("g*") if (p / "driver.json").is_file())
+    assert whole and int(whole[-1][1:]) % 2 == 0 and int(whole[-1][1:]) >= 4, whole
+    capsys.readouterr()
+    assert main([*RESUMABLE, "--state-every", "2", "--resume", "--out", str(run)]) == 0
+    assert f"resumed {run} at generation {int(whole[-1][1:])}" in capsys.readouterr().err
+
+    def rows(path):
+        with (path / "log.csv").open() as f:
+            return [{k: v for k, v in r.items() if k not in ("wall_s", "steps_per_s")} for r in csv.DictReader(f)]
+
+    assert (run / "generations.jsonl").read_text() == (tmp_path / "straight" / "generations.jsonl").read_text()
+    assert rows(run) == rows(tmp_path / "straight") and len(rows(run)) == 4
+    a, _, _ = load_checkpoint(tmp_path / "straight" / "final")
+    b, _, _ = load_checkpoint(run / "final")
+    for (k, v), w in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(v, w), k
+
+
+def test_resume_refuses_a_missing_state_and_another_config(tmp_path, capsys):
+    assert main([*RESUMABLE, "--resume", "--out", str(tmp_path / "none")]) == 2
+    assert "nothing to resume: no whole generation's state under" in capsys.readouterr().err
+    assert main([*RESUMABLE, "--steps", "20", "--out", str(tmp_path / "r")]) == 0
+    capsys.readouterr()
+    assert main([*RESUMABLE, "--population", "3", "--resume", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "with a different config: {'population': (2, 3)}" in err and len(err.strip().splitlines()) == 1, err

@@ -68,13 +68,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         return 0
     from ..learn.evolution import EVO_ALGOS, EvoConfig, train_population
 
-    evo_flags = {k: getattr(args, k) for k in ("population", "interval", "episode_steps", "eta", "workers")
+    evo_flags = {k: getattr(args, k) for k in ("population", "interval", "episode_steps", "eta", "workers",
+                                               "state_every")
                  if getattr(args, k, None) is not None}
     if args.address and args.backend != "ray":
         raise UsageError("--address names a Ray cluster: it goes with --backend ray")
     if args.algo in EVO_ALGOS:
-        if args.resume:
-            raise UsageError("--resume is for the single-model algorithms; the evolution experiment resumes per run")
         if args.config:  # one file may hold both sets of keys
             evo_keys = [k for k in EvoConfig.keys() if k != "algo"]
             both = load_params(args.config, DQNConfig.keys() + tuple(evo_keys))
@@ -86,11 +85,12 @@ def cmd_train(args: argparse.Namespace) -> int:
             from ..learn.population_ray import RayUnavailable
 
             try:
-                result = train_population(evo, args.out, progress=not args.quiet, backend="ray", address=args.address)
+                result = train_population(evo, args.out, progress=not args.quiet, backend="ray", address=args.address,
+                                          resume=args.resume)
             except RayUnavailable as exc:
                 raise UsageError(str(exc)) from None
         else:
-            result = train_population(evo, args.out, progress=not args.quiet)
+            result = train_population(evo, args.out, progress=not args.quiet, resume=args.resume)
         print(json.dumps({"checkpoint": str(result.final_checkpoint), "generations": len(result.generations),
                           "baseline_shortest_bl": {"mean_delay": result.baseline["mean_delay"],
                                                    "throughput": result.baseline["throughput"]},
@@ -182,6 +182,8 @@ def add_commands(sub) -> None:
                    help="evolution: steps T in an episode of the continuing task (default 100)")
     p.add_argument("--eta", type=float, help="evolution rate (default 1.0)")
     p.add_argument("--workers", type=positive_int, help="evolution: threads stepping members (default 2)")
+    p.add_argument("--state-every", type=non_negative_int,
+                   help="evolution: generations between saved states that --resume goes on from (default 1; 0: none)")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="evolution: members in this process (local, default) or one Ray actor each (ray)")
     p.add_argument("--address", help="evolution, --backend ray: HOST:PORT of a running Ray cluster's head "

@@ -10,7 +10,6 @@ checkpoints, summary). ``out/state`` holds everything a resumed run needs to con
 
 from __future__ import annotations
 
-import io
 import json
 import sys
 import time
@@ -20,20 +19,21 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import save as st_save
 
 from ..core.features import Own, Slot, slot_columns
-from ..core.files import CheckpointError, atomic_write_bytes
+from ..core.files import CheckpointError
 from ..core.observation import ObsSpec, observe
 from ..core.sim import BatchedRoutingSim, Scenario
 from ..core.topology import Topology, TopologyError, load_topology, nearest_neighbour, random_regular, waxman
-from .checkpoint import save_checkpoint, tensors_from_bytes
+from .checkpoint import save_checkpoint
 from .dgn import RoutingQNet
 from .eval_log import EvalLog
 from .hparams import ALGOS, PRESETS, DQNConfig
 from .learner import DQNLearner
 from .policy import QNetPolicy
 from .replay import StepReplay
+from .train_state import (learner_tensors, load_learner_tensors, load_networks_state, networks_state, prefixed,
+                          read_state, write_state)
 
 __all__ = ["ALGOS", "PRESETS", "DQNConfig", "ParallelNetworks", "TopologyPool", "TrainResult", "parse_mix",
            "select_actions", "train"]
@@ -152,21 +152,6 @@ def select_actions(cfg: DQNConfig, model: RoutingQNet, obs: tuple, rng: np.rando
         guided = (u >= eps) & (u < eps + p_guide)
         actions = np.where(guided, guide_actions(feats, spec, wait_when_full=cfg.allow_stay), actions)
     return actions
-
-
-def _optimizer_tensors(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    out = {}
-    for i, st in enumerate(opt.state.values()):  # Adam creates state in parameter order
-        for k, v in st.items():
-            out[f"{i}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
-    return out
-
-
-def _load_optimizer_tensors(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], tensors: dict) -> None:
-    for i, p in enumerate(params):
-        st = {k.split(".", 1)[1]: v for k, v in tensors.items() if k.split(".", 1)[0] == str(i)}
-        if st:
-            opt.state[p] = st
 
 
 def train(
@@ -315,64 +300,26 @@ def equivalent_command(cfg: DQNConfig) -> str:
 
 def _save_state(state_dir: Path, cfg, step, wall_s, history, prev_idx, matched_at, learner: DQNLearner, replay,
                 envs, rng):
-    """Everything a resumed run needs, without pickle: tensors in safetensors, arrays in
-    .npy files inside an uncompressed .npz (read back with allow_pickle=False), the rest JSON."""
-    state_dir.mkdir(parents=True, exist_ok=True)
-    for name, net in (("model", learner.model), ("target", learner.target)):
-        atomic_write_bytes(state_dir / f"{name}.safetensors",
-                           st_save({k: v.contiguous() for k, v in net.state_dict().items()}))
-    atomic_write_bytes(state_dir / "optimizer.safetensors", st_save(_optimizer_tensors(learner.opt)))
-    arrays = {f"replay.{k}": v for k, v in replay.state_arrays().items()}
-    sim_rng = []
-    for i, sim in enumerate(envs.sims):
-        sim_arrays, sim_state = sim.state()
-        arrays.update({f"sim{i}.{k}": v for k, v in sim_arrays.items()})
-        arrays.update({f"topo{i}.edges": sim.topology.edges, f"topo{i}.lengths": sim.topology.lengths,
-                       f"topo{i}.positions": sim.topology.positions})
-        sim_rng.append(sim_state)
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    atomic_write_bytes(state_dir / "arrays.npz", buf.getvalue())
+    """Everything a resumed run needs (:func:`~dgn_routing.learn.train_state.write_state`)."""
+    net_arrays, net_meta = networks_state(envs)
+    arrays = {**{f"replay.{k}": v for k, v in replay.state_arrays().items()}, **net_arrays}
     meta = {
         "config": asdict(cfg), "step": step, "wall_s": wall_s, "history": history,
         "prev_idx": None if prev_idx is None else [int(x) for x in prev_idx],
-        "matched_at": matched_at, "rng": rng.bit_generator.state, "sim_rng": sim_rng,
-        "pool_generation": envs.generation,
-        "pool_rng": envs.pool.rng.bit_generator.state if envs.pool is not None else None,
-        "topology_names": [sim.topology.name for sim in envs.sims],
+        "matched_at": matched_at, "rng": rng.bit_generator.state, **net_meta,
     }
-    atomic_write_bytes(state_dir / "state.json", (json.dumps(meta) + "\n").encode())
+    write_state(state_dir, learner_tensors(learner.model, learner.opt, learner.target), arrays, meta)
 
 
 def _load_state(state_dir: Path, cfg, learner: DQNLearner, replay, envs, rng):
-    if not (state_dir / "state.json").is_file():
-        raise CheckpointError(f"nothing to resume: {state_dir / 'state.json'} does not exist")
-    meta = json.loads((state_dir / "state.json").read_text())
+    tensors, arrays, meta = read_state(state_dir)
     saved = meta["config"]
     differs = {k: (saved.get(k), v) for k, v in asdict(cfg).items() if k != "steps" and saved.get(k) != v}
     if differs:
         raise CheckpointError(f"cannot resume with a different config: {differs}")
-    for name, module in (("model", learner.model), ("target", learner.target)):
-        tensors = tensors_from_bytes((state_dir / f"{name}.safetensors").read_bytes(), f"{name}.safetensors")
-        module.load_state_dict(tensors)
-    _load_optimizer_tensors(learner.opt, list(learner.model.parameters()),
-                            tensors_from_bytes((state_dir / "optimizer.safetensors").read_bytes(), "optimizer"))
-    with np.load(state_dir / "arrays.npz", allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
-    replay.load_state_arrays({k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith("replay.")})
-    if envs.pool is not None:  # the graphs in use are restored as saved, later draws continue
-        envs.pool.rng.bit_generator.state = meta["pool_rng"]
-        envs.generation = meta["pool_generation"]
-        envs.sims = [
-            BatchedRoutingSim(
-                Topology(arrays[f"topo{i}.edges"], arrays[f"topo{i}.lengths"], arrays[f"topo{i}.positions"],
-                         name=meta["topology_names"][i]),
-                envs.scenario, batch=1, seed=0)
-            for i in range(len(envs.sims))
-        ]
-    for i, sim in enumerate(envs.sims):
-        sim.set_state({k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(f"sim{i}.")},
-                      meta["sim_rng"][i])
+    load_learner_tensors(tensors, learner.model, learner.opt, learner.target)
+    replay.load_state_arrays(prefixed(arrays, "replay."))
+    load_networks_state(envs, arrays, meta)
     rng.bit_generator.state = meta["rng"]
     prev = None if meta["prev_idx"] is None else np.array(meta["prev_idx"], np.int64)
     return meta["step"], meta["wall_s"], meta["history"], prev, meta["matched_at"]

@@ -39,7 +39,7 @@ def selection_score(row: dict, baseline: dict) -> tuple:
 class EvalLog:
     """The log of one run under ``out``. ``extra`` names the trainer's own column (DQN's
     ``epsilon``, a population's ``best_member``). ``history`` and ``matched_at`` are a
-    resumed run's (then the CSV is appended to and TensorBoard purged from ``purge_step``)."""
+    resumed run's (then the CSV is rewritten with them and TensorBoard purged from ``purge_step``)."""
 
     def __init__(self, out: Path, cfg: DQNConfig, eval_topology: Topology, scenario: Scenario, extra: str,
                  history: list[dict] | None = None, matched_at: dict | None = None,
@@ -56,9 +56,10 @@ class EvalLog:
         self.columns = ["step", "env_steps", "wall_s", extra, "reward", "td_loss", "steps_per_s", "delay",
                         "throughput", "delay_ci95", "throughput_ci95", "baseline_delay", "baseline_throughput"]
         self.csv_path = out / "log.csv"
-        if purge_step is None or not self.csv_path.exists():
-            with self.csv_path.open("w", newline="") as f:
-                csv.writer(f).writerow(self.columns)
+        with self.csv_path.open("w", newline="") as f:  # a resumed run's rows past its state go
+            w = csv.writer(f)
+            w.writerow(self.columns)
+            w.writerows([h.get(c) for c in self.columns] for h in self.history)
         self.writer = SummaryWriter(str(out / "tb"), purge_step=purge_step)
 
     def evaluate(self, policy: Policy, **train_row) -> dict:

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -47,7 +48,7 @@ import torch
 from torch import nn
 
 from ..core.features import Own
-from ..core.files import atomic_write_bytes
+from ..core.files import CheckpointError, atomic_write_bytes
 from ..core.observation import Observation, ObsSpec
 from ..core.sim import Scenario
 from ..core.topology import Topology, load_topology
@@ -59,6 +60,8 @@ from .dgn import RoutingQNet
 from .learner import DQNLearner, load_param_state, model_config, param_state, potential
 from .policy import QNetPolicy
 from .replay import StepReplay
+from .train_state import (learner_tensors, load_learner_tensors, load_networks_state, networks_state, prefixed,
+                          read_state, write_state)
 
 __all__ = ["EVO_ALGOS", "AgentActorCritic", "EvoConfig", "Generation", "build_population", "select", "train_population"]
 
@@ -78,6 +81,7 @@ class EvoConfig:
     a2c_hidden: int = 64
     a2c_entropy: float = 0.01
     a2c_value: float = 0.5
+    state_every: int = 1  # generations between saved states (--resume goes on from the last; 0: none)
     dqn: DQNConfig = field(default_factory=DQNConfig)  # the members' own hyperparameters (algo dgn)
 
     @classmethod
@@ -94,6 +98,8 @@ class EvoConfig:
             raise ValueError(f"a population needs at least 2 members, got {self.population}")
         if self.eta < 0:
             raise ValueError(f"eta must be >= 0, got {self.eta}")
+        if self.state_every < 0:
+            raise ValueError(f"state_every must be >= 0, got {self.state_every}")
 
 
 @dataclass
@@ -148,6 +154,22 @@ class PopulationMember:
     def save(self, path: Path, meta: dict) -> Path:
         return save_member(self.cfg, self.spec, self.model, path, meta)
 
+    def state(self, with_replay: bool = True) -> tuple[dict, dict, dict]:
+        """(tensors, arrays, JSON) that restore this member exactly at a generation's end:
+        model, target and Adam, its networks, random stream and reward so far, its replay
+        (unless ``with_replay`` is false: a shared one is saved once) or its rollout."""
+        arrays, networks = networks_state(self.envs)
+        meta = {"networks": networks, "rng": self.rng.bit_generator.state, "reward": self.reward,
+                "losses": list(self.losses)}
+        tensors = self._own_state(arrays, meta, with_replay)
+        return tensors, arrays, meta
+
+    def load_state(self, tensors: dict, arrays: dict, meta: dict) -> None:
+        load_networks_state(self.envs, arrays, meta["networks"])
+        self.rng.bit_generator.state = meta["rng"]
+        self.reward, self.losses = float(meta["reward"]), list(meta["losses"])
+        self._load_own_state(tensors, arrays, meta)
+
 
 class _DQNMember(PopulationMember):
     """One DGN learner (:class:`DQNLearner`) with its own networks, random stream and
@@ -190,6 +212,18 @@ class _DQNMember(PopulationMember):
 
     def take_parts(self, parts: dict) -> None:
         self.learner.take_parts(parts)
+
+    def _own_state(self, arrays: dict, meta: dict, with_replay: bool) -> dict:
+        if with_replay:
+            arrays.update({f"replay.{k}": v for k, v in self.replay.state_arrays().items()})
+        meta["prev_idx"] = {str(w): [int(x) for x in idx] for w, idx in self.prev_idx.items()}
+        return learner_tensors(self.model, self.learner.opt, self.learner.target)
+
+    def _load_own_state(self, tensors: dict, arrays: dict, meta: dict) -> None:
+        load_learner_tensors(tensors, self.model, self.learner.opt, self.learner.target)
+        if "replay.meta" in arrays:
+            self.replay.load_state_arrays(prefixed(arrays, "replay."))
+        self.prev_idx = {int(w): np.array(idx, np.int64) for w, idx in meta["prev_idx"].items()}
 
 
 
@@ -332,6 +366,20 @@ class _A2CMember(PopulationMember):
         if parts:
             load_param_state(self.model, parts["agents"], self.opt)
 
+    def _own_state(self, arrays: dict, meta: dict, with_replay: bool) -> dict:
+        # a rollout that a generation's end cut short goes on after a resume
+        for t, (feats, am, actions, rewards, done) in enumerate(self.rollout):
+            arrays.update({f"rollout{t}.feats": feats, f"rollout{t}.mask": am.numpy(), f"rollout{t}.actions": actions,
+                           f"rollout{t}.rewards": rewards, f"rollout{t}.done": done})
+        meta["rollout"] = len(self.rollout)
+        return learner_tensors(self.model, self.opt)
+
+    def _load_own_state(self, tensors: dict, arrays: dict, meta: dict) -> None:
+        load_learner_tensors(tensors, self.model, self.opt)
+        self.rollout = [(arrays[f"rollout{t}.feats"], torch.from_numpy(arrays[f"rollout{t}.mask"]),
+                         arrays[f"rollout{t}.actions"], arrays[f"rollout{t}.rewards"], arrays[f"rollout{t}.done"])
+                        for t in range(int(meta["rollout"]))]
+
 
 
 def new_member_model(evo: EvoConfig, cfg: DQNConfig, spec: ObsSpec) -> nn.Module:
@@ -421,6 +469,7 @@ class LocalMembers:
         import platform
 
         self.members, self.spec, self.scenario, self.eval_topo = build_population(evo)
+        self.shared = evo.algo == "evo-shared"
         self.pool = ThreadPoolExecutor(evo.workers) if evo.workers > 1 else None
         self.nodes = [platform.node()] * len(self.members)  # where each member runs
         self.bytes_moved = 0  # nothing leaves the process
@@ -470,6 +519,15 @@ class LocalMembers:
         """Member i's model, with ``policy(name)`` and ``save(path, meta)``."""
         return self.members[i]
 
+    def state(self) -> list[tuple]:
+        """Each member's :meth:`~PopulationMember.state` (a shared buffer once: in member 0's)."""
+        return [mb.state(with_replay=i == 0 or not self.shared) for i, mb in enumerate(self.members)]
+
+    def load_state(self, states: list[tuple], generation: int, step: int) -> None:
+        """Every member as :meth:`state` saved it at the end of ``generation`` (``step``)."""
+        for mb, st in zip(self.members, states, strict=True):
+            mb.load_state(*st)
+
     def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown()
@@ -477,16 +535,19 @@ class LocalMembers:
 
 def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
                      log: Callable[[str], None] | None = None, backend: str = "local",
-                     address: str | None = None) -> PopulationResult:
+                     address: str | None = None, resume: bool = False) -> PopulationResult:
     """Train a population; writes ``log.csv``, ``generations.jsonl``, TensorBoard (the
     DQN trainer's tags) and the best member's checkpoints ``best``/``latest``/``final``
     (DGN variants: loadable as ``dgn:<out>/final``). ``backend`` ``ray``: one Ray actor a
     member, on the cluster at ``address`` (None: a cluster of this machine); the same seed
-    gives the same run as ``local``."""
+    gives the same run as ``local``. Every ``state_every`` generations ``out/state`` gets
+    the whole run's state; ``resume`` goes on from there (on either backend) exactly as the
+    run would have gone on."""
     cfg = evo.dqn
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log = log or (lambda msg: print(msg, file=sys.stderr))
+    saved = _load_population_state(out / "state", evo) if resume else None  # (before a cluster starts)
     torch.set_num_threads(1 if evo.workers > 1 or backend == "ray" else cfg.threads)
     if backend == "ray":
         from .population_ray import RayMembers
@@ -501,22 +562,32 @@ def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
     evo_rng = np.random.default_rng([cfg.seed, 11])
     names = pop.parts()
     n_parts = len(names) if evo.algo == "evo-mutation" else 1
-    (out / "config.json").write_text(json.dumps({**asdict(evo), "dqn": asdict(cfg)}, indent=2) + "\n")
-
-    evals = EvalLog(out, cfg, eval_topo, scenario, "best_member")
     gen_path = out / "generations.jsonl"
-    gen_path.write_text("")
+    generations: list[dict] = []
+    best_member, step, reward_acc, wall_before = 0, 0, 0.0, 0.0
+    if saved is None:
+        (out / "config.json").write_text(json.dumps(_config_dict(evo), indent=2) + "\n")
+        gen_path.write_text("")
+        evals = EvalLog(out, cfg, eval_topo, scenario, "best_member")
+    else:
+        driver, states = saved
+        pop.load_state(states, len(driver["generations"]), driver["step"])
+        evo_rng.bit_generator.state = driver["evo_rng"]
+        generations, step, best_member = driver["generations"], driver["step"], driver["best_member"]
+        reward_acc, wall_before = driver["reward_acc"], driver["wall_s"]
+        # rows written after the saved generation are redone, as they were
+        gen_path.write_text("".join(json.dumps(g) + "\n" for g in generations))
+        evals = EvalLog(out, cfg, eval_topo, scenario, "best_member", driver["history"], driver["matched_at"],
+                        purge_step=step * cfg.envs * m + 1)
+        log(f"dgn-routing train: resumed {out} at generation {len(generations)} (step {step}) on --backend {backend}")
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, desc=evo.algo, unit="step", file=sys.stderr, leave=False)
-    generations: list[dict] = []
-    best_member = 0
+        bar = tqdm(total=cfg.steps, initial=step, desc=evo.algo, unit="step", file=sys.stderr, leave=False)
     gen_steps = evo.interval * evo.episode_steps
     t0 = rate_t = time.perf_counter()
-    rate_step, reward_acc, evolve_s = 0, 0.0, 0.0
-    step = 0
+    rate_step, evolve_s = step, 0.0
     try:
         while step < cfg.steps:
             # up to the next generation's end or evaluation: a Ray member runs that far on its own
@@ -553,7 +624,7 @@ def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
                 losses = pop.losses()
                 mb.model.eval()
                 row = evals.evaluate(mb.policy(evo.algo), step=step, env_steps=step * cfg.envs * m,
-                                     wall_s=round(now - t0, 2), best_member=best_member,
+                                     wall_s=round(wall_before + now - t0, 2), best_member=best_member,
                                      reward=reward_acc / cfg.eval_every,
                                      td_loss=float(np.mean(losses)) if losses else float("nan"), steps_per_s=rate)
                 mb.model.train()
@@ -563,6 +634,12 @@ def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
                                     bl=f"{evals.baseline['mean_delay']:.2f}", best=best_member)
                 meta = _meta(evo, eval_topo, scenario, step, evals.metrics(row))
                 evals.checkpoint(lambda path, mb=mb, meta=meta: mb.save(path, meta))
+            if step % gen_steps == 0 and evo.state_every and len(generations) % evo.state_every == 0:
+                driver = {"config": _config_dict(evo), "step": step, "generations": generations,
+                          "evo_rng": evo_rng.bit_generator.state, "best_member": best_member,
+                          "reward_acc": reward_acc, "wall_s": wall_before + time.perf_counter() - t0,
+                          "history": evals.history, "matched_at": evals.matched_at}
+                _save_population_state(out / "state", len(generations), pop.state(), driver)
         meta = _meta(evo, eval_topo, scenario, step, evals.metrics(evals.history[-1] if evals.history else {}))
         final = pop.member(best_member).save(out / "final", meta)
     finally:
@@ -573,6 +650,42 @@ def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
     stats = {"backend": backend, "nodes": sorted(set(pop.nodes)), "bytes_moved": pop.bytes_moved,
              "evolve_s": round(evolve_s, 4), "startup_s": round(getattr(pop, "startup_s", 0.0), 3)}
     return PopulationResult(out, final, evals.history, generations, evals.baseline, evals.matched_at, stats)
+
+
+def _config_dict(evo: EvoConfig) -> dict:
+    return {**asdict(evo), "dqn": asdict(evo.dqn)}
+
+
+# what may change between a run and its resumption: how far it goes, how it is run
+_RESUMABLE_CHANGES = {"steps", "workers", "state_every", "threads"}
+
+
+def _save_population_state(folder: Path, generation: int, members: list[tuple], driver: dict) -> None:
+    """``folder/gNNNNNN``: a folder a member, then the driver's ``driver.json`` (last: a
+    generation's folder without it is not whole); the generations before go."""
+    here = folder / f"g{generation:06d}"
+    for i, (tensors, arrays, meta) in enumerate(members):
+        write_state(here / f"member{i}", tensors, arrays, meta)
+    atomic_write_bytes(here / "driver.json", (json.dumps(driver) + "\n").encode())
+    for old in folder.glob("g*"):
+        if old != here:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _load_population_state(folder: Path, evo: EvoConfig) -> tuple[dict, list[tuple]]:
+    """The newest whole generation's state under ``folder``, for this config."""
+    whole = sorted(p for p in folder.glob("g*") if (p / "driver.json").is_file())
+    if not whole:
+        raise CheckpointError(f"nothing to resume: no whole generation's state under {folder}")
+    driver = json.loads((whole[-1] / "driver.json").read_text())
+    saved, now = driver["config"], _config_dict(evo)
+    differs = {k: (saved.get(k), v) for k, v in now.items() if k != "dqn" and k not in _RESUMABLE_CHANGES
+               and saved.get(k) != v}
+    differs.update({k: (saved["dqn"].get(k), v) for k, v in now["dqn"].items()
+                    if k not in _RESUMABLE_CHANGES and saved["dqn"].get(k) != v})
+    if differs:
+        raise CheckpointError(f"cannot resume {folder.parent} with a different config: {differs}")
+    return driver, [read_state(whole[-1] / f"member{i}") for i in range(evo.population)]
 
 
 def _meta(evo: EvoConfig, eval_topo, scenario: Scenario, step: int, metrics: dict) -> dict:

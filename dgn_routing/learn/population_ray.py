@@ -30,10 +30,19 @@ loop's, so for a seed and a population the generations log (but its ``nodes`` an
 
 A population larger than the cluster's CPUs is time-shared: each actor asks for
 ``CPUs / M`` of a CPU, so Ray places them all (and says so).
+
+``--resume``: :meth:`RayMembers.state` brings every member's whole state to the driver,
+which writes it as a local run does, and :meth:`RayMembers.load_state` puts a saved state
+(from either backend) into the actors.
+
+The ROS trainer node's population (``trainer_backend: ray``) is :class:`RayOnlinePopulation`:
+one :class:`OnlineMemberActor` a member, with the interface of
+:class:`~dgn_routing.learn.online.OnlinePopulation`.
 """
 
 from __future__ import annotations
 
+import os
 import socket
 import sys
 import time
@@ -51,8 +60,10 @@ from .evolution import (
     population_setup,
     record_step,
 )
+from .dgn import RoutingQNet
+from .online import OnlineLearners, fitness
 
-__all__ = ["RayUnavailable", "RayMembers", "MemberActor", "connect"]
+__all__ = ["RayUnavailable", "RayMembers", "MemberActor", "RayOnlinePopulation", "OnlineMemberActor", "connect"]
 
 CONNECT_TIMEOUT_S = 10.0
 
@@ -75,9 +86,9 @@ def nbytes(obj) -> int:
 
 
 def connect(address: str | None):
-    """Ray, connected: to the cluster at ``address`` (HOST:PORT of its head), or to a new
-    one on this machine. An address where nothing answers within ``CONNECT_TIMEOUT_S`` is
-    an error that names it (Ray itself would wait on it for minutes)."""
+    """Ray, connected: to the cluster at ``address`` (HOST:PORT of its head; None:
+    ``RAY_ADDRESS``, as Ray reads it), or to a new one on this machine. An address where
+    nothing answers within ``CONNECT_TIMEOUT_S`` is an error that names it (Ray itself would wait on it for minutes)."""
     try:
         import ray
     except ImportError as exc:
@@ -85,6 +96,7 @@ def connect(address: str | None):
             from exc
     if ray.is_initialized():
         return ray, False
+    address = address or os.environ.get("RAY_ADDRESS")
     if address:
         host, _, port = address.rpartition(":")
         if not host or not port.isdigit():
@@ -106,6 +118,7 @@ class MemberActor:
         torch.set_num_threads(1)
         spec, scenario, _ = population_setup(evo)
         self.member = build_member(evo, index, spec, scenario)  # evo-shared: its replay is this copy
+        self.shared = evo.algo == "evo-shared"
         self.sum = 0.0  # sum over this stretch's steps of the generation's reward so far
         self.received = 0  # bytes of other members' steps added to the copy of the shared buffer
 
@@ -115,8 +128,6 @@ class MemberActor:
         return ray.get_runtime_context().get_node_id()
 
     def pid(self) -> int:
-        import os
-
         return os.getpid()
 
     def run(self, start: int, stop: int) -> float:
@@ -171,6 +182,21 @@ class MemberActor:
     def weights(self) -> dict:
         return {k: v.detach().clone() for k, v in self.member.model.state_dict().items()}
 
+    def replay_size(self) -> int:
+        return self.member.replay.size
+
+    def state(self, with_replay: bool) -> tuple:
+        tensors, arrays, meta = self.member.state(with_replay)
+        if self.shared:  # a copy links every writer's steps; saved, as in a local run, each its own
+            meta["prev_idx"] = {w: idx for w, idx in meta["prev_idx"].items() if int(w) == self.member.index}
+        return tensors, arrays, meta
+
+    def load_state(self, tensors: dict, arrays: dict, meta: dict, replay: dict, links: dict) -> None:
+        """``replay`` and ``links`` (every writer's newest step): evo-shared's buffer, for this copy."""
+        self.member.load_state(tensors, {**arrays, **replay}, meta)
+        if self.shared:
+            self.member.prev_idx = {int(w): np.array(idx, np.int64) for w, idx in links.items()}
+
 
 class _RemoteMember(PopulationMember):
     """The driver's copy of a remote member's model, for evaluations and checkpoints."""
@@ -180,29 +206,47 @@ class _RemoteMember(PopulationMember):
         self.model = new_member_model(evo, self.cfg, spec)
 
 
-class RayMembers:
+class _RayActors:
+    """Actors of one class on a cluster, one a member, spread over its nodes; a population
+    larger than its CPUs is time-shared (``CPUs / M`` of a CPU each) and says so."""
+
+    def __init__(self, actor_class: type, members: int, address: str | None, log: Callable[[str], None]) -> None:
+        self.actors: list = []
+        self.ray, self.started = connect(address)
+        ray = self.ray
+        cpus = float(ray.cluster_resources().get("CPU", 0.0))
+        if cpus <= 0:
+            self.close()
+            raise RayUnavailable(f"the Ray cluster at {address or 'this machine'} has no CPUs to place members on")
+        share = min(1.0, cpus / members)
+        alive = [n for n in ray.nodes() if n.get("Alive")]
+        if share < 1.0:
+            log(f"dgn-routing: {members} members on {cpus:g} CPUs of {len(alive)} Ray node(s): time-shared, "
+                f"{share:.2f} CPU each")
+        self.actor = ray.remote(num_cpus=share, max_restarts=0, scheduling_strategy="SPREAD")(actor_class)
+
+    def close(self) -> None:
+        for a in self.actors:
+            self.ray.kill(a)
+        self.actors = []
+        if self.started:
+            self.ray.shutdown()
+            self.started = False
+
+
+class RayMembers(_RayActors):
     """The population as Ray actors (the interface of :class:`~dgn_routing.learn.evolution.LocalMembers`)."""
 
     def __init__(self, evo: EvoConfig, address: str | None = None,
                  log: Callable[[str], None] | None = None) -> None:
         log = log or (lambda msg: print(msg, file=sys.stderr))
-        self.ray, self.started = connect(address)
+        super().__init__(MemberActor, evo.population, address, log)
         ray, m = self.ray, evo.population
         self.evo = evo
         self.spec, self.scenario, self.eval_topo = population_setup(evo)
         self.part_names = ["agents"] if evo.algo == "mapper-a2c" else \
             list(new_member_model(evo, member_config(evo, 0), self.spec).submodules())
-        cpus = float(ray.cluster_resources().get("CPU", 0.0))
-        if cpus <= 0:
-            self.close()
-            raise RayUnavailable(f"the Ray cluster at {address or 'this machine'} has no CPUs to place members on")
-        share = min(1.0, cpus / m)
-        alive = [n for n in ray.nodes() if n.get("Alive")]
-        if share < 1.0:
-            log(f"dgn-routing train: {m} members on {cpus:g} CPUs of {len(alive)} Ray node(s): time-shared, "
-                f"{share:.2f} CPU each")
         self.log = log
-        self.actor = ray.remote(num_cpus=share, max_restarts=0, scheduling_strategy="SPREAD")(MemberActor)
         self.restarts_all: list[dict] = []
         self.actors = [self._new_actor(i) for i in range(m)]
         t0 = time.perf_counter()
@@ -292,10 +336,140 @@ class RayMembers:
         view.model.load_state_dict(weights)
         return view
 
-    def close(self) -> None:
-        for a in getattr(self, "actors", []):
-            self.ray.kill(a)
-        self.actors = []
-        if self.started:
-            self.ray.shutdown()
-            self.started = False
+    def state(self) -> list[tuple]:
+        """Each member's state, as :meth:`LocalMembers.state` gives it (evo-shared: the fullest
+        copy of the buffer, in member 0's: a restarted member's copy began afresh)."""
+        shared = self.evo.algo == "evo-shared"
+        keep = int(np.argmax(self._each(lambda a, i: a.replay_size.remote()))) if shared else 0
+        states = self._each(lambda a, i: a.state.remote(not shared or i == keep))
+        if keep:
+            replay = {k: v for k, v in states[keep][1].items() if k.startswith("replay.")}
+            states[0][1].update(replay)
+            for k in replay:
+                del states[keep][1][k]
+        self.bytes_moved += nbytes(states)
+        return states
+
+    def load_state(self, states: list[tuple], generation: int, step: int) -> None:
+        """Every actor as :meth:`state` (or a local run) saved it at the end of ``generation``."""
+        replay, links = {}, {}
+        if self.evo.algo == "evo-shared":
+            replay = {k: v for k, v in states[0][1].items() if k.startswith("replay.")}
+            links = {w: idx for st in states for w, idx in st[2]["prev_idx"].items()}
+        replay_ref = self.ray.put(replay)  # into the object store once, read by each actor
+        self._each(lambda a, i: a.load_state.remote(states[i][0], {k: v for k, v in states[i][1].items()
+                                                                   if not k.startswith("replay.") or not replay},
+                                                    states[i][2], replay_ref, links))
+        self.bytes_moved += nbytes(states)
+        self.snapshots = self._each(lambda a, i: a.export_parts.remote(self.parts()))
+        self.generation, self.generation_start, self.stop = generation, step, step
+
+
+class OnlineMemberActor:
+    """One member of the ROS trainer's population (``trainer_backend: ray``) in a Ray worker:
+    a learner that starts from the deployed model, and its own copy of the shared buffer."""
+
+    def __init__(self, base: dict, model_config, spec, cfg, seed) -> None:
+        torch.set_num_threads(1)
+        model = RoutingQNet(model_config)
+        model.load_state_dict(base)
+        self.spec = spec
+        self.here = OnlineLearners(model, spec, cfg, 1, seed)
+        self.learner = self.here.learners[0]
+
+    def node(self) -> str:
+        import ray
+
+        return ray.get_runtime_context().get_node_id()
+
+    def train(self, records: list[tuple], rounds: int) -> list[float]:
+        """Add the ticks recorded since the last call (each with its link flag), then ``rounds`` rounds."""
+        for record, link in records:
+            self.here.add(record, link)
+        self.here.rounds(rounds)
+        return self.here.take_losses()
+
+    def fitness(self, topology, scenario, steps: int, seed: int) -> float:
+        return fitness(self.learner.model, self.spec, topology, scenario, steps, seed)
+
+    def export_parts(self) -> dict:
+        return self.learner.export_parts()
+
+    def take_parts(self, parts: dict) -> int:
+        self.learner.take_parts(parts)
+        return nbytes(parts)
+
+    def weights(self) -> dict:
+        return {k: v.detach().clone() for k, v in self.learner.model.state_dict().items()}
+
+
+class RayOnlinePopulation(_RayActors):
+    """The ROS trainer's members as Ray actors (the interface of
+    :class:`~dgn_routing.learn.online.OnlinePopulation`). Each tick's record goes to every
+    actor's copy of the buffer, batched: one call an actor per ``train``, through the object
+    store once. An actor that dies ends the trainer with the error (``respawn`` restarts it
+    from its last checkpoint, as any trainer)."""
+
+    def __init__(self, base: RoutingQNet, spec, cfg, members: int, seed, address: str | None = None,
+                 log: Callable[[str], None] | None = None) -> None:
+        super().__init__(OnlineMemberActor, members, address, log or (lambda msg: print(msg, file=sys.stderr)))
+        ray = self.ray
+        base_ref = ray.put({k: v.detach().clone() for k, v in base.state_dict().items()})
+        self.actors = [self.actor.remote(base_ref, base.config, spec, cfg, [*seed, i]) for i in range(members)]
+        self.nodes = ray.get([a.node.remote() for a in self.actors])
+        self.spec, self.capacity = spec, cfg.buffer_size
+        self.view = RoutingQNet(base.config)
+        self.batch: list[tuple] = []
+        self.inflight: list = []
+        self.losses: list[float] = []
+        self.added, self.bytes_moved = 0, 0
+
+    @property
+    def records(self) -> int:
+        return min(self.added, self.capacity)
+
+    def add(self, record: tuple, link: bool) -> None:
+        self.batch.append((record, link))
+        self.added += 1
+
+    def busy(self) -> bool:
+        if not self.inflight:
+            return False
+        ready, _ = self.ray.wait(self.inflight, num_returns=len(self.inflight), timeout=0)
+        if len(ready) < len(self.inflight):
+            return True
+        for losses in self.ray.get(self.inflight):  # (an actor's death is raised here)
+            self.losses.extend(losses)
+        self.inflight = []
+        return False
+
+    def train(self, owed: int) -> int:
+        if owed <= 0 or self.busy():
+            return 0
+        self.bytes_moved += nbytes(self.batch) * len(self.actors)
+        batch, self.batch = self.ray.put(self.batch), []
+        self.inflight = [a.train.remote(batch, owed) for a in self.actors]
+        return owed
+
+    def _settle(self) -> None:
+        while self.busy():
+            self.ray.wait(self.inflight, num_returns=len(self.inflight))
+
+    def take_losses(self) -> list[float]:
+        out, self.losses = self.losses, []
+        return out
+
+    def fitness(self, topology, scenario, steps: int, seed: int) -> list[float]:
+        self._settle()
+        return self.ray.get([a.fitness.remote(topology, scenario, steps, seed) for a in self.actors])
+
+    def evolve(self, best: int, copies: list[int]) -> None:
+        if copies:
+            parts = self.actors[best].export_parts.remote()  # stays in the object store; each taker reads it
+            self.bytes_moved += sum(self.ray.get([self.actors[i].take_parts.remote(parts) for i in copies]))
+
+    def model(self, i: int) -> RoutingQNet:
+        weights = self.ray.get(self.actors[i].weights.remote())
+        self.bytes_moved += nbytes(weights)
+        self.view.load_state_dict(weights)
+        return self.view

@@ -44,6 +44,8 @@ class NetworkParams:
     trainer_eta: float = 1.0
     trainer_eval_steps: int = 200  # in-process greedy evaluation of each member (its fitness)
     trainer_out: str = ""  # checkpoints (default: the launch's work folder)
+    trainer_backend: str = "local"  # local: members in the trainer's process; ray: one Ray actor each
+    trainer_address: str = ""  # trainer_backend ray: HOST:PORT of the cluster's head (empty: RAY_ADDRESS, else local)
     record: str = ""  # rosbag2 folder (MCAP) to write; empty: no recording
     routers_per_process: int = 1  # 1: one process per router; N: groups of N routers share a process's executor
     # partition: the groups cut as few links as they can (Kernighan-Lin), so fewer messages
@@ -113,6 +115,16 @@ class NetworkParams:
             raise ConfigError("policy_deadline_ms and tick_period_ms must be > 0")
         self.scenario()
         self.trust()
+        if self.trainer_backend not in ("local", "ray"):
+            raise ConfigError(f"trainer_backend {self.trainer_backend!r}: choose local or ray")
+        if self.trainer_address and self.trainer_backend != "ray":
+            raise ConfigError("trainer_address names a Ray cluster: it goes with trainer_backend: ray")
+        if self.trainer and self.trainer_backend == "ray":
+            import importlib.util
+
+            if importlib.util.find_spec("ray") is None:
+                raise ConfigError("trainer_backend: ray needs Ray, which is not installed: "
+                                  "pip install 'dgn_routing[ray]'")
         if self.trainer and self.keys_configured:  # (none configured: launch makes them)
             if not self.trainer_key:
                 raise ConfigError("trainer: true needs trainer_key (its private key; its public key in trust_weights)")

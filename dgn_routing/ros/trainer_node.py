@@ -12,6 +12,12 @@ ticks each member is evaluated greedily in-process (its fitness: reward over
 evolutionary step runs, the best member is checkpointed and broadcast on ``/dgn/weights``
 with the next version, and the policy nodes swap it in.
 
+The members live in this process (``trainer_backend: local``) or each in a Ray actor on
+the cluster at ``trainer_address`` (``trainer_backend: ray``; empty: ``RAY_ADDRESS``, else
+a Ray of this machine), which holds its own copy of the buffer and computes its own
+fitness: see :mod:`dgn_routing.learn.online`. The node only records, and never waits on
+the members' updates.
+
 Restarted (killed, or ``respawn``), it resumes from its newest whole checkpoint: the
 weights, generation and broadcast version; the replay buffer starts empty and refills
 from the routers' transitions.
@@ -33,14 +39,11 @@ from dgn_routing_msgs.msg import Transition, WeightsBroadcast
 from rclpy.node import Node
 
 from ..core.observation import ObsSpec, embed
-from ..core.rollout import run_policy
 from ..learn.checkpoint import resume_generation, save_generation
-from ..learn.dgn import RoutingQNet
 from ..learn.evolution import select
 from ..learn.hparams import config_from
-from ..learn.learner import DQNLearner
+from ..learn.online import OnlinePopulation
 from ..learn.policy import QNetPolicy, load_policy
-from ..learn.replay import StepReplay
 from ..protocol.authority import Signer
 from .common import LATCHED, RELIABLE, TOPIC_TRANSITIONS, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin, subscribe
 from .convert import BadMessage
@@ -73,21 +76,21 @@ class TrainerNode(Node):
                 self.get_logger().warning(f"not resuming from {path}: another model or observation spec")
         self.spec = base.spec
         self.cfg = config_from(packets=params.packets, minibatch=8, learning_starts=20, eps_start=0.0)
-        self.members = []
-        for _ in range(params.trainer_population):
-            model = RoutingQNet(base.model.config)
-            model.load_state_dict(base.model.state_dict())
-            model.train()
-            self.members.append(DQNLearner(self.cfg, self.spec, model))
-        self.replay = StepReplay(self.cfg.buffer_size, params.packets, self.spec.n_features, self.spec.neighbours,
-                                 self.spec.max_degree)  # the one shared buffer
-        self.rng = np.random.default_rng([params.seed, 21])
+        seed = [params.seed, 21]
+        if params.trainer_backend == "ray":  # the members on a Ray cluster: the routers' machine only records
+            from ..learn.population_ray import RayOnlinePopulation
+
+            self.population = RayOnlinePopulation(base.model, self.spec, self.cfg, params.trainer_population, seed,
+                                                  params.trainer_address or None, self.get_logger().info)
+            self.get_logger().info(f"{params.trainer_population} members on Ray nodes {self.population.nodes}")
+        else:
+            self.population = OnlinePopulation(base.model, self.spec, self.cfg, params.trainer_population, seed)
+        self.rng = np.random.default_rng([params.seed, 22])  # the evolutionary step's draws
         self.bad = BadMessageLog(self.get_logger())
         self.pending: dict[int, dict[int, Transition]] = {}
-        self.prev_idx = None
+        self.link = False  # whether the next record follows the one before
         self.last_tick = 0
         self.started_at_tick: int | None = None
-        self.losses: list[float] = []
         self.generation_due = False
         self.updates = 0
         self.gaps = 0
@@ -127,20 +130,20 @@ class TrainerNode(Node):
             newest = max(self.pending, default=0)
             if self.pending and newest - nxt > 50:
                 self.pending.pop(nxt, None)
-                self.last_tick, self.prev_idx, self.gaps = nxt, None, self.gaps + 1
+                self.last_tick, self.link, self.gaps = nxt, False, self.gaps + 1
                 continue
             break
 
     def _work(self) -> None:
         """Timer: updates as time allows (at most one per member per recorded tick), and
         the evolutionary step when a generation is due. Recording never waits for this."""
+        if self.population.busy():  # (Ray: the last call's updates still run)
+            return
         if self.generation_due:
             self.generation_due = False
             self._generation()
             return
-        if self.updates < self.last_tick:
-            self.updates += 1
-            self._train_step()
+        self.updates += self.population.train(self.last_tick - self.updates)
 
     def _record(self, parts: dict[int, Transition]) -> None:
         p, k = self.params.packets, self.net_spec.neighbours
@@ -158,34 +161,17 @@ class TrainerNode(Node):
             done[0, slots] = msg.done
         feats, _ = embed(feats, np.ones((1, p, self.net_spec.n_actions), bool), self.net_spec, self.spec)
         mask = nbrs >= 0
-        idx = self.replay.add(feats, np.where(mask, nbrs, 0), mask, actions, rewards, done)
-        if self.prev_idx is not None:
-            self.replay.link(self.prev_idx, idx)
-        self.prev_idx = idx
-
-    def _train_step(self) -> None:
-        if self.replay.size < self.cfg.learning_starts or not self.replay.valid().size:
-            return
-        for m in self.members:
-            self.losses.append(m.update(self.replay, self.rng))
-
-    def _fitness(self, member: DQNLearner) -> float:
-        member.model.eval()
-        res = run_policy(self.topology, self.params.scenario(), QNetPolicy(member.model, self.spec, "member"),
-                         self.params.trainer_eval_steps, self.params.trainer_eval_steps // 5, 2,
-                         1_000_003 + self.generation)
-        member.model.train()
-        m = res.as_dict()  # reward per step: +10 per delivery, -0.2 per refused claim
-        return float(10.0 * m["throughput"] - 0.2 * m["blocked_per_step"])
+        self.population.add((feats, np.where(mask, nbrs, 0), mask, actions, rewards, done), self.link)
+        self.link = True
 
     def _generation(self) -> None:
         self.generation += 1
-        rewards = [self._fitness(m) for m in self.members]
+        pop = self.population
+        rewards = pop.fitness(self.topology, self.params.scenario(), self.params.trainer_eval_steps,
+                              1_000_003 + self.generation)
         g = select(rewards, self.params.trainer_eta, self.rng)
-        best = self.members[g.best]
-        for i, row in enumerate(g.copies):
-            if row[0]:
-                self.members[i].take_from(best)
+        pop.evolve(g.best, [i for i, row in enumerate(g.copies) if row[0]])
+        best = pop.model(g.best)
         self.version += 1
         name = f"trainer:gen{self.generation}"
         meta = {"algo": "evo-shared (online, ROS trainer)", "generation": self.generation, "tick": self.last_tick,
@@ -193,13 +179,14 @@ class TrainerNode(Node):
                 "fitness": rewards, "topology": self.topology.name,
                 "scenario": {"packets": self.params.packets, "arrival": self.params.arrival,
                              "neighbours": self.params.neighbours}}
-        path = save_generation(self.out, self.generation, best.model, self.spec, meta)
+        path = save_generation(self.out, self.generation, best, self.spec, meta)
         # logged before it is broadcast: a kill right after the broadcast must not leave a
         # generation in use that its log never recorded
+        losses = pop.take_losses()
         entry = {"generation": self.generation, "tick": self.last_tick, "version": self.version, **g.as_dict(),
-                 "td_loss": float(np.mean(self.losses)) if self.losses else None, "replay_records": self.replay.size,
-                 "updates_per_member": self.updates, "skipped_ticks": self.gaps}
-        self.losses = []
+                 "td_loss": float(np.mean(losses)) if losses else None, "replay_records": pop.records,
+                 "updates_per_member": self.updates, "skipped_ticks": self.gaps, "nodes": list(pop.nodes),
+                 "bytes_moved": pop.bytes_moved}
         with self.log_path.open("a") as f:
             f.write(json.dumps(entry) + "\n")
             f.flush()
@@ -226,8 +213,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     torch.set_num_threads(1)
     init_ros(ros_args)
-    node = TrainerNode(params, topo, Path(args.out or params.trainer_out or "trainer_out"))
-    spin([node])
+    from ..learn.population_ray import RayUnavailable
+
+    try:
+        node = TrainerNode(params, topo, Path(args.out or params.trainer_out or "trainer_out"))
+    except RayUnavailable as exc:
+        print(f"trainer_node: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        spin([node])
+    finally:
+        node.population.close()
     return 0
 
 
