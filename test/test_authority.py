@@ -151,6 +151,15 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
             got = result(params_client.get_parameters(["ticks", "policy", "trust_faults"])).values
             events["params"] = [got[0].integer_value, got[1].string_value, list(got[2].string_array_value)]
             events["set_params"] = result(params_client.set_parameters([Parameter("ticks", value=5)])).results[0]
+            # every other node of the network shows them too (routers: the process's leader)
+            events["elsewhere"] = {}
+            for name in ("/router_0", "/dgn_policy_0", "/dgn_trainer", "/dgn_recorder"):
+                with lock:
+                    client = AsyncParameterClient(node, name)
+                client.wait_for_services(timeout_sec=20)
+                got = result(client.get_parameters(["ticks", "trainer_backend"])).values
+                refused = result(client.set_parameters([Parameter("ticks", value=5)])).results[0]
+                events["elsewhere"][name] = (got[0].integer_value, got[1].string_value, refused.successful)
             # well-formed weights of the right shapes: unsigned, and signed by an unknown key, at the top version
             weights_pub.publish(weights_message("general", 4294967295, "dgn20"))
             time.sleep(0.3)
@@ -201,6 +210,8 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
     assert events["unsigned_swap"].ok is False and "not signed" in events["unsigned_swap"].message
     assert events["params"] == [500, "dgn:dgn20", list(run.params.trust_faults)]
     assert not events["set_params"].successful and "read-only" in events["set_params"].reason
+    assert events["elsewhere"] == {name: (500, "local", False)
+                                   for name in ("/router_0", "/dgn_policy_0", "/dgn_trainer", "/dgn_recorder")}
     assert "swapped to dgn:general" in events["swap"].stdout, events["swap"]
     msgs = read_recording(tmp_path / "bag")
     faults = msgs["/dgn/faults"]

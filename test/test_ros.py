@@ -399,6 +399,50 @@ def test_take_waiting_hands_unread_messages_to_the_callback_without_the_executor
         rclpy.try_shutdown()
 
 
+def test_a_subscription_drops_a_protocol_violation_and_lets_a_bug_end_the_process():
+    """Only a message's own fault is caught: a ProtocolViolation (BadMessage is one) is
+    counted and dropped, and the next message goes in; any other exception in a callback
+    comes out of the spin, so the process ends and respawn restarts it."""
+    import rclpy
+    from dgn_routing_msgs.msg import Tick
+
+    from dgn_routing.protocol.payloads import ProtocolViolation
+    from dgn_routing.ros.common import RELIABLE, BadMessageLog, make_executor, subscribe
+
+    if not rclpy.ok():
+        rclpy.init()
+    node = rclpy.create_node("guard_test")
+    ex = make_executor()
+    ex.add_node(node)
+    try:
+        got = []
+
+        def on_tick(m):
+            if m.tick == 1:
+                raise ProtocolViolation("tick 1 breaks the rules")
+            if m.tick == 3:
+                raise KeyError("a bug")
+            got.append(int(m.tick))
+
+        bad = BadMessageLog(node.get_logger())
+        subscribe(node, Tick, "/test/guard", on_tick, RELIABLE, bad)
+        pub = node.create_publisher(Tick, "/test/guard", RELIABLE)
+        end = time.time() + 10
+        while pub.get_subscription_count() < 1 and time.time() < end:
+            time.sleep(0.05)
+        for t in (1, 2, 3):
+            pub.publish(Tick(schema_version=SCHEMA, tick=t))
+        with pytest.raises(KeyError, match="a bug"):
+            end = time.time() + 10
+            while time.time() < end:
+                ex.spin_once(timeout_sec=0.05)
+        assert got == [2] and bad.total == 1
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
 def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy(tmp_path):
     import rclpy
     import torch

@@ -59,6 +59,7 @@ from .payloads import (
     LinksPayload,
     ObsRow,
     PacketSummary,
+    ProtocolViolation,
     RowsPayload,
 )
 
@@ -170,7 +171,7 @@ class RouterCore:
     def add_packets(self, packets: list[PacketState]) -> None:
         for p in packets:
             if p.slot in self.packets:
-                raise ValueError(f"router {self.router}: slot {p.slot} arrives twice")
+                raise ProtocolViolation(f"router {self.router}: slot {p.slot} arrives twice")
             self.packets[p.slot] = p
 
     def _ghost_sum(self, tick: int, link: int) -> tuple[float, int]:
@@ -365,7 +366,7 @@ class RouterCore:
             a = acts.get(slot, 0)
             if not moving and a > 0:
                 if a > len(self.links):
-                    raise ValueError(f"router {self.router}: action {a} for slot {slot}, the router has "
+                    raise ProtocolViolation(f"router {self.router}: action {a} for slot {slot}, the router has "
                                      f"{len(self.links)} links")
                 if self.links[a - 1] in self.down_links:
                     self._blocked_down.append(slot)  # masked for policies; refused if asked anyway

@@ -10,7 +10,13 @@ from enum import IntEnum
 import numpy as np
 
 __all__ = ["EventsPayload", "ForwardPayload", "GhostLoad", "GrantAnswer", "GrantsPayload", "LinkEvent", "LinkLoad",
-           "LinksPayload", "ObsRow", "PacketSummary", "Phase", "RowsPayload"]
+           "LinksPayload", "ObsRow", "PacketSummary", "Phase", "ProtocolViolation", "RowsPayload"]
+
+
+class ProtocolViolation(ValueError):
+    """A message that breaks the protocol: its sender's fault, so its receiver drops it and
+    goes on. The one error a node catches from a message; any other is a bug, and ends the
+    process (``respawn`` restarts it)."""
 
 
 class Phase(IntEnum):

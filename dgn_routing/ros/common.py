@@ -206,13 +206,15 @@ def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog, sen
     """A subscription that never lets a bad message take the node down: it takes the raw
     bytes, decodes them itself (a payload that does not decode is counted and dropped),
     drops a message of another schema version (unless ``versioned`` is False: the callback
-    checks, to answer it), and runs ``callback`` under a guard (a
-    ``BadMessage`` or any other exception there is counted against the message). The
-    sender named in the log is ``sender`` (a name, or a function of the message), else the
-    message's ``sender`` or ``router``."""
+    checks, to answer it), and runs ``callback``, where a
+    :class:`~dgn_routing.protocol.payloads.ProtocolViolation` (``BadMessage`` is one) is
+    counted against the message and dropped. Any other exception is a bug: it ends the
+    process, and ``respawn`` restarts it. The sender named in the log is ``sender`` (a
+    name, or a function of the message), else the message's ``sender`` or ``router``."""
     from rclpy.serialization import deserialize_message
 
-    from .convert import BadMessage, check_version
+    from ..protocol.payloads import ProtocolViolation
+    from .convert import check_version
 
     what = f"{msg_type.__name__} on {topic}"
 
@@ -227,11 +229,11 @@ def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog, sen
             if versioned:
                 check_version(msg, what)
             callback(msg)
-        except Exception as exc:  # noqa: BLE001 - BadMessage says what is wrong; anything else is named by type
+        except ProtocolViolation as exc:
             if callable(sender):
                 who = sender(msg)
             else:
                 who = sender or getattr(msg, "sender", getattr(msg, "router", "?"))
-            bad.drop(who, topic, str(exc) if isinstance(exc, BadMessage) else f"{type(exc).__name__}: {exc}")
+            bad.drop(who, topic, str(exc))
 
     return node.create_subscription(msg_type, topic, on_raw, qos, raw=True)

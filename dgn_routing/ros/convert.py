@@ -37,6 +37,7 @@ from ..protocol.payloads import (
     LinksPayload,
     ObsRow,
     PacketSummary,
+    ProtocolViolation,
     Phase,
     RowsPayload,
 )
@@ -49,7 +50,7 @@ if any(getattr(RouterExchange, f"PHASE_{ph.name}") != ph for ph in Phase):  # on
     raise ImportError("dgn_routing_msgs' RouterExchange.PHASE_* constants differ from protocol.payloads.Phase")
 
 
-class BadMessage(ValueError):
+class BadMessage(ProtocolViolation):
     """A message that cannot be used (the reason is the text)."""
 
 

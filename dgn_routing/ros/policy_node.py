@@ -52,6 +52,7 @@ from ..learn.policy import QNetPolicy, load_policy
 from ..learn.registry import resolve_checkpoint
 from ..protocol.authority import Signer, Trust, weights_payload
 from .common import (
+    declare_read_only,
     ANSWERS,
     LATCHED,
     RELIABLE,
@@ -102,13 +103,17 @@ def weights_authority(msg: WeightsBroadcast, trust: Trust, rights: tuple[str, ..
 
 class PolicyNode(Node):
     def __init__(self, name: str, policy: str, topology, neighbours: int, state: Path | None = None,
-                 serve_requests: bool = True, trust: Trust | None = None, keeper: bool = False) -> None:
+                 serve_requests: bool = True, trust: Trust | None = None, keeper: bool = False,
+                 parameters=None) -> None:
         """``serve_requests=False``: a policy in the routers' own process (``policy_colocated``),
         asked by direct calls of :meth:`actions_for`: no request topic, no answer topics; its
         weights and swap service are those of any policy node. ``trust``: the keys whose
         weights and swaps it takes (none: it takes none). ``keeper``: this node re-broadcasts
-        the weights it takes from others and restores (see the module's docstring)."""
-        super().__init__(name, start_parameter_services=False)
+        the weights it takes from others and restores (see the module's docstring).
+        ``parameters``: the network's, declared read-only (a policy of its own process)."""
+        super().__init__(name, start_parameter_services=parameters is not None)
+        if parameters is not None:
+            declare_read_only(self, parameters)
         self.topology = topology
         # what the routers send: the topology's degree; a model built for a higher degree
         # gets the same observations with zero extra slots (observation.embed)
@@ -210,26 +215,18 @@ class PolicyNode(Node):
             except BadMessage as exc:
                 self.bad.drop(getattr(msg, "router", "?"), TOPIC_REQUEST, str(exc))
                 self._respond(msg, b"", error=str(exc))
-            except Exception as exc:  # noqa: BLE001 - a request must never take the node down
-                self.bad.drop(getattr(msg, "router", "?"), TOPIC_REQUEST, f"{type(exc).__name__}: {exc}")
-                self._respond(msg, b"", error=f"undecodable request ({type(exc).__name__})")
         if not requests:
             return
-        try:  # (run from the spin loop, not a guarded callback: nothing may escape)
-            answers = self.actions_for([r for _, r in requests])
-        except Exception as exc:  # noqa: BLE001 - answered as an error: the routers fall back at once
-            self.get_logger().error(f"forward pass failed: {type(exc).__name__}: {exc}")
-            for msg, _ in requests:
-                self._respond(msg, b"", error=f"forward pass failed ({type(exc).__name__})")
-            return
+        # the requests passed request_rows: a forward pass that fails is a bug, and ends the
+        # process (the routers fall back meanwhile; respawn restarts it)
+        answers = self.actions_for([r for _, r in requests])
         for (msg, _), actions in zip(requests, answers):  # its routers' own packets' actions, in its order
             self._respond(msg, actions.tobytes())
 
     def actions_for(self, requests: list[RequestRows]) -> list[np.ndarray]:
         """Greedy actions (uint8) of each request's own packets, from one forward pass over
         all their tables joined as one network (neighbour indices shifted to each table's
-        place): the same attention as table by table, with no padding rows. Raises if the
-        forward pass fails."""
+        place): the same attention as table by table, with no padding rows."""
         spec, model_spec = self.request_spec, self.policy.spec
         sizes = np.concatenate([r.rows for r in requests])
         starts = np.cumsum(sizes) - sizes
@@ -359,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     init_ros(ros_args)
     node = PolicyNode(args.name, params.policy, topo, params.neighbours, Path(args.state) if args.state else None,
-                      trust=params.trust(), keeper=args.keeper)
+                      trust=params.trust(), keeper=args.keeper, parameters=params)
     spin([node], after_callback=node.flush)
     return 0
 

@@ -28,6 +28,7 @@ from rclpy.node import Node
 
 from ..tools.bag import FLUSH_S, BagWriter, qos_yaml
 from .common import (
+    declare_read_only,
     ANSWERS,
     LATCHED,
     RELIABLE,
@@ -57,8 +58,10 @@ def default_topics(n_routers: int) -> dict[str, str]:
 
 
 class RecorderNode(Node):
-    def __init__(self, out: Path, topics: dict[str, str], append: bool = False) -> None:
-        super().__init__("dgn_recorder", start_parameter_services=False)
+    def __init__(self, out: Path, topics: dict[str, str], append: bool = False, parameters=None) -> None:
+        super().__init__("dgn_recorder", start_parameter_services=parameters is not None)
+        if parameters is not None:  # the network's, read-only
+            declare_read_only(self, parameters)
         self.writer = BagWriter(out, append=append)
         self.failed: OSError | None = None  # the write error that ended the recording
         for topic, msgtype in topics.items():
@@ -112,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     init_ros(ros_args)
     try:
-        node = RecorderNode(out, default_topics(params.validate().n_routers), append=args.append)
+        node = RecorderNode(out, default_topics(params.validate().n_routers), append=args.append,
+                            parameters=params)
     except OSError as exc:  # FileExistsError included
         print(f"recorder_node: error: cannot record to {out}: {exc}", file=sys.stderr)
         return 2

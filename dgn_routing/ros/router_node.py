@@ -38,8 +38,9 @@ from rclpy.node import Node
 
 from ..core.observation import Observer, ObsSpec
 from ..protocol.distributed import FaultSchedule, LocalTable, RouterCore
-from ..protocol.payloads import ForwardPayload, Phase
+from ..protocol.payloads import ForwardPayload, Phase, ProtocolViolation
 from .common import (
+    declare_read_only,
     ALIVE,
     ANSWERS,
     RELIABLE,
@@ -164,7 +165,12 @@ def local_payload(phase: int, payload):
 class RouterNode(Node):
     def __init__(self, router: int, params: NetworkParams, topology, spec: ObsSpec, observer: Observer,
                  local: LocalExchange | None = None) -> None:
-        super().__init__(f"router_{router}", start_parameter_services=False)
+        leads = local is None or router == local.leader
+        # the process's network parameters, read-only, on its leader (not on each of its routers:
+        # six services a node)
+        super().__init__(f"router_{router}", start_parameter_services=leads)
+        if leads:
+            declare_read_only(self, params)
         self.router, self.params, self.topology, self.spec = router, params, topology, spec
         scenario = params.scenario().with_(neighbours=spec.neighbours)
         self._new_core = lambda: RouterCore(router, topology, scenario, spec, observer)
@@ -339,8 +345,8 @@ class RouterNode(Node):
                 node.placeholder = None
             try:
                 node._on_tick(msg)
-            except Exception as exc:  # noqa: BLE001 - as a subscription's guard would
-                node.bad.drop("clock", TOPIC_TICK, f"{type(exc).__name__}: {exc}")
+            except ProtocolViolation as exc:  # as a subscription's guard would (common.subscribe)
+                node.bad.drop("clock", TOPIC_TICK, str(exc))
 
     def _on_tick(self, msg: Tick) -> None:
         if msg.stop:
@@ -437,16 +443,13 @@ class RouterNode(Node):
         except BadMessage as exc:
             self.bad.drop(sender, "exchange", str(exc))
             return
-        except Exception as exc:  # noqa: BLE001 - a message must never take the node down
-            self.bad.drop(sender, "exchange", f"{type(exc).__name__}: {exc}")
-            return
         self._received(int(msg.tick), int(msg.phase), sender, payload)
 
     def _on_local_exchange(self, tick: int, phase: int, sender: int, payload: dict) -> None:
         try:
             self._received(tick, phase, sender, payload)
-        except Exception as exc:  # noqa: BLE001 - as a subscription's guard does for DDS messages
-            self.bad.drop(sender, "exchange (in-process)", f"{type(exc).__name__}: {exc}")
+        except ProtocolViolation as exc:  # as a subscription's guard does for DDS messages
+            self.bad.drop(sender, "exchange (in-process)", str(exc))
 
     def _received(self, tick: int, phase: int, sender: int, payload: dict) -> None:
         if tick <= self.done_tick:
@@ -492,13 +495,8 @@ class RouterNode(Node):
         """The process's own policy node decides, called directly: the same joined forward
         pass as over DDS, with no request message, no answer message, and no deadline."""
         policy = self.local.policy
-        try:
-            actions = policy.actions_for([table_rows(batch)])[0].astype(np.int64)
-        except Exception as exc:  # noqa: BLE001 - as a failed answer: the routers fall back
-            policy.get_logger().error(f"forward pass failed: {type(exc).__name__}: {exc}")
-            for node in nodes:
-                node._decided(None, f"forward pass failed ({type(exc).__name__})")
-            return
+        # (the tables are this process's own: a forward pass that fails is a bug, and ends it)
+        actions = policy.actions_for([table_rows(batch)])[0].astype(np.int64)
         i = 0
         for node, (_, table) in zip(nodes, batch):
             node._decided(actions[i:i + table.n_own], None, (policy.policy_name, policy.version))

@@ -45,7 +45,17 @@ from ..learn.hparams import config_from
 from ..learn.online import OnlinePopulation
 from ..learn.policy import QNetPolicy, load_policy
 from ..protocol.authority import Signer
-from .common import LATCHED, RELIABLE, TOPIC_TRANSITIONS, TOPIC_WEIGHTS, BadMessageLog, init_ros, spin, subscribe
+from .common import (
+    LATCHED,
+    RELIABLE,
+    TOPIC_TRANSITIONS,
+    TOPIC_WEIGHTS,
+    BadMessageLog,
+    declare_read_only,
+    init_ros,
+    spin,
+    subscribe,
+)
 from .convert import BadMessage
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 from .policy_node import weights_authority, weights_message
@@ -55,7 +65,8 @@ __all__ = ["TrainerNode", "main"]
 
 class TrainerNode(Node):
     def __init__(self, params: NetworkParams, topology, out: Path) -> None:
-        super().__init__("dgn_trainer", start_parameter_services=False)
+        super().__init__("dgn_trainer")
+        declare_read_only(self, params)  # the network's, read-only
         self.params, self.topology, self.out = params, topology, out
         out.mkdir(parents=True, exist_ok=True)
         self.net_spec = ObsSpec.for_topology(topology, neighbours=params.neighbours)
@@ -111,8 +122,12 @@ class TrainerNode(Node):
     def _on_transition(self, msg: Transition) -> None:
         if msg.router >= self.topology.n_routers or msg.n_features != self.net_spec.n_features:
             raise BadMessage(f"router {msg.router} / {msg.n_features} features do not fit the network")  # (dropped)
-        if len(msg.slots) != msg.n_rows or len(msg.features) != msg.n_rows * msg.n_features:
+        n, k = msg.n_rows, self.net_spec.neighbours
+        if (len(msg.slots) != n or len(msg.features) != n * msg.n_features or len(msg.neighbours) != n * k
+                or len(msg.actions) != n or len(msg.rewards) != n or len(msg.done) != n):
             raise BadMessage("array lengths do not match n_rows")
+        if n and (max(msg.slots) >= self.params.packets or max(msg.neighbours) >= self.params.packets):
+            raise BadMessage(f"a slot or neighbour beyond the network's {self.params.packets} packets")
         if self.started_at_tick is None:  # started (or restarted) mid-run: record from here
             self.started_at_tick = self.last_tick = int(msg.tick) - 1
         self.pending.setdefault(int(msg.tick), {})[int(msg.router)] = msg

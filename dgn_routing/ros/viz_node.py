@@ -32,7 +32,17 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.scene import DOWN_RGB, Scene, age_rgb, load_rgb, make_scene
-from .common import RELIABLE, TOPIC_MARKERS, TOPIC_REPORTS, TOPIC_TICK, BadMessageLog, init_ros, spin, subscribe
+from .common import (
+    RELIABLE,
+    TOPIC_MARKERS,
+    TOPIC_REPORTS,
+    TOPIC_TICK,
+    BadMessageLog,
+    declare_read_only,
+    init_ros,
+    spin,
+    subscribe,
+)
 from .params import config_from_args, guarded, load_network_params
 
 __all__ = ["VizNode", "scene_markers", "scene_from_reports", "MARKER_SPAN_M", "main"]
@@ -103,7 +113,8 @@ def scene_markers(scene: Scene, stamp, frame: str = "map") -> MarkerArray:
 
 class VizNode(Node):
     def __init__(self, params, topology) -> None:
-        super().__init__("dgn_viz", start_parameter_services=False)
+        super().__init__("dgn_viz")
+        declare_read_only(self, params)  # the network's, read-only
         self.topology, self.lockstep = topology, params.mode == "lockstep"
         self.capacity = params.scenario().capacity
         self.bad = BadMessageLog(self.get_logger())
