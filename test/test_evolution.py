@@ -13,6 +13,7 @@ from dgn_routing.learn.checkpoint import load_checkpoint
 from dgn_routing.learn.evolution import EvoConfig, build_population, select, train_population
 from dgn_routing.learn.hparams import config_from
 from dgn_routing.learn.registry import make_policy
+from test_training import tensorboard_scalars
 
 
 def small(algo, steps=300, **kw):
@@ -209,6 +210,7 @@ def test_a_driver_killed_mid_run_resumes_from_its_last_whole_generation(tmp_path
 
     assert (run / "generations.jsonl").read_text() == (tmp_path / "straight" / "generations.jsonl").read_text()
     assert rows(run) == rows(tmp_path / "straight") and len(rows(run)) == 4
+    assert tensorboard_scalars(run) == tensorboard_scalars(tmp_path / "straight")
     a, _, _ = load_checkpoint(tmp_path / "straight" / "final")
     b, _, _ = load_checkpoint(run / "final")
     for (k, v), w in zip(a.state_dict().items(), b.state_dict().values(), strict=True):

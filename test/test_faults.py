@@ -150,6 +150,39 @@ def test_routers_die_the_network_keeps_delivering_unreachable_dropped_traffic_st
             assert parts[e.source] >= 0 and parts[e.source] == parts[e.target], e
 
 
+def test_a_dead_routers_packets_are_settled_at_one_tick_every_live_router_reported():
+    """The recorded case: router 2 reports packet 448 held after tick 150, hands it to 12 at
+    151 and dies; its death is named at tick 152. From the last reports (2's at 150, 12's
+    still at 150) the clock counted 448 lost with 2, and 12 then ended it again. Settled at
+    one tick T >= 152 that every live router has reported, 448 is where it is: with 13,
+    which 12 handed it on to, though 12's newest report no longer shows it and 13's does
+    not show it yet at the moment 12 reports. What 2 alone held (500) and what was handed to
+    it after its last report (501) go with it; what was just sent to a live router (600)
+    does not."""
+    from dgn_routing.protocol.distributed import DeathLedger
+
+    ledger = DeathLedger()
+    live = {448, 500, 501, 600, 700}
+    for r, held in ((2, {448, 500}), (12, {501, 700}), (13, set())):
+        ledger.report(r, 150, held)
+    ledger.report(12, 151, {448, 700})  # 501 handed to 2 at 151, 448 taken from it
+    ledger.report(13, 151, set())
+    ledger.died(2, 152)
+    ticks = {2: 150, 12: 151, 13: 151}
+    assert ledger.settle(ticks, {2}, live, {600}) == []  # not every live router has reported tick 152
+    ledger.report(12, 152, {700})  # 448 handed on to 13 at 152
+    ticks[12] = 152
+    assert ledger.settle(ticks, {2}, live, {600}) == []
+    ledger.report(13, 152, {448})
+    ticks[13] = 152
+    assert ledger.settle(ticks, {2}, live, {600}) == [(2, [500, 501])]
+    assert not ledger.pending
+    # a live router that stopped reporting: settled from the newest reports when forced
+    ledger.died(12, 153)
+    assert ledger.settle({12: 152, 13: 152}, {2, 12}, {448, 700}, set()) == []
+    assert ledger.settle({12: 152, 13: 152}, {2, 12}, {448, 700}, set(), force=True) == [(12, [700])]
+
+
 def test_free_running_fault_schedule_keeps_every_named_switch_in_order():
     """A slow router hears a link cut named for tick 225 and, before it gets there, the
     restore named for 325 (seen: the restore replaced the cut, this end cut the link at once

@@ -36,6 +36,14 @@ def test_each_algo_trains_and_writes_checkpoint_and_logs(tmp_path, algo):
     load_checkpoint(tmp_path / algo / "best")  # model selected on the evaluation seeds
 
 
+def tensorboard_scalars(run, tag="eval/delay") -> list[tuple[int, float]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    return [(e.step, e.value) for e in acc.Scalars(tag)]
+
+
 def test_resume_continues_the_same_run_exactly(tmp_path):
     straight = train(tiny(steps=120), tmp_path / "straight", progress=False)
     train(tiny(steps=60), tmp_path / "split", progress=False)
@@ -44,6 +52,9 @@ def test_resume_continues_the_same_run_exactly(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     for key in ("delay", "throughput", "td_loss", "reward"):
         np.testing.assert_array_equal([h[key] for h in straight.history], [h[key] for h in resumed.history])
+    # TensorBoard too: the evaluation the state was saved after is kept, nothing twice
+    assert tensorboard_scalars(tmp_path / "split") == tensorboard_scalars(tmp_path / "straight")
+    assert [s for s, _ in tensorboard_scalars(tmp_path / "split")] == [120, 240]
 
 
 def test_resume_refuses_another_config(tmp_path):

@@ -201,7 +201,7 @@ def train(
     else:
         (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
     evals = EvalLog(out, cfg, eval_topo, scenario, "epsilon", history, matched_at,
-                    purge_step=start_step * n_envs if resume else None)
+                    purge_step=start_step * n_envs + 1 if resume else None)  # (keeps the saved step)
 
     bar = None
     if progress:

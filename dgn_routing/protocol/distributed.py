@@ -68,6 +68,7 @@ __all__ = [
     "RouterCore",
     "TrafficSource",
     "FaultSchedule",
+    "DeathLedger",
     "LocalTable",
     "Ended",
     "run_lockstep",
@@ -549,6 +550,71 @@ class FaultSchedule:
             (self.links_now.add if down else self.links_now.discard)(lk)
         self.rejoin_at = {r: at for r, at in self.rejoin_at.items() if t < at}
         return sorted(self.links_now), sorted(self.latest[1] | set(self.rejoin_at))
+
+
+class DeathLedger:
+    """Free-running, at the clock: the packets that die with a router, each ended once.
+
+    A router may hand packets over after its last report and then die, and the neighbour
+    that took one may not have reported it yet; and a packet sent on since is in neither's
+    last report. So a death is not settled from the last reports but from one tick ``T``
+    that every live router has reported, ``T`` at least the tick the death was named at
+    (every live router has taken the death in by then): a packet of the network that no
+    live router held at ``T`` or since, that no report ended, and that was not just sent to
+    a live router, went with the dead. Counted from the last reports instead, a packet that
+    a dead router had handed on was ended twice, by the clock and by the router that held it
+    (seen in the recordings: lost with the dead router, then lost or delivered elsewhere).
+    Holdings are kept per router for the last ``window`` ticks."""
+
+    def __init__(self, window: int = 1000) -> None:
+        self.window = window
+        self.held: dict[int, list[tuple[int, frozenset]]] = {}  # router -> (tick, slots held after it), in order
+        self.pending: dict[int, int] = {}  # dead router -> the tick its death was named at
+
+    def report(self, router: int, tick: int, holding) -> None:
+        """A router's packets after ``tick`` (its reports come in tick order)."""
+        rows = self.held.setdefault(router, [])
+        rows.append((tick, frozenset(int(s) for s in holding)))
+        while rows and rows[0][0] < tick - self.window:
+            rows.pop(0)
+
+    def holding_at(self, router: int, tick: int) -> frozenset:
+        """What ``router`` held after ``tick`` (its latest report up to it; none: nothing)."""
+        out = frozenset()
+        for t, slots in self.held.get(router, []):
+            if t > tick:
+                break
+            out = slots
+        return out
+
+    def died(self, router: int, named: int) -> None:
+        self.pending[router] = named
+        self.held.pop(router, None)  # (a router back up starts afresh)
+
+    def settle(self, ticks: dict[int, int], down: set[int], live: set[int], just_sent: set[int],
+               force: bool = False) -> list[tuple[int, list[int]]]:
+        """The deaths that can be settled: (dead router, the slots lost with it, in order).
+        ``ticks``: each router's newest reported tick; ``live``: the slots the clock counts
+        in the network; ``just_sent``: slots sent to live routers that no report has shown.
+        ``force``: settle from the newest reports (a live router that stopped reporting must
+        not hold the others' replacements back for ever)."""
+        if not self.pending:
+            return []
+        alive = [r for r in ticks if r not in down]
+        at = min((ticks[r] for r in alive), default=None)
+        if not force and at is not None and at < max(self.pending.values()):
+            return []
+        held = set(just_sent)
+        for r in alive:
+            held |= self.holding_at(r, ticks[r])  # since T: injected after it, or handed on
+            if at is not None:
+                held |= self.holding_at(r, at)
+        lost = sorted(s for s in live if s not in held)
+        out = []
+        for i, dead in enumerate(sorted(self.pending)):  # (several at once: all go in the first's report)
+            out.append((dead, lost if i == 0 else []))
+        self.pending = {}
+        return out
 
 
 class TrafficSource:

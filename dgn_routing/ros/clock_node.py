@@ -24,7 +24,7 @@ from dgn_routing_msgs.msg import FaultEvent, FaultRequest, Tick, TickReport, Tic
 from rclpy.node import Node
 
 from ..protocol.authority import ReplayGuard, request_payload
-from ..protocol.distributed import Ended, TrafficSource
+from ..protocol.distributed import DeathLedger, Ended, TrafficSource
 from .common import (
     ALIVE,
     LAPSE_GRACE_S,
@@ -46,6 +46,10 @@ from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, repo
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
 __all__ = ["ClockNode", "main"]
+
+# free-running: a death waits at most this long for every live router to report the tick it
+# was named at (a live router that stopped reporting must not hold replacements back for ever)
+DEATH_SETTLE_S = 3.0
 
 
 class ClockNode(Node):
@@ -75,7 +79,8 @@ class ClockNode(Node):
         self.poisson = params.traffic == "poisson"
         self.free_slots = set(range(params.packets)) if self.poisson else set()
         self.refill: list[tuple[int, int]] = []  # free-running: (slot, tick) ended in a batch of reports
-        self.holding_of: dict[int, set[int]] = {}  # free-running: each router's packets at its last report
+        self.deaths = DeathLedger()  # free-running: each router's packets after each tick, and who died
+        self.death_named_at: float | None = None  # when the oldest death not yet settled was named
         # free-running: slot -> pid sent to each router, not yet seen in its report
         self.injected_since: dict[int, dict[int, int]] = {}
         self.refused = 0
@@ -221,6 +226,11 @@ class ClockNode(Node):
             if router in range(self.n) and router not in self.down_routers and self.tick > 0 and not self.finished:
                 self._gone(router, "its process exited, its launcher says")
         now = time.monotonic()
+        if self.deaths.pending and now - self.death_named_at > DEATH_SETTLE_S:
+            self.get_logger().warning(f"routers {sorted(self.deaths.pending)}: not every live router reported the "
+                                      f"tick their deaths were named at within {DEATH_SETTLE_S} s; settled from "
+                                      "the newest reports")
+            self._settle_deaths(force=True)
         grace = LAPSE_GRACE_S[self.params.mode]
         for router, since in sorted(self.suspects.items()):
             quiet = now - self.heard.get(router, 0.0)
@@ -243,7 +253,10 @@ class ClockNode(Node):
                                           router=router, link=-1, reason=why))
         if self.params.mode == "free-running":  # (the lockstep rules below would send a tick of their own)
             self.died_in_tick.discard(router)
-            self._free_router_lost(router)
+            self.injected_since.pop(router, None)  # (what was sent to it counts as its own)
+            self.deaths.died(router, tick)
+            self.death_named_at = self.death_named_at or time.monotonic()
+            self._settle_deaths()
             return
         self._complete_ticks()
 
@@ -270,6 +283,8 @@ class ClockNode(Node):
         self.refill = []
         for rep in msg.reports:
             self._on_report(rep)
+        if self.deaths.pending:
+            self._settle_deaths()
         if self.refill:  # one Tick for the whole batch: the routers' process decodes one message, not one per router
             slots, tick = [s for s, _ in self.refill], max(t for _, t in self.refill)
             self._free_tick(tick, slots)
@@ -304,25 +319,27 @@ class ClockNode(Node):
         lead = max(5, int(np.ceil(500.0 / max(self.params.tick_period_ms, 1.0))))
         return max(max(self.router_tick.values(), default=0), self.named_tick) + lead
 
-    def _free_router_lost(self, dead: int) -> None:
-        """Free-running: the packets a dead router held at its last report, and no live
-        router holds since, are lost with it (router_down, published as its report) and
-        replaced a moment later (deaths come in bursts when a process of several routers
-        dies: replacements drawn at once would go to its routers not yet told dead)."""
-        held_elsewhere = set().union(*(h for r, h in self.holding_of.items() if r not in self.down_routers))
-        sent = {s for s, pid in self.injected_since.pop(dead, {}).items() if s in self.live and self.live[s].pid == pid}
-        mine = self.holding_of.pop(dead, set()) | sent  # and those sent to it that no report has shown yet
-        slots = sorted(s for s in mine if s in self.live and s not in held_elsewhere)
-        tick = self.router_tick.get(dead, 0) + 1
-        lost = [Ended(p.slot, p.pid, p.source, p.target, p.born, tick, 0, p.hops, "router_down", dead)
-                for p in (self.live.pop(s) for s in slots)]
-        self.lost += len(lost)
-        if self.poisson:
-            self.free_slots.update(slots)
-        self.pub_reports.publish(TickReports(schema_version=SCHEMA_VERSION,
-                                             reports=[report_msg(tick, dead, lost, [], 0, "", 0, False, 0.0)]))
-        self.unfilled.update([] if self.poisson else slots)
-        if self.refill_timer.is_canceled():
+    def _settle_deaths(self, force: bool = False) -> None:
+        """Free-running: the packets that went with routers taken for dead, once every live
+        router has reported the tick their deaths were named at (:class:`DeathLedger`), lost
+        (router_down, published as the dead router's report) and replaced a moment later
+        (deaths come in bursts when a process of several routers dies: replacements drawn at
+        once would go to its routers not yet told dead)."""
+        down = self.down_routers
+        just_sent = {s for src, sent in self.injected_since.items() if src not in down
+                     for s, pid in sent.items() if s in self.live and self.live[s].pid == pid}
+        for dead, slots in self.deaths.settle(self.router_tick, down, set(self.live), just_sent, force):
+            tick = self.router_tick.get(dead, 0) + 1
+            lost = [Ended(p.slot, p.pid, p.source, p.target, p.born, tick, 0, p.hops, "router_down", dead)
+                    for p in (self.live.pop(s) for s in slots)]
+            self.lost += len(lost)
+            if self.poisson:
+                self.free_slots.update(slots)
+            self.pub_reports.publish(TickReports(schema_version=SCHEMA_VERSION,
+                                                 reports=[report_msg(tick, dead, lost, [], 0, "", 0, False, 0.0)]))
+            self.unfilled.update([] if self.poisson else slots)
+        self.death_named_at = None if not self.deaths.pending else self.death_named_at
+        if self.unfilled and self.refill_timer.is_canceled():
             self.refill_timer.reset()
 
     def _announce_up(self, routers: list[int], at: int) -> None:
@@ -479,8 +496,8 @@ class ClockNode(Node):
         """Free-running: replace ended packets at once; each router ticks on its own timer."""
         ended = self._tally(rep)
         self.router_tick[int(rep.router)] = int(rep.tick)
-        self.holding_of[int(rep.router)] = {int(x) for x in rep.holding}
-        for slot in self.holding_of[int(rep.router)]:  # seen held: no longer only "sent"
+        self.deaths.report(int(rep.router), int(rep.tick), rep.holding)
+        for slot in (int(x) for x in rep.holding):  # seen held: no longer only "sent"
             if slot in self.live:
                 self.injected_since.get(self.live[slot].source, {}).pop(slot, None)
         if self.poisson:
