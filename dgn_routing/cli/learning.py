@@ -183,7 +183,8 @@ def add_commands(sub) -> None:
     p.add_argument("--eta", type=float, help="evolution rate (default 1.0)")
     p.add_argument("--workers", type=positive_int, help="evolution: threads stepping members (default 2)")
     p.add_argument("--state-every", type=non_negative_int,
-                   help="evolution: generations between saved states that --resume goes on from (default 1; 0: none)")
+                   help="evolution: generations between saved states that --resume goes on from (default 0: "
+                        "at the first generation's end at or past each evaluation, and the last)")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="evolution: members in this process (local, default) or one Ray actor each (ray)")
     p.add_argument("--address", help="evolution, --backend ray: HOST:PORT of a running Ray cluster's head "

@@ -81,7 +81,9 @@ class EvoConfig:
     a2c_hidden: int = 64
     a2c_entropy: float = 0.01
     a2c_value: float = 0.5
-    state_every: int = 1  # generations between saved states (--resume goes on from the last; 0: none)
+    # generations between saved states that --resume goes on from; 0: the first generation's
+    # end at or past each evaluation, and the last (a state holds every replay: it is big)
+    state_every: int = 0
     dqn: DQNConfig = field(default_factory=DQNConfig)  # the members' own hyperparameters (algo dgn)
 
     @classmethod
@@ -540,8 +542,8 @@ def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
     DQN trainer's tags) and the best member's checkpoints ``best``/``latest``/``final``
     (DGN variants: loadable as ``dgn:<out>/final``). ``backend`` ``ray``: one Ray actor a
     member, on the cluster at ``address`` (None: a cluster of this machine); the same seed
-    gives the same run as ``local``. Every ``state_every`` generations ``out/state`` gets
-    the whole run's state; ``resume`` goes on from there (on either backend) exactly as the
+    gives the same run as ``local``. At generations' ends (``state_every``) ``out/state``
+    gets the whole run's state; ``resume`` goes on from there (on either backend) exactly as the
     run would have gone on."""
     cfg = evo.dqn
     out = Path(out)
@@ -587,7 +589,7 @@ def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
         bar = tqdm(total=cfg.steps, initial=step, desc=evo.algo, unit="step", file=sys.stderr, leave=False)
     gen_steps = evo.interval * evo.episode_steps
     t0 = rate_t = time.perf_counter()
-    rate_step, evolve_s = step, 0.0
+    rate_step, evolve_s, saved_step = step, 0.0, step
     try:
         while step < cfg.steps:
             # up to the next generation's end or evaluation: a Ray member runs that far on its own
@@ -634,7 +636,10 @@ def train_population(evo: EvoConfig, out: str | Path, progress: bool = True,
                                     bl=f"{evals.baseline['mean_delay']:.2f}", best=best_member)
                 meta = _meta(evo, eval_topo, scenario, step, evals.metrics(row))
                 evals.checkpoint(lambda path, mb=mb, meta=meta: mb.save(path, meta))
-            if step % gen_steps == 0 and evo.state_every and len(generations) % evo.state_every == 0:
+            due = (len(generations) % evo.state_every == 0 if evo.state_every else
+                   step // cfg.eval_every > saved_step // cfg.eval_every or step == cfg.steps)
+            if step % gen_steps == 0 and due:
+                saved_step = step
                 driver = {"config": _config_dict(evo), "step": step, "generations": generations,
                           "evo_rng": evo_rng.bit_generator.state, "best_member": best_member,
                           "reward_acc": reward_acc, "wall_s": wall_before + time.perf_counter() - t0,
