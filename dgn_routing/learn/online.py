@@ -9,8 +9,8 @@ one shared buffer of the routers' network-steps (``evo-shared``, online).
   rewards, ended flags), linked to the one before unless ``link`` is false;
 - ``train(owed)``: take up to ``owed`` recorded ticks' rounds of updates (one update per
   member a round, none before ``learning_starts`` records); the number taken. In this process
-  one round at a time, so the node's timer stays short; on Ray every owed round in one call
-  that the node does not wait for;
+  one round at a time, so the node's timer stays short; on Ray up to ``ROUNDS_PER_CALL``
+  owed rounds in one call that the node does not wait for;
 - ``busy()``: whether a call started by ``train`` is still running;
 - ``take_losses()``, ``fitness(...)``, ``evolve(best, copies)``, ``model(i)``, ``nodes``, ``close()``.
 """

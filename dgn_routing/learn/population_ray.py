@@ -66,6 +66,9 @@ from .online import OnlineLearners, fitness
 __all__ = ["RayUnavailable", "RayMembers", "MemberActor", "RayOnlinePopulation", "OnlineMemberActor", "connect"]
 
 CONNECT_TIMEOUT_S = 10.0
+# the ROS trainer's rounds of updates in one call to its actors: a generation that falls due
+# waits for at most one call (owed rounds past it go in the next calls)
+ROUNDS_PER_CALL = 16
 
 
 class RayUnavailable(RuntimeError):
@@ -446,10 +449,11 @@ class RayOnlinePopulation(_RayActors):
     def train(self, owed: int) -> int:
         if owed <= 0 or self.busy():
             return 0
+        rounds = min(owed, ROUNDS_PER_CALL)
         self.bytes_moved += nbytes(self.batch) * len(self.actors)
         batch, self.batch = self.ray.put(self.batch), []
-        self.inflight = [a.train.remote(batch, owed) for a in self.actors]
-        return owed
+        self.inflight = [a.train.remote(batch, rounds) for a in self.actors]
+        return rounds
 
     def _settle(self) -> None:
         while self.busy():

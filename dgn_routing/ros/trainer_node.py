@@ -104,6 +104,7 @@ class TrainerNode(Node):
         self.started_at_tick: int | None = None
         self.generation_due = False
         self.updates = 0
+        self.updates_at_generation = 0
         self.gaps = 0
         self.log_path = out / "generations.jsonl"
         self.signer = Signer.from_file(params.trainer_key)  # every broadcast is signed (dgn_routing.protocol.authority)
@@ -154,9 +155,12 @@ class TrainerNode(Node):
         the evolutionary step when a generation is due. Recording never waits for this."""
         if self.population.busy():  # (Ray: the last call's updates still run)
             return
-        if self.generation_due:
+        # a generation that fell due while the last one ran waits for the members to train
+        # first: run at once, it would select among the members the last one left
+        if self.generation_due and self.updates > self.updates_at_generation:
             self.generation_due = False
             self._generation()
+            self.updates_at_generation = self.updates
             return
         self.updates += self.population.train(self.last_tick - self.updates)
 
