@@ -177,3 +177,18 @@ def test_the_ros_trainer_on_a_two_node_cluster_learns_online_and_its_weights_are
     reports = [m for m in read_recording(tmp_path / "bag")["/dgn/reports"] if m.tick > 0]
     used = {(r.policy_name, r.policy_version) for r in reports if r.decisions and not r.fallback}
     assert ("dgn:dgn20", 1) in used and ("trainer:gen1", 2) in used, used
+
+
+@pytest.mark.parametrize("kw,hide_ray,says", [
+    ({"trainer_backend": "spark"}, False, "trainer_backend 'spark': choose local or ray"),
+    ({"trainer_address": "head:6379"}, False, "trainer_address names a Ray cluster: it goes with trainer_backend: ray"),
+    ({"trainer_backend": "ray"}, True, r"needs Ray, which is not installed: pip install 'dgn_routing\[ray\]'"),
+])
+def test_a_bad_trainer_backend_is_refused_before_anything_starts(monkeypatch, kw, hide_ray, says):
+    from dgn_routing.core.config import ConfigError
+    from dgn_routing.ros.params import NetworkParams
+
+    if hide_ray:
+        monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(ConfigError, match=says):
+        NetworkParams(trainer=True, **kw).validate()
