@@ -61,8 +61,11 @@ def test_shipped_lockstep_config_loses_routers_0_to_4_and_keeps_delivering(tmp_p
     last = per_tick[2 * TICKS // 3:].mean()
     if respawn:  # all five back, the rate with them
         ups = sorted(e["tick"] for e in faults if e["kind"] == "router_up")
-        assert len(ups) == 5 and ups[-1] < 2 * TICKS // 3
-        assert last >= 0.8 * before, (before, last)
+        # (how soon a restarted process is back depends on the machine: 200-240 ticks here,
+        # once 327 in CI; the rate is measured from there, over 50 ticks at least)
+        assert len(ups) == 5 and ups[-1] < TICKS - 60, ups
+        back = per_tick[ups[-1] + 10:]
+        assert back.mean() >= 0.8 * before, (before, back.mean())
         from dgn_routing.tools.analyze import read_recording
 
         dead = set(range(5))
