@@ -1,5 +1,10 @@
+import csv
 import json
 import math
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -182,12 +187,6 @@ def test_a_driver_killed_mid_run_resumes_from_its_last_whole_generation(tmp_path
     """SIGKILL the training process once it has logged a few generations; ``--resume``
     (state every 2 generations) goes on from the newest whole state: the generations log,
     the evaluations and the final weights are the uninterrupted run's."""
-    import csv
-    import signal
-    import subprocess
-    import sys
-    import time
-
     assert main([*RESUMABLE, "--out", str(tmp_path / "straight")]) == 0
     run = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "dgn_routing.cli", *RESUMABLE, "--state-every", "2",

@@ -368,24 +368,35 @@ def test_one_keeper_re_broadcasts_weights_the_others_follow_and_a_late_node_gets
         rclpy.try_shutdown()  # no writer of this test may outlive it: later networks share the domain
 
 
+def matched_tick_topic(node, topic: str, on_tick):
+    """A guarded subscription (common.subscribe) to ``topic`` on ``node``, and a publisher of
+    Ticks on it, matched: (subscription, publisher, its bad-message log)."""
+    from dgn_routing_msgs.msg import Tick
+
+    from dgn_routing.ros.common import RELIABLE, BadMessageLog, subscribe
+
+    bad = BadMessageLog(node.get_logger())
+    sub = subscribe(node, Tick, topic, on_tick, RELIABLE, bad)
+    pub = node.create_publisher(Tick, topic, RELIABLE)
+    end = time.time() + 10
+    while pub.get_subscription_count() < 1 and time.time() < end:
+        time.sleep(0.05)
+    return sub, pub, bad
+
+
 def test_take_waiting_hands_unread_messages_to_the_callback_without_the_executor():
     # the fallback for a message the EventsExecutor leaves unread (router_node._unstick)
     import rclpy
     from dgn_routing_msgs.msg import Tick
 
-    from dgn_routing.ros.common import RELIABLE, BadMessageLog, subscribe, take_waiting
+    from dgn_routing.ros.common import take_waiting
 
     if not rclpy.ok():
         rclpy.init()
     node = rclpy.create_node("take_waiting_test")
     try:
         got = []
-        sub = subscribe(node, Tick, "/test/take_waiting", lambda m: got.append(int(m.tick)), RELIABLE,
-                        BadMessageLog(node.get_logger()))
-        pub = node.create_publisher(Tick, "/test/take_waiting", RELIABLE)
-        end = time.time() + 10
-        while pub.get_subscription_count() < 1 and time.time() < end:
-            time.sleep(0.05)
+        sub, pub, _ = matched_tick_topic(node, "/test/take_waiting", lambda m: got.append(int(m.tick)))
         for t in (4, 5, 6):
             pub.publish(Tick(schema_version=SCHEMA, tick=t))
         end = time.time() + 5
@@ -407,7 +418,7 @@ def test_a_subscription_drops_a_protocol_violation_and_lets_a_bug_end_the_proces
     from dgn_routing_msgs.msg import Tick
 
     from dgn_routing.protocol.payloads import ProtocolViolation
-    from dgn_routing.ros.common import RELIABLE, BadMessageLog, make_executor, subscribe
+    from dgn_routing.ros.common import make_executor
 
     if not rclpy.ok():
         rclpy.init()
@@ -424,12 +435,7 @@ def test_a_subscription_drops_a_protocol_violation_and_lets_a_bug_end_the_proces
                 raise KeyError("a bug")
             got.append(int(m.tick))
 
-        bad = BadMessageLog(node.get_logger())
-        subscribe(node, Tick, "/test/guard", on_tick, RELIABLE, bad)
-        pub = node.create_publisher(Tick, "/test/guard", RELIABLE)
-        end = time.time() + 10
-        while pub.get_subscription_count() < 1 and time.time() < end:
-            time.sleep(0.05)
+        _, pub, bad = matched_tick_topic(node, "/test/guard", on_tick)
         for t in (1, 2, 3):
             pub.publish(Tick(schema_version=SCHEMA, tick=t))
         with pytest.raises(KeyError, match="a bug"):

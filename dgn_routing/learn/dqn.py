@@ -32,8 +32,8 @@ from .hparams import ALGOS, PRESETS, DQNConfig
 from .learner import DQNLearner
 from .policy import QNetPolicy
 from .replay import StepReplay
-from .train_state import (learner_tensors, load_learner_tensors, load_networks_state, networks_state, prefixed,
-                          read_state, write_state)
+from .train_state import (config_differences, learner_tensors, load_learner_tensors, load_networks_state,
+                          networks_state, prefixed, read_state, write_state)
 
 __all__ = ["ALGOS", "PRESETS", "DQNConfig", "ParallelNetworks", "TopologyPool", "TrainResult", "parse_mix",
            "select_actions", "train"]
@@ -314,7 +314,7 @@ def _save_state(state_dir: Path, cfg, step, wall_s, history, prev_idx, matched_a
 def _load_state(state_dir: Path, cfg, learner: DQNLearner, replay, envs, rng):
     tensors, arrays, meta = read_state(state_dir)
     saved = meta["config"]
-    differs = {k: (saved.get(k), v) for k, v in asdict(cfg).items() if k != "steps" and saved.get(k) != v}
+    differs = config_differences(saved, asdict(cfg), {"steps"})
     if differs:
         raise CheckpointError(f"cannot resume with a different config: {differs}")
     load_learner_tensors(tensors, learner.model, learner.opt, learner.target)

@@ -60,8 +60,8 @@ from .dgn import RoutingQNet
 from .learner import DQNLearner, load_param_state, model_config, param_state, potential
 from .policy import QNetPolicy
 from .replay import StepReplay
-from .train_state import (learner_tensors, load_learner_tensors, load_networks_state, networks_state, prefixed,
-                          read_state, write_state)
+from .train_state import (config_differences, learner_tensors, load_learner_tensors, load_networks_state,
+                          networks_state, prefixed, read_state, write_state)
 
 __all__ = ["EVO_ALGOS", "AgentActorCritic", "EvoConfig", "Generation", "build_population", "select", "train_population"]
 
@@ -228,7 +228,6 @@ class _DQNMember(PopulationMember):
         self.prev_idx = {int(w): np.array(idx, np.int64) for w, idx in meta["prev_idx"].items()}
 
 
-
 def record_step(replay: StepReplay, prev_idx: dict[int, int], writer: int, pending: tuple) -> None:
     """Add one member's step (``act``'s pending) to ``replay`` and link it to that member's
     step before (unless its graphs were redrawn). A shared buffer and each Ray member's copy
@@ -381,7 +380,6 @@ class _A2CMember(PopulationMember):
         self.rollout = [(arrays[f"rollout{t}.feats"], torch.from_numpy(arrays[f"rollout{t}.mask"]),
                          arrays[f"rollout{t}.actions"], arrays[f"rollout{t}.rewards"], arrays[f"rollout{t}.done"])
                         for t in range(int(meta["rollout"]))]
-
 
 
 def new_member_model(evo: EvoConfig, cfg: DQNConfig, spec: ObsSpec) -> nn.Module:
@@ -683,11 +681,7 @@ def _load_population_state(folder: Path, evo: EvoConfig) -> tuple[dict, list[tup
     if not whole:
         raise CheckpointError(f"nothing to resume: no whole generation's state under {folder}")
     driver = json.loads((whole[-1] / "driver.json").read_text())
-    saved, now = driver["config"], _config_dict(evo)
-    differs = {k: (saved.get(k), v) for k, v in now.items() if k != "dqn" and k not in _RESUMABLE_CHANGES
-               and saved.get(k) != v}
-    differs.update({k: (saved["dqn"].get(k), v) for k, v in now["dqn"].items()
-                    if k not in _RESUMABLE_CHANGES and saved["dqn"].get(k) != v})
+    differs = config_differences(driver["config"], _config_dict(evo), _RESUMABLE_CHANGES)
     if differs:
         raise CheckpointError(f"cannot resume {folder.parent} with a different config: {differs}")
     return driver, [read_state(whole[-1] / f"member{i}") for i in range(evo.population)]

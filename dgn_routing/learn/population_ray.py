@@ -91,7 +91,8 @@ def nbytes(obj) -> int:
 def connect(address: str | None):
     """Ray, connected: to the cluster at ``address`` (HOST:PORT of its head; None:
     ``RAY_ADDRESS``, as Ray reads it), or to a new one on this machine. An address where
-    nothing answers within ``CONNECT_TIMEOUT_S`` is an error that names it (Ray itself would wait on it for minutes)."""
+    nothing answers within ``CONNECT_TIMEOUT_S`` is an error that names it (Ray itself
+    would wait on it for minutes)."""
     try:
         import ray
     except ImportError as exc:
@@ -114,21 +115,34 @@ def connect(address: str | None):
     return ray, True
 
 
-class MemberActor:
+def copy_weights(model: torch.nn.Module) -> dict:
+    """``model``'s state dict as copies (what goes into the object store)."""
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+class _InWorker:
+    """What every actor here answers about itself."""
+
+    def node(self) -> str:
+        import ray
+
+        return ray.get_runtime_context().get_node_id()
+
+    def weights(self) -> dict:
+        return copy_weights(self.model)
+
+
+class MemberActor(_InWorker):
     """One member in a Ray worker process (wrapped by ``ray.remote`` in :class:`RayMembers`)."""
 
     def __init__(self, evo: EvoConfig, index: int) -> None:
         torch.set_num_threads(1)
         spec, scenario, _ = population_setup(evo)
         self.member = build_member(evo, index, spec, scenario)  # evo-shared: its replay is this copy
+        self.model = self.member.model
         self.shared = evo.algo == "evo-shared"
         self.sum = 0.0  # sum over this stretch's steps of the generation's reward so far
         self.received = 0  # bytes of other members' steps added to the copy of the shared buffer
-
-    def node(self) -> str:
-        import ray
-
-        return ray.get_runtime_context().get_node_id()
 
     def pid(self) -> int:
         return os.getpid()
@@ -181,9 +195,6 @@ class MemberActor:
     def losses(self) -> list[float]:
         out, self.member.losses = self.member.losses, []
         return out
-
-    def weights(self) -> dict:
-        return {k: v.detach().clone() for k, v in self.member.model.state_dict().items()}
 
     def replay_size(self) -> int:
         return self.member.replay.size
@@ -368,7 +379,7 @@ class RayMembers(_RayActors):
         self.generation, self.generation_start, self.stop = generation, step, step
 
 
-class OnlineMemberActor:
+class OnlineMemberActor(_InWorker):
     """One member of the ROS trainer's population (``trainer_backend: ray``) in a Ray worker:
     a learner that starts from the deployed model, and its own copy of the shared buffer."""
 
@@ -379,11 +390,7 @@ class OnlineMemberActor:
         self.spec = spec
         self.here = OnlineLearners(model, spec, cfg, 1, seed)
         self.learner = self.here.learners[0]
-
-    def node(self) -> str:
-        import ray
-
-        return ray.get_runtime_context().get_node_id()
+        self.model = self.learner.model
 
     def train(self, records: list[tuple], rounds: int) -> list[float]:
         """Add the ticks recorded since the last call (each with its link flag), then ``rounds`` rounds."""
@@ -393,7 +400,7 @@ class OnlineMemberActor:
         return self.here.take_losses()
 
     def fitness(self, topology, scenario, steps: int, seed: int) -> float:
-        return fitness(self.learner.model, self.spec, topology, scenario, steps, seed)
+        return fitness(self.model, self.spec, topology, scenario, steps, seed)
 
     def export_parts(self) -> dict:
         return self.learner.export_parts()
@@ -401,9 +408,6 @@ class OnlineMemberActor:
     def take_parts(self, parts: dict) -> int:
         self.learner.take_parts(parts)
         return nbytes(parts)
-
-    def weights(self) -> dict:
-        return {k: v.detach().clone() for k, v in self.learner.model.state_dict().items()}
 
 
 class RayOnlinePopulation(_RayActors):
@@ -417,7 +421,7 @@ class RayOnlinePopulation(_RayActors):
                  log: Callable[[str], None] | None = None) -> None:
         super().__init__(OnlineMemberActor, members, address, log or (lambda msg: print(msg, file=sys.stderr)))
         ray = self.ray
-        base_ref = ray.put({k: v.detach().clone() for k, v in base.state_dict().items()})
+        base_ref = ray.put(copy_weights(base))
         self.actors = [self.actor.remote(base_ref, base.config, spec, cfg, [*seed, i]) for i in range(members)]
         self.nodes = ray.get([a.node.remote() for a in self.actors])
         self.spec, self.capacity = spec, cfg.buffer_size

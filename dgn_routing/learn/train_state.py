@@ -22,7 +22,7 @@ from ..core.topology import Topology
 from .checkpoint import tensors_from_bytes
 
 __all__ = ["learner_tensors", "load_learner_tensors", "networks_state", "load_networks_state", "prefixed",
-           "write_state", "read_state"]
+           "write_state", "read_state", "config_differences"]
 
 
 def learner_tensors(model: torch.nn.Module, opt: torch.optim.Optimizer,
@@ -96,6 +96,20 @@ def load_networks_state(envs, arrays: dict[str, np.ndarray], meta: dict) -> None
 def prefixed(items: dict, prefix: str) -> dict:
     """The entries of ``items`` whose key starts with ``prefix``, without it."""
     return {k[len(prefix):]: v for k, v in items.items() if k.startswith(prefix)}
+
+
+def config_differences(saved: dict, now: dict, may_change: set[str]) -> dict:
+    """``{key: (saved value, this run's)}`` for each key whose value differs, but those in
+    ``may_change``; a nested config (a dict) is compared key by key, its keys merged in."""
+    out = {}
+    for k, v in now.items():
+        if k in may_change:
+            continue
+        if isinstance(v, dict):
+            out.update(config_differences(saved.get(k) or {}, v, may_change))
+        elif saved.get(k) != v:
+            out[k] = (saved.get(k), v)
+    return out
 
 
 def write_state(folder: Path, tensors: dict[str, torch.Tensor], arrays: dict[str, np.ndarray], meta: dict) -> None:

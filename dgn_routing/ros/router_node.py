@@ -189,7 +189,7 @@ class RouterNode(Node):
                      for n in self.remote_neighbours]
         self.polled = list(self.subs)  # what _unstick takes from when nothing moves
         self.listeners = False  # a subscriber to our exchanges besides the remote neighbours (see _unstick)
-        self.is_leader = router == self.local.leader
+        self.is_leader = leads
         self.placeholder = None
         if self.is_leader:  # the Tick decoded once for every router of the process; its reports sent together
             self.tick_sub = subscribe(self, Tick, TOPIC_TICK, self._on_tick_for_process, RELIABLE, self.bad,
