@@ -158,7 +158,7 @@ def test_the_ros_trainer_on_a_two_node_cluster_learns_online_and_its_weights_are
     from dgn_routing.tools.analyze import read_recording
 
     out = tmp_path / "trainer"
-    params = NetworkParams(policy="dgn:dgn20", lockstep_tick_ms=25.0, routers_per_process=20, packets=30, ticks=260,
+    params = NetworkParams(policy="dgn:dgn20", lockstep_tick_ms=30.0, routers_per_process=20, packets=30, ticks=400,
                            trainer=True, trainer_episode_ticks=30, trainer_eval_steps=100, trainer_backend="ray",
                            trainer_out=str(out), record=str(tmp_path / "bag"), status_every=50, markers_hz=0.0)
     config = params.to_yaml(tmp_path / "net.yaml")

@@ -43,6 +43,7 @@ one :class:`OnlineMemberActor` a member, with the interface of
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import sys
 import time
@@ -100,7 +101,18 @@ def connect(address: str | None):
             from exc
     if ray.is_initialized():
         return ray, False
-    address = address or os.environ.get("RAY_ADDRESS")
+    # ray.init installs its own SIGTERM handler (sys.exit wherever the process is): a host
+    # with its own, the ROS trainer's clean stop, keeps it
+    host_sigterm = signal.getsignal(signal.SIGTERM)
+    try:
+        _init(ray, address or os.environ.get("RAY_ADDRESS"))
+    finally:
+        if callable(host_sigterm):
+            signal.signal(signal.SIGTERM, host_sigterm)
+    return ray, True
+
+
+def _init(ray, address: str | None) -> None:
     if address:
         host, _, port = address.rpartition(":")
         if not host or not port.isdigit():
@@ -112,7 +124,6 @@ def connect(address: str | None):
         ray.init(address=address, log_to_driver=False, logging_level="ERROR")
     else:
         ray.init(include_dashboard=False, log_to_driver=False, logging_level="ERROR")
-    return ray, True
 
 
 def copy_weights(model: torch.nn.Module) -> dict:
