@@ -78,7 +78,8 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
     from dgn_routing_msgs.srv import SwapPolicy
     from rclpy.node import Node
 
-    from dgn_routing.ros.common import LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_FAULT_REQUEST, TOPIC_WEIGHTS
+    from dgn_routing.ros.common import (LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_FAULT_REQUEST, TOPIC_WEIGHTS,
+                                        WEIGHTS_READER)
     from dgn_routing.ros.convert import SCHEMA_VERSION
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
@@ -97,7 +98,7 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
         rclpy.init()
         node = Node("stranger")
         lock = threading.Lock()
-        node.create_subscription(WeightsBroadcast, TOPIC_WEIGHTS, lambda m: seen["weights"].append(m), LATCHED)
+        node.create_subscription(WeightsBroadcast, TOPIC_WEIGHTS, lambda m: seen["weights"].append(m), WEIGHTS_READER)
         weights_pub = node.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
         fault_pub = node.create_publisher(FaultRequest, TOPIC_FAULT_REQUEST, RELIABLE)
         swap = node.create_client(SwapPolicy, SERVICE_SWAP)

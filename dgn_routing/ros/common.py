@@ -15,8 +15,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
-           "LATCHED", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic", "LIVELINESS_LEASE_S",
-           "LAPSE_GRACE_S", "SILENCE_S", "take_waiting"]
+           "LATCHED", "WEIGHTS_READER", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic",
+           "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "take_waiting"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
@@ -66,6 +66,10 @@ ANSWERS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=8, reliability=Relia
 # The latest weights for late joiners.
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# A weights reader keeps a burst: with one slot, a broadcast that came while the node was
+# busy was overwritten by the next, even when the next was older (a replay, a late keeper).
+WEIGHTS_READER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16, reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 # A router's "I am alive" topic: no messages, DDS asserts liveliness for the process (at 2/3

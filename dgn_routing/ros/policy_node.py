@@ -55,6 +55,7 @@ from .common import (
     declare_read_only,
     ANSWERS,
     LATCHED,
+    WEIGHTS_READER,
     RELIABLE,
     SERVICE_SWAP,
     TOPIC_FAULTS,
@@ -137,12 +138,11 @@ class PolicyNode(Node):
             self.request_sub = subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad,
                                          versioned=False)  # request_rows checks, and the answer says why
         self.weights_pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
-        weights_sub = subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad,
+        weights_sub = subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, WEIGHTS_READER, self.bad,
                                 sender=lambda m: m.name)
         # the EventsExecutor now and then leaves a message unread until the next one on its
-        # topic comes (common.take_waiting), and this reader keeps one: a broadcast left so
-        # was overwritten by the next generation's and never used (seen: a trainer's gen2).
-        # Whatever waits is taken every 0.25 s, as the routers' guard does
+        # topic comes (common.take_waiting): a broadcast left so was once never used (seen: a
+        # trainer's gen2). Whatever waits is taken every 0.25 s, as the routers' guard does
         self.create_timer(0.25, lambda: take_waiting(weights_sub))
         self.create_service(SwapPolicy, SERVICE_SWAP, self._on_swap)
         self.swaps: list[dict] = []  # every swap tried: version, name, accepted, reason

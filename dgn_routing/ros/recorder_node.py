@@ -31,6 +31,7 @@ from .common import (
     declare_read_only,
     ANSWERS,
     LATCHED,
+    WEIGHTS_READER,
     RELIABLE,
     TOPIC_FAULTS,
     TOPIC_MARKERS,
@@ -69,7 +70,8 @@ class RecorderNode(Node):
             qos = LATCHED if topic == TOPIC_WEIGHTS else ANSWERS if name == "InferenceResponse" else RELIABLE
             self.writer.add_topic(topic, msgtype, qos_yaml(qos.depth, qos is not RELIABLE))
             msg_class = getattr(importlib.import_module(f"{package}.msg"), name)
-            self.create_subscription(msg_class, topic, self._callback(topic), qos, raw=True)
+            reader = WEIGHTS_READER if topic == TOPIC_WEIGHTS else qos  # a burst of weights is kept whole
+            self.create_subscription(msg_class, topic, self._callback(topic), reader, raw=True)
         self.writer.flush()  # the file's header and schemas are on disk before the first message
         self.create_timer(FLUSH_S, self._flush)
 

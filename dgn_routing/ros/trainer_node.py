@@ -47,6 +47,7 @@ from ..learn.policy import QNetPolicy, load_policy
 from ..protocol.authority import Signer
 from .common import (
     LATCHED,
+    WEIGHTS_READER,
     RELIABLE,
     TOPIC_TRANSITIONS,
     TOPIC_WEIGHTS,
@@ -110,7 +111,7 @@ class TrainerNode(Node):
         self.signer = Signer.from_file(params.trainer_key)  # every broadcast is signed (dgn_routing.protocol.authority)
         self.trust = params.trust()
         self.pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
-        subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, LATCHED, self.bad)
+        subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, WEIGHTS_READER, self.bad)
         subscribe(self, Transition, TOPIC_TRANSITIONS, self._on_transition, RELIABLE, self.bad)
         self.create_timer(0.005, self._work)
 
