@@ -22,7 +22,7 @@ import argparse
 import sys
 import time
 from collections import deque
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from dgn_routing_msgs.msg import (
@@ -37,7 +37,7 @@ from dgn_routing_msgs.msg import (
 from rclpy.node import Node
 
 from ..core.observation import Observer, ObsSpec
-from ..protocol.distributed import FaultSchedule, LocalTable, RouterCore
+from ..protocol.distributed import FaultSchedule, LocalTable, PacketState, RouterCore
 from ..protocol.payloads import ForwardPayload, Phase, ProtocolViolation
 from .common import (
     declare_read_only,
@@ -70,7 +70,19 @@ from .convert import (
 )
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
-__all__ = ["LocalExchange", "RouterNode", "main"]
+__all__ = ["LocalExchange", "RouterNode", "TickStart", "main"]
+
+
+@dataclass(frozen=True)
+class TickStart:
+    """A tick as a router starts it: the clock's ``Tick`` decoded and checked once for the
+    whole process (a message per router, its packets checked by every router, cost more
+    than the rules with 20 routers a process), or a free-running router's own."""
+
+    tick: int
+    injected: dict[int, list[PacketState]]  # by source router: each router takes its own
+    down_links: frozenset[int]
+    down_routers: frozenset[int]
 
 
 
@@ -222,7 +234,7 @@ class RouterNode(Node):
         if params.trainer:
             self.transition_pub = self.create_publisher(Transition, TOPIC_TRANSITIONS, RELIABLE)
         self.inbox: dict[tuple[int, int], dict[int, dict]] = {}
-        self.ticks: dict[int, Tick] = {}
+        self.ticks: dict[int, TickStart] = {}
         self.done_tick = 0
         self.tick = 0
         self.waiting_for = 0  # the phase whose neighbour messages we wait for (0: idle)
@@ -236,7 +248,7 @@ class RouterNode(Node):
         self.started = False
         self.faults = FaultSchedule()  # free-running: the clock's fault states, by the tick each names
         self.first_tick = 1  # free-running: the tick this router (re)started at
-        self.injections: list = []  # free-running: packets for this router, added at its next tick
+        self.injections: list[PacketState] = []  # free-running: packets for this router, added at its next tick
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
         self.last_progress = time.perf_counter()
         self.unstuck = 0
@@ -339,50 +351,57 @@ class RouterNode(Node):
                 self.get_logger().warning(f"tick {self.tick}: took {taken} message(s) the executor had left unread")
 
     def _on_tick_for_process(self, msg: Tick) -> None:
+        start = None
+        if not msg.stop:
+            try:  # the injected packets checked once: a bad tick is dropped whole
+                injected: dict[int, list[PacketState]] = {}
+                for p in msg.injected:
+                    state = packet_state(p, self.topology.n_routers, self.topology.n_links, self.params.packets)
+                    injected.setdefault(state.source, []).append(state)
+            except BadMessage as exc:
+                self.bad.drop("clock", TOPIC_TICK, str(exc))
+                return
+            start = TickStart(int(msg.tick), injected, frozenset(int(x) for x in msg.down_links),
+                              frozenset(int(x) for x in msg.down_routers))
         for node in self.local.nodes.values():
             if node.placeholder is not None:  # the network runs: see __init__
                 node.destroy_subscription(node.placeholder)
                 node.placeholder = None
             try:
-                node._on_tick(msg)
+                node._on_tick(start)
             except ProtocolViolation as exc:  # as a subscription's guard would (common.subscribe)
                 node.bad.drop("clock", TOPIC_TICK, str(exc))
 
-    def _on_tick(self, msg: Tick) -> None:
-        if msg.stop:
+    def _on_tick(self, msg: TickStart | None) -> None:
+        """The clock's tick (None: the stop)."""
+        if msg is None:
             self.stopped = True
-            return
-        try:  # validate the injected packets now: a bad tick is dropped whole
-            for p in msg.injected:
-                packet_state(p, self.topology.n_routers, self.topology.n_links, self.params.packets)
-        except BadMessage as exc:
-            self.bad.drop("clock", TOPIC_TICK, str(exc))
             return
         if not self.free_running:
             if self.router in msg.down_routers:  # restarted, not yet taken back: stay out of step
                 if self.joined:
-                    self._start_afresh(int(msg.tick))
-                self.done_tick = max(self.done_tick, int(msg.tick))
+                    self._start_afresh(msg.tick)
+                self.done_tick = max(self.done_tick, msg.tick)
                 return
             if not self.joined and msg.tick > self.done_tick + 1:  # (re)joining a running network
-                self.done_tick = int(msg.tick) - 1
+                self.done_tick = msg.tick - 1
             self.joined = True
         if self.free_running:  # ticks are this router's own; a clock message only injects
             if self.router in msg.down_routers:  # counted down: start afresh, back when the clock takes it
                 if self.started:
-                    self._start_afresh(int(msg.tick))
+                    self._start_afresh(msg.tick)
                 return
             # a router back up joins from the tick the clock names, ahead of every router's (it and
             # its neighbours start exchanging in the same tick); a link's two ends switch in that tick
-            self.faults.note(int(msg.tick), msg.down_links, msg.down_routers, running=self.started)
+            self.faults.note(msg.tick, msg.down_links, msg.down_routers, running=self.started)
             if not self.started and msg.tick > self.done_tick + 1:  # (re)joining a running network
-                self.done_tick = int(msg.tick) - 1
+                self.done_tick = msg.tick - 1
             if not self.started:
                 self.first_tick = self.done_tick + 1
-            self.injections.extend(p for p in msg.injected if p.source == self.router)
+            self.injections.extend(msg.injected.get(self.router, ()))
             self.started = True
             return
-        self.ticks[int(msg.tick)] = msg
+        self.ticks[msg.tick] = msg
         self._advance()
 
     def _start_afresh(self, tick: int) -> None:
@@ -425,10 +444,9 @@ class RouterNode(Node):
         self.tick_started = time.perf_counter()
         t = self.done_tick + 1
         for p in self.injections:
-            p.injected_at = t - 1  # born at the end of the tick before its first
+            p.born = t - 1  # born at the end of the tick before its first
         down_links, down_routers = self.faults.at(t)
-        self.ticks[t] = Tick(schema_version=RouterExchange.SCHEMA_VERSION, tick=t, injected=self.injections,
-                             down_links=down_links, down_routers=down_routers)
+        self.ticks[t] = TickStart(t, {self.router: self.injections}, frozenset(down_links), frozenset(down_routers))
         self.injections = []
         self._advance()
 
@@ -573,13 +591,10 @@ class RouterNode(Node):
                 if t not in self.ticks:
                     return
                 self.tick = t
-                msg = self.ticks.pop(t)
-                self.core.add_packets([packet_state(p, self.topology.n_routers, self.topology.n_links,
-                                                    self.params.packets) for p in msg.injected
-                                       if p.source == self.router])
+                start = self.ticks.pop(t)
+                self.core.add_packets(start.injected.get(self.router, []))
                 self.latency_ms, self.fallback = 0.0, False
-                self.lost = self.core.apply_faults(t, {int(x) for x in msg.down_links},
-                                                   {int(x) for x in msg.down_routers})
+                self.lost = self.core.apply_faults(t, set(start.down_links), set(start.down_routers))
                 self._publish(Phase.LINKS, self.core.links_payload(t))
                 continue
             if self.waiting_for == "decide":
