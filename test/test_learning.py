@@ -49,9 +49,10 @@ def test_models_mask_actions_and_handle_variable_degree(kind):
         assert attn == []
 
 
-@pytest.mark.parametrize("kind,slot_head,layers", [("dgn", False, 2), ("dgn", True, 2), ("dgn-m", False, 2),
-                                                  ("commnet", False, 2), ("dqn", False, 2), ("dgn", False, 3)])
-def test_numpy_inference_equals_the_full_forward_at_those_rows(kind, slot_head, layers):
+@pytest.mark.parametrize("kind,slot_head,layers,encoder", [
+    ("dgn", False, 2, "flat"), ("dgn", True, 2, "flat"), ("dgn-m", False, 2, "flat"), ("commnet", False, 2, "flat"),
+    ("dqn", False, 2, "flat"), ("dgn", False, 3, "flat"), ("dgn", True, 2, "slots"), ("commnet", True, 2, "slots")])
+def test_numpy_inference_equals_the_full_forward_at_those_rows(kind, slot_head, layers, encoder):
     # the policy nodes compute only their requests' own packets, in NumPy; it must give what
     # the torch forward gives at those rows
     from dgn_routing.learn.inference import NumpyQNet
@@ -59,7 +60,8 @@ def test_numpy_inference_equals_the_full_forward_at_those_rows(kind, slot_head, 
     spec, (f, nb, m, am), _ = batch_obs(packets=40, batch=1)
     torch.manual_seed(1)
     model = RoutingQNet(ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=32,
-                                    heads=4, slot_head=slot_head, relation_layers=layers, allow_stay=False))
+                                    heads=4, slot_head=slot_head, relation_layers=layers, allow_stay=False,
+                                    encoder=encoder))
     rows = torch.tensor([3, 0, 17, 39, 21])
     with torch.no_grad():
         full, _ = model(f, nb, m, am)
@@ -227,6 +229,37 @@ def test_simulate_with_a_checkpoint_and_bad_ones(tmp_path):
     proc = run_cli("simulate", "--policy", f"dgn:{path}", "--topology", "waxman:n=40,alpha=0.4,beta=0.4,seed=0",
                    "--steps", "10")
     assert proc.returncode == 2 and "does not fit" in proc.stderr
+
+
+def test_a_slots_encoder_model_reads_any_degree_padding_and_link_order_change_nothing():
+    # one model for routers of any degree: the same network observed with its own degree
+    # (10 here), padded to 12 and to 24 slots gives the same Q for every real action, and
+    # the router's links in another order give the same Q, permuted
+    from dgn_routing.core.features import OWN_FEATURES, SLOT_FEATURES
+
+    spec, (f, nb, m, am), _ = batch_obs(packets=20, batch=2)
+    torch.manual_seed(2)
+    model = RoutingQNet(ModelConfig(kind="dgn", n_features=spec.n_features, n_actions=spec.n_actions, hidden=32,
+                                    heads=4, slot_head=True, encoder="slots"))
+    d = spec.max_degree
+    with torch.no_grad():
+        q, _ = model(f, nb, m, am)
+        for wide in (d + 2, 24):
+            fw = torch.zeros(*f.shape[:-1], OWN_FEATURES + SLOT_FEATURES * wide)
+            fw[..., : f.shape[-1]] = f
+            aw = torch.zeros(*am.shape[:-1], 1 + wide, dtype=torch.bool)
+            aw[..., : 1 + d] = am
+            qw, _ = model(fw, nb, m, aw)
+            assert torch.allclose(qw[..., : 1 + d], q, atol=1e-5)
+        order = torch.randperm(d, generator=torch.Generator().manual_seed(3))
+        blocks = f[..., OWN_FEATURES:].reshape(*f.shape[:-1], d, SLOT_FEATURES)[..., order, :]
+        fp = torch.cat([f[..., :OWN_FEATURES], blocks.reshape(*f.shape[:-1], -1)], dim=-1)
+        ap = torch.cat([am[..., :1], am[..., 1:][..., order]], dim=-1)
+        qp, _ = model(fp, nb, m, ap)
+    assert torch.allclose(qp[..., 1:], q[..., 1:][..., order], atol=1e-5) and torch.allclose(qp[..., 0], q[..., 0],
+                                                                                             atol=1e-5)
+    with pytest.raises(ValueError, match="slot_head"):
+        ModelConfig(encoder="slots")
 
 
 def test_slot_head_scores_identical_links_the_same():

@@ -25,7 +25,7 @@ send on slot k where the router has a k-th link.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -50,6 +50,9 @@ class ObsSpec:
     length_scale: float = 5.0
     dist_scale: float = 20.0
     version: int = OBS_VERSION
+    # the model reads link slots as a set (one encoder for every slot): it runs on routers of
+    # any degree, and max_degree is only the layout it was trained with
+    any_degree: bool = False
 
     @property
     def n_features(self) -> int:
@@ -70,6 +73,11 @@ class ObsSpec:
             router_ids=topology.n_routers if router_ids else 0,
             **kw,
         )
+
+    def fitted(self, max_degree: int) -> ObsSpec:
+        """The spec a model of this spec observes a network of ``max_degree`` with: its
+        own, or, for an ``any_degree`` model, the same with the network's degree."""
+        return replace(self, max_degree=max_degree) if self.any_degree else self
 
     def check(self, topology: Topology, neighbours: int) -> None:
         """Raise ValueError naming the mismatch if this spec cannot observe the topology."""
@@ -359,14 +367,14 @@ def observe(sim: BatchedRoutingSim, spec: ObsSpec | None = None) -> Observation:
 def compatible(spec: ObsSpec, model_spec: ObsSpec) -> str | None:
     """Why observations built with ``spec`` cannot feed a model built for ``model_spec``
     (None if they can: same version, neighbourhood size, scales and ids, and a model
-    degree at least the observations'; the extra link slots are then zero, exactly what
-    the model would see on a router of that lower degree)."""
+    degree at least the observations', or an ``any_degree`` model; the extra link slots are
+    then zero, exactly what the model would see on a router of that lower degree)."""
     if spec.version != model_spec.version:
         return f"observation spec version {model_spec.version}, the routers build {spec.version}"
     for key in ("neighbours", "router_ids", "length_scale", "dist_scale"):
         if getattr(spec, key) != getattr(model_spec, key):
             return f"{key} {getattr(model_spec, key)}, the routers use {getattr(spec, key)}"
-    if model_spec.max_degree < spec.max_degree:
+    if model_spec.max_degree < spec.max_degree and not model_spec.any_degree:
         return f"model max degree {model_spec.max_degree} below the network's {spec.max_degree}"
     return None
 
@@ -375,7 +383,7 @@ def embed(features: np.ndarray, action_mask: np.ndarray, spec: ObsSpec,
           model_spec: ObsSpec) -> tuple[np.ndarray, np.ndarray]:
     """Features and action masks of ``spec`` laid out for ``model_spec`` (see :func:`compatible`)."""
     d, big = spec.max_degree, model_spec.max_degree
-    if d == big:
+    if d >= big:  # (above it only for an any_degree model, see compatible)
         return features, action_mask
     lead = features.shape[:-1]
     out = np.zeros(lead + (model_spec.n_features,), np.float32)

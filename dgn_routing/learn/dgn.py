@@ -18,6 +18,11 @@ Kinds:
 - ``commnet``: two communication layers ``h' = relu(W_h h + W_c mean(neighbours' h))``, Q
   head on the last one (Sukhbaatar et al. 2016, over the same neighbourhoods).
 
+Encoders: ``flat`` (the default) is one MLP over the whole row, whose width fixes the
+degree; ``slots`` encodes the packet's own columns and each link slot with one shared
+layer, pooled (mean) over the slots that exist, so the model with the per-slot Q head
+runs on routers of any degree (its checkpoints say ``any_degree`` in their spec).
+
 With ``allow_stay=False`` action 0 (stay) is masked: the packet always asks for a link
 and waits only when the simulator refuses it (a full link).
 
@@ -35,10 +40,13 @@ from torch import nn
 
 from ..core.features import OWN_FEATURES as OWN_FEATURES_IN
 from ..core.features import SLOT_FEATURES as SLOT_FEATURES_IN
+from ..core.features import Slot
 
-__all__ = ["MASKED_Q", "MODEL_KINDS", "ModelConfig", "RoutingQNet", "gather_neighbourhood"]
+__all__ = ["ENCODERS", "MASKED_Q", "MODEL_KINDS", "ModelConfig", "RoutingQNet", "SlotSetEncoder",
+           "gather_neighbourhood", "slot_blocks"]
 
 MODEL_KINDS = ("dgn", "dgn-m", "dqn", "commnet")
+ENCODERS = ("flat", "slots")
 MASKED_Q = -1e9  # Q of a disallowed action: never the argmax, finite so losses stay finite
 
 
@@ -52,10 +60,20 @@ class ModelConfig:
     relation_layers: int = 2
     allow_stay: bool = True  # False: the policy never idles on purpose; it waits only when refused
     slot_head: bool = False  # True: one shared scorer per link slot (see RoutingQNet)
+    encoder: str = "flat"  # "slots": link slots as a set (SlotSetEncoder), any degree
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
             raise ValueError(f"unknown model kind {self.kind!r}; choose one of {MODEL_KINDS}")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"unknown encoder {self.encoder!r}; choose one of {ENCODERS}")
+        if self.encoder == "slots" and not self.slot_head:
+            raise ValueError("encoder 'slots' needs the per-slot Q head (slot_head true): "
+                             "a linear head fixes the degree")
+
+    @property
+    def any_degree(self) -> bool:
+        return self.encoder == "slots"
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
 
@@ -138,20 +156,47 @@ class CommRelation(nn.Module):
         return torch.relu(self.h(h) + self.c(comm))
 
 
-class SlotQHead(nn.Module):
-    """Per-slot Q values from the packet's representation z and each slot's own features."""
+def slot_blocks(features: torch.Tensor, slots: int | None = None) -> torch.Tensor:
+    """The link slots' blocks of each row, (..., slots, SLOT_FEATURES); ``slots`` None: as
+    many as the row holds (a row without router ids: an any-degree model's)."""
+    if slots is None:
+        slots = (features.shape[-1] - OWN_FEATURES_IN) // SLOT_FEATURES_IN
+    block = features[..., OWN_FEATURES_IN : OWN_FEATURES_IN + slots * SLOT_FEATURES_IN]
+    return block.reshape(*features.shape[:-1], slots, SLOT_FEATURES_IN)
 
-    def __init__(self, z_dim: int, hidden: int, slots: int, slot_features: int) -> None:
+
+class SlotSetEncoder(nn.Module):
+    """A packet's representation from its own columns and the set of its router's links:
+    ``relu(W2 relu(W_own own + mean_k relu(W_slot slot_k)))``, the mean over the slots that
+    exist (padding and down links read as absent), so the degree is not part of the model."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.own = nn.Linear(OWN_FEATURES_IN, hidden)
+        self.slot = nn.Linear(SLOT_FEATURES_IN, hidden)
+        self.out = nn.Linear(hidden, hidden)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        slots = slot_blocks(features)
+        exists = (slots[..., Slot.EXISTS] > 0.5).to(features.dtype)
+        per_slot = torch.relu(self.slot(slots)) * exists.unsqueeze(-1)
+        pooled = per_slot.sum(-2) / exists.sum(-1, keepdim=True).clamp(min=1.0)
+        return torch.relu(self.out(torch.relu(self.own(features[..., :OWN_FEATURES_IN]) + pooled)))
+
+
+class SlotQHead(nn.Module):
+    """Per-slot Q values from the packet's representation z and each slot's own features
+    (``slots`` None: every slot the row holds)."""
+
+    def __init__(self, z_dim: int, hidden: int, slots: int | None, slot_features: int) -> None:
         super().__init__()
         self.slots, self.slot_features = slots, slot_features
         self.stay = nn.Linear(z_dim, 1)
         self.score = nn.Sequential(nn.Linear(z_dim + slot_features, hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
     def forward(self, z: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        start = OWN_FEATURES_IN
-        slot = features[..., start : start + self.slots * self.slot_features]
-        slot = slot.reshape(*features.shape[:-1], self.slots, self.slot_features)
-        zz = z.unsqueeze(-2).expand(*z.shape[:-1], self.slots, z.shape[-1])
+        slot = slot_blocks(features, self.slots)
+        zz = z.unsqueeze(-2).expand(*z.shape[:-1], slot.shape[-2], z.shape[-1])
         send = self.score(torch.cat([zz, slot], dim=-1)).squeeze(-1)
         return torch.cat([self.stay(z), send], dim=-1)
 
@@ -161,9 +206,12 @@ class RoutingQNet(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        self.encoder = nn.Sequential(
-            nn.Linear(c.n_features, c.hidden), nn.ReLU(), nn.Linear(c.hidden, c.hidden), nn.ReLU()
-        )
+        if c.any_degree:
+            self.encoder = SlotSetEncoder(c.hidden)
+        else:
+            self.encoder = nn.Sequential(
+                nn.Linear(c.n_features, c.hidden), nn.ReLU(), nn.Linear(c.hidden, c.hidden), nn.ReLU()
+            )
         if c.kind in ("dgn", "dgn-m"):
             layers = [AttentionRelation(c.hidden, c.heads, mean_kernel=c.kind == "dgn-m")
                       for _ in range(c.relation_layers)]
@@ -180,7 +228,7 @@ class RoutingQNet(nn.Module):
             # Q(send on slot k) = g([z, features of slot k]) with one g for every slot, and
             # Q(stay) = linear(z): the same link gets the same score whatever its slot number,
             # which is what lets one model serve routers of any degree and link order.
-            self.q_head = SlotQHead(head_in, c.hidden, c.n_actions - 1, SLOT_FEATURES_IN)
+            self.q_head = SlotQHead(head_in, c.hidden, None if c.any_degree else c.n_actions - 1, SLOT_FEATURES_IN)
         else:
             self.q_head = nn.Linear(head_in, c.n_actions)
 

@@ -434,7 +434,8 @@ def population_setup(evo: EvoConfig) -> tuple[ObsSpec, Scenario, Topology]:
     fixed = None if mix else load_topology(cfg.topology)
     max_degree = cfg.max_degree or (6 if mix else fixed.max_degree)
     eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
-    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours)
+    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours,
+                   any_degree=cfg.encoder == "slots")
     spec.check(eval_topo, cfg.neighbours)
     return spec, Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours), eval_topo
 

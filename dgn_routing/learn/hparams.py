@@ -37,6 +37,7 @@ class DQNConfig:
     shaping: float = 0.5  # potential-based shaping weight c: phi = -c * steps-to-target (0 = off)
     allow_stay: bool = False  # the tuned policy never idles on purpose (waits only when refused)
     slot_head: bool = False  # shared per-slot Q scorer (for models that must generalise across graphs)
+    encoder: str = "flat"  # "slots": link slots as a set (needs slot_head): the model runs on any degree
     router_ids: bool = False  # one-hot current and target router in the observation (ties the model to its topology)
     guide: float = 0.0  # share of decisions taken by the shortest-path rule at the start ...
     guide_steps: int = 5000  # ... decaying linearly to 0 over these steps

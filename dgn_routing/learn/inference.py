@@ -19,8 +19,8 @@ import math
 import numpy as np
 import torch
 
-from ..core.features import OWN_FEATURES
-from .dgn import MASKED_Q, AttentionRelation, CommRelation, RoutingQNet, SlotQHead
+from ..core.features import OWN_FEATURES, SLOT_FEATURES, Slot
+from .dgn import MASKED_Q, AttentionRelation, CommRelation, RoutingQNet, SlotQHead, SlotSetEncoder
 
 __all__ = ["NumpyQNet"]
 
@@ -49,6 +49,13 @@ def _distinct(idx: np.ndarray, n: int) -> np.ndarray:
     return np.flatnonzero(marked)
 
 
+def _slot_blocks(features: np.ndarray, slots: int | None = None) -> np.ndarray:
+    """(n, slots, SLOT_FEATURES) of rows ``features``, as :func:`dgn.slot_blocks`."""
+    if slots is None:
+        slots = (features.shape[1] - OWN_FEATURES) // SLOT_FEATURES
+    return features[:, OWN_FEATURES: OWN_FEATURES + slots * SLOT_FEATURES].reshape(len(features), slots, SLOT_FEATURES)
+
+
 class NumpyQNet:
     """A snapshot of a model's weights with ``q_rows`` in NumPy (rebuild it after the
     weights change: it copies them)."""
@@ -56,7 +63,11 @@ class NumpyQNet:
     def __init__(self, model: RoutingQNet) -> None:
         c = model.config
         self.kind, self.allow_stay = c.kind, c.allow_stay
-        self.encoder = [_linear(model.encoder[0]), _linear(model.encoder[2])]
+        if isinstance(model.encoder, SlotSetEncoder):
+            enc = model.encoder
+            self.encoder = ("slots", _linear(enc.own), _linear(enc.slot), _linear(enc.out))
+        else:
+            self.encoder = ("flat", _linear(model.encoder[0]), _linear(model.encoder[2]))
         self.relations = []
         for layer in model.relations:
             if isinstance(layer, AttentionRelation):
@@ -94,8 +105,8 @@ class NumpyQNet:
             r = queried[0]
             queried.insert(0, _distinct(np.concatenate([r, neighbours[r][neighbour_mask[r]]]), p))
         at = queried[0]
-        h = np.zeros((p, self.encoder[1][0].shape[1]), np.float32)
-        h[at] = _apply(_apply(features[at], self.encoder[0], relu=True), self.encoder[1], relu=True)
+        h = np.zeros((p, self.encoder[-1][0].shape[1]), np.float32)
+        h[at] = self._encode(features[at])
         outputs = [h[rows]]
         for layer, at in zip(self.relations, queried[1:]):
             out = self._relation(layer, h, neighbours, neighbour_mask, at)
@@ -110,6 +121,18 @@ class NumpyQNet:
             mask[:, 0] = False
         q[~mask] = MASKED_Q
         return q
+
+    def _encode(self, features: np.ndarray) -> np.ndarray:
+        if self.encoder[0] == "flat":
+            return _apply(_apply(features, self.encoder[1], relu=True), self.encoder[2], relu=True)
+        _, own, slot, out = self.encoder
+        n = len(features)
+        slots = _slot_blocks(features)
+        exists = (slots[..., Slot.EXISTS] > 0.5).astype(np.float32)
+        per_slot = _apply(slots.reshape(-1, SLOT_FEATURES), slot, relu=True).reshape(n, slots.shape[1], -1)
+        pooled = (per_slot * exists[..., None]).sum(1) / np.maximum(exists.sum(1, keepdims=True), 1.0)
+        inner = _apply(features[:, :OWN_FEATURES], own) + pooled
+        return _apply(np.maximum(inner, 0.0, out=inner), out, relu=True)
 
     @staticmethod
     def _relation(layer, h: np.ndarray, neighbours: np.ndarray, neighbour_mask: np.ndarray,
@@ -149,7 +172,8 @@ class NumpyQNet:
         if self.head[0] == "linear":
             return _apply(z, self.head[1])
         _, slots, sf, stay, w1z, w1s, w2 = self.head
-        slot = features[:, OWN_FEATURES: OWN_FEATURES + slots * sf].reshape(len(z), slots, sf)
+        slot = _slot_blocks(features, slots)
+        slots = slot.shape[1]
         # [z, slot] @ W1 as two products: z's part once a packet, the slot's once a slot
         hidden = _apply(z, w1z)[:, None, :] + _apply(slot.reshape(-1, sf), w1s).reshape(len(z), slots, -1)
         send = _apply(np.maximum(hidden, 0.0, out=hidden).reshape(len(z) * slots, -1), w2).reshape(len(z), slots)

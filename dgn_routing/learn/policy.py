@@ -58,6 +58,7 @@ def load_policy(name: str, topology: Topology) -> QNetPolicy:
     torch.set_num_threads(1)
     path = resolve_checkpoint(name)
     model, spec, sidecar = load_checkpoint(path)
+    spec = spec.fitted(topology.max_degree)  # an any-degree model observes the network as it is
     try:
         spec.check(topology, spec.neighbours)
     except ValueError as exc:

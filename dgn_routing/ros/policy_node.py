@@ -285,7 +285,7 @@ class PolicyNode(Node):
             self.get_logger().warning(f"rejected weights {name} v{version}: {reason}; keeping {self.policy_name} "
                                       f"v{self.version}")
             return False, reason
-        policy = QNetPolicy(model, spec, name, sidecar)
+        policy = QNetPolicy(model, spec.fitted(self.request_spec.max_degree), name, sidecar)
         _ = policy.numpy_net  # taken now: the first request after the swap does not wait for it
         self.policy = policy
         self.policy_name, self.version, self.sha = name, version, sha256
