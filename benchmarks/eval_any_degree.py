@@ -78,15 +78,21 @@ def main() -> int:
     def cell(net: str, policy: str) -> dict | None:
         return next((r for r in rows if r["network"] == net and r["policy"] == policy), None)
 
+    def both(a: dict, b: dict) -> str:
+        """'better' / 'worse' when a beats / trails b in both delay and throughput, else 'mixed'."""
+        if a["mean_delay"] < b["mean_delay"] and a["throughput"] > b["throughput"]:
+            return "better"
+        return "worse" if a["mean_delay"] > b["mean_delay"] and a["throughput"] < b["throughput"] else "mixed"
+
     verdict = []
     for net in chosen:
-        bl, model = cell(net["name"], "shortest-bl"), cell(net["name"], args.policy)
+        bl, ad, model = (cell(net["name"], p) for p in ("shortest-bl", "adaptive", args.policy))
         verdict.append({"network": net["name"], "delay_ratio": model["mean_delay"] / bl["mean_delay"],
                         "throughput_ratio": model["throughput"] / bl["throughput"],
-                        "better_in_both": model["mean_delay"] < bl["mean_delay"]
-                        and model["throughput"] > bl["throughput"]})
+                        "better_in_both": both(model, bl) == "better", "against_adaptive": both(model, ad)})
     better = sum(v["better_in_both"] for v in verdict)
     worst = min(v["throughput_ratio"] for v in verdict)
+    vs_adaptive = {k: sum(v["against_adaptive"] == k for v in verdict) for k in ("better", "mixed", "worse")}
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                             text=True).stdout.strip()
     result = {
@@ -98,7 +104,8 @@ def main() -> int:
         "candidates": candidates, "chosen": [c["name"] for c in chosen],
         "seeds": args.seeds, "steps": args.steps, "warmup": args.warmup, "rows": rows, "refused": refused,
         "verdict": {"better_in_both_than_shortest_bl": better, "networks": len(chosen),
-                    "worst_throughput_ratio": worst, "per_network": verdict},
+                    "worst_throughput_ratio": worst, "against_adaptive_in_both": vs_adaptive,
+                    "per_network": verdict},
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -109,7 +116,8 @@ def main() -> int:
              f"{args.seeds} seeds, {args.steps} steps ({args.warmup} warm-up not counted), 2 networks per seed; "
              "± is the 95% CI over seeds.", "",
              f"Better than shortest-bl in both delay and throughput on **{better} of {len(chosen)}**; the lowest "
-             f"throughput ratio to shortest-bl is **{worst:.3f}**.", "",
+             f"throughput ratio to shortest-bl is **{worst:.3f}**. Against the adaptive baseline: better in both on "
+             f"{vs_adaptive['better']}, worse in both on {vs_adaptive['worse']}, mixed on {vs_adaptive['mixed']}.", "",
              "| network | routers | max degree | policy | mean delay | throughput |", "|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['network']} | {r['routers']} | {r['max_degree']} | {r['policy']} | "
