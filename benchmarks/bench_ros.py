@@ -52,7 +52,8 @@ def round_trip_floor(count: int = 300) -> dict:
     from dgn_routing_msgs.msg import Tick
     from rclpy.node import Node
 
-    from dgn_routing.ros.common import RELIABLE, make_executor
+    from dgn_routing.ros.common import RELIABLE
+    from dgn_routing.ros.executor import make_executor
 
     echo = subprocess.Popen([sys.executable, "-c", ECHO], env=dict(os.environ, PYTHONPATH=str(REPO)))
     rclpy.init()

@@ -4,12 +4,18 @@ interleaved so drift hits both:
 - ``transports``: Fast DDS's shared memory and UDP (``DEFAULT``, what Fast DDS picks
   alone) against UDP on loopback only (``UDPv4``, what the launcher sets);
 - ``assignment``: routers grouped into processes by id (``consecutive``) against the
-  Kernighan-Lin groups (``partition``, the default), with the links each cuts.
+  Kernighan-Lin groups (``partition``, the default), with the links each cuts;
+- ``executor``: ``EventsExecutor`` against the level-triggered ``SingleThreadedExecutor``
+  in every process (``ros/executor.py``).
 
 Each run is :func:`bench_ros.one_run` (dgn20, free-running at 1 ms timers, one policy
 node, recorder on, a weights swap half way).
 
-    python benchmarks/bench_ros_ab.py --setting transports|assignment [--seconds 15] [--groups 5,10] [--repeats 2]
+    python benchmarks/bench_ros_ab.py --setting transports|assignment|executor [--seconds 15] [--groups 5,10]
+        [--repeats 2]
+
+A group with a trailing c runs a policy node in each router process (``policy_colocated``;
+transports and executor only).
 
 Writes benchmarks/results/ros_<setting>.json (dated, with the command and the commit).
 """
@@ -31,7 +37,10 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from bench_ros import isolated_ros_workdir, one_run  # noqa: E402
 
-VALUES = {"transports": ("DEFAULT", "UDPv4"), "assignment": ("consecutive", "partition")}
+from dgn_routing.ros.executor import EXECUTOR_VARIABLE  # noqa: E402
+
+VALUES = {"transports": ("DEFAULT", "UDPv4"), "assignment": ("consecutive", "partition"),
+          "executor": ("events", "single-threaded")}
 
 
 def cut_links(group: int, assignment: str) -> int:
@@ -53,26 +62,30 @@ def main() -> int:
     work = isolated_ros_workdir("bench_ros_ab_", 100)
     runs, version = [], 100
     for _ in range(args.repeats):
-        for group in (int(g) for g in args.groups.split(",")):
+        for group in args.groups.split(","):
             for value in VALUES[args.setting]:
                 version += 1
-                if args.setting == "transports":
-                    os.environ["FASTDDS_BUILTIN_TRANSPORTS"] = value
-                    r = one_run(group, args.seconds, work, version=version)
+                if args.setting in ("transports", "executor"):  # what every process it starts inherits
+                    variable = "FASTDDS_BUILTIN_TRANSPORTS" if args.setting == "transports" else EXECUTOR_VARIABLE
+                    os.environ[variable] = value
+                    r = one_run(int(group.rstrip("c")), args.seconds, work, version=version,
+                                colocated=group.endswith("c"))
                 else:
-                    r = one_run(group, args.seconds, work, version=version, assignment=value)
-                    r["cut_links"] = cut_links(group, value)
+                    r = one_run(int(group), args.seconds, work, version=version, assignment=value)
+                    r["cut_links"] = cut_links(int(group), value)
                 r[args.setting] = value
                 r.pop("per_process")
                 print(json.dumps(r), flush=True)
                 runs.append(r)
     summary = {}
-    for group in (int(g) for g in args.groups.split(",")):
+    for group in args.groups.split(","):
         for value in VALUES[args.setting]:
-            same = [r for r in runs if r["routers_per_process"] == group and r[args.setting] == value]
+            same = [r for r in runs if f"{r['routers_per_process']}{'c' if r['policy_colocated'] else ''}" == group
+                    and r[args.setting] == value]
             summary[f"{group} per process, {value}"] = {
                 "runs": len(same),
                 "ticks_per_s_median": round(float(np.median([r["ticks_per_s"] for r in same])), 2),
+                "packet_hops_per_s_median": round(float(np.median([r["packet_hops_per_s"] for r in same])), 1),
                 "decision_p99_ms_median": round(float(np.median([r["decision_latency_ms"]["p99"] for r in same])), 2),
                 "fallback_reports": int(sum(r["fallback_reports"] for r in same)),
                 **({"cut_links": same[0]["cut_links"]} if args.setting == "assignment" else {})}

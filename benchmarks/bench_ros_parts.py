@@ -147,7 +147,8 @@ def policy_round_trip(count: int = 400) -> dict:
     from dgn_routing.core.sim import Scenario
     from dgn_routing.core.topology import load_topology
     from dgn_routing.protocol.distributed import run_lockstep
-    from dgn_routing.ros.common import ANSWERS, RELIABLE, TOPIC_REQUEST, make_executor, response_topic
+    from dgn_routing.ros.common import ANSWERS, RELIABLE, TOPIC_REQUEST, response_topic
+    from dgn_routing.ros.executor import make_executor
     from dgn_routing.ros.convert import request_msg
 
     tables: dict[int, list] = {}
@@ -197,7 +198,8 @@ def executor_bursts(size: int, bursts: int) -> dict:
     from dgn_routing_msgs.msg import InferenceResponse
     from rclpy.serialization import deserialize_message
 
-    from dgn_routing.ros.common import ANSWERS, make_executor
+    from dgn_routing.ros.common import ANSWERS
+    from dgn_routing.ros.executor import make_executor
 
     pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, str(size), str(bursts)],
                            env=dict(os.environ, PYTHONPATH=str(REPO)))

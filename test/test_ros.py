@@ -290,6 +290,10 @@ def test_bad_launch_input_fails_before_anything_starts(tmp_path):
     assert proc.returncode == 2 and "router_assignment 'random': choose partition or consecutive" in proc.stderr
     ok = tmp_path / "ok.yaml"
     ok.write_text("dgn_routing:\n  ros__parameters:\n    policy: shortest-bl\n")
+    env = dict(os.environ, PYTHONPATH=str(REPO), DGN_ROUTING_EXECUTOR="multi")
+    proc = subprocess.run([sys.executable, "-m", "dgn_routing.cli", "launch", str(ok)], capture_output=True, text=True,
+                          timeout=60, cwd=REPO, env=env)
+    assert proc.returncode == 2 and "DGN_ROUTING_EXECUTOR='multi': choose one of events, single-threaded" in proc.stderr
     proc = subprocess.run([sys.executable, "-m", "dgn_routing.ros.router_node", "--config", str(ok),
                            "--routers", "3,99"],
                           capture_output=True, text=True, timeout=60, env=dict(os.environ, PYTHONPATH=str(REPO)))
@@ -323,7 +327,8 @@ def test_one_keeper_re_broadcasts_weights_the_others_follow_and_a_late_node_gets
     from dgn_routing_msgs.msg import WeightsBroadcast
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    from dgn_routing.ros.common import LATCHED, TOPIC_WEIGHTS, make_executor
+    from dgn_routing.ros.common import LATCHED, TOPIC_WEIGHTS
+    from dgn_routing.ros.executor import make_executor
     from dgn_routing.ros.policy_node import PolicyNode, weights_message
 
     trust, trainer, _ = _keys(tmp_path)
@@ -418,7 +423,7 @@ def test_a_subscription_drops_a_protocol_violation_and_lets_a_bug_end_the_proces
     from dgn_routing_msgs.msg import Tick
 
     from dgn_routing.protocol.payloads import ProtocolViolation
-    from dgn_routing.ros.common import make_executor
+    from dgn_routing.ros.executor import make_executor
 
     if not rclpy.ok():
         rclpy.init()

@@ -13,6 +13,8 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
+from .executor import make_executor
+
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
            "LATCHED", "WEIGHTS_READER", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic",
@@ -100,19 +102,6 @@ def init_ros(argv: list[str] | None = None) -> None:
     # cleanly (shutting rclpy down inside the handler, mid-callback, once left a recorder
     # hanging until the launcher's SIGKILL, its bag never finished)
     signal.signal(signal.SIGTERM, lambda *_: _TERMINATED.append(True))
-
-
-def make_executor():
-    """EventsExecutor where available (fastest here; driven by spin_once, its spin() hangs
-    with these wheels), else the single-threaded one. Never the multi-threaded one."""
-    try:
-        from rclpy.experimental import EventsExecutor
-
-        return EventsExecutor()
-    except ImportError:  # pragma: no cover
-        from rclpy.executors import SingleThreadedExecutor
-
-        return SingleThreadedExecutor()
 
 
 def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None, activity=None, on_exit=None) -> None:

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..core.config import ConfigError
+from .executor import executor_name
 from .params import NetworkParams
 
 __all__ = ["Launch", "launch"]
@@ -185,6 +186,10 @@ def launch(params: NetworkParams, duration: float | None = None, workdir: Path |
     ``routers``: the routers this host runs, e.g. ``"0-9,15"`` (default all);
     ``routers_only``: a worker host, which runs until its routers end on the clock's stop tick."""
     topo = params.validate()
+    try:  # every process it starts inherits the choice: a bad one is said here, once
+        executor_name()
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     if routers_only and routers is None:
         raise ConfigError("--routers-only needs --routers: the routers this host runs")
     routers = list(range(topo.n_routers)) if routers is None else parse_routers(routers, topo.n_routers)
