@@ -262,6 +262,22 @@ def test_a_slots_encoder_model_reads_any_degree_padding_and_link_order_change_no
         ModelConfig(encoder="slots")
 
 
+def test_an_any_degree_policy_saved_on_one_network_loads_on_another(tmp_path):
+    # what the ROS trainer does: it saves (and broadcasts) the model with the spec of the
+    # network it runs on, whose degree is not the training layout's
+    from dgn_routing.learn.policy import load_policy
+
+    wide = load_topology("waxman:n=30,alpha=0.4,beta=0.4,seed=0")
+    policy = load_policy("general", wide)
+    assert policy.spec.any_degree and policy.spec.max_degree == wide.max_degree > policy.model.config.n_actions - 1
+    save_checkpoint(tmp_path / "g", policy.model, policy.spec, {"algo": "dgn"})
+    model, spec, _ = load_checkpoint(tmp_path / "g")
+    assert spec == policy.spec
+    for a, b in zip(model.state_dict().values(), policy.model.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert load_policy(str(tmp_path / "g"), load_topology("dgn20")).spec.max_degree == load_topology("dgn20").max_degree
+
+
 def test_slot_head_scores_identical_links_the_same():
     spec = ObsSpec(max_degree=4)
     torch.manual_seed(0)

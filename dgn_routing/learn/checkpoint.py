@@ -143,11 +143,12 @@ def checkpoint_from_bytes(data: bytes, sidecar: dict[str, Any], what: str = "wei
     if spec.version != OBS_VERSION:
         raise CheckpointError(f"{what}: observation spec version {spec.version}, "
                               f"this code builds version {OBS_VERSION}")
-    if config.n_features != spec.n_features or config.n_actions != spec.n_actions:
-        raise CheckpointError(f"{what}: model input/output sizes do not match its observation spec")
     if config.any_degree != spec.any_degree:
         raise CheckpointError(f"{what}: the model's encoder ({config.encoder}) and its spec's any_degree "
                               f"({spec.any_degree}) disagree")
+    # (an any-degree model's spec is the network it was saved on: its sizes are the training layout's)
+    if not config.any_degree and (config.n_features != spec.n_features or config.n_actions != spec.n_actions):
+        raise CheckpointError(f"{what}: model input/output sizes do not match its observation spec")
     model = RoutingQNet(config)
     validate_state_dict(model, tensors, what)
     model.load_state_dict(tensors)
