@@ -7,8 +7,12 @@
   that arrived right behind another unread until the next one comes: the nodes take what
   waits themselves where a wait would cost (``common.take_waiting``).
 - ``single-threaded``: ``rclpy.executors.SingleThreadedExecutor``, level-triggered (a
-  reader with messages left is ready again at the next wait), slower per event.
-  ``benchmarks/bench_ros_ab.py --setting executor`` measures the two side by side.
+  reader with messages left is ready again at the next wait), but it rebuilds its wait set
+  for every event. Measured side by side on today's layout
+  (``benchmarks/bench_ros_ab.py --setting executor``, ``results/ros_executor.json``): a
+  little slower with 20 routers in a process, and several times slower with 5 or 1 a
+  process, so it is not the default. A level-triggered loop needs the few-entities layout
+  of one node per process first.
 - Never ``MultiThreadedExecutor``: 5x to 300x slower here.
 
 ``$DGN_ROUTING_EXECUTOR`` picks one for a process and the processes it starts.
