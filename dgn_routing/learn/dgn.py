@@ -158,7 +158,8 @@ class CommRelation(nn.Module):
 
 def slot_blocks(features: torch.Tensor, slots: int | None = None) -> torch.Tensor:
     """The link slots' blocks of each row, (..., slots, SLOT_FEATURES); ``slots`` None: as
-    many as the row holds (a row without router ids: an any-degree model's)."""
+    many as the row holds (a row without router ids: an any-degree model's). A tensor or a
+    NumPy array (the policy nodes' inference slices the same way)."""
     if slots is None:
         slots = (features.shape[-1] - OWN_FEATURES_IN) // SLOT_FEATURES_IN
     block = features[..., OWN_FEATURES_IN : OWN_FEATURES_IN + slots * SLOT_FEATURES_IN]

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from ..core.features import OWN_FEATURES, SLOT_FEATURES, Slot
-from .dgn import MASKED_Q, AttentionRelation, CommRelation, RoutingQNet, SlotQHead, SlotSetEncoder
+from .dgn import MASKED_Q, AttentionRelation, CommRelation, RoutingQNet, SlotQHead, SlotSetEncoder, slot_blocks
 
 __all__ = ["NumpyQNet"]
 
@@ -47,13 +47,6 @@ def _distinct(idx: np.ndarray, n: int) -> np.ndarray:
     marked = np.zeros(n, bool)
     marked[idx] = True
     return np.flatnonzero(marked)
-
-
-def _slot_blocks(features: np.ndarray, slots: int | None = None) -> np.ndarray:
-    """(n, slots, SLOT_FEATURES) of rows ``features``, as :func:`dgn.slot_blocks`."""
-    if slots is None:
-        slots = (features.shape[1] - OWN_FEATURES) // SLOT_FEATURES
-    return features[:, OWN_FEATURES: OWN_FEATURES + slots * SLOT_FEATURES].reshape(len(features), slots, SLOT_FEATURES)
 
 
 class NumpyQNet:
@@ -127,7 +120,7 @@ class NumpyQNet:
             return _apply(_apply(features, self.encoder[1], relu=True), self.encoder[2], relu=True)
         _, own, slot, out = self.encoder
         n = len(features)
-        slots = _slot_blocks(features)
+        slots = slot_blocks(features)  # (the torch model's slicing, on arrays)
         exists = (slots[..., Slot.EXISTS] > 0.5).astype(np.float32)
         per_slot = _apply(slots.reshape(-1, SLOT_FEATURES), slot, relu=True).reshape(n, slots.shape[1], -1)
         pooled = (per_slot * exists[..., None]).sum(1) / np.maximum(exists.sum(1, keepdims=True), 1.0)
@@ -172,7 +165,7 @@ class NumpyQNet:
         if self.head[0] == "linear":
             return _apply(z, self.head[1])
         _, slots, sf, stay, w1z, w1s, w2 = self.head
-        slot = _slot_blocks(features, slots)
+        slot = slot_blocks(features, slots)
         slots = slot.shape[1]
         # [z, slot] @ W1 as two products: z's part once a packet, the slot's once a slot
         hidden = _apply(z, w1z)[:, None, :] + _apply(slot.reshape(-1, sf), w1s).reshape(len(z), slots, -1)

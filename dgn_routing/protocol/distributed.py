@@ -40,6 +40,7 @@ One tick ``t`` (the state is the one after tick ``t - 1`` plus that tick's injec
 
 from __future__ import annotations
 
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -187,7 +188,7 @@ class RouterCore:
         for g in sorted(ghosts):
             self.ghosts.setdefault(g.release_tick, {}).setdefault(g.link, []).append(g.size)
 
-    def apply_faults(self, t: int, down_links: set[int], down_routers: set[int]) -> list[Ended]:
+    def apply_faults(self, t: int, down_links: AbstractSet[int], down_routers: AbstractSet[int]) -> list[Ended]:
         """At the start of tick ``t``: the network's current faults (every router gets the
         same set with the tick). A link is down when cut or when its far router is down: it
         carries no packets, reads as absent in observations and action masks, and shortest

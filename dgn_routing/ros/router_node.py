@@ -594,7 +594,7 @@ class RouterNode(Node):
                 start = self.ticks.pop(t)
                 self.core.add_packets(start.injected.get(self.router, []))
                 self.latency_ms, self.fallback = 0.0, False
-                self.lost = self.core.apply_faults(t, set(start.down_links), set(start.down_routers))
+                self.lost = self.core.apply_faults(t, start.down_links, start.down_routers)
                 self._publish(Phase.LINKS, self.core.links_payload(t))
                 continue
             if self.waiting_for == "decide":
