@@ -209,3 +209,22 @@ def test_free_running_fault_schedule_keeps_every_named_switch_in_order():
     late = FaultSchedule()  # a router that starts on a message takes its state at once
     late.note(500, [3, 17], [], running=False)
     assert late.at(500) == ([3, 17], [])
+
+
+def test_free_running_death_told_before_the_clock_names_it_stays_down():
+    """Routers 0 and 1 die together; the clock names 0 first and 1 a second later. A router
+    stuck on 1 hears 0's state from a clock tick, then 1's death as a fault event, and goes
+    on. Seen in a test: the next tick's state (0 down, 1 not yet) took 1 back as a live
+    neighbour and the router waited for it for good."""
+    from dgn_routing.protocol.distributed import FaultSchedule
+
+    sched = FaultSchedule()
+    sched.note(10, [], [], running=False)
+    sched.note(150, [], [0], running=True)  # the clock: 0 down
+    sched.router_down(1)  # the fault event: 1 down, before any clock message says so
+    assert sched.at(151) == ([], [0, 1])
+    sched.note(152, [], [0], running=True)  # a tick the clock sent before it named 1
+    assert sched.at(152) == ([], [0, 1])
+    sched.note(153, [], [0, 1], running=True)  # the clock's state catches up
+    sched.note(200, [], [0], running=True)  # 1 back up: it rejoins at the named tick, as before
+    assert sched.at(199) == ([], [0, 1]) and sched.at(200) == ([], [0])

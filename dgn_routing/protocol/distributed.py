@@ -520,10 +520,14 @@ class FaultSchedule:
     message carries the newest fault state and the tick it names. Switches wait in order:
     a link cut and restored again before a slow router got to the cut is cut *and*
     restored at the two named ticks (keeping one pending switch a link, the restore
-    overwrote the cut and this end switched at once, alone: the network stalled)."""
+    overwrote the cut and this end switched at once, alone: the network stalled).
+    A death heard apart from the clock's ticks (its ``FaultEvent``) holds from then on, until
+    a clock message names it too: forgotten, the next tick's state, still without it, took
+    back a neighbour already given up in the tick before, and it waited for the dead for good."""
 
     def __init__(self) -> None:
         self.latest: tuple[frozenset, frozenset] = (frozenset(), frozenset())  # the newest message's state
+        self.heard_down: set[int] = set()  # deaths told (FaultEvent) that no clock message names yet
         self.links_now: set[int] = set()  # the down links as of the last tick asked for
         self.link_switches: list[tuple[int, int, int, bool]] = []  # (tick, order, link, down), in order
         self.rejoin_at: dict[int, int] = {}  # router back up -> the tick it rejoins at
@@ -543,6 +547,12 @@ class FaultSchedule:
         else:
             self.links_now, self.link_switches = set(links), []
         self.latest = (links, routers)
+        self.heard_down -= routers  # the clock's state has them now (and says when they are back)
+
+    def router_down(self, router: int) -> None:
+        """A router's death, told before a clock message names it: down from the next tick on."""
+        if router not in self.latest[1]:
+            self.heard_down.add(router)
 
     def at(self, t: int) -> tuple[list[int], list[int]]:
         """The down links and routers of tick ``t`` (ticks asked for in increasing order)."""
@@ -550,7 +560,7 @@ class FaultSchedule:
             _, _, lk, down = self.link_switches.pop(0)
             (self.links_now.add if down else self.links_now.discard)(lk)
         self.rejoin_at = {r: at for r, at in self.rejoin_at.items() if t < at}
-        return sorted(self.links_now), sorted(self.latest[1] | set(self.rejoin_at))
+        return sorted(self.links_now), sorted(self.latest[1] | self.heard_down | set(self.rejoin_at))
 
 
 class DeathLedger:

@@ -399,7 +399,12 @@ class RouterNode(Node):
             if not self.started:
                 self.first_tick = self.done_tick + 1
             self.injections.extend(msg.injected.get(self.router, ()))
+            dead = [n for n in self.core.live_neighbours if n in msg.down_routers] if self.started else []
             self.started = True
+            for n in dead:  # named here before its fault event came: stop waiting for it now
+                self.core.neighbour_down(n)
+            if dead:
+                self._advance()
             return
         self.ticks[msg.tick] = msg
         self._advance()
@@ -430,6 +435,8 @@ class RouterNode(Node):
         if msg.kind == "router_down" and msg.router == self.router:  # taken for dead while it runs: its
             self._start_afresh(int(msg.tick))  # neighbours stop waiting for it, so it must not wait for them
             return
+        if msg.kind == "router_down" and self.free_running:  # the clock's ticks may name it later
+            self.faults.router_down(int(msg.router))
         if msg.kind == "router_down" and msg.router in self.core.live_neighbours:
             self.get_logger().warning(f"neighbour {msg.router} is down ({msg.reason}); routing around it")
             self.core.neighbour_down(int(msg.router))
