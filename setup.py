@@ -13,7 +13,7 @@ setup(
     packages=find_packages(exclude=["test", "test.*", "benchmarks"]),
     # the shipped pretrained policies (dgn:dgn20, dgn:general): safetensors + JSON sidecar
     package_data={package_name: ["checkpoints/*.safetensors", "checkpoints/*.json", "checkpoints/*.md",
-                                  "topologies/*.graphml"]},
+                                  "topologies/*.graphml", "ros/fastdds_profiles.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),

@@ -26,6 +26,8 @@ def test_colcon_build_installs_every_node_and_the_ament_index_entry(tmp_path):
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "dgn_routing").is_file()
     assert (prefix / "share" / "dgn_routing" / "package.xml").is_file()
     site = next((prefix / "lib").glob("python3*/site-packages"))
+    for data in ("checkpoints/dgn20.safetensors", "checkpoints/general.json", "ros/fastdds_profiles.xml"):
+        assert (site / "dgn_routing" / data).is_file(), data  # what the nodes read at run time
     run = subprocess.run([sys.executable, str(prefix / "lib" / "dgn_routing" / "router_node"), "--help"],
                          capture_output=True, text=True, timeout=60, env={"PYTHONPATH": str(site), "PATH": "/usr/bin"})
     assert run.returncode == 0 and "usage: router_node" in run.stdout, run.stdout + run.stderr

@@ -7,6 +7,7 @@ import signal
 import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import rclpy
 from rclpy.duration import Duration
@@ -96,7 +97,13 @@ def alive_topic(router: int) -> str:
 _TERMINATED: list[bool] = []  # set by SIGTERM; the spin loop ends at its next turn
 
 
+FASTDDS_PROFILES = Path(__file__).with_name("fastdds_profiles.xml")
+
+
 def init_ros(argv: list[str] | None = None) -> None:
+    # Fast DDS reads its XML profiles when the first participant is made (a user's own
+    # file, if set, is theirs to keep)
+    os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILES))
     rclpy.init(args=argv)
     # SIGTERM from the launcher: the spin loop ends at its next turn and the node closes
     # cleanly (shutting rclpy down inside the handler, mid-callback, once left a recorder

@@ -1,0 +1,20 @@
+<?xml version="1.0" encoding="UTF-8"?>
+<!-- Fast DDS settings no ROS QoS can name, applied by rmw_fastrtps to the publishers of the
+     topics named here (dgn_routing.ros.common.init_ros points FASTRTPS_DEFAULT_PROFILES_FILE
+     here unless it is set already). Everything else keeps Fast DDS's defaults. -->
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <!-- A router process's last reports: before it exits it waits until every reader has
+         acknowledged them, and readers acknowledge on a heartbeat. At Fast DDS's default
+         period (3 s) that wait ran to its 2 s limit at every stop; at 100 ms it ends
+         within a heartbeat. -->
+    <publisher profile_name="/dgn/reports">
+      <times>
+        <heartbeatPeriod>
+          <sec>0</sec>
+          <nanosec>100000000</nanosec>
+        </heartbeatPeriod>
+      </times>
+    </publisher>
+  </profiles>
+</dds>
