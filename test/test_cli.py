@@ -79,10 +79,20 @@ def test_shipped_config_runs():
         (["--policy", "magic"], ["unknown policy 'magic'"]),
         (["--steps", "10", "--warmup", "10"], ["--warmup"]),
         (["--topology", "nearest:n=30,degree=1,seed=0"], ["disconnected", "--largest-component"]),
+        (["--policy", "dgn:general", "--neighbours", "5"], ["--neighbours 5", "dgn:general", "built for 3"]),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, fragments):
     assert_one_line_error(run_cli("simulate", *args), *fragments)
+
+
+def test_a_learned_policy_runs_with_its_own_neighbourhood_size():
+    """Without --neighbours a learned policy observes with its own K; the same K given is
+    accepted (another K is refused: see the bad-input cases)."""
+    runs = [run_cli("simulate", "--policy", "dgn:general", "--steps", "60", "--json", *extra)
+            for extra in ([], ["--neighbours", "3"])]
+    assert [p.returncode for p in runs] == [0, 0], [p.stderr for p in runs]
+    assert json.loads(runs[0].stdout) == json.loads(runs[1].stdout)
 
 
 def test_malformed_and_disconnected_graphml(tmp_path, zoo):

@@ -13,6 +13,7 @@ from ..learn.registry import make_policy
 from .options import (
     UsageError,
     add_run_options,
+    named_policy,
     non_negative_int,
     positive_int,
     resolve_run_options,
@@ -151,7 +152,7 @@ def cmd_figure(args: argparse.Namespace) -> int:
     elif args.kind == "attention":
         v = resolve_run_options(args)
         topo = run_topology(v)
-        policy = make_policy(v["policy"], topo)
+        policy = named_policy(v["policy"], topo, v)
         out = figures.draw_attention(topo, run_scenario(v), policy, v["steps"], v["seed"], args.out)
     else:
         raise UsageError(f"unknown figure {args.kind!r}; available: curves, attention")

@@ -9,15 +9,15 @@ import sys
 from typing import Any
 
 from ..core.config import ConfigError, load_params
-from ..core.policies import BASELINES
+from ..core.policies import BASELINES, Policy
 from ..core.rollout import RunResult, run_policy
 from ..core.sim import ARRIVAL_RULES, Scenario, check_faults
 from ..core.topology import DEFAULT_LENGTH, Topology, load_topology
 from ..learn.registry import make_policy
 
 __all__ = ["RUN_OPTIONS", "Parser", "UsageError", "add_run_options", "fault_schedule", "format_table",
-           "non_negative_int", "positive_int", "progress_bar", "resolve_run_options", "run_named_policy",
-           "run_scenario", "run_topology"]
+           "non_negative_int", "positive_int", "progress_bar", "resolve_run_options", "named_policy",
+           "run_named_policy", "run_scenario", "run_topology"]
 
 
 class UsageError(Exception):
@@ -58,7 +58,7 @@ RUN_OPTIONS: dict[str, tuple[Any, Any]] = {
     "seed": (0, int),
     "arrival": ("true", str),
     "ttl": (0, non_negative_int),
-    "neighbours": (3, non_negative_int),
+    "neighbours": (None, non_negative_int),  # default: a learned policy's own K, else 3
     "policy": ("shortest-bl", str),
     "largest_component": (False, bool),
     "km_per_step": (None, float),
@@ -79,7 +79,8 @@ def add_run_options(p: argparse.ArgumentParser, policy: bool = True, faults: boo
     p.add_argument("--arrival", choices=ARRIVAL_RULES, help="true: delivered when the last transit ends "
                    "(default); dispatch: credited when sent onto the last link (the original)")
     p.add_argument("--ttl", type=non_negative_int, help="drop packets older than this many steps (0: never)")
-    p.add_argument("--neighbours", type=non_negative_int, help="K packets in each neighbourhood (default 3)")
+    p.add_argument("--neighbours", type=non_negative_int, help="K packets in each neighbourhood (default: a "
+                   "learned policy's own, else 3; a learned policy built for another K is refused)")
     p.add_argument("--largest-component", dest="largest_component", action="store_const", const=True,
                    help="keep only the largest connected component of a disconnected graph")
     p.add_argument("--km-per-step", dest="km_per_step", type=float,
@@ -151,7 +152,19 @@ def run_topology(v: dict[str, Any]) -> Topology:
 
 
 def run_scenario(v: dict[str, Any]) -> Scenario:
-    return Scenario(packets=v["packets"], arrival=str(v["arrival"]), ttl=v["ttl"], neighbours=v["neighbours"])
+    k = {} if v["neighbours"] is None else {"neighbours": v["neighbours"]}
+    return Scenario(packets=v["packets"], arrival=str(v["arrival"]), ttl=v["ttl"], **k)
+
+
+def named_policy(name: str, topo: Topology, v: dict[str, Any]) -> Policy:
+    """The policy ``name`` for this run. A learned policy observes with its own K; a
+    ``--neighbours`` (flag or config) that differs is refused, never silently replaced."""
+    policy = make_policy(name, topo)
+    spec = getattr(policy, "spec", None) if name.startswith("dgn:") else None  # (adaptive reads no neighbours)
+    if spec is not None and v["neighbours"] is not None and v["neighbours"] != spec.neighbours:
+        raise UsageError(f"--neighbours {v['neighbours']}: {name} was built for {spec.neighbours} neighbours "
+                         f"(leave --neighbours out, or set it to {spec.neighbours})")
+    return policy
 
 
 def progress_bar(total: int, label: str, enabled: bool):
@@ -170,7 +183,7 @@ def progress_bar(total: int, label: str, enabled: bool):
 
 
 def run_named_policy(topo: Topology, v: dict[str, Any], policy_name: str, show_progress: bool) -> RunResult:
-    policy = make_policy(policy_name, topo)
+    policy = named_policy(policy_name, topo, v)
     on_step, close = progress_bar(v["steps"], policy_name, show_progress)
     try:
         return run_policy(topo, run_scenario(v), policy, v["steps"], v["warmup"], v["batch"], v["seed"],

@@ -8,12 +8,12 @@ import json
 import sys
 
 from ..core.policies import BASELINES
-from ..learn.registry import make_policy
 from .options import (
     UsageError,
     add_run_options,
     fault_schedule,
     format_table,
+    named_policy,
     resolve_run_options,
     run_named_policy,
     run_scenario,
@@ -43,9 +43,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
         policies = list(BASELINES) + ["q-routing"]
         for name in shipped_checkpoints():
             try:
-                make_policy(f"dgn:{name}", topo)
+                named_policy(f"dgn:{name}", topo, v)
                 policies.append(f"dgn:{name}")
-            except CheckpointError as exc:
+            except (CheckpointError, UsageError) as exc:
                 print(f"note: dgn:{name} left out: {exc}", file=sys.stderr)
     results = [run_named_policy(topo, v, name, show_progress=not args.json).as_dict() for name in policies]
     print(json.dumps(results) if args.json else format_table(results))
@@ -57,7 +57,7 @@ def cmd_draw(args: argparse.Namespace) -> int:
     topo = run_topology(v)
     from ..tools.figures import draw_steps
 
-    draw_steps(topo, run_scenario(v), make_policy(v["policy"], topo), v["steps"], v["seed"], args.out)
+    draw_steps(topo, run_scenario(v), named_policy(v["policy"], topo, v), v["steps"], v["seed"], args.out)
     print(f"wrote {args.out}")
     return 0
 
