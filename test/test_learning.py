@@ -53,9 +53,10 @@ def test_models_mask_actions_and_handle_variable_degree(kind):
     ("dgn", False, 2, "flat"), ("dgn", True, 2, "flat"), ("dgn-m", False, 2, "flat"), ("commnet", False, 2, "flat"),
     ("dqn", False, 2, "flat"), ("dgn", False, 3, "flat"), ("dgn", True, 2, "slots"), ("commnet", True, 2, "slots")])
 def test_numpy_inference_equals_the_full_forward_at_those_rows(kind, slot_head, layers, encoder):
-    # the policy nodes compute only their requests' own packets, in NumPy; it must give what
-    # the torch forward gives at those rows
+    # the policy nodes compute only their requests' own packets, in NumPy, from the weights
+    # as a checkpoint holds them (no torch); it must give what the torch forward gives at those rows
     from dgn_routing.learn.inference import NumpyQNet
+    from dgn_routing.learn.model_config import state_shapes
 
     spec, (f, nb, m, am), _ = batch_obs(packets=40, batch=1)
     torch.manual_seed(1)
@@ -65,7 +66,10 @@ def test_numpy_inference_equals_the_full_forward_at_those_rows(kind, slot_head, 
     rows = torch.tensor([3, 0, 17, 39, 21])
     with torch.no_grad():
         full, _ = model(f, nb, m, am)
-    fast = NumpyQNet(model).q_rows(f[0].numpy(), nb[0].numpy(), m[0].numpy(), am[0].numpy(), rows.numpy())
+    weights = {k: v.numpy() for k, v in model.state_dict().items()}
+    assert {k: v.shape for k, v in weights.items()} == state_shapes(model.config)  # what checkpoints are checked by
+    net = NumpyQNet(model.config, weights)
+    fast = net.q_rows(f[0].numpy(), nb[0].numpy(), m[0].numpy(), am[0].numpy(), rows.numpy())
     assert fast.dtype == np.float32 and fast.shape == (5, spec.n_actions)
     assert np.allclose(fast, full[0, rows].numpy(), atol=1e-5)
     assert (fast.argmax(-1) == full[0, rows].argmax(-1).numpy()).all()

@@ -465,7 +465,7 @@ def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy(tmp_path):
     node = _policy_node(trust)
     try:
         good = weights_message("general", 5, "dgn20", trainer)
-        before = {k: v.clone() for k, v in node.policy.model.state_dict().items()}
+        before = node.policy  # a swap replaces it whole (the weights are copied in)
 
         def variant(**kw):  # signed by the trusted trainer: what is wrong is the content
             msg = weights_message("general", 5, "dgn20")
@@ -516,8 +516,7 @@ def test_policy_node_rejects_bad_weights_and_keeps_the_old_policy(tmp_path):
         assert any("shape" in r for r in reasons) and any("not a safetensors file" in r for r in reasons)
         assert any("neighbours" in r for r in reasons)
         assert not executed  # the pickle payload never ran
-        after = node.policy.model.state_dict()
-        assert all(torch.equal(before[k], after[k]) for k in before)
+        assert node.policy is before and node.sha == before.sidecar["sha256"]
         assert node.bad.total == 1  # the wrong schema version, counted
         assert node.bad._seen == {("dgn:general", TOPIC_WEIGHTS)}  # and logged as from the broadcast's name
         assert node.rejected == 0

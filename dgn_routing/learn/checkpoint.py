@@ -19,13 +19,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load as st_load_bytes
 from safetensors.torch import save as st_save_bytes
 
 from ..core.files import CheckpointError, atomic_write_files, checkpoint_paths
-from ..core.observation import OBS_VERSION, ObsSpec
-from .dgn import ModelConfig, RoutingQNet
+from ..core.observation import ObsSpec
+from .dgn import RoutingQNet
+from .weights import FORMAT, FORMAT_VERSION, read_checkpoint_files, safetensors_arrays, weights_from_bytes
 
 __all__ = [
     "FORMAT",
@@ -36,11 +35,7 @@ __all__ = [
     "checkpoint_from_bytes",
     "save_checkpoint",
     "tensors_from_bytes",
-    "validate_state_dict",
 ]
-
-FORMAT = "dgn_routing.checkpoint"  # the sidecars' format name (the module's name before it moved)
-FORMAT_VERSION = 1
 
 
 def save_checkpoint(path: str | Path, model: RoutingQNet, spec: ObsSpec, meta: dict[str, Any]) -> Path:
@@ -85,73 +80,23 @@ def newest_loadable(folder: str | Path, names: list[str], key: str = "generation
 
 
 def tensors_from_bytes(data: bytes, what: str = "weights") -> dict[str, torch.Tensor]:
-    """Parse safetensors bytes (never pickle); a clear error for anything else."""
-    try:
-        return st_load_bytes(data)
-    except (SafetensorError, Exception) as exc:  # the parser raises several types on garbage
-        raise CheckpointError(f"{what}: not a safetensors file ({type(exc).__name__})") from None
-
-
-def validate_state_dict(model: RoutingQNet, tensors: dict[str, torch.Tensor], what: str = "weights") -> None:
-    """Same keys, same shapes, finite values: or a CheckpointError naming the first problem."""
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(tensors))
-    extra = sorted(set(tensors) - set(expected))
-    if missing or extra:
-        raise CheckpointError(f"{what}: tensors do not match the model (missing {missing[:3]}, unexpected {extra[:3]})")
-    for key, ref in expected.items():
-        t = tensors[key]
-        if tuple(t.shape) != tuple(ref.shape):
-            raise CheckpointError(f"{what}: {key} has shape {tuple(t.shape)}, the model needs {tuple(ref.shape)}")
-        if t.is_floating_point() and not torch.isfinite(t).all():
-            raise CheckpointError(f"{what}: {key} contains NaN or infinite values")
+    """Parse safetensors bytes (never pickle) as tensors; a clear error for anything else."""
+    return {k: torch.from_numpy(v) for k, v in safetensors_arrays(data, what).items()}
 
 
 def load_checkpoint(path: str | Path) -> tuple[RoutingQNet, ObsSpec, dict[str, Any]]:
     """Load and validate a checkpoint; returns (model in eval mode, its spec, sidecar)."""
-    weights_path, sidecar_path = checkpoint_paths(path)
-    if not weights_path.is_file():
-        raise CheckpointError(f"checkpoint not found: {weights_path}")
-    if not sidecar_path.is_file():
-        raise CheckpointError(f"{weights_path.name}: its sidecar {sidecar_path.name} is missing")
-    try:
-        sidecar = json.loads(sidecar_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CheckpointError(f"{sidecar_path.name}: not valid JSON ({exc})") from None
-    if not isinstance(sidecar, dict) or sidecar.get("format") != FORMAT:
-        raise CheckpointError(f"{sidecar_path.name}: not a dgn_routing checkpoint sidecar")
-    return checkpoint_from_bytes(weights_path.read_bytes(), sidecar, weights_path.name)
+    return checkpoint_from_bytes(*read_checkpoint_files(path))
 
 
 def checkpoint_from_bytes(data: bytes, sidecar: dict[str, Any], what: str = "weights",
                           require_hash: bool = False) -> tuple[RoutingQNet, ObsSpec, dict[str, Any]]:
-    """Validate weights bytes (safetensors, never pickle) against their sidecar: hash,
-    observation spec version, model sizes, shapes, finite values. The same checks serve a
-    file on disk and a weights broadcast off the wire."""
-    if not isinstance(sidecar, dict) or sidecar.get("format") != FORMAT:
-        raise CheckpointError(f"{what}: sidecar is not a dgn_routing checkpoint sidecar")
-    if require_hash and not sidecar.get("sha256"):
-        raise CheckpointError(f"{what}: no content hash to check")
-    if sidecar.get("sha256") and hashlib.sha256(data).hexdigest() != sidecar["sha256"]:
-        raise CheckpointError(f"{what}: content does not match the hash in its sidecar")
-    tensors = tensors_from_bytes(data, what)
-    try:
-        config = ModelConfig(**sidecar["model"])
-        spec = ObsSpec(**sidecar["obs_spec"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{what}: bad model or obs_spec entry ({exc})") from None
-    if spec.version != OBS_VERSION:
-        raise CheckpointError(f"{what}: observation spec version {spec.version}, "
-                              f"this code builds version {OBS_VERSION}")
-    if config.any_degree != spec.any_degree:
-        raise CheckpointError(f"{what}: the model's encoder ({config.encoder}) and its spec's any_degree "
-                              f"({spec.any_degree}) disagree")
-    # (an any-degree model's spec is the network it was saved on: its sizes are the training layout's)
-    if not config.any_degree and (config.n_features != spec.n_features or config.n_actions != spec.n_actions):
-        raise CheckpointError(f"{what}: model input/output sizes do not match its observation spec")
+    """Validate weights bytes (safetensors, never pickle) against their sidecar
+    (:func:`~dgn_routing.learn.weights.weights_from_bytes`: the same checks serve a file on
+    disk and a weights broadcast off the wire) and build the torch model of them."""
+    config, spec, sidecar, arrays = weights_from_bytes(data, sidecar, what, require_hash)
     model = RoutingQNet(config)
-    validate_state_dict(model, tensors, what)
-    model.load_state_dict(tensors)
+    model.load_state_dict({k: torch.from_numpy(v) for k, v in arrays.items()})
     model.eval()
     return model, spec, sidecar
 

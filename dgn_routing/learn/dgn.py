@@ -33,53 +33,16 @@ relation layer (N, P, heads, 1 + K), or empty for kinds without attention).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-
 import torch
 from torch import nn
 
 from ..core.features import OWN_FEATURES as OWN_FEATURES_IN
 from ..core.features import SLOT_FEATURES as SLOT_FEATURES_IN
 from ..core.features import Slot
+from .model_config import ENCODERS, MASKED_Q, MODEL_KINDS, ModelConfig, slot_blocks
 
 __all__ = ["ENCODERS", "MASKED_Q", "MODEL_KINDS", "ModelConfig", "RoutingQNet", "SlotSetEncoder",
            "gather_neighbourhood", "slot_blocks"]
-
-MODEL_KINDS = ("dgn", "dgn-m", "dqn", "commnet")
-ENCODERS = ("flat", "slots")
-MASKED_Q = -1e9  # Q of a disallowed action: never the argmax, finite so losses stay finite
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    kind: str = "dgn"
-    n_features: int = 20
-    n_actions: int = 4
-    hidden: int = 128
-    heads: int = 8
-    relation_layers: int = 2
-    allow_stay: bool = True  # False: the policy never idles on purpose; it waits only when refused
-    slot_head: bool = False  # True: one shared scorer per link slot (see RoutingQNet)
-    encoder: str = "flat"  # "slots": link slots as a set (SlotSetEncoder), any degree
-
-    def __post_init__(self) -> None:
-        if self.kind not in MODEL_KINDS:
-            raise ValueError(f"unknown model kind {self.kind!r}; choose one of {MODEL_KINDS}")
-        if self.encoder not in ENCODERS:
-            raise ValueError(f"unknown encoder {self.encoder!r}; choose one of {ENCODERS}")
-        if self.encoder == "slots" and not self.slot_head:
-            raise ValueError("encoder 'slots' needs the per-slot Q head (slot_head true): "
-                             "a linear head fixes the degree")
-
-    @property
-    def any_degree(self) -> bool:
-        return self.encoder == "slots"
-        if self.hidden % self.heads:
-            raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
 
 def gather_neighbourhood(h: torch.Tensor, neighbours: torch.Tensor,
                          mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -154,16 +117,6 @@ class CommRelation(nn.Module):
         others = full_mask[..., 1:].float()
         comm = (rows[..., 1:, :] * others.unsqueeze(-1)).sum(-2) / others.sum(-1, keepdim=True).clamp(min=1.0)
         return torch.relu(self.h(h) + self.c(comm))
-
-
-def slot_blocks(features: torch.Tensor, slots: int | None = None) -> torch.Tensor:
-    """The link slots' blocks of each row, (..., slots, SLOT_FEATURES); ``slots`` None: as
-    many as the row holds (a row without router ids: an any-degree model's). A tensor or a
-    NumPy array (the policy nodes' inference slices the same way)."""
-    if slots is None:
-        slots = (features.shape[-1] - OWN_FEATURES_IN) // SLOT_FEATURES_IN
-    block = features[..., OWN_FEATURES_IN : OWN_FEATURES_IN + slots * SLOT_FEATURES_IN]
-    return block.reshape(*features.shape[:-1], slots, SLOT_FEATURES_IN)
 
 
 class SlotSetEncoder(nn.Module):

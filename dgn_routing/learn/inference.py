@@ -3,7 +3,9 @@
 A policy node needs Q only for the routers' own packets, the first rows of each table: this
 computes ``RoutingQNet.forward``'s values at chosen rows, each layer only at the rows a later
 one looks at (the last layer at those rows, each one before also at their neighbours, the
-encoder where the first layer looks), on the weights copied out once. At a few hundred rows
+encoder where the first layer looks), on the weights copied out once. It needs no torch:
+the policy nodes serve checkpoints read by :mod:`dgn_routing.learn.weights` (torch alone
+added about 200 MB and seconds of start-up to every process that served). At a few hundred rows
 a step torch spends most of its time in per-operation overhead (``forward_ms`` against
 ``numpy_q_rows_ms`` in ``benchmarks/bench_ros_parts.py``). Keys and values are one fused
 matrix product per layer.
@@ -17,26 +19,22 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import torch
 
 from ..core.features import OWN_FEATURES, SLOT_FEATURES, Slot
-from .dgn import MASKED_Q, AttentionRelation, CommRelation, RoutingQNet, SlotQHead, SlotSetEncoder, slot_blocks
+from ..core.observation import ObsSpec
+from ..core.topology import Topology
+from .model_config import MASKED_Q, ModelConfig, slot_blocks
+from .registry import resolve_checkpoint
+from .weights import fit_to, read_checkpoint_files, weights_from_bytes
 
-__all__ = ["NumpyQNet"]
+__all__ = ["NumpyQNet", "ServedPolicy", "load_served_policy"]
+
+Linear = tuple[np.ndarray, "np.ndarray | None"]  # (W^T contiguous, b or None)
 
 
-def _linear(layer) -> tuple[torch.Tensor, np.ndarray | None]:
-    """(W^T as a contiguous float32 tensor, b as an array) of a torch Linear (b None without a bias)."""
-    w = layer.weight.detach().cpu().float().t().contiguous()
-    b = None if layer.bias is None else layer.bias.detach().cpu().numpy().astype(np.float32)
-    return w, b
-
-
-def _apply(x: np.ndarray, wb, relu: bool = False) -> np.ndarray:
+def _apply(x: np.ndarray, wb: Linear, relu: bool = False) -> np.ndarray:
     w, b = wb
-    # the product through torch: its thread count is the process's (one, in the nodes),
-    # where NumPy's BLAS would start threads of its own on a machine whose cores are taken
-    y = torch.mm(torch.from_numpy(np.ascontiguousarray(x)), w).numpy()
+    y = x @ w  # (BLAS threads: the launcher starts nodes with OPENBLAS_NUM_THREADS=1)
     if b is not None:
         y += b
     return np.maximum(y, 0.0, out=y) if relu else y
@@ -50,37 +48,42 @@ def _distinct(idx: np.ndarray, n: int) -> np.ndarray:
 
 
 class NumpyQNet:
-    """A snapshot of a model's weights with ``q_rows`` in NumPy (rebuild it after the
-    weights change: it copies them)."""
+    """A model's weights (``state_dict`` names, already checked: see
+    :func:`~dgn_routing.learn.weights.check_weights`) with ``q_rows`` in NumPy. It copies
+    them: rebuild it after the weights change."""
 
-    def __init__(self, model: RoutingQNet) -> None:
-        c = model.config
+    def __init__(self, config: ModelConfig, weights: dict[str, np.ndarray]) -> None:
+        c = config
         self.kind, self.allow_stay = c.kind, c.allow_stay
-        if isinstance(model.encoder, SlotSetEncoder):
-            enc = model.encoder
-            self.encoder = ("slots", _linear(enc.own), _linear(enc.slot), _linear(enc.out))
+
+        def linear(name: str) -> Linear:
+            bias = weights.get(f"{name}.bias")
+            return (np.ascontiguousarray(weights[f"{name}.weight"].T, np.float32),
+                    None if bias is None else np.asarray(bias, np.float32).copy())
+
+        if c.any_degree:
+            self.encoder = ("slots", linear("encoder.own"), linear("encoder.slot"), linear("encoder.out"))
         else:
-            self.encoder = ("flat", _linear(model.encoder[0]), _linear(model.encoder[2]))
+            self.encoder = ("flat", linear("encoder.0"), linear("encoder.2"))
         self.relations = []
-        for layer in model.relations:
-            if isinstance(layer, AttentionRelation):
-                (wk, bk), (wv, bv) = _linear(layer.k), _linear(layer.v)
-                self.relations.append(("attention", layer.heads, layer.mean_kernel,
-                                       (torch.cat([wk, wv], 1).contiguous(), np.concatenate([bk, bv])),
-                                       _linear(layer.q), _linear(layer.out)))
-            elif isinstance(layer, CommRelation):
-                self.relations.append(("comm", _linear(layer.h), _linear(layer.c)))
-            else:  # pragma: no cover - a new layer kind must be added here too
-                raise TypeError(f"no NumPy inference for {type(layer).__name__}")
-        head = model.q_head
-        if isinstance(head, SlotQHead):
-            w1, b1 = _linear(head.score[0])
-            z_dim = w1.shape[0] - head.slot_features
-            self.head = ("slot", head.slots, head.slot_features, _linear(head.stay),
-                         (w1[:z_dim].contiguous(), b1), (w1[z_dim:].contiguous(), None),
-                         _linear(head.score[2]))
+        for i in range(0 if c.kind == "dqn" else c.relation_layers):
+            at = f"relations.{i}"
+            if c.kind == "commnet":
+                self.relations.append(("comm", linear(f"{at}.h"), linear(f"{at}.c")))
+                continue
+            (wk, bk), (wv, bv) = linear(f"{at}.k"), linear(f"{at}.v")
+            self.relations.append(("attention", c.heads, c.kind == "dgn-m",
+                                   (np.ascontiguousarray(np.concatenate([wk, wv], 1)), np.concatenate([bk, bv])),
+                                   linear(f"{at}.q"), linear(f"{at}.out")))
+        if c.slot_head:
+            w1, b1 = linear("q_head.score.0")
+            z_dim = w1.shape[0] - SLOT_FEATURES
+            slots = None if c.any_degree else c.n_actions - 1
+            self.head = ("slot", slots, SLOT_FEATURES, linear("q_head.stay"),
+                         (np.ascontiguousarray(w1[:z_dim]), b1), (np.ascontiguousarray(w1[z_dim:]), None),
+                         linear("q_head.score.2"))
         else:
-            self.head = ("linear", _linear(head))
+            self.head = ("linear", linear("q_head"))
 
     def q_rows(self, features: np.ndarray, neighbours: np.ndarray, neighbour_mask: np.ndarray,
                action_mask: np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -171,3 +174,28 @@ class NumpyQNet:
         hidden = _apply(z, w1z)[:, None, :] + _apply(slot.reshape(-1, sf), w1s).reshape(len(z), slots, -1)
         send = _apply(np.maximum(hidden, 0.0, out=hidden).reshape(len(z) * slots, -1), w2).reshape(len(z), slots)
         return np.concatenate([_apply(z, stay), send], axis=1)
+
+
+class ServedPolicy:
+    """A checkpoint as a policy node serves it, with no torch: its spec as it observes the
+    network, its sidecar, and :class:`NumpyQNet` over its weights."""
+
+    def __init__(self, config: ModelConfig, spec: ObsSpec, name: str, sidecar: dict,
+                 weights: dict[str, np.ndarray]) -> None:
+        self.config, self.spec, self.name, self.sidecar = config, spec, name, sidecar
+        self.numpy_net = NumpyQNet(config, weights)
+
+    @classmethod
+    def from_bytes(cls, data: bytes, sidecar: dict, name: str, topology: Topology, require_hash: bool = False,
+                   what: str | None = None) -> ServedPolicy:
+        """Checked as every checkpoint is (:func:`~dgn_routing.learn.weights.weights_from_bytes`);
+        ``what`` names it in errors (default ``name``)."""
+        what = what or name
+        config, spec, sidecar, weights = weights_from_bytes(data, sidecar, what, require_hash)
+        return cls(config, fit_to(spec, topology, what), name, sidecar, weights)
+
+
+def load_served_policy(name: str, topology: Topology) -> ServedPolicy:
+    """``dgn:<name>``'s checkpoint (``name`` without ``dgn:``) to serve on ``topology``."""
+    data, sidecar, what = read_checkpoint_files(resolve_checkpoint(name))
+    return ServedPolicy.from_bytes(data, sidecar, f"dgn:{name}", topology, what=what)

@@ -12,13 +12,13 @@ from functools import cached_property
 import numpy as np
 import torch
 
-from ..core.files import CheckpointError
 from ..core.observation import Observation, ObsSpec
 from ..core.topology import Topology
 from .checkpoint import load_checkpoint
 from .dgn import RoutingQNet
 from .inference import NumpyQNet
 from .registry import resolve_checkpoint
+from .weights import fit_to
 
 __all__ = ["QNetPolicy", "load_policy", "q_values"]
 
@@ -48,7 +48,7 @@ class QNetPolicy:
     @cached_property
     def numpy_net(self) -> NumpyQNet:
         """The model's weights as NumPy inference (what the policy nodes run; taken once)."""
-        return NumpyQNet(self.model)
+        return NumpyQNet(self.model.config, {k: v.detach().cpu().numpy() for k, v in self.model.state_dict().items()})
 
 
 def load_policy(name: str, topology: Topology) -> QNetPolicy:
@@ -58,9 +58,4 @@ def load_policy(name: str, topology: Topology) -> QNetPolicy:
     torch.set_num_threads(1)
     path = resolve_checkpoint(name)
     model, spec, sidecar = load_checkpoint(path)
-    spec = spec.fitted(topology.max_degree)  # an any-degree model observes the network as it is
-    try:
-        spec.check(topology, spec.neighbours)
-    except ValueError as exc:
-        raise CheckpointError(f"{path.name}: observation spec does not fit {topology.name}: {exc}") from None
-    return QNetPolicy(model, spec, f"dgn:{name}", sidecar)
+    return QNetPolicy(model, fit_to(spec, topology, path.name), f"dgn:{name}", sidecar)

@@ -54,9 +54,11 @@ class Launch:
         self.commands[name] = (module, args, echo, again)
         log = open(self.workdir / f"{name}.log", "a")  # noqa: SIM115 - closed with the process
         cmd = [sys.executable, "-m", module, "--config", str(self.config), *args]
+        # NumPy's BLAS (the policy's inference) on one thread unless told otherwise: every
+        # core is another process's, and threads of its own only contend with them
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE if echo else log, stderr=log if echo else subprocess.STDOUT,
                                 stdin=subprocess.PIPE if stdin else None, start_new_session=True,
-                                env=dict(os.environ), text=True)
+                                env={"OPENBLAS_NUM_THREADS": "1", **os.environ}, text=True)
         proc._log = log  # type: ignore[attr-defined]
         self.procs[name] = proc
         if echo:

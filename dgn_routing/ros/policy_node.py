@@ -5,7 +5,7 @@
   one forward pass over all their tables joined as one network (each row attends only to
   its own table's rows, so nothing mixes and nothing is padded), run in NumPy on the
   weights copied out (:mod:`dgn_routing.learn.inference`: torch's values, less per-operation
-  overhead). The node keeps no state between requests, so several instances give identical
+  overhead; the node never imports torch). The node keeps no state between requests, so several instances give identical
   answers. With ``policy_colocated`` a router process holds one and calls :meth:`actions_for`.
 - Weights: a :class:`WeightsBroadcast` on ``/dgn/weights`` (reliable, transient-local:
   a node that starts late gets the latest) or a ``/dgn/swap_policy`` service call with a
@@ -40,16 +40,15 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 from dgn_routing_msgs.msg import FaultEvent, InferenceRequest, InferenceResponse, WeightsBroadcast
 from dgn_routing_msgs.srv import SwapPolicy
 from rclpy.node import Node
 
 from ..core.files import CheckpointError, atomic_write_files, checkpoint_paths
 from ..core.observation import ObsSpec, compatible, embed
-from ..learn.checkpoint import checkpoint_from_bytes
-from ..learn.policy import QNetPolicy, load_policy
+from ..learn.inference import ServedPolicy, load_served_policy
 from ..learn.registry import resolve_checkpoint
+from ..learn.weights import weights_from_bytes
 from ..protocol.authority import Signer, Trust, weights_payload
 from .common import (
     declare_read_only,
@@ -119,7 +118,7 @@ class PolicyNode(Node):
         # what the routers send: the topology's degree; a model built for a higher degree
         # gets the same observations with zero extra slots (observation.embed)
         self.request_spec = ObsSpec.for_topology(topology, neighbours=neighbours)
-        self.policy: QNetPolicy = load_policy(policy[4:] if policy.startswith("dgn:") else policy, topology)
+        self.policy = load_served_policy(policy[4:] if policy.startswith("dgn:") else policy, topology)
         problem = compatible(self.request_spec, self.policy.spec)
         if problem:
             raise CheckpointError(f"{policy}: {problem}")
@@ -185,9 +184,8 @@ class PolicyNode(Node):
                             self.state / "weights.json": msg.sidecar_json.encode(), self.state / "swap.json": swap})
 
     def _warm_up(self) -> None:
-        """One forward pass before the first request: the first call is slow (torch's first
-        product: measured over 200 ms), which would make the routers' first decisions miss
-        the deadline."""
+        """One forward pass before the first request: a first call is slower (BLAS's first
+        product), and the routers' first decisions must not miss the deadline."""
         spec = self.policy.spec
         self._actions(np.zeros((8, spec.n_features), np.float32), np.zeros((8, spec.neighbours), np.int64),
                       np.zeros((8, spec.neighbours), bool), np.ones((8, spec.n_actions), bool), np.arange(8))
@@ -275,7 +273,7 @@ class PolicyNode(Node):
                 sidecar = json.loads(sidecar_json)
             except json.JSONDecodeError as exc:
                 raise CheckpointError(f"sidecar is not JSON ({exc.msg})") from None
-            model, spec, sidecar = checkpoint_from_bytes(data, sidecar, name, require_hash=True)
+            config, spec, sidecar, weights = weights_from_bytes(data, sidecar, name, require_hash=True)
             problem = compatible(self.request_spec, spec)
             if problem:
                 raise CheckpointError(f"observation spec does not fit the network: {problem}")
@@ -285,9 +283,7 @@ class PolicyNode(Node):
             self.get_logger().warning(f"rejected weights {name} v{version}: {reason}; keeping {self.policy_name} "
                                       f"v{self.version}")
             return False, reason
-        policy = QNetPolicy(model, spec.fitted(self.request_spec.max_degree), name, sidecar)
-        _ = policy.numpy_net  # taken now: the first request after the swap does not wait for it
-        self.policy = policy
+        self.policy = ServedPolicy(config, spec.fitted(self.request_spec.max_degree), name, sidecar, weights)
         self.policy_name, self.version, self.sha = name, version, sha256
         self.swaps.append({"version": version, "name": name, "accepted": True, "reason": ""})
         self.get_logger().info(f"swapped to {name} v{version} (sha256 {sha256[:12]})")
@@ -353,7 +349,6 @@ def main(argv: list[str] | None = None) -> int:
     if not params.policy.startswith("dgn:"):
         print(f"policy {params.policy!r} needs no policy node", file=sys.stderr)
         return 2
-    torch.set_num_threads(1)
     init_ros(ros_args)
     node = PolicyNode(args.name, params.policy, topo, params.neighbours, Path(args.state) if args.state else None,
                       trust=params.trust(), keeper=args.keeper, parameters=params)

@@ -715,11 +715,8 @@ def main(argv: list[str] | None = None) -> int:
     local = LocalExchange(ids)
     extra = []
     if params.policy_colocated and params.policy.startswith("dgn:"):
-        import torch
-
         from .policy_node import PolicyNode
 
-        torch.set_num_threads(1)  # the other core is for the other processes
         local.policy = PolicyNode(f"dgn_policy_r{local.leader}", params.policy, topo, params.neighbours,
                                   serve_requests=False, trust=params.trust(), keeper=0 in ids)
         extra = [local.policy]
