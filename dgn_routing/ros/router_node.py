@@ -420,6 +420,9 @@ class RouterNode(Node):
         self.waiting_for, self.pending_request, self.table, self.tick = 0, None, None, 0
         self.joined = self.started = False
         self.injections, self.faults = [], FaultSchedule()
+        # (a table it asked with, not yet sent: the answer would find no table to act on)
+        self.local.asking = [(r, t) for r, t in self.local.asking if r != self.router]
+        self.local.starting = [n for n in self.local.starting if n is not self]
         self.ready_timer = self.create_timer(0.2, self._announce_ready)
 
     def _on_fault(self, msg: FaultEvent) -> None:
