@@ -10,6 +10,8 @@ import time
 import numpy as np
 import pytest
 from conftest import REPO
+
+from dgn_routing.core.topology import load_topology
 from test_ros import (  # noqa: F401 - ros_env: autouse fixture
     PACE_MS,
     assert_books_balance,
@@ -235,6 +237,38 @@ def test_starved_machine_no_live_router_taken_for_dead_a_kill_still_told_within_
     assert downs == set(range(10, 15)), downs  # only the killed ones
     told = kill_detected_after(tmp_path / "bag", killed["ns"], set(range(10, 15)))
     assert set(told) == set(range(10, 15)) and max(told.values()) < 3.0, told
+
+
+def test_a_clock_that_did_not_run_counts_no_silence_from_before_it_listens_again():
+    """A starved machine can stop the clock's own process (seen: 2 s in a test run, then every
+    router of two processes taken for dead and dropped). Its lease events then fire with
+    no report read yet: silence counts only from when it runs again, so the waiting reports
+    are read first; a router that stays silent is still gone one SILENCE_S later."""
+    import rclpy
+
+    from dgn_routing.ros.clock_node import SUSPECT_CHECK_S, ClockNode
+    from dgn_routing.ros.common import SILENCE_S
+    from dgn_routing.ros.params import load_network_params
+
+    if not rclpy.ok():
+        rclpy.init()
+    clock = ClockNode(load_network_params(REPO / "config" / "dgn20_free.yaml"), load_topology("dgn20"))
+    try:
+        now = time.monotonic()
+        clock.tick, clock.alive_seen = 100, {3, 4}
+        clock.heard = {3: now - 2.5, 4: now - 2.5}  # last read 2.5 s ago: the clock stood still since
+        clock.checked_at = now - 2.5
+        clock.suspects = {3: now, 4: now}  # both leases read lapsed as it goes on
+        clock._check_suspects()
+        assert not clock.down_routers  # nothing read yet: not silence
+        end = time.monotonic() + SILENCE_S + 0.5
+        while time.monotonic() < end and 4 not in clock.down_routers:
+            clock.heard[3] = time.monotonic()  # router 3's reports are read (waiting, then new); 4 sends none
+            time.sleep(SUSPECT_CHECK_S)
+            clock._check_suspects()
+        assert clock.down_routers == {4}
+    finally:
+        clock.destroy_node()
 
 
 def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_delivery_goes_on(tmp_path):

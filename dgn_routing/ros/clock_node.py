@@ -50,6 +50,7 @@ __all__ = ["ClockNode", "main"]
 # free-running: a death waits at most this long for every live router to report the tick it
 # was named at (a live router that stopped reporting must not hold replacements back for ever)
 DEATH_SETTLE_S = 3.0
+SUSPECT_CHECK_S = 0.1  # how often lease suspects are looked at
 
 
 class ClockNode(Node):
@@ -97,7 +98,8 @@ class ClockNode(Node):
         self.alive_seen: set[int] = set()
         self.heard: dict[int, float] = {}  # router -> when its last report came (monotonic)
         self.suspects: dict[int, float] = {}  # router -> when its lease lapsed (not regained since)
-        self.create_timer(0.1, self._check_suspects)
+        self.checked_at = self.listening_since = time.monotonic()
+        self.create_timer(SUSPECT_CHECK_S, self._check_suspects)
         for r in range(self.n):
             events = SubscriptionEventCallbacks(liveliness=lambda e, r=r: self._on_liveliness(r, e))
             self.create_subscription(Empty, alive_topic(r), lambda m: None, ALIVE, event_callbacks=events)
@@ -226,6 +228,9 @@ class ClockNode(Node):
             if router in range(self.n) and router not in self.down_routers and self.tick > 0 and not self.finished:
                 self._gone(router, "its process exited, its launcher says")
         now = time.monotonic()
+        if now - self.checked_at > 3 * SUSPECT_CHECK_S:  # the clock itself did not run (a starved
+            self.listening_since = now  # machine): what came meanwhile is not read yet, so silence
+        self.checked_at = now  # counts from now (seen: a 2 s stall, then every router taken for dead)
         if self.deaths.pending and now - self.death_named_at > DEATH_SETTLE_S:
             self.get_logger().warning(f"routers {sorted(self.deaths.pending)}: not every live router reported the "
                                       f"tick their deaths were named at within {DEATH_SETTLE_S} s; settled from "
@@ -233,7 +238,7 @@ class ClockNode(Node):
             self._settle_deaths(force=True)
         grace = LAPSE_GRACE_S[self.params.mode]
         for router, since in sorted(self.suspects.items()):
-            quiet = now - self.heard.get(router, 0.0)
+            quiet = now - max(self.heard.get(router, 0.0), self.listening_since)
             if now - since < grace or quiet < SILENCE_S:
                 continue
             del self.suspects[router]
