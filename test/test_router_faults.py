@@ -269,6 +269,7 @@ def test_a_clock_that_did_not_run_counts_no_silence_from_before_it_listens_again
         assert clock.down_routers == {4}
     finally:
         clock.destroy_node()
+        rclpy.try_shutdown()  # (later tests start their own context)
 
 
 def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_delivery_goes_on(tmp_path):
