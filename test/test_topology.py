@@ -85,6 +85,19 @@ def test_random_regular_is_regular():
     assert set(t.degree) == {5}
 
 
+def test_a_torus_has_degree_4_equal_lengths_and_many_shortest_paths():
+    import networkx as nx
+
+    t = load_topology("torus:rows=4,cols=6,length=3")
+    assert t.n_routers == 24 and t.n_links == 48 and set(t.degree) == {4} and set(t.lengths) == {3}
+    assert t.diameter == 3 * (4 // 2 + 6 // 2)  # half way round each ring
+    g = t.to_networkx()
+    # to row 2, column 3: 2 rows down or up and 3 columns either way round, C(5, 2) orders each
+    assert len(list(nx.all_shortest_paths(g, 0, 2 * 6 + 3))) == 4 * 10
+    with pytest.raises(TopologyError, match="at least 3"):
+        load_topology("torus:rows=2,cols=6")
+
+
 def test_waxman_has_variable_degree_and_padding():
     t = waxman(n=40, alpha=0.4, beta=0.4, seed=0)
     assert t.degree.min() < t.max_degree

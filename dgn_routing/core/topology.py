@@ -353,6 +353,23 @@ def waxman(
     return _from_positions(positions, links, name, largest_component)
 
 
+def torus(rows: int = 6, cols: int = 6, length: int = 2, largest_component: bool = False) -> Topology:
+    """A ``rows`` x ``cols`` grid whose rows and columns wrap around, every link ``length``
+    steps: every router has degree 4 and most pairs many shortest paths of equal length
+    (a scenario where packets must spread over equal choices, not follow one best path)."""
+    if rows < 3 or cols < 3:
+        raise TopologyError(f"torus: rows and cols must be at least 3 (got {rows} x {cols})")
+    if length < 1:
+        raise TopologyError(f"torus: length must be >= 1 step, got {length}")
+    at = lambda r, c: (r % rows) * cols + c % cols  # noqa: E731
+    links = sorted({tuple(sorted((at(r, c), other))) for r in range(rows) for c in range(cols)
+                    for other in (at(r, c + 1), at(r + 1, c))})
+    positions = np.array([[c / cols, r / rows] for r in range(rows) for c in range(cols)], dtype=np.float64)
+    edges = np.array(links, dtype=np.int64)
+    return _build(edges, np.full(len(edges), length, np.int64), positions, f"torus:rows={rows},cols={cols},"
+                  f"length={length}", None, [], largest_component)
+
+
 def _check_size(n: int, degree: int) -> None:
     if n < 2:
         raise TopologyError(f"a generated topology needs n >= 2 routers, got {n}")
@@ -360,7 +377,7 @@ def _check_size(n: int, degree: int) -> None:
         raise TopologyError(f"degree must be in 1..n-1, got degree={degree} for n={n}")
 
 
-GENERATORS = {"nearest": nearest_neighbour, "regular": random_regular, "waxman": waxman}
+GENERATORS = {"nearest": nearest_neighbour, "regular": random_regular, "waxman": waxman, "torus": torus}
 
 
 # --------------------------------------------------------------------------- GraphML
@@ -573,8 +590,8 @@ def load_topology(
     default_length: int = DEFAULT_LENGTH,
 ) -> Topology:
     """Resolve a topology spec: ``dgn20``, a GraphML file path, or a generator spec such as
-    ``nearest:n=50,degree=4,seed=1``, ``regular:n=30,degree=3,seed=2`` or
-    ``waxman:n=40,alpha=0.4,beta=0.2,seed=0``."""
+    ``nearest:n=50,degree=4,seed=1``, ``regular:n=30,degree=3,seed=2``,
+    ``waxman:n=40,alpha=0.4,beta=0.2,seed=0`` or ``torus:rows=6,cols=6,length=2``."""
     if spec == "dgn20":
         return dgn20()
     if spec.startswith("zoo:"):  # a Topology Zoo network shipped with the package (CC BY 4.0)
