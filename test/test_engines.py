@@ -147,3 +147,36 @@ def test_a_compiled_row_sum_equals_numpys_bit_for_bit():
     for n in [*range(0, 300), 1000, 1023, 4097, 33333]:
         row = rng.random(n) * 10 - 3
         assert kernels._pairwise_sum(row, 0, n) == row.sum(), n
+
+
+def test_the_competitor_columns_are_the_lower_index_claims_on_each_link_on_both_engines():
+    """The privileged columns of ObsSpec.competitors, on a torus of equal lengths under faults:
+    equal on both engines, and equal to a plain loop's sum of the sizes that lower-index
+    packets at either end of each link would claim on it (their shortest path), with the
+    flag that this packet's claim would still fit."""
+    from dgn_routing.core.features import Slot, ids_start, slot_column
+
+    topo = load_topology("torus:rows=4,cols=5,length=2")
+    spec = ObsSpec.for_topology(topo, competitors=True)
+    sims = assert_same_run(topo, Scenario(45), {40: ({3}, {6})}, 80, spec=spec, batch=2)
+    obs = observe(sims[0], spec)
+    start, d = ids_start(spec.max_degree), spec.max_degree
+    link_of = np.where(topo.link_of >= 0, topo.link_of, -1)
+    seen = 0
+    for b in range(2):
+        here = (obs.in_transit[b] == 0) & ~sims[0].vacant[b]
+        wants = [link_of[obs.node[b, j], obs.next_hop[b, j] - 1] if here[j] and obs.next_hop[b, j] > 0 else -2
+                 for j in range(45)]
+        for i in np.flatnonzero(here):
+            for k in range(topo.degree[obs.node[b, i]]):
+                if obs.features[b, i, slot_column(k, Slot.EXISTS)] < 0.5:
+                    continue  # a cut link or a dead neighbour: nothing to claim
+                lk = link_of[obs.node[b, i], k]
+                claims = sum(obs.size[b, j] for j in range(i) if wants[j] == lk)
+                assert obs.features[b, i, start + k] == pytest.approx(claims, abs=1e-6)
+                f = obs.features[b, i]
+                fits = f[slot_column(k, Slot.LOAD)] - f[slot_column(k, Slot.RELEASING)] + claims + obs.size[b, i]
+                assert obs.features[b, i, start + d + k] == (fits <= 1.0 + 1e-6)
+                seen += claims > 0
+    assert seen > 10  # packets did compete for links
+    assert spec.n_features == ids_start(d) + 2 * d

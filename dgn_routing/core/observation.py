@@ -15,7 +15,13 @@ one-hot block. The columns have names in :mod:`dgn_routing.core.features` (``Own
   releasing: the load of packets that finish crossing the link in the coming step /
   capacity (both end routers know it). Slots beyond the router's degree are all zero;
 - optional (``router_ids = R``): one-hot current router (R) then one-hot target (R). Only
-  for models tied to one topology; off for models meant to generalise.
+  for models tied to one topology; off for models meant to generalise;
+- optional (``competitors``), an experiment's ceiling, not an observation a router can build
+  from its neighbours' messages: per link slot, the load that lower-index packets at either
+  end claim on the link this step, were they to take their shortest path (/ capacity), then
+  per link slot a flag: this packet's claim would fit after theirs (load - releasing + their
+  claims + size <= capacity). Zero for packets in transit. It tells whether knowing the other
+  packets' intentions could help at all, before any communicating model is trained.
 
 Neighbourhood: the first K other packets, by index, whose current router is the packet's
 router or adjacent to it (``neighbours`` (B, P, K) int, ``neighbour_mask`` (B, P, K) bool,
@@ -53,10 +59,11 @@ class ObsSpec:
     # the model reads link slots as a set (one encoder for every slot): it runs on routers of
     # any degree, and max_degree is only the layout it was trained with
     any_degree: bool = False
+    competitors: bool = False  # the privileged columns after the ids (see the module docstring)
 
     @property
     def n_features(self) -> int:
-        return ids_start(self.max_degree) + 2 * self.router_ids
+        return ids_start(self.max_degree) + 2 * self.router_ids + (2 * self.max_degree if self.competitors else 0)
 
     @property
     def n_actions(self) -> int:
@@ -287,8 +294,32 @@ class Observer:
         self._kernel_tables: tuple | None = None
 
     def __call__(self, sim: BatchedRoutingSim) -> Observation:
-        if getattr(sim, "engine", "numpy") == "compiled":
-            return self._compiled(sim)
+        obs = self._compiled(sim) if getattr(sim, "engine", "numpy") == "compiled" else self._numpy(sim)
+        if self.spec.competitors:
+            self._write_competitors(obs, getattr(sim, "vacant", None))
+        return obs
+
+    def _write_competitors(self, obs: Observation, vacant: np.ndarray | None) -> None:
+        """The privileged columns (see the module docstring), from the step's observation."""
+        b, p = obs.node.shape
+        d, dt, n_links = self.spec.max_degree, self.topology.max_degree, self.topology.n_links
+        here = ~obs.in_transit if vacant is None else ~obs.in_transit & ~vacant
+        hop = obs.next_hop
+        wants = np.where(here & (hop > 0), self._link_of[obs.node, np.maximum(hop - 1, 0)], n_links)
+        claimed = np.zeros((b, p, n_links + 1))
+        np.put_along_axis(claimed, wants[..., None], obs.size[..., None], axis=2)
+        claimed[..., n_links] = 0.0  # (no claim, or a slot beyond the degree)
+        before = np.cumsum(claimed, axis=1) - claimed  # by the packets of lower index
+        claims = np.take_along_axis(before, self._link_of[obs.node], axis=2) / self.capacity  # (B, P, Dt)
+        f = obs.features
+        free = f[..., slot_columns(dt, Slot.EXISTS)] > 0.5
+        load = f[..., slot_columns(dt, Slot.LOAD)] - f[..., slot_columns(dt, Slot.RELEASING)]
+        fits = free & (load + claims + (obs.size / self.capacity)[..., None] <= 1.0 + 1e-9)
+        start = ids_start(d) + 2 * self.spec.router_ids
+        f[..., start : start + dt] = np.where(here[..., None] & free, claims, 0.0)
+        f[..., start + d : start + d + dt] = here[..., None] & fits
+
+    def _numpy(self, sim: BatchedRoutingSim) -> Observation:
         node, target = sim.node, sim.target
         b, p = node.shape
         in_transit = sim.remaining > 0
@@ -371,7 +402,7 @@ def compatible(spec: ObsSpec, model_spec: ObsSpec) -> str | None:
     then zero, exactly what the model would see on a router of that lower degree)."""
     if spec.version != model_spec.version:
         return f"observation spec version {model_spec.version}, the routers build {spec.version}"
-    for key in ("neighbours", "router_ids", "length_scale", "dist_scale"):
+    for key in ("neighbours", "router_ids", "length_scale", "dist_scale", "competitors"):
         if getattr(spec, key) != getattr(model_spec, key):
             return f"{key} {getattr(model_spec, key)}, the routers use {getattr(spec, key)}"
     if model_spec.max_degree < spec.max_degree and not model_spec.any_degree:

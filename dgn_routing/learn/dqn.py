@@ -181,10 +181,11 @@ def train(
     eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
     if cfg.router_ids and (mix or eval_topo.n_routers != fixed.n_routers):
         raise ValueError("router_ids needs one fixed topology (it one-hot encodes that topology's routers)")
-    if cfg.encoder == "slots" and cfg.router_ids:
-        raise ValueError("encoder 'slots' runs on any network; router_ids ties a model to one")
+    if cfg.encoder == "slots" and (cfg.router_ids or cfg.competitors):
+        raise ValueError("encoder 'slots' reads link slots only; router_ids and competitors need the flat encoder")
     spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours,
-                   router_ids=eval_topo.n_routers if cfg.router_ids else 0, any_degree=cfg.encoder == "slots")
+                   router_ids=eval_topo.n_routers if cfg.router_ids else 0, any_degree=cfg.encoder == "slots",
+                   competitors=cfg.competitors)
     spec.check(eval_topo, cfg.neighbours)
     scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
 

@@ -39,6 +39,9 @@ class DQNConfig:
     slot_head: bool = False  # shared per-slot Q scorer (for models that must generalise across graphs)
     encoder: str = "flat"  # "slots": link slots as a set (needs slot_head): the model runs on any degree
     router_ids: bool = False  # one-hot current and target router in the observation (ties the model to its topology)
+    # the privileged per-link columns of the other packets' claims (ObsSpec.competitors): an
+    # experiment's ceiling of what communication could give; such a model runs in the simulator only
+    competitors: bool = False
     guide: float = 0.0  # share of decisions taken by the shortest-path rule at the start ...
     guide_steps: int = 5000  # ... decaying linearly to 0 over these steps
     double_q: bool = True  # next action by the online network, valued by the target network
