@@ -105,11 +105,18 @@ def main() -> int:
         ahead = all(p["mean_delay"] - o["mean_delay"] > p["mean_delay_ci95"] + o["mean_delay_ci95"]
                     for p, o in zip(plain, oracle))
         gain = 1 - np.mean([o["mean_delay"] for o in oracle]) / np.mean([p["mean_delay"] for p in plain])
+        more = np.mean([o["throughput"] for o in oracle]) / np.mean([p["throughput"] for p in plain]) - 1
         verdicts[sc] = {
             "something_to_win": bool(ahead),
             "delay_gain_of_privileged": round(float(gain), 4),
-            "verdict": (f"the privileged DQN is ahead ({gain:+.1%} delay): communication has something to win "
-                        "here; DGN training is worth its time" if ahead else
+            "throughput_gain_of_privileged": round(float(more), 4),
+            # the size is said with the verdict: a clear gain can still be a small one
+            "verdict": (f"the privileged DQN is ahead on every training seed, by {gain:.1%} in delay and {more:.1%} "
+                        "in throughput: there is something to win, and that is its size. Perfect knowledge of the "
+                        "other packets' claims is worth this much over DQN here: what messages that carry them "
+                        "could bring (coordination beyond them, packets changing their plans together, is not "
+                        "bounded by this)"
+                        if ahead else
                         f"the privileged DQN is not clearly ahead ({gain:+.1%} delay): perfect knowledge of "
                         "the other packets' claims gives no measurable gain, so no message could"),
         }
