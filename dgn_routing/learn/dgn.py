@@ -33,6 +33,7 @@ relation layer (N, P, heads, 1 + K), or empty for kinds without attention).
 from __future__ import annotations
 
 import math
+
 import torch
 from torch import nn
 

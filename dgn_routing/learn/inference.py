@@ -185,17 +185,10 @@ class ServedPolicy:
         self.config, self.spec, self.name, self.sidecar = config, spec, name, sidecar
         self.numpy_net = NumpyQNet(config, weights)
 
-    @classmethod
-    def from_bytes(cls, data: bytes, sidecar: dict, name: str, topology: Topology, require_hash: bool = False,
-                   what: str | None = None) -> ServedPolicy:
-        """Checked as every checkpoint is (:func:`~dgn_routing.learn.weights.weights_from_bytes`);
-        ``what`` names it in errors (default ``name``)."""
-        what = what or name
-        config, spec, sidecar, weights = weights_from_bytes(data, sidecar, what, require_hash)
-        return cls(config, fit_to(spec, topology, what), name, sidecar, weights)
-
 
 def load_served_policy(name: str, topology: Topology) -> ServedPolicy:
-    """``dgn:<name>``'s checkpoint (``name`` without ``dgn:``) to serve on ``topology``."""
+    """``dgn:<name>``'s checkpoint (``name`` without ``dgn:``) to serve on ``topology``,
+    checked as every checkpoint is (:func:`~dgn_routing.learn.weights.weights_from_bytes`)."""
     data, sidecar, what = read_checkpoint_files(resolve_checkpoint(name))
-    return ServedPolicy.from_bytes(data, sidecar, f"dgn:{name}", topology, what=what)
+    config, spec, sidecar, weights = weights_from_bytes(data, sidecar, what)
+    return ServedPolicy(config, fit_to(spec, topology, what), f"dgn:{name}", sidecar, weights)

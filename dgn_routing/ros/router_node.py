@@ -401,10 +401,7 @@ class RouterNode(Node):
             self.injections.extend(msg.injected.get(self.router, ()))
             dead = [n for n in self.core.live_neighbours if n in msg.down_routers] if self.started else []
             self.started = True
-            for n in dead:  # named here before its fault event came: stop waiting for it now
-                self.core.neighbour_down(n)
-            if dead:
-                self._advance()
+            self._neighbours_down(dead)  # named here before its fault event came
             return
         self.ticks[msg.tick] = msg
         self._advance()
@@ -442,7 +439,13 @@ class RouterNode(Node):
             self.faults.router_down(int(msg.router))
         if msg.kind == "router_down" and msg.router in self.core.live_neighbours:
             self.get_logger().warning(f"neighbour {msg.router} is down ({msg.reason}); routing around it")
-            self.core.neighbour_down(int(msg.router))
+            self._neighbours_down([int(msg.router)])
+
+    def _neighbours_down(self, dead: list[int]) -> None:
+        """Neighbours that died mid-tick: stop waiting for them, and go on if that was all."""
+        for n in dead:
+            self.core.neighbour_down(n)
+        if dead:
             self._advance()
 
     def _on_timer(self) -> None:
