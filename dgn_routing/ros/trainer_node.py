@@ -121,6 +121,15 @@ class TrainerNode(Node):
             raise BadMessage(f"{msg.name} v{msg.version} refused: {why}")
         self.version = max(self.version, int(msg.version))  # ours go out as the next version
 
+    def _heard_by_policy_nodes(self) -> bool:
+        """Whether the weights writer has matched every weights reader the graph lists, a
+        policy node's among them. A restarted trainer's first broadcast once went out before
+        the policy node's reader had matched it: the latched history kept only the newer one,
+        and that generation never went into use."""
+        readers = self.get_subscriptions_info_by_topic(TOPIC_WEIGHTS)
+        return (any(i.node_name.startswith("dgn_policy") for i in readers)
+                and self.pub.get_subscription_count() >= len(readers))
+
     def _on_transition(self, msg: Transition) -> None:
         if msg.router >= self.topology.n_routers or msg.n_features != self.net_spec.n_features:
             raise BadMessage(f"router {msg.router} / {msg.n_features} features do not fit the network")  # (dropped)
@@ -130,8 +139,11 @@ class TrainerNode(Node):
             raise BadMessage("array lengths do not match n_rows")
         if n and (max(msg.slots) >= self.params.packets or max(msg.neighbours) >= self.params.packets):
             raise BadMessage(f"a slot or neighbour beyond the network's {self.params.packets} packets")
-        if self.started_at_tick is None:  # started (or restarted) mid-run: record from here
+        if self.started_at_tick is None:  # started (or restarted) mid-run: record from here ...
+            if not self._heard_by_policy_nodes():
+                return  # ... once a generation would reach them
             self.started_at_tick = self.last_tick = int(msg.tick) - 1
+            self.get_logger().info(f"recording from tick {msg.tick}")
         self.pending.setdefault(int(msg.tick), {})[int(msg.router)] = msg
         n = self.topology.n_routers
         while True:
