@@ -9,7 +9,7 @@ import time
 
 import pytest
 from conftest import spawn_cli
-from test_ros import NO_VIEW, PACE_MS, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
+from test_ros import NO_VIEW, PACE_MS, last_tick, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
 from dgn_routing.protocol.authority import ReplayGuard, Signer, Trust, keygen, weights_payload
 
@@ -176,10 +176,10 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
             down = fault_request("link_down", 0, "dgn20", operator)
             with lock:
                 fault_pub.publish(down)
-            wait_for_tick(run, run_tick(run) + 20)
+            wait_for_tick(run, last_tick(run) + 20)
             with lock:
                 fault_pub.publish(fault_request("link_up", 0, "dgn20", operator))
-            wait_for_tick(run, run_tick(run) + 20)
+            wait_for_tick(run, last_tick(run) + 20)
             with lock:
                 fault_pub.publish(down)  # a replay of the signed link_down
             # a replay of the trainer's generation 1 once generation 2 runs
@@ -189,7 +189,7 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
                 weights_pub.publish(gen1)
             # the operator's signed swap, then the trainer's next generation on top of it
             events["swap"] = spawn_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60)
-            events["swapped_at"] = run_tick(run)
+            events["swapped_at"] = last_tick(run)
             events["done"] = True
         except Exception as exc:  # noqa: BLE001 - said by the assertion below
             import traceback
@@ -200,9 +200,6 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
             spinner.join()
             node.destroy_node()
             rclpy.try_shutdown()
-
-    def run_tick(run):
-        return int(next(line for line in reversed(run.lines) if line.startswith("tick "))[5:].split(":")[0])
 
     run = launch(params, duration=280, workdir=tmp_path / "logs", quiet=False, on_started=attack)
     assert run.procs["clock"].returncode == 0

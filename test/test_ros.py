@@ -69,6 +69,12 @@ def wait_for_tick(run, n: int) -> bool:
     return True
 
 
+def last_tick(run) -> int:
+    """The tick of the newest clock status line (0 before the first)."""
+    heads = (line.split(":", 1)[0] for line in reversed(run.lines))
+    return next((int(h[5:]) for h in heads if h.startswith("tick ") and h[5:].isdigit()), 0)
+
+
 def send_fault_requests(run, topo, changes, gap_s: float = 0.5) -> list[int]:
     """Publish signed link fault requests ``changes`` ([(kind, link)]) to the running network
     from an in-process node, ``gap_s`` apart; returns when (wall ns) each went out."""
@@ -871,10 +877,11 @@ def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_wei
         if not wait_for_tick(run, 60):
             return
         events["swap"] = spawn_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60)
-        if not wait_for_tick(run, 150):
+        # killed some ticks after the swap is in (on a loaded CI machine the swap command's
+        # own start took until tick 190)
+        if not wait_for_tick(run, max(150, last_tick(run) + 20)):
             return
-        last_status = next(line for line in reversed(run.lines) if line.startswith("tick "))
-        events["killed_at"] = int(last_status[5:].split(":")[0])
+        events["killed_at"] = last_tick(run)
         os.killpg(run.procs["policy_0"].pid, signal.SIGKILL)
 
     run = launch(params, duration=280, workdir=tmp_path / "logs", quiet=False, on_started=swap_then_kill)

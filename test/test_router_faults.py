@@ -15,6 +15,7 @@ from dgn_routing.core.topology import load_topology
 from test_ros import (  # noqa: F401 - ros_env: autouse fixture
     PACE_MS,
     assert_books_balance,
+    last_tick,
     recorded_ended,
     ros_env,
     wait_for_tick,
@@ -333,21 +334,20 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
     def faults(run):  # then 150 ticks past the last switch, however fast the machine ticks
         if wait_for_tick(run, 60):
             sent.extend(send_fault_requests(run, topo, changes, gap_s=0.7))
-            last = int(next(line for line in reversed(run.lines) if line.startswith("tick "))[5:].split(":")[0])
-            if wait_for_tick(run, last + params.status_every + lead * len(changes) + 150):
+            if wait_for_tick(run, last_tick(run) + params.status_every + lead * len(changes) + 150):
                 os.killpg(run.procs["clock"].pid, signal.SIGTERM)
 
     launch(params, duration=90, workdir=tmp_path / "logs", quiet=False, on_started=faults)
     assert len(sent) == len(changes)
     t = analyze_recording(tmp_path / "bag")["totals"]
     assert_books_balance(t)
-    store, newest, switches, last_tick, delivered, clock_last = typestore(), 0, [], {}, [], 0
+    store, newest, switches, newest_tick, delivered, clock_last = typestore(), 0, [], {}, [], 0
     for _, topic, msgtype, stamp, raw in read_messages(tmp_path / "bag", []):
         if topic == "/dgn/reports":
             for r in store.deserialize_cdr(raw, msgtype).reports:
                 if r.tick > 0:
                     newest = max(newest, int(r.tick))
-                    last_tick[int(r.router)] = int(r.tick)
+                    newest_tick[int(r.router)] = int(r.tick)
                     delivered.extend(int(e.tick) for e in r.ended if e.reason == "delivered")
         elif topic == "/dgn/tick":  # the clock's last message: its stop, give or take a report's lag
             clock_last = int(store.deserialize_cdr(raw, msgtype).tick)
@@ -357,8 +357,8 @@ def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_de
                 switches.append((f.kind, int(f.link), int(f.tick), newest))
     assert [(kind, lk) for kind, lk, _, _ in switches] == changes
     assert all(at > newest_then for _, _, at, newest_then in switches)  # named ahead of every router
-    end = min(last_tick.values())
-    assert len(last_tick) == topo.n_routers and end > max(at for _, _, at, _ in switches) + 100  # none stalled
+    end = min(newest_tick.values())
+    assert len(newest_tick) == topo.n_routers and end > max(at for _, _, at, _ in switches) + 100  # none stalled
     per_tick = np.bincount(delivered, minlength=end + 1)[: end + 1]
     # never 50 ticks without a delivery, up to the clock's stop: after it no new packets come,
     # and the routers run on, faster and faster as the network empties, until they are stopped
