@@ -150,37 +150,99 @@ def test_routers_die_the_network_keeps_delivering_unreachable_dropped_traffic_st
             assert parts[e.source] >= 0 and parts[e.source] == parts[e.target], e
 
 
-def test_a_dead_routers_packets_are_settled_at_one_tick_every_live_router_reported():
-    """The recorded case: router 2 reports packet 448 held after tick 150, hands it to 12 at
-    151 and dies; its death is named at tick 152. From the last reports (2's at 150, 12's
-    still at 150) the clock counted 448 lost with 2, and 12 then ended it again. Settled at
-    one tick T >= 152 that every live router has reported, 448 is where it is: with 13,
-    which 12 handed it on to, though 12's newest report no longer shows it and 13's does
-    not show it yet at the moment 12 reports. What 2 alone held (500) and what was handed to
-    it after its last report (501) go with it; what was just sent to a live router (600)
-    does not."""
+def _ledger(neighbours, sources):
+    """A ledger over ``neighbours`` (router -> its neighbours) counting new packets:
+    slot -> source."""
     from dgn_routing.protocol.distributed import DeathLedger
 
-    ledger = DeathLedger()
-    live = {448, 500, 501, 600, 700}
-    for r, held in ((2, {448, 500}), (12, {501, 700}), (13, set())):
-        ledger.report(r, 150, held)
-    ledger.report(12, 151, {448, 700})  # 501 handed to 2 at 151, 448 taken from it
-    ledger.report(13, 151, set())
-    ledger.died(2, 152)
-    ticks = {2: 150, 12: 151, 13: 151}
-    assert ledger.settle(ticks, {2}, live, {600}) == []  # not every live router has reported tick 152
-    ledger.report(12, 152, {700})  # 448 handed on to 13 at 152
-    ticks[12] = 152
-    assert ledger.settle(ticks, {2}, live, {600}) == []
-    ledger.report(13, 152, {448})
-    ticks[13] = 152
-    assert ledger.settle(ticks, {2}, live, {600}) == [(2, [500, 501])]
-    assert not ledger.pending
-    # a live router that stopped reporting: settled from the newest reports when forced
-    ledger.died(12, 153)
-    assert ledger.settle({12: 152, 13: 152}, {2, 12}, {448, 700}, set()) == []
-    assert ledger.settle({12: 152, 13: 152}, {2, 12}, {448, 700}, set(), force=True) == [(12, [700])]
+    nbrs = {}
+    for r, ns in neighbours.items():
+        for n in ns:
+            nbrs.setdefault(r, set()).add(n)
+            nbrs.setdefault(n, set()).add(r)
+        nbrs.setdefault(r, set())
+    ledger = DeathLedger([sorted(nbrs.get(r, ())) for r in range(max(nbrs) + 1)])
+    for slot, source in sources.items():
+        ledger.injected(slot, source)
+    return ledger
+
+
+def report(ledger, router, tick, held):
+    """``held``: slot -> born (a new packet's born is the tick before its source's first)."""
+    ledger.report(router, tick, list(held), list(held.values()))
+
+
+def test_a_dead_routers_packets_are_where_they_were_last_seen():
+    """The recorded case: router 2 reports packet 448 held after tick 150, hands it to 12 at
+    151 and dies. Counted from the last reports (2's at 150, 12's still at 150), 448 was lost
+    with 2, and 12 then ended it again. It is where it was last seen: with 12, and then with
+    13, which 12 hands it on to, though 12's newest report no longer shows it and 13's does
+    not show it yet at the moment 12 reports. What 2 alone held (500), what 12 handed it
+    after its last report (501) and what was sent to it and never reported (601) go with
+    it; what was just sent to a live router (600) does not, nor what 2 sent on to 12 in
+    its new packet's first tick (800: first seen at 12, not at its source)."""
+    ledger = _ledger({2: [12], 12: [13]}, {448: 2, 500: 2, 501: 12, 600: 13, 601: 2, 700: 12, 800: 2})
+    for r, held in ((2, {448: 148, 500: 148}), (12, {501: 148, 700: 148}), (13, {})):
+        report(ledger, r, 149, held)  # (each new packet's first tick, at its source)
+        report(ledger, r, 150, held)
+    report(ledger, 12, 151, {448: 148, 700: 148, 800: 150})  # 501 handed to 2 at 151, 448 and 800 taken
+    ledger.died(2, {2})  # 12's newest is 151: 2 ran at most to 152
+    assert ledger.settle({2}) == []  # 12 has not reported 152 yet
+    report(ledger, 12, 152, {700: 148, 800: 150})  # 448 handed on to 13 at 152
+    assert ledger.settle({2}) == []  # (13 has not reported 152: 448 may be with 2 still)
+    report(ledger, 13, 151, {})
+    report(ledger, 13, 152, {448: 148})
+    assert ledger.settle({2}) == [(2, [500, 501, 601])]
+    assert not ledger.pending and sorted(ledger.packets) == [448, 600, 700, 800]
+
+
+def test_a_router_alone_far_ahead_dies_without_taking_the_others_packets():
+    """Seen: router 5, cut off from the rest, ran 340 ticks ahead of it; its death was named
+    at its own tick, the rest could not report that tick for seconds, the settlement was
+    forced from their newest reports, and a packet being handed on among them (injected
+    after the oldest of those reports) was counted lost with 5 and then delivered. The
+    rest's packets are where they were last seen; 5's own go with it at once."""
+    ledger = _ledger({5: [], 10: [11], 11: [12]}, {1: 10, 2: 5, 3: 12})
+    report(ledger, 5, 631, {2: 630})
+    report(ledger, 5, 640, {2: 630})
+    report(ledger, 10, 300, {1: 299})  # injected at 10 after 12's newest report (298) ...
+    report(ledger, 12, 298, {3: 297})
+    report(ledger, 10, 301, {})  # ... and handed to 11, whose report of 301 is on its way
+    report(ledger, 11, 300, {})
+    ledger.died(5, {5})
+    assert ledger.settle({5}) == [(5, [2])]
+    report(ledger, 11, 301, {1: 299})
+    assert sorted(ledger.packets) == [1, 3] and ledger.seen[1] == (301, 11)
+
+
+def test_a_late_report_of_a_slots_last_packet_does_not_count_for_the_new_one():
+    """Slot 7's packet ends and a new one is sent to router 3; router 1's report of 204,
+    late, still shows the old one. The new one is not where the old one was: when 1's
+    neighbour 0 dies, it is not lost with it."""
+    ledger = _ledger({0: [1], 1: [3]}, {7: 1})
+    report(ledger, 1, 181, {7: 180})
+    report(ledger, 1, 203, {7: 180})
+    report(ledger, 3, 204, {7: 180})  # handed to 3 and delivered there: the clock counts it ended
+    ledger.ended(7)
+    ledger.injected(7, 3)
+    report(ledger, 1, 204, {7: 180})  # (late: not the packet in slot 7 now)
+    report(ledger, 1, 205, {})
+    report(ledger, 3, 205, {})
+    ledger.died(0, {0})
+    report(ledger, 1, 206, {})
+    assert ledger.settle({0}) == [] and not ledger.pending and 7 in ledger.packets
+
+
+def test_a_dead_routers_packets_are_settled_from_what_there_is_when_forced():
+    """A live neighbour that stopped reporting must not hold the settlement back for ever:
+    forced, it is settled from the reports there are."""
+    ledger = _ledger({2: [12, 13]}, {1: 2, 2: 12})
+    for r, held in ((2, {1: 19}), (12, {2: 19}), (13, {})):
+        report(ledger, r, 20, held)
+    ledger.died(2, {2})
+    report(ledger, 12, 21, {2: 19})
+    assert ledger.settle({2}) == []  # 13 has not reported 21
+    assert ledger.settle({2}, force=True) == [(2, [1])]
 
 
 def test_free_running_fault_schedule_keeps_every_named_switch_in_order():

@@ -566,66 +566,100 @@ class FaultSchedule:
 class DeathLedger:
     """Free-running, at the clock: the packets that die with a router, each ended once.
 
-    A router may hand packets over after its last report and then die, and the neighbour
-    that took one may not have reported it yet; and a packet sent on since is in neither's
-    last report. So a death is not settled from the last reports but from one tick ``T``
-    that every live router has reported, ``T`` at least the tick the death was named at
-    (every live router has taken the death in by then): a packet of the network that no
-    live router held at ``T`` or since, that no report ended, and that was not just sent to
-    a live router, went with the dead. Counted from the last reports instead, a packet that
-    a dead router had handed on was ended twice, by the clock and by the router that held it
-    (seen in the recordings: lost with the dead router, then lost or delivered elsewhere).
-    Holdings are kept per router for the last ``window`` ticks."""
+    Routers tick on their own, so no moment has every router's report: the ledger keeps
+    each packet's newest sighting instead, the newest tick a router's report held it (a
+    router's reports come in tick order; a packet handed on shows in the receiver's report
+    of that tick and no longer in the sender's). A packet went with the dead when it was
 
-    def __init__(self, window: int = 1000) -> None:
-        self.window = window
-        self.held: dict[int, list[tuple[int, frozenset]]] = {}  # router -> (tick, slots held after it), in order
-        self.pending: dict[int, int] = {}  # dead router -> the tick its death was named at
+    - last seen at a dead router, once each of that router's live neighbours has reported
+      the tick after its newest report at the death (a dead router ran at most one tick
+      ahead of a live neighbour, so whatever it handed on shows by then);
+    - last seen at a live router that no longer holds it, before a neighbour's death, and
+      whose live neighbours have all reported the next tick without it: handed to the dead;
+    - new, sent to a dead router and never reported.
 
-    def report(self, router: int, tick: int, holding) -> None:
-        """A router's packets after ``tick`` (its reports come in tick order)."""
-        rows = self.held.setdefault(router, [])
-        rows.append((tick, frozenset(int(s) for s in holding)))
-        while rows and rows[0][0] < tick - self.window:
-            rows.pop(0)
+    Settled from one moment's reports instead, packets that live routers were handing on
+    were counted lost and then delivered (seen: a router running alone far ahead set
+    the moment, and the settlement was forced from newer reports). A new packet is first
+    seen in the report of its first tick, its source's or the neighbour's it left for (the
+    source sets its injection tick, ``born``, to the tick before); from then on a sighting
+    must carry that ``born``,
+    so a late report of the slot's last packet does not count for the new one."""
 
-    def holding_at(self, router: int, tick: int) -> frozenset:
-        """What ``router`` held after ``tick`` (its latest report up to it; none: nothing)."""
-        out = frozenset()
-        for t, slots in self.held.get(router, []):
-            if t > tick:
-                break
-            out = slots
-        return out
+    def __init__(self, neighbours: list[list[int]]) -> None:
+        self.neighbours = neighbours  # router -> its neighbour routers
+        self.newest: dict[int, int] = {}  # router -> its newest reported tick
+        self.packets: dict[int, tuple[int | None, int]] = {}  # slot -> (born, source) of the packet in it
+        self.seen: dict[int, tuple[int, int]] = {}  # slot -> (tick, router): its newest sighting
+        self.pending: dict[int, int] = {}  # dead router -> the tick its live neighbours must report
 
-    def died(self, router: int, named: int) -> None:
-        self.pending[router] = named
-        self.held.pop(router, None)  # (a router back up starts afresh)
+    def injected(self, slot: int, source: int) -> None:
+        self.packets[slot] = (None, int(source))  # (its born: when its source first reports it)
+        self.seen.pop(slot, None)
 
-    def settle(self, ticks: dict[int, int], down: set[int], live: set[int], just_sent: set[int],
-               force: bool = False) -> list[tuple[int, list[int]]]:
-        """The deaths that can be settled: (dead router, the slots lost with it, in order).
-        ``ticks``: each router's newest reported tick; ``live``: the slots the clock counts
-        in the network; ``just_sent``: slots sent to live routers that no report has shown.
-        ``force``: settle from the newest reports (a live router that stopped reporting must
-        not hold the others' replacements back for ever)."""
+    def ended(self, slot: int) -> None:
+        self.packets.pop(slot, None)
+        self.seen.pop(slot, None)
+
+    def report(self, router: int, tick: int, holding, born) -> None:
+        """A router's packets after ``tick`` (``born``: each one's injection tick)."""
+        self.newest[router] = tick
+        for slot, b in zip(holding, born):
+            slot, b = int(slot), int(b)
+            if slot not in self.packets:
+                continue
+            first, source = self.packets[slot]
+            if first is None and b == tick - 1:  # its first tick: at its source or heading on from it
+                self.packets[slot] = (b, source)
+            elif first != b:
+                continue  # not the packet in that slot now: a late word of an ended one
+            last = self.seen.get(slot)
+            if last is None or tick >= last[0]:
+                self.seen[slot] = (tick, router)
+
+    def died(self, router: int, down: AbstractSet[int]) -> None:
+        live = [n for n in self.neighbours[router] if n not in down]
+        self.pending[router] = max((self.newest.get(n, 0) for n in live), default=0) + 1
+
+    def settle(self, down: AbstractSet[int], force: bool = False) -> list[tuple[int, list[int]]]:
+        """The packets lost with the dead, once they can be told: (dead router, its slots in
+        order). ``force``: at once, from the reports there are (a live router that stopped
+        reporting must not hold the others' replacements back for ever)."""
         if not self.pending:
             return []
-        alive = [r for r in ticks if r not in down]
-        at = min((ticks[r] for r in alive), default=None)
-        if not force and at is not None and at < max(self.pending.values()):
+        due = all(self.newest.get(n, -1) >= at for dead, at in self.pending.items()
+                  for n in self.neighbours[dead] if n not in down)
+        if not (due or force):
             return []
-        held = set(just_sent)
-        for r in alive:
-            held |= self.holding_at(r, ticks[r])  # since T: injected after it, or handed on
-            if at is not None:
-                held |= self.holding_at(r, at)
-        lost = sorted(s for s in live if s not in held)
-        out = []
-        for i, dead in enumerate(sorted(self.pending)):  # (several at once: all go in the first's report)
-            out.append((dead, lost if i == 0 else []))
+        lost: dict[int, list[int]] = {}
+        for slot in sorted(self.packets):
+            where = self._lost_at(slot, down, force)
+            if where == -2:
+                return []  # a neighbour of the dead has not reported the tick that tells yet
+            if where >= 0:
+                lost.setdefault(where, []).append(slot)
         self.pending = {}
-        return out
+        for slots in lost.values():
+            for slot in slots:
+                self.ended(slot)
+        return sorted(lost.items())
+
+    def _lost_at(self, slot: int, down: AbstractSet[int], force: bool) -> int:
+        """The dead router ``slot`` went with; -1: it did not; -2: not known yet."""
+        _, source = self.packets[slot]
+        if slot not in self.seen:
+            return source if source in down else -1  # sent, not reported yet
+        tick, router = self.seen[slot]
+        if router in down:
+            return router
+        if self.newest.get(router, tick) <= tick:
+            return -1  # where it was last seen
+        # a live router hands nothing to a dead one after the tick its death is settled at
+        dead = [n for n in self.neighbours[router] if tick < self.pending.get(n, -1)]
+        if not dead:
+            return -1  # handed to a live neighbour, whose report is on its way
+        told = all(self.newest.get(n, -1) > tick for n in self.neighbours[router] if n not in down)
+        return min(dead) if told or force else -2
 
 
 class TrafficSource:

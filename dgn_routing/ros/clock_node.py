@@ -41,6 +41,7 @@ from .common import (
     init_ros,
     spin,
     subscribe,
+    take_waiting,
 )
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, report_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
@@ -64,7 +65,8 @@ class ClockNode(Node):
         self.pub = self.create_publisher(Tick, TOPIC_TICK, RELIABLE)
         self.pub_reports = self.create_publisher(TickReports, TOPIC_REPORTS, RELIABLE)
         self.bad = BadMessageLog(self.get_logger())
-        subscribe(self, TickReports, TOPIC_REPORTS, self._on_reports, RELIABLE, self.bad)
+        self.reports_sub = subscribe(self, TickReports, TOPIC_REPORTS, self._on_reports, RELIABLE, self.bad)
+        self.in_reports = False
         self.ready: set[int] = set()
         self.reports: dict[int, dict[int, TickReport]] = {}
         self.tick = 0
@@ -80,10 +82,9 @@ class ClockNode(Node):
         self.poisson = params.traffic == "poisson"
         self.free_slots = set(range(params.packets)) if self.poisson else set()
         self.refill: list[tuple[int, int]] = []  # free-running: (slot, tick) ended in a batch of reports
-        self.deaths = DeathLedger()  # free-running: each router's packets after each tick, and who died
+        # free-running: where each packet was last seen, and who died
+        self.deaths = DeathLedger([[int(x) for x in topology.nbr_of[r, :topology.degree[r]]] for r in range(self.n)])
         self.death_named_at: float | None = None  # when the oldest death not yet settled was named
-        # free-running: slot -> pid sent to each router, not yet seen in its report
-        self.injected_since: dict[int, dict[int, int]] = {}
         self.refused = 0
         self.fault_pub = self.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
         self.down_links: set[int] = set()
@@ -232,9 +233,9 @@ class ClockNode(Node):
             self.listening_since = now  # machine): what came meanwhile is not read yet, so silence
         self.checked_at = now  # counts from now (seen: a 2 s stall, then every router taken for dead)
         if self.deaths.pending and now - self.death_named_at > DEATH_SETTLE_S:
-            self.get_logger().warning(f"routers {sorted(self.deaths.pending)}: not every live router reported the "
-                                      f"tick their deaths were named at within {DEATH_SETTLE_S} s; settled from "
-                                      "the newest reports")
+            self.get_logger().warning(f"routers {sorted(self.deaths.pending)}: their live neighbours did not all "
+                                      f"report the tick that settles their deaths within {DEATH_SETTLE_S} s; "
+                                      "settled from the reports there are")
             self._settle_deaths(force=True)
         grace = LAPSE_GRACE_S[self.params.mode]
         for router, since in sorted(self.suspects.items()):
@@ -247,6 +248,12 @@ class ClockNode(Node):
 
     def _gone(self, router: int, why: str = "liveliness lost: process gone") -> None:
         """Declare a router down: told to every router, its packets counted lost."""
+        if self.params.mode == "free-running" and not self.in_reports:
+            # the reports that came meanwhile first: the ledger's newest ticks bound what the
+            # dead handed on (DeathLedger.died)
+            take_waiting(self.reports_sub)
+            if router in self.down_routers or self.finished:  # (what came meanwhile told it already)
+                return
         self.alive_seen.discard(router)
         self.suspects.pop(router, None)  # its lapse is spent: a rejoined process's silence must not find it
         self.down_routers.add(router)
@@ -258,8 +265,7 @@ class ClockNode(Node):
                                           router=router, link=-1, reason=why))
         if self.params.mode == "free-running":  # (the lockstep rules below would send a tick of their own)
             self.died_in_tick.discard(router)
-            self.injected_since.pop(router, None)  # (what was sent to it counts as its own)
-            self.deaths.died(router, tick)
+            self.deaths.died(router, self.down_routers)
             self.death_named_at = self.death_named_at or time.monotonic()
             self._settle_deaths()
             return
@@ -277,17 +283,26 @@ class ClockNode(Node):
         self.tick_sent_at = time.perf_counter()
         if self.pace_timer is not None:
             self.pace_timer.reset()
-        for p in packets:
-            self.live[p.slot] = p
+        self._count_in(packets)
         self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=t, injected=[packet_msg(p) for p in packets],
                               down_links=sorted(self.down_links), down_routers=sorted(self.down_routers)))
         self.sent_down = set(self.down_routers)
 
+    def _count_in(self, packets) -> None:
+        """New packets in the network: counted live, and their sources noted for the ledger."""
+        for p in packets:
+            self.live[p.slot] = p
+            self.deaths.injected(p.slot, p.source)
+
     def _on_reports(self, msg: TickReports) -> None:
         """A process's reports: each counts as its router's own."""
         self.refill = []
-        for rep in msg.reports:
-            self._on_report(rep)
+        self.in_reports = True
+        try:
+            for rep in msg.reports:
+                self._on_report(rep)
+        finally:
+            self.in_reports = False
         if self.deaths.pending:
             self._settle_deaths()
         if self.refill:  # one Tick for the whole batch: the routers' process decodes one message, not one per router
@@ -299,9 +314,7 @@ class ClockNode(Node):
         applies them at its next tick). With every router down the slots wait, and are
         filled when one is back."""
         packets = self._draw(slots, tick)
-        for p in packets:
-            self.live[p.slot] = p
-            self.injected_since.setdefault(p.source, {})[p.slot] = p.pid
+        self._count_in(packets)
         self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=tick, injected=[packet_msg(p) for p in packets],
                               down_links=sorted(self.down_links), down_routers=sorted(self.down_routers)))
         self.sent_down = set(self.down_routers)
@@ -312,6 +325,8 @@ class ClockNode(Node):
         process that died and came back within one tick would otherwise never be down in
         any tick, and its neighbours would keep the packets and loads of its old self."""
         back = {r for r in self.pending_up if r in self.sent_down}
+        if back & set(self.deaths.pending):  # its old self's packets are settled before it is back
+            self._settle_deaths(force=True)
         self.down_routers -= back
         self.pending_up -= back
         return back
@@ -330,10 +345,7 @@ class ClockNode(Node):
         (router_down, published as the dead router's report) and replaced a moment later
         (deaths come in bursts when a process of several routers dies: replacements drawn at
         once would go to its routers not yet told dead)."""
-        down = self.down_routers
-        just_sent = {s for src, sent in self.injected_since.items() if src not in down
-                     for s, pid in sent.items() if s in self.live and self.live[s].pid == pid}
-        for dead, slots in self.deaths.settle(self.router_tick, down, set(self.live), just_sent, force):
+        for dead, slots in self.deaths.settle(self.down_routers, force):
             tick = self.router_tick.get(dead, 0) + 1
             lost = [Ended(p.slot, p.pid, p.source, p.target, p.born, tick, 0, p.hops, "router_down", dead)
                     for p in (self.live.pop(s) for s in slots)]
@@ -477,6 +489,7 @@ class ClockNode(Node):
         if self.tick >= 1 and not self.finished:
             self.traffic_tick = getattr(self, "traffic_tick", 0) + 1
             packets = self._arrivals([], self.traffic_tick)
+            self._count_in(packets)
             if packets:
                 self.pub.publish(Tick(schema_version=SCHEMA_VERSION, tick=self.traffic_tick,
                                       injected=[packet_msg(p) for p in packets]))
@@ -487,6 +500,7 @@ class ClockNode(Node):
         for e in rep.ended:
             ended.append(int(e.slot))
             self.live.pop(int(e.slot), None)
+            self.deaths.ended(int(e.slot))
             if e.reason == "delivered":
                 self.delivered += 1
                 self.delay_sum += e.delay
@@ -501,10 +515,7 @@ class ClockNode(Node):
         """Free-running: replace ended packets at once; each router ticks on its own timer."""
         ended = self._tally(rep)
         self.router_tick[int(rep.router)] = int(rep.tick)
-        self.deaths.report(int(rep.router), int(rep.tick), rep.holding)
-        for slot in (int(x) for x in rep.holding):  # seen held: no longer only "sent"
-            if slot in self.live:
-                self.injected_since.get(self.live[slot].source, {}).pop(slot, None)
+        self.deaths.report(int(rep.router), int(rep.tick), rep.holding, rep.holding_born)
         if self.poisson:
             self.free_slots.update(ended)
         else:
