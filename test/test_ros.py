@@ -859,7 +859,9 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
     simulated = sim_ended(topo, Scenario(packets=40), make_policy("shortest-bl", topo), TICKS, 5, faults=fault_at)
     assert sorted(simulated) == expected  # = simulator
     reasons = {e.reason for r in reports for e in r.ended}
-    assert {"delivered", "link_down", "unreachable"} <= reasons
+    # (a packet in transit on a link when it is cut is lost, link_down, in all three alike; whether
+    # one is depends on the tick the request lands at: in one CI run none was)
+    assert {"delivered", "unreachable"} <= reasons == {e.reason for e in ref.ended}
 
 
 def test_policy_node_killed_routers_fall_back_respawned_it_serves_the_latest_weights(tmp_path, capsys):
