@@ -1,11 +1,13 @@
-"""Could communication help at all? The cheap ceiling first (issue 15, part 3).
+"""Could communication help at all? The cheap ceiling first, then DGN (issue 15, part 3).
 
 For each scenario, DQN is trained twice over: with the default observation, and with the
 privileged competitor columns (``--competitors true``: per link, the load that lower-index
 packets at either end would claim on it this step, and whether this packet's claim would
 still fit). The columns are what a perfectly informed neighbourhood could tell a packet. If
 DQN with them is not ahead of DQN without, there is nothing for communication to win in
-that scenario, and no DGN training time is spent on it.
+that scenario, and no DGN training time is spent on it. Where there is, DGN (default
+observation, its messages its only extra) is trained with the same budget and seeds, and
+its verdict says whether it beats DQN and how much of the ceiling it reaches.
 
 Scenario (b) of the issue: equal-cost paths, a 6 x 6 torus of equal lengths at 1.5 and 2
 packets per router. Each run is evaluated as the README's tables are (held-out seeds,
@@ -33,7 +35,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 TORUS = "torus:rows=6,cols=6,length=2"
 SCENARIOS = {"torus-54": (TORUS, 54), "torus-72": (TORUS, 72)}
-VARIANTS = {"dqn": [], "dqn+competitors": ["--competitors", "true"]}
+# name -> (algorithm, extra training arguments)
+VARIANTS = {"dqn": ("dqn", []), "dqn+competitors": ("dqn", ["--competitors", "true"]), "dgn": ("dgn", [])}
 # the ceiling says "something to win" when the privileged DQN's delay is lower than the plain
 # DQN's on every training seed by more than the evaluation's 95% CI half-widths together
 RULE = ("privileged ahead on every training seed, by more than the two evaluation CIs' half-widths together")
@@ -54,9 +57,10 @@ def train_all(runs: Path, steps: int, seeds: int, jobs: int) -> dict[str, float]
             sc, var, s = pending.pop(0)
             topo, packets = SCENARIOS[sc]
             out = run_folder(runs, sc, var, s)
-            cmd = [sys.executable, "-m", "dgn_routing.cli", "train", "--algo", "dqn", "--topology", topo,
+            algo, extra = VARIANTS[var]
+            cmd = [sys.executable, "-m", "dgn_routing.cli", "train", "--algo", algo, "--topology", topo,
                    "--packets", str(packets), "--steps", str(steps), "--seed", str(s), "--eval-every", "1000",
-                   "--threads", "1", "--out", str(out), "--quiet", *VARIANTS[var]]
+                   "--threads", "1", "--out", str(out), "--quiet", *extra]
             print("+", " ".join(cmd), file=sys.stderr)
             log = open(runs / f"{out.name}.log", "w")  # noqa: SIM115 - closed when the run ends
             procs.append((out.name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ)),
@@ -101,11 +105,10 @@ def main() -> int:
         def side(var):
             return [by[f"dgn:{run_folder(runs, sc, var, s)}/best"] for s in range(args.train_seeds)]
 
-        plain, oracle = side("dqn"), side("dqn+competitors")
-        ahead = all(p["mean_delay"] - o["mean_delay"] > p["mean_delay_ci95"] + o["mean_delay_ci95"]
-                    for p, o in zip(plain, oracle))
-        gain = 1 - np.mean([o["mean_delay"] for o in oracle]) / np.mean([p["mean_delay"] for p in plain])
-        more = np.mean([o["throughput"] for o in oracle]) / np.mean([p["throughput"] for p in plain]) - 1
+        plain, oracle, dgn = side("dqn"), side("dqn+competitors"), side("dgn")
+        ahead, gain, more = compare(plain, oracle)
+        dgn_ahead, dgn_gain, dgn_more = compare(plain, dgn)
+        reached = dgn_gain / gain if gain > 0 else float("nan")
         verdicts[sc] = {
             "something_to_win": bool(ahead),
             "delay_gain_of_privileged": round(float(gain), 4),
@@ -119,6 +122,16 @@ def main() -> int:
                         if ahead else
                         f"the privileged DQN is not clearly ahead ({gain:+.1%} delay): perfect knowledge of "
                         "the other packets' claims gives no measurable gain, so no message could"),
+            "dgn_ahead_of_dqn": bool(dgn_ahead),
+            "delay_gain_of_dgn": round(float(dgn_gain), 4),
+            "throughput_gain_of_dgn": round(float(dgn_more), 4),
+            "share_of_ceiling_reached": round(float(reached), 3),
+            "dgn_verdict": (f"DGN is ahead of DQN on every training seed, by {dgn_gain:.1%} in delay and "
+                            f"{dgn_more:+.1%} in throughput ({reached:.0%} of the privileged DQN's gain)"
+                            if dgn_ahead else
+                            f"DGN is not clearly ahead of DQN ({dgn_gain:+.1%} delay, {dgn_more:+.1%} throughput, "
+                            f"{reached:.0%} of the privileged DQN's gain): its messages did not win what the "
+                            "ceiling says there is"),
         }
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                             text=True).stdout.strip()
@@ -133,15 +146,32 @@ def main() -> int:
     return 0
 
 
+def compare(base: list[dict], other: list[dict]) -> tuple[bool, float, float]:
+    """Whether ``other`` is ahead of ``base`` on every training seed (paired by seed) by the
+    rule, and its mean gains in delay and throughput."""
+    ahead = all(b["mean_delay"] - o["mean_delay"] > b["mean_delay_ci95"] + o["mean_delay_ci95"]
+                for b, o in zip(base, other))
+    gain = 1 - np.mean([o["mean_delay"] for o in other]) / np.mean([b["mean_delay"] for b in base])
+    more = np.mean([o["throughput"] for o in other]) / np.mean([b["throughput"] for b in base]) - 1
+    return ahead, float(gain), float(more)
+
+
 def render(result: dict, args) -> str:
     lines = [f"# Could communication help? ({result['date']}, commit {result['commit']})", "",
              f"`{result['command']}`", "",
              f"DQN trained {args.steps} steps ({args.train_seeds} training seeds) with the default observation and "
-             "with the privileged competitor columns (`--competitors true`); each run's best checkpoint is evaluated "
+             "with the privileged competitor columns (`--competitors true`), and DGN with the default observation, "
+             "the same steps and seeds; each run's best checkpoint is evaluated "
              f"on {args.eval_seeds} held-out seeds (3000 steps, 500 warm-up, 2 networks each; ± = 95% CI over "
              "seeds). Verdict rule: " + result["rule"] + ".", ""]
+    if result["train_wall_s"]:
+        walls = {var: [w for name, w in result["train_wall_s"].items() if name.split("-", 2)[2].rsplit("-s", 1)[0] == var]
+                 for var in VARIANTS}
+        lines += ["Training wall time, mean per run (two at a time, one thread each): " + ", ".join(
+            f"{var} {np.mean(w):.0f} s" for var, w in walls.items() if w) + ".", ""]
     for sc, v in result["verdicts"].items():
-        lines += [f"## {sc}: {SCENARIOS[sc][0]}, {SCENARIOS[sc][1]} packets", "", f"**Verdict:** {v['verdict']}.", "",
+        lines += [f"## {sc}: {SCENARIOS[sc][0]}, {SCENARIOS[sc][1]} packets", "", f"**Ceiling:** {v['verdict']}.", "",
+                  f"**DGN:** {v['dgn_verdict']}.", "",
                   "| policy | mean delay | throughput |", "|---|---|---|"]
         for r in result["rows"]:
             if r["scenario"] == sc:
