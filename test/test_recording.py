@@ -79,6 +79,30 @@ def test_reindex_of_a_folder_without_recordings_is_one_line_exit_2(tmp_path):
     assert proc.returncode == 2 and "no such recording folder" in proc.stderr
 
 
+def test_a_recording_of_another_schema_version_is_refused_in_one_line_and_left_as_it_is(tmp_path):
+    """A recording made by a release with another message layout (schema 4, say) is not
+    read as this one's: `analyze` says which version it holds and which it reads."""
+    from dgn_routing.tools.analyze import analyze_recording
+    from dgn_routing.tools.bag import BagWriter, qos_yaml, schema_version, typestore
+
+    store, old = typestore(), schema_version() - 1
+    writer = BagWriter(tmp_path / "old")
+    writer.add_topic("/dgn/tick", "dgn_routing_msgs/msg/Tick", qos_yaml(1000, False))
+    writer.add_topic("/dgn/reports", "dgn_routing_msgs/msg/TickReports", qos_yaml(1000, False))
+    for i in range(1, 4):
+        raw = bytearray(_tick_bytes(store, i))
+        raw[4:6] = old.to_bytes(2, "little")  # its first field, as an older release wrote it
+        writer.write("/dgn/tick", 1_000_000 * i, bytes(raw))
+        writer.write("/dgn/reports", 1_000_000 * i + 1, old.to_bytes(2, "little").join([b"\x00\x01\x00\x00", b"?"]))
+    writer.close()
+    before = {p.name: p.read_bytes() for p in (tmp_path / "old").iterdir()}
+    with pytest.raises(ValueError, match=f"schema version {old}; this dgn_routing reads version {old + 1}"):
+        analyze_recording(tmp_path / "old")
+    proc = spawn_cli("analyze", str(tmp_path / "old"))
+    assert proc.returncode == 2 and f"schema version {old};" in proc.stderr and proc.stderr.count("\n") == 1
+    assert {p.name: p.read_bytes() for p in (tmp_path / "old").iterdir()} == before  # nothing changed
+
+
 # --- on a real network ------------------------------------------------------------------
 
 TICKS, KILL_AT = 450, 200

@@ -21,22 +21,35 @@ import numpy as np
 __all__ = ["read_recording", "analyze_recording", "write_analysis"]
 
 
+def recorded_schema_version(msgtype: str, raw: bytes) -> int | None:
+    """The schema version a message of ours was written with, read from its first field
+    (every top-level message of dgn_routing_msgs starts with ``uint16 schema_version``, so
+    this reads any release's messages); None for other packages' messages."""
+    if not msgtype.startswith("dgn_routing_msgs/") or len(raw) < 6:
+        return None
+    return int.from_bytes(raw[4:6], "little" if raw[1] & 1 else "big")  # (after the CDR header)
+
+
 def read_recording(bag: str | Path, files: list | None = None) -> dict[str, list]:
     """Decoded messages by topic name (the recorder's topics), in recording order: every
     complete message of every file of the folder, one that breaks off included
     (:func:`dgn_routing.tools.bag.read_messages`). ``files``, if given, gets one entry per file:
     its :class:`~dgn_routing.tools.bag.FileCoverage` and, per router, the first and last tick it
     reported there with their stamps."""
-    from .bag import read_messages, typestore
+    from .bag import read_messages, schema_version, typestore
 
     bag = Path(bag)
     if not bag.is_dir():
         raise ValueError(f"{bag}: no such recording folder")
-    store = typestore()
+    store, ours = typestore(), schema_version()
     out: dict[str, list] = defaultdict(list)
     coverage: list = []
     spans: dict[int, dict] = defaultdict(dict)  # file -> router -> [first tick, its stamp, last tick, its stamp]
     for i, topic, msgtype, stamp, raw in read_messages(bag, coverage):
+        version = recorded_schema_version(msgtype, raw)
+        if version is not None and version != ours:  # another release's layout: not decoded as ours
+            out["other_schema"].append(version)
+            continue
         try:
             msg = store.deserialize_cdr(raw, msgtype)
         except Exception:  # noqa: BLE001 - the recorder keeps whatever was on the wire
@@ -96,6 +109,13 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
 
     files: list[dict] = []
     msgs = read_recording(bag, files)
+    if msgs.get("other_schema") and not msgs.get("/dgn/reports"):
+        from .bag import schema_version
+
+        raise ValueError(f"{bag}: recorded with message schema version "
+                         f"{', '.join(map(str, sorted(set(msgs['other_schema']))))}; this dgn_routing reads version "
+                         f"{schema_version()}: analyse it with the release that recorded it (the recording is left as "
+                         "it is)")
     repaired = ""
     if repair and needs_reindex(Path(bag), [f["complete"] for f in files]):
         try:
@@ -177,6 +197,7 @@ def analyze_recording(bag: str | Path, repair: bool = True) -> dict:
         "decision_latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                                 "p99": float(np.percentile(lat, 99)) if lat.size else None},
         "undecodable_messages": len(msgs.get("undecodable", [])),
+        "other_schema_messages": len(msgs.get("other_schema", [])),  # another release's messages, not read
         # arrivals the traffic source could not admit (poisson traffic, every slot in use): never injected
         "refused_at_entry": int(sum(f.count for f in msgs.get("/dgn/faults", []) if f.kind == "overload")),
         "link_load_mean": {str(k): round(float(np.mean(v)), 4) for k, v in sorted(link_load.items())},

@@ -50,6 +50,12 @@ def msg_dir() -> Path:
     raise FileNotFoundError("share/dgn_routing_msgs/msg not found next to the installed package")
 
 
+def schema_version() -> int:
+    """The message schema version of this release (every message of ours states the same)."""
+    text = (msg_dir() / "TickReport.msg").read_text()
+    return int(re.search(r"SCHEMA_VERSION=(\d+)", text).group(1))
+
+
 def typestore():
     """A rosbags typestore with Jazzy's standard types and ours, from the .msg texts."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
