@@ -46,6 +46,12 @@ def run_folder(runs: Path, scenario: str, variant: str, seed: int) -> Path:
     return runs / f"{scenario}-{variant}-s{seed}"
 
 
+def run_wall(folder: Path) -> float:
+    """A finished run's training wall time, from its log (so reused runs report it too)."""
+    rows = (folder / "log.csv").read_text().splitlines()
+    return float(dict(zip(rows[0].split(","), rows[-1].split(",")))["wall_s"])
+
+
 def train_all(runs: Path, steps: int, seeds: int, jobs: int) -> dict[str, float]:
     """Train every missing run, ``jobs`` at a time (one thread each); wall seconds per run."""
     pending = [(sc, var, s) for sc in SCENARIOS for var in VARIANTS for s in range(seeds)
@@ -91,7 +97,9 @@ def main() -> int:
     from dgn_routing.tools.evaluate import evaluate, parse_scenarios
 
     runs = Path(args.runs)
-    walls = train_all(runs, args.steps, args.train_seeds, args.jobs)
+    train_all(runs, args.steps, args.train_seeds, args.jobs)
+    walls = {run_folder(runs, sc, var, s).name: run_wall(run_folder(runs, sc, var, s))
+             for sc in SCENARIOS for var in VARIANTS for s in range(args.train_seeds)}
     rows, verdicts = [], {}
     for sc, (topo, packets) in SCENARIOS.items():
         policies = ["shortest-bl", "adaptive"] + [f"dgn:{run_folder(runs, sc, var, s)}/best"
@@ -120,8 +128,9 @@ def main() -> int:
                         "could bring (coordination beyond them, packets changing their plans together, is not "
                         "bounded by this)"
                         if ahead else
-                        f"the privileged DQN is not clearly ahead ({gain:+.1%} delay): perfect knowledge of "
-                        "the other packets' claims gives no measurable gain, so no message could"),
+                        f"the privileged DQN is not ahead on every training seed by the rule ({gain:+.1%} delay, "
+                        f"{more:+.1%} throughput on average): by this rule, perfect knowledge of the other packets' "
+                        "claims gives no measurable gain here for messages to win"),
             "dgn_ahead_of_dqn": bool(dgn_ahead),
             "delay_gain_of_dgn": round(float(dgn_gain), 4),
             "throughput_gain_of_dgn": round(float(dgn_more), 4),
@@ -130,8 +139,8 @@ def main() -> int:
                             f"{dgn_more:+.1%} in throughput ({reached:.0%} of the privileged DQN's gain)"
                             if dgn_ahead else
                             f"DGN is not clearly ahead of DQN ({dgn_gain:+.1%} delay, {dgn_more:+.1%} throughput, "
-                            f"{reached:.0%} of the privileged DQN's gain): its messages did not win what the "
-                            "ceiling says there is"),
+                            f"{reached:.0%} of the privileged DQN's gain)"
+                            + (": its messages did not win what the ceiling says there is" if ahead else "")),
         }
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                             text=True).stdout.strip()
@@ -165,9 +174,9 @@ def render(result: dict, args) -> str:
              f"on {args.eval_seeds} held-out seeds (3000 steps, 500 warm-up, 2 networks each; ± = 95% CI over "
              "seeds). Verdict rule: " + result["rule"] + ".", ""]
     if result["train_wall_s"]:
-        walls = {var: [w for name, w in result["train_wall_s"].items() if name.split("-", 2)[2].rsplit("-s", 1)[0] == var]
-                 for var in VARIANTS}
-        lines += ["Training wall time, mean per run (two at a time, one thread each): " + ", ".join(
+        walls = {var: [w for name, w in result["train_wall_s"].items()
+                       if name.split("-", 2)[2].rsplit("-s", 1)[0] == var] for var in VARIANTS}
+        lines += ["Training wall time, mean per run (its own log; two runs at a time, one thread each): " + ", ".join(
             f"{var} {np.mean(w):.0f} s" for var, w in walls.items() if w) + ".", ""]
     for sc, v in result["verdicts"].items():
         lines += [f"## {sc}: {SCENARIOS[sc][0]}, {SCENARIOS[sc][1]} packets", "", f"**Ceiling:** {v['verdict']}.", "",
