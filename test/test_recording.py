@@ -101,6 +101,23 @@ def test_a_recording_of_another_schema_version_is_refused_in_one_line_and_left_a
     proc = spawn_cli("analyze", str(tmp_path / "old"))
     assert proc.returncode == 2 and f"schema version {old};" in proc.stderr and proc.stderr.count("\n") == 1
     assert {p.name: p.read_bytes() for p in (tmp_path / "old").iterdir()} == before  # nothing changed
+    # beside this release's messages (its reports first), the others are counted and left out
+    from dgn_routing.tools.analyze import read_recording
+
+    Reports = store.types["dgn_routing_msgs/msg/TickReports"]
+    writer = BagWriter(tmp_path / "mixed")
+    writer.add_topic("/dgn/reports", Reports.__msgtype__, qos_yaml(1000, False))
+    writer.add_topic("/dgn/tick", "dgn_routing_msgs/msg/Tick", qos_yaml(1000, False))
+    empty = Reports(schema_version=old + 1, reports=[])
+    writer.write("/dgn/reports", 1, store.serialize_cdr(empty, Reports.__msgtype__))
+    for i in range(1, 4):
+        raw = bytearray(_tick_bytes(store, i))
+        if i == 2:
+            raw[4:6] = old.to_bytes(2, "little")
+        writer.write("/dgn/tick", 1_000_000 * i, bytes(raw))
+    writer.close()
+    msgs = read_recording(tmp_path / "mixed")
+    assert [m.tick for m in msgs["/dgn/tick"]] == [1, 3] and msgs["other_schema"] == [old]
 
 
 # --- on a real network ------------------------------------------------------------------

@@ -41,13 +41,13 @@ def read_recording(bag: str | Path, files: list | None = None) -> dict[str, list
     bag = Path(bag)
     if not bag.is_dir():
         raise ValueError(f"{bag}: no such recording folder")
-    store, ours = typestore(), schema_version()
+    store, this_version = typestore(), schema_version()
     out: dict[str, list] = defaultdict(list)
     coverage: list = []
     spans: dict[int, dict] = defaultdict(dict)  # file -> router -> [first tick, its stamp, last tick, its stamp]
     for i, topic, msgtype, stamp, raw in read_messages(bag, coverage):
         version = recorded_schema_version(msgtype, raw)
-        if version is not None and version != ours:  # another release's layout: not decoded as ours
+        if version is not None and version != this_version:  # another release's layout: not decoded as ours
             out["other_schema"].append(version)
             continue
         try:
