@@ -52,11 +52,11 @@ def run_wall(folder: Path) -> float:
     return float(dict(zip(rows[0].split(","), rows[-1].split(",")))["wall_s"])
 
 
-def train_all(runs: Path, steps: int, seeds: int, jobs: int) -> dict[str, float]:
-    """Train every missing run, ``jobs`` at a time (one thread each); wall seconds per run."""
+def train_all(runs: Path, steps: int, seeds: int, jobs: int) -> None:
+    """Train every missing run, ``jobs`` at a time (one thread each)."""
     pending = [(sc, var, s) for sc in SCENARIOS for var in VARIANTS for s in range(seeds)
                if not (run_folder(runs, sc, var, s) / "summary.json").is_file()]
-    procs, walls = [], {}
+    procs = []
     runs.mkdir(parents=True, exist_ok=True)
     while pending or procs:
         while pending and len(procs) < jobs:
@@ -77,11 +77,9 @@ def train_all(runs: Path, steps: int, seeds: int, jobs: int) -> dict[str, float]
             if proc.poll() is not None:
                 procs.remove(item)
                 log.close()
-                walls[name] = round(time.time() - t0, 1)
                 if proc.returncode:
                     raise SystemExit(f"{name}: training failed (exit {proc.returncode}), see {runs / name}.log")
-                print(f"{name}: done in {walls[name]:.0f} s", file=sys.stderr)
-    return walls
+                print(f"{name}: done in {time.time() - t0:.0f} s", file=sys.stderr)
 
 
 def main() -> int:

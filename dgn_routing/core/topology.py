@@ -127,6 +127,10 @@ class Topology:
     def max_length(self) -> int:
         return int(self.lengths.max())
 
+    def neighbours_of(self, router: int) -> list[int]:
+        """``router``'s neighbour routers, in link-slot order."""
+        return [int(x) for x in self.nbr_of[router, : self.degree[router]]]
+
     def link_between(self, a: int, b: int) -> int:
         """The id of the link between routers ``a`` and ``b``; ValueError naming the problem."""
         for r in (a, b):

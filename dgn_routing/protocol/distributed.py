@@ -146,7 +146,7 @@ class RouterCore:
         self.observer = observer or Observer(topology, spec, scenario.capacity, scenario.neighbours)
         deg = int(topology.degree[router])
         self.links = [int(x) for x in topology.link_of[router, :deg]]
-        self.neighbours = [int(x) for x in topology.nbr_of[router, :deg]]
+        self.neighbours = topology.neighbours_of(router)
         self.far = dict(zip(self.links, self.neighbours))
         # links this router arbitrates (it is the lower-id end)
         self.arbitrated = [lk for lk, n in zip(self.links, self.neighbours) if router < n]
@@ -583,8 +583,8 @@ class DeathLedger:
     the moment, and the settlement was forced from newer reports). A new packet is first
     seen in the report of its first tick, its source's or the neighbour's it left for (the
     source sets its injection tick, ``born``, to the tick before); from then on a sighting
-    must carry that ``born``,
-    so a late report of the slot's last packet does not count for the new one."""
+    must carry that ``born``, so a late report of the slot's last packet does not count for
+    the new one."""
 
     def __init__(self, neighbours: list[list[int]]) -> None:
         self.neighbours = neighbours  # router -> its neighbour routers

@@ -83,7 +83,7 @@ class ClockNode(Node):
         self.free_slots = set(range(params.packets)) if self.poisson else set()
         self.refill: list[tuple[int, int]] = []  # free-running: (slot, tick) ended in a batch of reports
         # free-running: where each packet was last seen, and who died
-        self.deaths = DeathLedger([[int(x) for x in topology.nbr_of[r, :topology.degree[r]]] for r in range(self.n)])
+        self.deaths = DeathLedger([topology.neighbours_of(r) for r in range(self.n)])
         self.death_named_at: float | None = None  # when the oldest death not yet settled was named
         self.refused = 0
         self.fault_pub = self.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
