@@ -108,7 +108,7 @@ def test_a_recording_of_another_schema_version_is_refused_in_one_line_and_left_a
     writer = BagWriter(tmp_path / "mixed")
     writer.add_topic("/dgn/reports", Reports.__msgtype__, qos_yaml(1000, False))
     writer.add_topic("/dgn/tick", "dgn_routing_msgs/msg/Tick", qos_yaml(1000, False))
-    empty = Reports(schema_version=old + 1, reports=[])
+    empty = Reports(schema_version=old + 1, node="/router_0", reports=[])
     writer.write("/dgn/reports", 1, store.serialize_cdr(empty, Reports.__msgtype__))
     for i in range(1, 4):
         raw = bytearray(_tick_bytes(store, i))

@@ -20,7 +20,7 @@ from dgn_routing.learn.registry import make_policy
 
 pytestmark = pytest.mark.ros  # starts ROS processes
 
-SCHEMA = 5  # msg_schemas' SCHEMA_VERSION
+SCHEMA = 6  # msg_schemas' SCHEMA_VERSION
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -764,8 +764,8 @@ def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
     logs = {p.name: p.read_text() for p in (tmp_path / "logs").glob("*.log")}
     routers = "".join(v for k, v in logs.items() if k.startswith("routers_"))
     topo_nbrs = {int(x) for x in topo.nbr_of[3] if x >= 0}
-    droppers = {int(line.split("[router_")[1].split("]")[0]) for line in routers.splitlines()
-                if "dropped a bad message on /dgn/router_3/exchange" in line}
+    droppers = {int(line.split("/dgn/router_3/exchange (router ")[1].split("'")[0]) for line in routers.splitlines()
+                if "dropped a bad message on /dgn/router_3/exchange (router " in line}
     assert droppers == topo_nbrs  # every neighbour of router 3 (and only they) saw and dropped them
     # (all three are in other processes: one in router 3's own would get its payloads handed over)
     assert "dropped a bad message on /dgn/tick" in routers and "on /dgn/router_0/actions" in routers

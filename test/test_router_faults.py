@@ -273,36 +273,6 @@ def test_a_clock_that_did_not_run_counts_no_silence_from_before_it_listens_again
         rclpy.try_shutdown()  # (later tests start their own context)
 
 
-def test_a_router_that_starts_afresh_takes_back_its_queued_policy_question():
-    """Taken for dead while it runs, a router drops its state and rejoins. A question it had
-    queued for its process's next request must go with it: sent, its answer found no table,
-    and the process crashed (seen after a false death on a starved machine)."""
-    import rclpy
-
-    from dgn_routing.core.observation import Observer
-    from dgn_routing.ros.params import load_network_params
-    from dgn_routing.ros.router_node import LocalExchange, RouterNode, network_spec
-
-    params = load_network_params(REPO / "config" / "dgn20_free.yaml")
-    topo = params.validate()
-    spec = network_spec(params, topo)
-    observer = Observer(topo, spec, params.scenario().capacity, spec.neighbours)
-    if not rclpy.ok():
-        rclpy.init()
-    local = LocalExchange([0, 1])
-    nodes = [RouterNode(r, params, topo, spec, observer, local) for r in (0, 1)]
-    try:
-        local.asking = [(0, "router 0's table"), (1, "router 1's table")]
-        local.starting = list(nodes)
-        nodes[0]._start_afresh(7)
-        assert local.asking == [(1, "router 1's table")] and local.starting == [nodes[1]]
-        assert nodes[0].table is None and not nodes[0].started
-    finally:
-        for node in nodes:
-            node.destroy_node()
-        rclpy.try_shutdown()  # (later tests start their own context)
-
-
 def test_free_running_links_cut_and_restored_both_ends_switch_in_one_tick_and_delivery_goes_on(tmp_path):
     """Free-running routers tick on their own clocks. A link's two ends must take it down (or
     up) in the same tick, or the one that switched first waits for the other for good and

@@ -9,8 +9,9 @@ from enum import IntEnum
 
 import numpy as np
 
-__all__ = ["EventsPayload", "ForwardPayload", "GhostLoad", "GrantAnswer", "GrantsPayload", "LinkEvent", "LinkLoad",
-           "LinksPayload", "ObsRow", "PacketSummary", "Phase", "ProtocolViolation", "RowsPayload"]
+__all__ = ["EventsPayload", "ForwardBroadcast", "ForwardPayload", "GhostLoad", "GrantAnswer", "GrantsPayload",
+           "LinkEvent", "LinkLoad", "LinksPayload", "ObsRow", "PacketSummary", "Phase", "ProtocolViolation",
+           "RowsPayload"]
 
 
 class ProtocolViolation(ValueError):
@@ -118,3 +119,12 @@ class ForwardPayload:
 
     packets: list = field(default_factory=list)  # PacketState
     ghosts: list[GhostLoad] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class ForwardBroadcast:
+    """Phase ``forward`` as the one message a router sends all its neighbours: each packet
+    with its receiver, and the ghosts (each receiver keeps those of the links it arbitrates)."""
+
+    packets: list  # (receiver, PacketState)
+    ghosts: list[GhostLoad]

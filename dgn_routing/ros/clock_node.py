@@ -68,6 +68,7 @@ class ClockNode(Node):
         self.reports_sub = subscribe(self, TickReports, TOPIC_REPORTS, self._on_reports, RELIABLE, self.bad)
         self.in_reports = False
         self.ready: set[int] = set()
+        self.process_of: dict[int, str] = {}  # router -> the node that reads Ticks for it (its ready report's sender)
         self.reports: dict[int, dict[int, TickReport]] = {}
         self.tick = 0
         self.finished = False
@@ -132,13 +133,20 @@ class ClockNode(Node):
         self.create_timer(0.1, self._maybe_start)
 
     def _maybe_start(self) -> None:
+        if self.tick > 0 or len(self.ready) < self.n:
+            return
         # a recording must not miss the first tick: wait for the recorder's own readers by
         # name (counts were fooled by other readers of the same topics, the viz node's)
         recorded = not self.params.record or all(
             any(i.node_name == "dgn_recorder" for i in self.get_subscriptions_info_by_topic(topic))
             for topic in (TOPIC_TICK, TOPIC_REPORTS))
         others = (1 if self.params.record else 0) + (1 if self.params.markers_hz > 0 else 0)
-        if (self.tick == 0 and len(self.ready) == self.n and self.pub.get_subscription_count() >= self.n + others
+        # every router's process reads Ticks as this writer sees it: one reader a process,
+        # named in its ready reports (a process seeing the clock is not the clock seeing it)
+        processes = {self.process_of.get(r, "") for r in self.ready}
+        readers = {f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                   for i in self.get_subscriptions_info_by_topic(TOPIC_TICK)}
+        if (processes <= readers and self.pub.get_subscription_count() >= len(processes) + others
                 and recorded and self.count_subscribers(TOPIC_REPORTS) >= 1 + others):
             self.get_logger().info(f"all {self.n} routers connected; starting")
             self.t_start = time.perf_counter()
@@ -300,6 +308,8 @@ class ClockNode(Node):
         self.in_reports = True
         try:
             for rep in msg.reports:
+                if rep.tick == 0:
+                    self.process_of[int(rep.router)] = msg.node
                 self._on_report(rep)
         finally:
             self.in_reports = False

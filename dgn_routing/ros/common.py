@@ -202,7 +202,8 @@ def take_waiting(sub, limit: int = 64) -> int:
     return n
 
 
-def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog, sender=None, versioned: bool = True):
+def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog, sender=None, versioned: bool = True,
+              reader: str | None = None):
     """A subscription that never lets a bad message take the node down: it takes the raw
     bytes, decodes them itself (a payload that does not decode is counted and dropped),
     drops a message of another schema version (unless ``versioned`` is False: the callback
@@ -217,12 +218,13 @@ def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog, sen
     from .convert import check_version
 
     what = f"{msg_type.__name__} on {topic}"
+    label = topic if reader is None else f"{topic} ({reader})"
 
     def on_raw(raw: bytes) -> None:
         try:
             msg = deserialize_message(raw, msg_type)
         except Exception as exc:  # noqa: BLE001 - rmw raises several types for garbage
-            bad.drop("(undecodable)", topic, f"{len(raw)} bytes that do not decode as {msg_type.__name__} "
+            bad.drop("(undecodable)", label, f"{len(raw)} bytes that do not decode as {msg_type.__name__} "
                                              f"({type(exc).__name__})")
             return
         try:
@@ -234,6 +236,6 @@ def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog, sen
                 who = sender(msg)
             else:
                 who = sender or getattr(msg, "sender", getattr(msg, "router", "?"))
-            bad.drop(who, topic, str(exc))
+            bad.drop(who, label, str(exc))
 
     return node.create_subscription(msg_type, topic, on_raw, qos, raw=True)

@@ -30,6 +30,7 @@ from ..protocol import payloads
 from ..protocol.distributed import Ended, LocalTable, PacketState
 from ..protocol.payloads import (
     EventsPayload,
+    ForwardBroadcast,
     GhostLoad,
     GrantAnswer,
     GrantsPayload,
@@ -52,15 +53,6 @@ if any(getattr(RouterExchange, f"PHASE_{ph.name}") != ph for ph in Phase):  # on
 
 class BadMessage(ProtocolViolation):
     """A message that cannot be used (the reason is the text)."""
-
-
-@dataclass(frozen=True)
-class ForwardBroadcast:
-    """Phase ``forward`` as the one message a router sends all its neighbours: each packet
-    with its receiver, and the ghosts (each receiver keeps those of the links it arbitrates)."""
-
-    packets: list[tuple[int, PacketState]]  # (receiver, packet)
-    ghosts: list[GhostLoad]
 
 
 def check_version(msg, what: str) -> None:

@@ -1,6 +1,6 @@
 # What a router tells its graph neighbours, one message per phase of a tick, on
 # /dgn/router_<id>/exchange. Only the fields of the phase are filled.
-uint16 SCHEMA_VERSION=5
+uint16 SCHEMA_VERSION=6
 uint8 PHASE_LINKS=1    # packets (its own) + links (those it arbitrates)
 uint8 PHASE_OBS=2      # rows: its packets' observations and neighbourhoods
 uint8 PHASE_RELAY=3    # rows: what its neighbours sent in PHASE_OBS (two hops of context)

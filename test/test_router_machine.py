@@ -1,0 +1,207 @@
+"""The routers' state machines (protocol/router_machine.py) without ROS: groups of routers
+wired together in memory, ticked as the lockstep clock ticks them, against run_lockstep."""
+
+from collections import deque
+
+import numpy as np
+import pytest
+
+from dgn_routing.core.observation import Observer, ObsSpec
+from dgn_routing.core.sim import Scenario
+from dgn_routing.core.topology import load_topology
+from dgn_routing.learn.registry import make_policy
+from dgn_routing.protocol.distributed import TrafficSource, run_lockstep
+from dgn_routing.protocol.router_machine import (
+    IDLE,
+    MachineSettings,
+    RouterGroup,
+    RouterMachine,
+    TickStart,
+    local_payload,
+)
+
+
+class MemoryNetwork:
+    """Groups of routers (one a process) whose wires hand payloads to each other in memory.
+    Payloads between groups wait in one queue, so they arrive after the sender's work, in
+    any order the queue gives: as over DDS, where no order across topics holds."""
+
+    def __init__(self, topo, scenario, groups, decide=None, settings=None, spec=None):
+        self.topo, self.decide = topo, decide
+        spec = spec or ObsSpec.for_topology(topo, neighbours=scenario.neighbours)
+        observer = Observer(topo, spec, scenario.capacity, scenario.neighbours)
+        settings = settings or MachineSettings(use_policy=decide is not None, free_running=False,
+                                               tick_period_ms=0.0, transitions=False)
+        self.between: deque = deque()
+        self.reports: list[tuple] = []
+        self.log: list[str] = []
+        self.questions = 0
+        self.groups = []
+        for routers in groups:
+            wire = MemoryWire(self)
+            group = RouterGroup(routers, wire)
+            wire.group = group
+            for r in sorted(routers):
+                RouterMachine(r, topo, scenario, spec, observer, settings, group)
+            self.groups.append(group)
+        self.group_of = {r: g for g in self.groups for r in g.routers}
+
+    def machine(self, router):
+        return self.group_of[router].machines[router]
+
+    def run_until_quiet(self):
+        while True:
+            more = False
+            for g in self.groups:
+                more |= g.drain()
+            if self.between:
+                to, *rest = self.between.popleft()
+                self.group_of[to].deliver(to, *rest)
+                more = True
+            if not more:
+                return
+
+    def lockstep(self, ticks, seed, faults=None):
+        """Tick as the clock does: each tick's injections are the packets drawn for the slots
+        that ended in the tick before; returns every ended packet, in the clock's order."""
+        traffic = TrafficSource(self.topo, Scenario(packets=self.n_packets), seed)
+        links, dead = frozenset(), frozenset()
+
+        def parts(t):
+            state = faults.get(t, (links, dead)) if faults else (links, dead)
+            return self.topo.components(*state) if state[0] or state[1] else None
+
+        injected = traffic.draw(list(range(self.n_packets)), 0, parts(1))
+        ended_all = []
+        for t in range(1, ticks + 1):
+            if faults and t in faults:
+                links, dead = frozenset(faults[t][0]), frozenset(faults[t][1])
+            by_source = {}
+            for p in injected:
+                by_source.setdefault(p.source, []).append(p)
+            start = TickStart(t, by_source, links, dead)
+            for g in self.groups:
+                for m in g.machines.values():
+                    m.on_tick(start)
+            self.run_until_quiet()
+            done = [rep for rep in self.reports if rep[0] == t]
+            assert sorted(rep[1] for rep in done) == list(range(self.topo.n_routers)), f"tick {t} did not complete"
+            assert all(self.machine(r).waiting_for == IDLE for r in range(self.topo.n_routers))
+            ended = sorted((e for rep in done for e in rep[2]), key=lambda e: e.slot)
+            ended_all.extend(ended)
+            injected = traffic.draw([e.slot for e in ended], t, parts(t + 1))
+        return ended_all
+
+
+class MemoryWire:
+    def __init__(self, net):
+        self.net, self.group = net, None
+
+    def publish(self, machine, phase, payload):
+        for n in machine.remote_neighbours:
+            self.net.between.append((n, machine.tick, phase, machine.router, local_payload(phase, payload)))
+
+    def request(self, batch):
+        self.net.questions += 1
+        for router, table in batch:
+            actions = self.net.decide(router, table)
+            self.group.machines[router].decided(actions, None if actions is not None else "no answer",
+                                                ("test", 1))
+        return True
+
+    def awaiting_answer(self):
+        return False
+
+    def publish_reports(self, reports):
+        self.net.reports.extend(reports)
+
+    def transition(self, *args):
+        raise AssertionError("no trainer listens")
+
+    def poll_ticks(self):
+        pass
+
+    def warn(self, text):
+        self.net.log.append(text)
+
+    info = warn
+
+    def drop(self, sender, topic, reason):
+        raise AssertionError(f"dropped from {sender} on {topic}: {reason}")
+
+
+def expected_ended(topo, scenario, decide, ticks, seed, faults=None, spec=None):
+    res = run_lockstep(topo, scenario, decide, ticks, seed, spec=spec, faults=faults)
+    return [(e.tick, e.slot, e.pid, e.reason, e.delay) for e in res.ended]
+
+
+def rows(ended):
+    return [(e.tick, e.slot, e.pid, e.reason, e.delay) for e in ended]
+
+
+@pytest.mark.parametrize("groups", [[range(20)], [range(0, 7), range(7, 14), range(14, 20)],
+                                    [[r] for r in range(20)], [range(0, 20, 2), range(1, 20, 2)]])
+def test_groups_wired_in_memory_tick_as_run_lockstep_does(groups):
+    topo = load_topology("dgn20")
+    scenario = Scenario(packets=40)
+    net = MemoryNetwork(topo, scenario, groups)
+    net.n_packets = 40
+    got = rows(net.lockstep(200, seed=4))
+    assert len(got) > 100
+    assert got == expected_ended(topo, scenario, lambda r, t: None, 200, seed=4)
+    assert net.questions == 0 and not net.log
+
+
+def test_a_learned_policy_asked_once_a_group_decides_as_in_run_lockstep():
+    topo = load_topology("dgn20")
+    policy = make_policy("dgn:dgn20", topo)
+    scenario = Scenario(packets=40, neighbours=policy.spec.neighbours)
+
+    def decide(router, table):
+        return policy.act(table.observation(router, topo), None)[0, : table.n_own].astype(np.int64)
+
+    net = MemoryNetwork(topo, scenario, [range(0, 10), range(10, 20)], decide=decide, spec=policy.spec)
+    net.n_packets = 40
+    got = rows(net.lockstep(120, seed=2))
+    assert len(got) > 60
+    assert got == expected_ended(topo, scenario, decide, 120, seed=2, spec=policy.spec)
+    assert net.questions > 0
+
+
+def test_links_cut_and_restored_both_ends_in_other_groups_lose_and_deliver_as_run_lockstep():
+    topo = load_topology("dgn20")
+    scenario = Scenario(packets=40)
+    cut = [k for k, (a, b) in enumerate(topo.edges.tolist()) if (a < 10) != (b < 10)][:3]
+    faults = {50: (set(cut), set()), 110: (set(), set())}
+    net = MemoryNetwork(topo, scenario, [range(0, 10), range(10, 20)])
+    net.n_packets = 40
+    got = rows(net.lockstep(160, seed=7, faults=faults))
+    assert "link_down" in {r[3] for r in got}
+    assert got == expected_ended(topo, scenario, lambda r, t: None, 160, seed=7, faults=faults)
+
+
+def test_a_router_that_starts_afresh_takes_back_its_queued_question_and_late_start():
+    """Taken for dead while it runs, a router drops its state and rejoins. A question it had
+    queued for its process's next request must go with it: sent, its answer found no table,
+    and the process crashed (seen after a false death on a starved machine)."""
+    topo = load_topology("dgn20")
+    net = MemoryNetwork(topo, Scenario(packets=40), [[0, 1]])
+    group = net.groups[0]
+    a, b = group.machines[0], group.machines[1]
+    a.joined = b.joined = True
+    group.asking = [(0, "router 0's table"), (1, "router 1's table")]
+    group.starting = [a, b]
+    a.on_fault("router_down", 0, 7, "its lease lapsed")  # the clock names it dead
+    assert group.asking == [(1, "router 1's table")] and group.starting == [b]
+    assert a.table is None and not a.joined and a.tick == 0
+    assert any("dropping its state and rejoining" in line for line in net.log)
+
+
+def test_a_payload_from_a_router_that_is_not_a_neighbour_is_dropped_by_the_group():
+    topo = load_topology("dgn20")
+    dropped = []
+    net = MemoryNetwork(topo, Scenario(packets=40), [range(20)])
+    net.groups[0].wire.drop = lambda sender, topic, reason: dropped.append((sender, reason))
+    far = next(r for r in range(20) if r not in topo.neighbours_of(0) and r != 0)
+    net.groups[0].deliver(0, 1, 1, far, object())
+    assert dropped and dropped[0][0] == far and "not a neighbour of 0" in dropped[0][1]
