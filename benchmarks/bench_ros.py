@@ -1,10 +1,12 @@
-"""The ROS runtime under load (issue 5): dgn20, 20 routers, free-running, on this machine.
+"""The ROS runtime under load: dgn20, 20 routers, free-running, on this machine.
 
-For routers grouped 1, 5 and 20 to a process, one run each (same traffic seed, policy
-``dgn:dgn20`` through one policy node, recorder on):
+For each grouping of routers into processes (1, 5, 10 and 20 a process; a trailing ``c``:
+each process with its own policy node, called directly), ``--repeats`` runs of at least
+``--seconds`` each, interleaved so drift hits every grouping alike (same traffic seed,
+policy ``dgn:dgn20``, recorder on):
 
-- packet-hops/s sustained (hops of the packets that ended, over the recorded span),
-  ticks/s, delivered packets/s;
+- packet-hops/s (hops of the packets that ended, over the recorded span) and packet-steps/s
+  (the simulator's unit: the packets the routers held, summed over their ticks), ticks/s;
 - decision latency (a router's request to its actions) p50/p99, from the tick reports;
 - swap latency: a weights broadcast published by this script half way, to the first
   decision made with it (both stamped with the system clock: the publish here, the
@@ -12,9 +14,15 @@ For routers grouped 1, 5 and 20 to a process, one run each (same traffic seed, p
 - CPU (cores used) and peak RSS of every process;
 - the floor: raw rclpy round trips between two processes in the same run.
 
-    python benchmarks/bench_ros.py [--seconds 20] [--groups 1,5,20] [--packets 40] [--out FILE]
+With ``--previous TREE:PYTHON`` each run is paired with one of the same grouping on an older
+tree (its own environment: its message package is built for its schema version), measured
+by this script's own code, in the same run. Medians and ranges go in the JSON and in a
+generated markdown table beside it.
 
-Writes benchmarks/results/ros.json.
+    python benchmarks/bench_ros.py [--seconds 20] [--groups 1,5,10,20,1c,20c] [--repeats 3]
+        [--packets 40] [--previous /tmp/old:/tmp/venv_old/bin/python] [--out FILE]
+
+Writes benchmarks/results/ros.json and ros.md.
 """
 
 from __future__ import annotations
@@ -32,7 +40,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+# the tree measured: this one, or an older one that --previous runs this script against
+sys.path.insert(0, os.environ.get("BENCH_ROS_TREE", str(REPO)))
 
 ECHO = r"""
 import rclpy, sys
@@ -212,6 +221,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
     stamps = np.array([s for s, _ in reports], np.int64)
     span = (stamps.max() - stamps.min()) / 1e9
     hops = sum(e.hops for _, m in reports for e in m.ended)
+    steps = sum(len(m.holding) for _, m in reports)  # each packet is held by one router a tick
     delivered = sum(1 for _, m in reports for e in m.ended if e.reason == "delivered")
     lat = np.array([m.latency_ms for _, m in reports if m.decisions and not m.fallback and m.latency_ms > 0])
     ticks = max(m.tick for _, m in reports)
@@ -227,6 +237,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
         "recorded_span_s": round(span, 1),
         "ticks": int(ticks), "ticks_per_s": round(ticks / span, 1),
         "packet_hops_per_s": round(hops / span, 1),
+        "packet_steps_per_s": round(steps / span, 1),
         "delivered_per_s": round(delivered / span, 1),
         "decision_latency_ms": {"p50": round(float(np.percentile(lat, 50)), 2),
                                 "p99": round(float(np.percentile(lat, 99)), 2), "decisions": int(lat.size)},
@@ -237,53 +248,135 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
     }
 
 
+SUMMARY = {"packet_hops_per_s": lambda r: r["packet_hops_per_s"],
+           "packet_steps_per_s": lambda r: r["packet_steps_per_s"],
+           "ticks_per_s": lambda r: r["ticks_per_s"],
+           "decision_p99_ms": lambda r: r["decision_latency_ms"]["p99"],
+           "swap_latency_ms": lambda r: r["swap_latency_ms"]}
+
+
+def grouping(run: dict) -> str:
+    return f"{run['routers_per_process']}{'c' if run['policy_colocated'] else ''}{'m' if run['markers'] else ''}"
+
+
+def summarise(runs: list[dict]) -> dict:
+    """Median, lowest and highest of each figure over the runs (swaps that never showed left out)."""
+    out = {"runs": len(runs)}
+    for name, get in SUMMARY.items():
+        values = [float(get(r)) for r in runs if get(r) is not None]
+        out[name] = ({"median": round(float(np.median(values)), 2), "min": round(min(values), 2),
+                      "max": round(max(values), 2)} if values else None)
+    return out
+
+
+def previous_run(tree: str, python: str, group: str, seconds: float, packets: int, version: int) -> dict:
+    """One run on an older tree: this script, its code measuring that tree's nodes."""
+    out = Path(tempfile.mkdtemp(prefix="bench_ros_previous_")) / "ros.json"
+    # the ROS wheels' start-up sets LD_LIBRARY_PATH to its own environment once per process
+    # tree: inherited, it lent the old tree the new schema's message libraries
+    env = {k: v for k, v in os.environ.items() if k not in ("LD_LIBRARY_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE",
+                                                            "ROS_DOMAIN_ID", "ROS_LOG_DIR")}
+    env.update(PYTHONPATH=tree, BENCH_ROS_TREE=tree, PATH=f"{Path(python).parent}:/usr/local/bin:/usr/bin:/bin")
+    subprocess.run([python, str(Path(__file__).resolve()), "--seconds", str(seconds), "--groups", group,
+                    "--repeats", "1", "--packets", str(packets), "--first-version", str(version), "--no-floor",
+                    "--out", str(out)], cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL, timeout=900)
+    return json.loads(out.read_text())["runs"][0]
+
+
+def cell(s: dict | None, key: str) -> str:
+    v = s.get(key) if s else None
+    if not v:
+        return "-"
+    fmt = (lambda x: f"{x:.0f}") if v["median"] >= 100 else (lambda x: f"{x:g}")  # noqa: E731
+    return f"{fmt(v['median'])} ({fmt(v['min'])}-{fmt(v['max'])})"
+
+
+def table(result: dict) -> str:
+    has_prev = "previous" in result
+    cols = ["packet_hops_per_s", "packet_steps_per_s", "ticks_per_s", "decision_p99_ms", "swap_latency_ms"]
+    head = ["routers a process", "tree"] + [c.replace("_", " ") for c in cols]
+    lines = [f"# ROS runtime, {result['date']} (commit {result['commit']})", "",
+             f"`{result['command']}`", "", result["setup"] + ".", "",
+             "Each cell: median (lowest-highest) of the runs; c: a policy node in each router process.", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for g, s in result["summary"].items():
+        lines.append("| " + " | ".join([g, "this"] + [cell(s, c) for c in cols]) + " |")
+        if has_prev:
+            p = result["previous"]["summary"].get(g)
+            lines.append("| " + " | ".join(["", f"previous ({result['previous']['commit']})"]
+                                           + [cell(p, c) for c in cols]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def git_commit(tree: str | Path) -> str:
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=tree, capture_output=True,
+                          text=True).stdout.strip()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--groups", default="1,5,20,10c,20c",
+    ap.add_argument("--groups", default="1,5,10,20,1c,20c",
                     help="routers per process; a trailing c: each process with its own policy node (policy_colocated); "
                          "a trailing m: the markers node on (compare 20c,20cm side by side)")
+    ap.add_argument("--repeats", type=int, default=3, help="runs of each grouping, in turn")
     ap.add_argument("--packets", type=int, default=40)
+    ap.add_argument("--previous", help="TREE:PYTHON of an older tree to run beside this one")
+    ap.add_argument("--first-version", type=int, default=70, help=argparse.SUPPRESS)
+    ap.add_argument("--no-floor", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--out", default="benchmarks/results/ros.json")
     args = ap.parse_args()
     work = isolated_ros_workdir("bench_ros_", 150)
-    floor = round_trip_floor()
+    floor = None if args.no_floor else round_trip_floor()
     print("raw rclpy round trip:", floor, flush=True)
-    runs = []
-    for i, g in enumerate(args.groups.split(",")):  # a group named twice runs twice (medians below)
-        r = one_run(int(g.rstrip("cm")), args.seconds, work, packets=args.packets, colocated="c" in g,
-                    version=70 + i, markers="m" in g)
-        print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
-        runs.append(r)
-    medians = {}
-    for g in dict.fromkeys(args.groups.split(",")):
-        same = [r for r in runs if f"{r['routers_per_process']}{'c' if r['policy_colocated'] else ''}"
-                f"{'m' if r['markers'] else ''}" == g]
-        if len(same) > 1:
-            med = lambda f: round(float(np.median([f(r) for r in same])), 2)  # noqa: E731
-            medians[g] = {"runs": len(same), "packet_hops_per_s": med(lambda r: r["packet_hops_per_s"]),
-                          "ticks_per_s": med(lambda r: r["ticks_per_s"]),
-                          "decision_p50_ms": med(lambda r: r["decision_latency_ms"]["p50"]),
-                          "decision_p99_ms": med(lambda r: r["decision_latency_ms"]["p99"]),
-                          "swap_latency_ms": med(lambda r: r["swap_latency_ms"] or float("nan"))}
+    groups = args.groups.split(",")
+    runs, previous = [], []
+    version = args.first_version
+    for _ in range(args.repeats):
+        for g in groups:
+            version += 2  # each run's swap its own version
+            r = one_run(int(g.rstrip("cm")), args.seconds, work, packets=args.packets, colocated="c" in g,
+                        version=version, markers="m" in g)
+            print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
+            runs.append(r)
+            if args.previous:
+                tree, python = args.previous.split(":", 1)
+                p = previous_run(tree, python, g, args.seconds, args.packets, version + 1)
+                print("previous:", json.dumps({k: v for k, v in p.items() if k != "per_process"}), flush=True)
+                previous.append(p)
+    import datetime
+
     result = {
-        "command": f"python benchmarks/bench_ros.py --seconds {args.seconds:g} --groups {args.groups}"
-                   + (f" --packets {args.packets} --out {args.out}" if args.packets != 40 else ""),
+        "date": datetime.date.today().isoformat(),
+        "command": f"python benchmarks/bench_ros.py --seconds {args.seconds:g} --groups {args.groups} "
+                   f"--repeats {args.repeats}" + (f" --packets {args.packets}" if args.packets != 40 else "")
+                   + (f" --previous {args.previous}" if args.previous else "")
+                   + (f" --out {args.out}" if args.out != "benchmarks/results/ros.json" else ""),
+        "commit": git_commit(REPO),
         "setup": f"dgn20, 20 routers, {args.packets} packets, free-running "
                  "(1 ms timers: as fast as the protocol allows), "
                  "policy dgn:dgn20 on one policy node (groups with c: one in each router process, called "
-                 "directly), recorder on; 2-core machine",
-        "targets": {"packet_hops_per_s": 2000, "decision_p99_ms": 20, "swap_ms": 500},
+                 "directly), recorder on, a weights swap half way; 2-core machine",
+        "targets": {"20c_packet_hops_per_s": 5000, "5_packet_hops_per_s": 1000, "1_packet_hops_per_s": 500,
+                    "1_decision_p99_ms": 20, "1_swap_ms": 500},
         "raw_rclpy_round_trip_two_processes": floor,
+        "summary": {g: summarise([r for r in runs if grouping(r) == g]) for g in dict.fromkeys(groups)},
         "runs": runs,
     }
-    if medians:
-        result["medians"] = medians
-        for g, m in medians.items():  # the live view's cost: each group against the same group without markers
-            if g.endswith("m") and g[:-1] in medians:
-                m["ticks_per_s_vs_without_markers"] = round(m["ticks_per_s"] / medians[g[:-1]]["ticks_per_s"], 3)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    for g, summary in result["summary"].items():  # the live view's cost: against the same group without markers
+        if g.endswith("m") and g[:-1] in result["summary"]:
+            summary["ticks_per_s_vs_without_markers"] = round(
+                summary["ticks_per_s"]["median"] / result["summary"][g[:-1]]["ticks_per_s"]["median"], 3)
+    if args.previous:
+        result["previous"] = {"tree": args.previous, "commit": git_commit(args.previous.split(":", 1)[0]),
+                              "summary": {g: summarise([r for r in previous if grouping(r) == g])
+                                          for g in dict.fromkeys(groups)},
+                              "runs": previous}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    if not args.no_floor:
+        out.with_suffix(".md").write_text(table(result))
     return 0
 
 

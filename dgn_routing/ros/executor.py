@@ -8,11 +8,10 @@
   waits themselves where a wait would cost (``common.take_waiting``).
 - ``single-threaded``: ``rclpy.executors.SingleThreadedExecutor``, level-triggered (a
   reader with messages left is ready again at the next wait), but it rebuilds its wait set
-  for every event. Measured side by side on today's layout
-  (``benchmarks/bench_ros_ab.py --setting executor``, ``results/ros_executor.json``): a
-  little slower with 20 routers in a process, and several times slower with 5 or 1 a
-  process, so it is not the default. A level-triggered loop needs the few-entities layout
-  of one node per process first.
+  and runs its handler generator in Python for every event. Measured side by side with one
+  node per process, the layout it was said to need
+  (``benchmarks/bench_ros_ab.py --setting executor``, ``results/ros_executor.json``): still
+  slower everywhere, so it is not the default.
 - Never ``MultiThreadedExecutor``: 5x to 300x slower here.
 
 ``$DGN_ROUTING_EXECUTOR`` picks one for a process and the processes it starts.
