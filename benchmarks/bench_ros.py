@@ -8,7 +8,8 @@ policy ``dgn:dgn20``, recorder on):
 - packet-hops/s (hops of the packets that ended, over the recorded span) and packet-steps/s
   (the simulator's unit: the packets the routers held, summed over their ticks), ticks/s;
 - decision latency (a router's request to its actions) p50/p99, from the tick reports;
-- swap latency: a weights broadcast published by this script half way, to the first
+- swap latency: a weights broadcast published by this script half way (once every weights
+  reader has matched it), to the first
   decision made with it (both stamped with the system clock: the publish here, the
   report's arrival at the recorder);
 - CPU (cores used) and peak RSS of every process;
@@ -120,8 +121,11 @@ def proc_stats(pid: int) -> dict:
 
 def publish_weights(version: int, result: dict, checkpoint: str, go: threading.Event, done: threading.Event,
                     keys: Path, network: str) -> None:
-    """Broadcast ``checkpoint`` as ``version`` at ``go`` (once a policy node is matched), and
-    keep the publisher until ``done``. Started with the network, so discovery is over when
+    """Broadcast ``checkpoint`` as ``version`` at ``go``, once every weights reader the graph
+    lists (the policy nodes, the recorder) is matched, and keep the publisher until ``done``.
+    (At the first match alone, a reader that matched later made discovery part of the
+    swap's latency: 1 to 2.6 s in some runs of the fast groupings, where the swap fell 0.3 s
+    after the start.) Started with the network, so discovery is over when
     the swap is due (started then, with 23 busy processes it never matched in the run), and
     ended with it (a late one was taken up by the next run's policy node). Signed with the
     launch's trainer key (in ``keys``, there by the time the swap is due), as the trainer does."""
@@ -136,7 +140,8 @@ def publish_weights(version: int, result: dict, checkpoint: str, go: threading.E
     from dgn_routing_msgs.msg import WeightsBroadcast
 
     pub = node.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
-    while not (go.is_set() and pub.get_subscription_count() >= 1) and not done.is_set():
+    while not (go.is_set() and pub.get_subscription_count() >= max(2, node.count_subscribers(TOPIC_WEIGHTS))
+               ) and not done.is_set():
         time.sleep(0.01)
     if not done.is_set():
         from dgn_routing.protocol.authority import Signer
@@ -185,7 +190,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
 
     def watch(run):
         t0 = time.time()
-        swapped = False
+        swapped, first_tick = False, None
         while time.time() - t0 < seconds + 20:
             for name, p in run.procs.items():
                 if p.poll() is None:
@@ -195,9 +200,10 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
                         stats[name] = {**now, "wall_s": time.time() - t0}
                     except OSError:
                         pass
-            if swap_to and not swapped and any(line.startswith("tick ") and int(line.split(":")[0].split()[1]) >= 50
-                                               for line in list(run.lines)):
-                swapped = True
+            if first_tick is None and any(line.startswith("tick ") for line in list(run.lines)):
+                first_tick = time.time()  # the network runs
+            if swap_to and not swapped and first_tick is not None and time.time() - first_tick >= seconds / 2:
+                swapped = True  # half way
                 swap_go.set()
             time.sleep(0.5)
 
@@ -332,18 +338,26 @@ def main() -> int:
     groups = args.groups.split(",")
     runs, previous = [], []
     version = args.first_version
-    for _ in range(args.repeats):
+    for repeat in range(args.repeats):
         for g in groups:
             version += 2  # each run's swap its own version
-            r = one_run(int(g.rstrip("cm")), args.seconds, work, packets=args.packets, colocated="c" in g,
-                        version=version, markers="m" in g)
-            print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
-            runs.append(r)
-            if args.previous:
+
+            def this_tree(g=g, version=version):
+                r = one_run(int(g.rstrip("cm")), args.seconds, work, packets=args.packets, colocated="c" in g,
+                            version=version, markers="m" in g)
+                print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
+                runs.append(r)
+
+            def previous_tree(g=g, version=version):
                 tree, python = args.previous.split(":", 1)
                 p = previous_run(tree, python, g, args.seconds, args.packets, version + 1)
                 print("previous:", json.dumps({k: v for k, v in p.items() if k != "per_process"}), flush=True)
                 previous.append(p)
+
+            # in turn which goes first, so neither always follows the other's kind of run
+            order = [this_tree] + ([previous_tree] if args.previous else [])
+            for run in order if repeat % 2 == 0 else order[::-1]:
+                run()
     import datetime
 
     result = {

@@ -421,6 +421,93 @@ def test_take_waiting_hands_unread_messages_to_the_callback_without_the_executor
         rclpy.try_shutdown()
 
 
+BURSTER = r"""
+import random, sys, time
+import rclpy
+from rclpy.node import Node
+from dgn_routing_msgs.msg import Tick
+from dgn_routing.ros.common import ANSWERS, RELIABLE, BadMessageLog, init_ros, spin, subscribe
+init_ros()
+node = Node("burster")
+pub = node.create_publisher(Tick, "/test/burst", ANSWERS)
+random.seed(0)
+
+def on_go(msg):
+    for i in range(9):  # a burst of answers, as a policy node sends them
+        pub.publish(Tick(schema_version=msg.schema_version, tick=msg.tick * 9 + i))
+        time.sleep(random.random() * 0.001)
+    if msg.stop:
+        sys.exit(0)
+
+subscribe(node, Tick, "/test/go", on_go, RELIABLE, BadMessageLog(node.get_logger()))
+spin([node])
+"""
+
+
+def test_spin_leaves_no_message_of_a_burst_unread():
+    """The kind of traffic that the EventsExecutor now and then left a message of unread
+    until the next one on its topic came (about 1 burst in 1500: a process's answers, 9 back
+    to back to another process). Each burst here is asked for only once the last one is
+    complete, so a message left unread would wait for good: common.spin's sweep must take
+    it, in every one of 1500 bursts, and soon."""
+    import rclpy
+    from dgn_routing_msgs.msg import Tick
+    from rclpy.node import Node
+
+    from dgn_routing.ros.common import ANSWERS, RELIABLE, BadMessageLog, spin, subscribe, take_waiting
+
+    bursts = 1500
+    echo = subprocess.Popen([sys.executable, "-c", BURSTER])
+    try:
+        if not rclpy.ok():
+            rclpy.init()
+        node = Node("burst_receiver")
+        go = node.create_publisher(Tick, "/test/go", RELIABLE)
+        state = {"burst": -1, "got": [], "asked_at": 0.0, "slowest": 0.0, "stalled": False, "left": -1}
+
+        def ask():
+            state["burst"] += 1
+            state["asked_at"] = time.monotonic()
+            go.publish(Tick(schema_version=SCHEMA, tick=state["burst"], stop=state["burst"] == bursts - 1))
+
+        def on_burst(msg):
+            state["got"].append(int(msg.tick))
+            t = time.perf_counter()
+            while time.perf_counter() - t < 0.0005:  # busy, as a router's callback is
+                pass
+            if len(state["got"]) == 9 * (state["burst"] + 1):
+                state["slowest"] = max(state["slowest"], time.monotonic() - state["asked_at"])
+                if state["burst"] < bursts - 1:
+                    ask()
+
+        sub = subscribe(node, Tick, "/test/burst", on_burst, ANSWERS, BadMessageLog(node.get_logger()))
+
+        def check():
+            if state["burst"] < 0:
+                if go.get_subscription_count() >= 1 and sub.get_publisher_count() >= 1:
+                    ask()
+            elif time.monotonic() - state["asked_at"] > 2.0:
+                state["stalled"] = True
+
+        node.create_timer(0.05, check)
+        end = time.monotonic() + 120
+
+        def done():
+            if len(state["got"]) == 9 * bursts or state["stalled"] or time.monotonic() > end:
+                state["left"] = take_waiting(sub)  # (before spin destroys the node)
+                return True
+            return False
+
+        spin([node], until=done)
+    finally:
+        echo.kill()
+        echo.wait()
+    assert not state["stalled"], f"burst {state['burst']} stalled with {len(state['got']) % 9} of 9 read"
+    assert state["got"] == list(range(9 * bursts))  # every message once, in order
+    assert state["left"] == 0
+    assert state["slowest"] < 1.0, state["slowest"]  # (a left message waits one quiet turn, 0.05 s)
+
+
 def test_a_subscription_drops_a_protocol_violation_and_lets_a_bug_end_the_process():
     """Only a message's own fault is caught: a ProtocolViolation (BadMessage is one) is
     counted and dropped, and the next message goes in; any other exception in a callback

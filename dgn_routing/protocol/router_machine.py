@@ -199,7 +199,6 @@ class RouterMachine:
         self.fallbacks = 0
         self.pending_request = None  # the question id the wire waits on for it
         self.request_t0 = 0.0
-        self.last_progress = time.perf_counter()
         self._reset()
         group.add(self)
 
@@ -357,7 +356,6 @@ class RouterMachine:
     def _publish(self, phase: int, payload) -> None:
         self.group.send(self, phase, payload)
         self.waiting_for = phase
-        self.last_progress = time.perf_counter()
 
     def advance(self) -> None:
         """Go through every phase whose neighbour payloads are in."""

@@ -19,7 +19,7 @@ from .executor import make_executor
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
            "LATCHED", "WEIGHTS_READER", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic",
-           "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "take_waiting"]
+           "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "take_waiting", "note_message", "sweep"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
@@ -111,11 +111,32 @@ def init_ros(argv: list[str] | None = None) -> None:
     signal.signal(signal.SIGTERM, lambda *_: _TERMINATED.append(True))
 
 
+_MESSAGES = [0]  # messages handed to a callback in this process (see spin)
+SWEEP_S = 0.25  # a busy process reads every subscription to the end at least this often
+
+
+def note_message() -> None:
+    """A subscription callback has a message: counted, so :func:`spin` knows a turn ran one."""
+    _MESSAGES[0] += 1
+
+
+def sweep(nodes) -> int:
+    """Take every message that waits in any subscription of ``nodes`` (level, not edge)."""
+    return sum(take_waiting(sub) for node in nodes for sub in node.subscriptions)
+
+
 def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None, activity=None, on_exit=None) -> None:
     """Drive the nodes until ``until()`` or shutdown (Ctrl-C, SIGTERM); ``after_callback()``
     runs after each executor step (the routers' in-process deliveries); when it returns
     True it has work left, and the next step only polls the executor (no wait) before it
-    is called again. ``activity()``
+    is called again.
+
+    After every turn that handed no message to a callback (a timer's turn, or a wait that
+    timed out), and at least every ``SWEEP_S`` in a process that is never without one,
+    every subscription is read until it is empty: the ``EventsExecutor`` is edge-triggered
+    and now and then leaves a message unread until the next one on its topic comes
+    (``executor.py``), which on a quiet topic (a fault request, a weights broadcast) may be
+    never. Busy turns cost nothing more. ``activity()``
     (a count of messages handled, for the recorder): after SIGTERM, go on while it still
     grows (up to 3 s), so what was already sent is not lost at the stop. ``on_exit()`` runs
     last, before the nodes go, while the context is still up."""
@@ -126,8 +147,13 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
         ex.add_node(n)
     try:
         more = False
+        swept_at = time.monotonic()
         while rclpy.ok() and not _TERMINATED and not until():
+            before = _MESSAGES[0]
             ex.spin_once(timeout_sec=0.0 if more else timeout)
+            if _MESSAGES[0] == before or time.monotonic() - swept_at >= SWEEP_S:
+                sweep(nodes)
+                swept_at = time.monotonic()
             if after_callback is not None:
                 more = bool(after_callback())
         if _TERMINATED and activity is not None:
@@ -188,9 +214,8 @@ def log_dir_ok() -> None:
 
 def take_waiting(sub, limit: int = 64) -> int:
     """Hand the messages waiting in ``sub`` to its callback without the executor; returns
-    how many. The EventsExecutor here now and then leaves a message that arrived right
-    behind another unread until the next one comes (measured: about 1 burst in 300 on one
-    topic); a node that has waited too long for a message takes what is there itself."""
+    how many (the EventsExecutor, edge-triggered, now and then leaves one unread: see
+    :func:`spin`; a node also takes what waits where it wants a batch)."""
     n = 0
     while n < limit:
         with sub.handle:
@@ -221,6 +246,7 @@ def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog, sen
     label = topic if reader is None else f"{topic} ({reader})"
 
     def on_raw(raw: bytes) -> None:
+        note_message()
         try:
             msg = deserialize_message(raw, msg_type)
         except Exception as exc:  # noqa: BLE001 - rmw raises several types for garbage

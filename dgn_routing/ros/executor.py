@@ -4,8 +4,9 @@
   (its ``spin()`` hangs with these wheels). The fastest here by far with many entities in
   one process (20 router nodes: about 0.3 ms for 21 hops, against about 1 ms a hop). It is
   edge-triggered and runs one event per ``spin_once``, and now and then it leaves a message
-  that arrived right behind another unread until the next one comes: the nodes take what
-  waits themselves where a wait would cost (``common.take_waiting``).
+  that arrived right behind another unread until the next one comes: ``common.spin`` reads
+  every subscription to the end after each turn that ran no message, and at least every
+  0.25 s.
 - ``single-threaded``: ``rclpy.executors.SingleThreadedExecutor``, level-triggered (a
   reader with messages left is ready again at the next wait), but it rebuilds its wait set
   and runs its handler generator in Python for every event. Measured side by side with one

@@ -137,12 +137,10 @@ class PolicyNode(Node):
             self.request_sub = subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad,
                                          versioned=False)  # request_rows checks, and the answer says why
         self.weights_pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
-        weights_sub = subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, WEIGHTS_READER, self.bad,
-                                sender=lambda m: m.name)
-        # the EventsExecutor now and then leaves a message unread until the next one on its
-        # topic comes (common.take_waiting): a broadcast left so was once never used (seen: a
-        # trainer's gen2). Whatever waits is taken every 0.25 s, as the routers' guard does
-        self.create_timer(0.25, lambda: take_waiting(weights_sub))
+        # (a broadcast the executor leaves unread is taken by common.spin's sweep: one left so
+        # was once never used, seen with a trainer's gen2)
+        subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, WEIGHTS_READER, self.bad,
+                  sender=lambda m: m.name)
         self.create_service(SwapPolicy, SERVICE_SWAP, self._on_swap)
         self.swaps: list[dict] = []  # every swap tried: version, name, accepted, reason
         self.answered = 0

@@ -39,6 +39,7 @@ from .common import (
     TOPIC_TICK,
     TOPIC_WEIGHTS,
     init_ros,
+    note_message,
     response_topic,
     spin,
 )
@@ -81,6 +82,7 @@ class RecorderNode(Node):
 
     def _callback(self, topic: str):
         def write(data: bytes) -> None:
+            note_message()
             if self.failed is None:
                 self._guard(lambda: self.writer.write(topic, time.time_ns(), data))
 

@@ -118,7 +118,6 @@ class RouterProcessNode(Node):
         self.alive_pubs = [self.create_publisher(Empty, alive_topic(m.router), ALIVE)  # liveliness only
                            for m in self.machines]
         subscribe(self, FaultEvent, TOPIC_FAULTS, self._on_fault, RELIABLE, self.bad)
-        self.polled = [s for subs in self.exchange_subs.values() for s in subs] + [self.tick_sub]
         self.asked: dict[int, tuple[list, float]] = {}  # request id -> ([(router, own packets)], sent at)
         self.request_id = 0
         if self.use_policy and self.policy is None:
@@ -134,7 +133,6 @@ class RouterProcessNode(Node):
             # one topic: about 1 in 300), which held a process's routers to the deadline
             self.response_sub = subscribe(self, InferenceResponse, response_topic(self.group.leader),
                                           self._on_response, ANSWERS, self.bad)
-            self.polled.append(self.response_sub)
             # requests past their deadline, every tenth of it
             self.create_timer(params.policy_deadline_ms / 10000.0, self._on_deadline)
         if params.trainer:
@@ -144,8 +142,7 @@ class RouterProcessNode(Node):
             # early (and the first), and never wakes the process more often than every 20 ms
             self.create_timer(max(params.tick_period_ms, 20.0) / 1000.0, self._on_tick_timer)
         self.create_timer(0.2, self._announce_ready)
-        self.create_timer(0.25, self._unstick)
-        self.unstuck = 0
+        self.create_timer(0.25, self._refresh_listeners)
 
     @property
     def stopped(self) -> bool:
@@ -214,23 +211,12 @@ class RouterProcessNode(Node):
         self.listened[router] = readers > len(machine.remote_neighbours)
         return readers
 
-    def _unstick(self) -> None:
-        """A router has not moved for 0.25 s: take any message the executor left unread (see
-        common.take_waiting), and say so once, so a log shows whether it ever happens.
-        (Every 0.25 s.) Also looks again whether anything outside the process listens to
-        each router's exchanges (a recorder, say): asked once a publish, it cost more than
-        the message it saved."""
+    def _refresh_listeners(self) -> None:
+        """Look again whether anything outside the process listens to each router's
+        exchanges (a recorder, say). (Every 0.25 s: asked once a publish, it cost more than
+        the message it saved.)"""
         for m in self.machines:
             self._exchange_readers(m.router)
-        now = time.perf_counter()
-        if all(now - m.last_progress < 0.25 for m in self.machines):
-            return
-        taken = sum(take_waiting(sub) for sub in self.polled)
-        if taken:
-            self.unstuck += taken
-            if self.unstuck == taken:
-                self.get_logger().warning(f"tick {max(m.tick for m in self.machines)}: took {taken} message(s) "
-                                          "the executor had left unread")
 
     # ------------------------------------------------------------------ inputs
 
