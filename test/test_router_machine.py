@@ -124,8 +124,6 @@ class MemoryWire:
     def warn(self, text):
         self.net.log.append(text)
 
-    info = warn
-
     def drop(self, sender, topic, reason):
         raise AssertionError(f"dropped from {sender} on {topic}: {reason}")
 

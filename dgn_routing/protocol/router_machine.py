@@ -81,8 +81,6 @@ class Wire(Protocol):
 
     def warn(self, text: str) -> None: ...
 
-    def info(self, text: str) -> None: ...
-
     def drop(self, sender, topic: str, reason: str) -> None:
         """A message that broke the protocol: counted and dropped."""
 

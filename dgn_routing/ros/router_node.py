@@ -266,9 +266,6 @@ class RouterProcessNode(Node):
     def warn(self, text: str) -> None:
         self.get_logger().warning(text)
 
-    def info(self, text: str) -> None:
-        self.get_logger().info(text)
-
     def drop(self, sender, topic: str, reason: str) -> None:
         self.bad.drop(sender, topic, reason)
 
