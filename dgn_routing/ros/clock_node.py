@@ -67,8 +67,7 @@ class ClockNode(Node):
         self.bad = BadMessageLog(self.get_logger())
         self.reports_sub = subscribe(self, TickReports, TOPIC_REPORTS, self._on_reports, RELIABLE, self.bad)
         self.in_reports = False
-        self.ready: set[int] = set()
-        self.process_of: dict[int, str] = {}  # router -> the node that reads Ticks for it (its ready report's sender)
+        self.ready: dict[int, str] = {}  # router -> the node that reads Ticks for it (its ready report's sender)
         self.reports: dict[int, dict[int, TickReport]] = {}
         self.tick = 0
         self.finished = False
@@ -143,7 +142,7 @@ class ClockNode(Node):
         others = (1 if self.params.record else 0) + (1 if self.params.markers_hz > 0 else 0)
         # every router's process reads Ticks as this writer sees it: one reader a process,
         # named in its ready reports (a process seeing the clock is not the clock seeing it)
-        processes = {self.process_of.get(r, "") for r in self.ready}
+        processes = set(self.ready.values())
         readers = {f"{i.node_namespace.rstrip('/')}/{i.node_name}"
                    for i in self.get_subscriptions_info_by_topic(TOPIC_TICK)}
         if (processes <= readers and self.pub.get_subscription_count() >= len(processes) + others
@@ -308,9 +307,7 @@ class ClockNode(Node):
         self.in_reports = True
         try:
             for rep in msg.reports:
-                if rep.tick == 0:
-                    self.process_of[int(rep.router)] = msg.node
-                self._on_report(rep)
+                self._on_report(rep, msg.node)
         finally:
             self.in_reports = False
         if self.deaths.pending:
@@ -392,7 +389,8 @@ class ClockNode(Node):
         self.refill_timer.cancel()
         self._free_tick(max(self.router_tick.values(), default=1), [])  # the new fault state goes out with it
 
-    def _on_report(self, msg: TickReport) -> None:
+    def _on_report(self, msg: TickReport, node: str) -> None:
+        """One router's report, sent by ``node`` (its process's)."""
         try:
             check_version(msg, "tick report")
             if msg.router >= self.n:
@@ -412,7 +410,7 @@ class ClockNode(Node):
                     and not self.finished):  # it ran, and announces itself again: a new process, the old one gone
                 self._gone(int(msg.router), "announced itself again: a new process, the old one gone")
             self.ran.discard(int(msg.router))
-            self.ready.add(int(msg.router))
+            self.ready[int(msg.router)] = node
             if (int(msg.router) in self.down_routers and int(msg.router) not in self.pending_up
                     and self.tick > 0):  # restarted: back from the next tick
                 self.pending_up.add(int(msg.router))  # (this tick still runs without it)
