@@ -115,7 +115,6 @@ class RouterGroup:
         self.asking: list = []  # (router, LocalTable) waiting for the next question
         self.reports: list = []  # report_msg arguments, sent together when the work runs out
         self.starting: list = []  # free-running routers late for their next tick: started at the next drain
-        self.delivered = 0
 
     def add(self, machine: "RouterMachine") -> None:
         self.machines[machine.router] = machine
@@ -165,10 +164,7 @@ class RouterGroup:
         decided = False
         while True:
             while self.queue:
-                to, tick, phase, sender, payload = self.queue.popleft()
-                if to in self.machines:
-                    self.delivered += 1
-                    self.deliver(to, tick, phase, sender, payload)
+                self.deliver(*self.queue.popleft())
             # one question in flight (or one co-located decision a call): the rest wait
             if not self.asking or decided or self.wire.awaiting_answer():
                 break

@@ -149,9 +149,10 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
         more = False
         swept_at = time.monotonic()
         while rclpy.ok() and not _TERMINATED and not until():
-            before = _MESSAGES[0]
+            before, waited = _MESSAGES[0], not more
             ex.spin_once(timeout_sec=0.0 if more else timeout)
-            if _MESSAGES[0] == before or time.monotonic() - swept_at >= SWEEP_S:
+            # (a poll between two passes of after_callback is busy, not quiet: no sweep)
+            if (waited and _MESSAGES[0] == before) or time.monotonic() - swept_at >= SWEEP_S:
                 sweep(nodes)
                 swept_at = time.monotonic()
             if after_callback is not None:
