@@ -275,14 +275,21 @@ def summarise(runs: list[dict]) -> dict:
     return out
 
 
+def older_tree_env(tree: str | Path, python: str, drop: tuple[str, ...] = ()) -> dict:
+    """The environment for a process of an older tree and its own Python: the ROS wheels'
+    start-up sets LD_LIBRARY_PATH to its own environment once per process tree, and
+    inherited, it lent the old tree the new schema's message libraries."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("LD_LIBRARY_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE") + drop}
+    env.update(PYTHONPATH=str(tree), PATH=f"{Path(python).parent}:/usr/local/bin:/usr/bin:/bin")
+    return env
+
+
 def previous_run(tree: str, python: str, group: str, seconds: float, packets: int, version: int) -> dict:
-    """One run on an older tree: this script, its code measuring that tree's nodes."""
+    """One run on an older tree: this script, its code measuring that tree's nodes (in its
+    own ROS domain and log folder, as any run of this script)."""
     out = Path(tempfile.mkdtemp(prefix="bench_ros_previous_")) / "ros.json"
-    # the ROS wheels' start-up sets LD_LIBRARY_PATH to its own environment once per process
-    # tree: inherited, it lent the old tree the new schema's message libraries
-    env = {k: v for k, v in os.environ.items() if k not in ("LD_LIBRARY_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE",
-                                                            "ROS_DOMAIN_ID", "ROS_LOG_DIR")}
-    env.update(PYTHONPATH=tree, BENCH_ROS_TREE=tree, PATH=f"{Path(python).parent}:/usr/local/bin:/usr/bin:/bin")
+    env = dict(older_tree_env(tree, python, drop=("ROS_DOMAIN_ID", "ROS_LOG_DIR")), BENCH_ROS_TREE=tree)
     subprocess.run([python, str(Path(__file__).resolve()), "--seconds", str(seconds), "--groups", group,
                     "--repeats", "1", "--packets", str(packets), "--first-version", str(version), "--no-floor",
                     "--out", str(out)], cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL, timeout=900)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -23,15 +22,15 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from bench_ros import older_tree_env  # noqa: E402
 
 
 def one_run(repo: Path, python: str, packets: int, seconds: int, group: str = "20") -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_ab_") as tmp:
         out = Path(tmp) / "ros.json"
-        # the ROS wheels' start-up sets LD_LIBRARY_PATH to its own environment once per
-        # process tree: inherited, it lent the old tree the new schema's message libraries
-        env = {k: v for k, v in os.environ.items() if k not in ("LD_LIBRARY_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE")}
-        env.update(PYTHONPATH=str(repo), PATH=f"{Path(python).parent}:/usr/local/bin:/usr/bin:/bin")
+        env = older_tree_env(repo, python)
         subprocess.run([python, "benchmarks/bench_ros.py", "--seconds", str(seconds), "--groups", str(group),
                         "--packets", str(packets), "--out", str(out)], cwd=repo, env=env, check=True,
                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=600)

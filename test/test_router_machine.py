@@ -27,7 +27,7 @@ class MemoryNetwork:
     any order the queue gives: as over DDS, where no order across topics holds."""
 
     def __init__(self, topo, scenario, groups, decide=None, settings=None, spec=None):
-        self.topo, self.decide = topo, decide
+        self.topo, self.scenario, self.decide = topo, scenario, decide
         spec = spec or ObsSpec.for_topology(topo, neighbours=scenario.neighbours)
         observer = Observer(topo, spec, scenario.capacity, scenario.neighbours)
         settings = settings or MachineSettings(use_policy=decide is not None, free_running=False,
@@ -64,14 +64,14 @@ class MemoryNetwork:
     def lockstep(self, ticks, seed, faults=None):
         """Tick as the clock does: each tick's injections are the packets drawn for the slots
         that ended in the tick before; returns every ended packet, in the clock's order."""
-        traffic = TrafficSource(self.topo, Scenario(packets=self.n_packets), seed)
+        traffic = TrafficSource(self.topo, self.scenario, seed)
         links, dead = frozenset(), frozenset()
 
         def parts(t):
             state = faults.get(t, (links, dead)) if faults else (links, dead)
             return self.topo.components(*state) if state[0] or state[1] else None
 
-        injected = traffic.draw(list(range(self.n_packets)), 0, parts(1))
+        injected = traffic.draw(list(range(self.scenario.packets)), 0, parts(1))
         ended_all = []
         for t in range(1, ticks + 1):
             if faults and t in faults:
@@ -143,7 +143,6 @@ def test_groups_wired_in_memory_tick_as_run_lockstep_does(groups):
     topo = load_topology("dgn20")
     scenario = Scenario(packets=40)
     net = MemoryNetwork(topo, scenario, groups)
-    net.n_packets = 40
     got = rows(net.lockstep(200, seed=4))
     assert len(got) > 100
     assert got == expected_ended(topo, scenario, lambda r, t: None, 200, seed=4)
@@ -159,7 +158,6 @@ def test_a_learned_policy_asked_once_a_group_decides_as_in_run_lockstep():
         return policy.act(table.observation(router, topo), None)[0, : table.n_own].astype(np.int64)
 
     net = MemoryNetwork(topo, scenario, [range(0, 10), range(10, 20)], decide=decide, spec=policy.spec)
-    net.n_packets = 40
     got = rows(net.lockstep(120, seed=2))
     assert len(got) > 60
     assert got == expected_ended(topo, scenario, decide, 120, seed=2, spec=policy.spec)
@@ -172,7 +170,6 @@ def test_links_cut_and_restored_both_ends_in_other_groups_lose_and_deliver_as_ru
     cut = [k for k, (a, b) in enumerate(topo.edges.tolist()) if (a < 10) != (b < 10)][:3]
     faults = {50: (set(cut), set()), 110: (set(), set())}
     net = MemoryNetwork(topo, scenario, [range(0, 10), range(10, 20)])
-    net.n_packets = 40
     got = rows(net.lockstep(160, seed=7, faults=faults))
     assert "link_down" in {r[3] for r in got}
     assert got == expected_ended(topo, scenario, lambda r, t: None, 160, seed=7, faults=faults)
