@@ -12,7 +12,10 @@ policy ``dgn:dgn20``, recorder on):
   reader has matched it), to the first
   decision made with it (both stamped with the system clock: the publish here, the
   report's arrival at the recorder);
-- CPU (cores used) and peak RSS of every process;
+- CPU (cores used) and peak RSS of every process, and the router processes' CPU per
+  exchange message event between processes (a publish, or one process taking it), counted
+  from the ticks each router reported and the processes its neighbours are in: an upper
+  bound, since that CPU also runs the rules, the requests and the reports;
 - the floor: raw rclpy round trips between two processes in the same run.
 
 With ``--previous TREE:PYTHON`` each run is paired with one of the same grouping on an older
@@ -179,6 +182,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
                            policy_deadline_ms=500.0, policy_colocated=colocated, markers_hz=10.0 if markers else 0.0,
                            router_assignment=assignment)
     stats: dict[str, dict] = {}
+    at_start: dict[str, dict] = {}  # each process's stats when the network started running
     swap: dict = {}
     swap_go, swap_done = threading.Event(), threading.Event()
     swapper = [threading.Thread(target=publish_weights, args=(version, swap, swap_to, swap_go, swap_done,
@@ -202,6 +206,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
                         pass
             if first_tick is None and any(line.startswith("tick ") for line in list(run.lines)):
                 first_tick = time.time()  # the network runs
+                at_start.update({name: dict(s) for name, s in stats.items()})
             if swap_to and not swapped and first_tick is not None and time.time() - first_tick >= seconds / 2:
                 swapped = True  # half way
                 swap_go.set()
@@ -231,6 +236,19 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
     delivered = sum(1 for _, m in reports for e in m.ended if e.reason == "delivered")
     lat = np.array([m.latency_ms for _, m in reports if m.decisions and not m.fallback and m.latency_ms > 0])
     ticks = max(m.tick for _, m in reports)
+    # exchange message events between processes: each round, a router with a neighbour in
+    # another process publishes once, and each of those neighbours' processes takes it once
+    topo = params.load_topology()
+    groups = topo.router_groups(list(range(topo.n_routers)), group, assignment)
+    home = {r: i for i, g in enumerate(groups) for r in g}
+    remote = [sum(home[n] != home[r] for n in topo.neighbours_of(r)) for r in range(topo.n_routers)]
+    router_ticks = np.bincount([m.router for _, m in reports], minlength=topo.n_routers)
+    from dgn_routing.protocol.payloads import Phase
+
+    rounds = len(Phase)  # the measured tree's exchange rounds a tick
+    events = int(sum(router_ticks[r] * rounds * ((remote[r] > 0) + remote[r]) for r in range(topo.n_routers)))
+    router_cores = sum((s["cpu_s"] - at_start[name]["cpu_s"]) / max(s["wall_s"] - at_start[name]["wall_s"], 1e-9)
+                       for name, s in stats.items() if name.startswith("routers_") and name in at_start)
     procs = {name: {"cores_used": round(s["cpu_s"] / max(s["wall_s"], 1e-9), 3),
                     "peak_rss_mb": round(s["peak_rss_mb"], 1)} for name, s in stats.items()}
     return {
@@ -249,6 +267,10 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
                                 "p99": round(float(np.percentile(lat, 99)), 2), "decisions": int(lat.size)},
         "fallback_reports": int(sum(m.fallback for _, m in reports)),
         "swap_latency_ms": round((first_new - swap["published_ns"]) / 1e6, 1) if first_new and swap else None,
+        "exchange_events_per_s": round(events / span, 1),
+        # every CPU second of the router processes over those events: an upper bound (it
+        # includes the rules, the requests and the reports), None with no event between processes
+        "router_cpu_us_per_exchange_event": round(router_cores / (events / span) * 1e6, 1) if events else None,
         "per_process": procs,
         "total_peak_rss_mb": round(sum(p["peak_rss_mb"] for p in procs.values()), 1),
     }
@@ -258,7 +280,8 @@ SUMMARY = {"packet_hops_per_s": lambda r: r["packet_hops_per_s"],
            "packet_steps_per_s": lambda r: r["packet_steps_per_s"],
            "ticks_per_s": lambda r: r["ticks_per_s"],
            "decision_p99_ms": lambda r: r["decision_latency_ms"]["p99"],
-           "swap_latency_ms": lambda r: r["swap_latency_ms"]}
+           "swap_latency_ms": lambda r: r["swap_latency_ms"],
+           "router_cpu_us_per_exchange_event": lambda r: r.get("router_cpu_us_per_exchange_event")}
 
 
 def grouping(run: dict) -> str:
@@ -306,7 +329,8 @@ def cell(s: dict | None, key: str) -> str:
 
 def table(result: dict) -> str:
     has_prev = "previous" in result
-    cols = ["packet_hops_per_s", "packet_steps_per_s", "ticks_per_s", "decision_p99_ms", "swap_latency_ms"]
+    cols = ["packet_hops_per_s", "packet_steps_per_s", "ticks_per_s", "decision_p99_ms", "swap_latency_ms",
+            "router_cpu_us_per_exchange_event"]
     head = ["routers a process", "tree"] + [c.replace("_", " ") for c in cols]
     lines = [f"# ROS runtime, {result['date']} (commit {result['commit']})", "",
              f"`{result['command']}`", "", result["setup"] + ".", "",

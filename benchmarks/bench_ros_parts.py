@@ -1,6 +1,6 @@
 """Where a ROS tick's time goes (issue 5), measured piece by piece on this machine:
 
-- the six-phase protocol's rules for all routers in one process, no ROS
+- the protocol's rules for all routers in one process, no ROS
   (``distributed.run_lockstep``): ms per tick;
 - the rows a policy node sees per tick (every router's local table) and one forward pass
   over them: the full torch ``forward``, and the NumPy ``q_rows`` (the own packets only)

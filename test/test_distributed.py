@@ -126,3 +126,33 @@ def test_a_bad_fault_schedule_is_refused_naming_the_entry():
                           ({5: (set(), {20})}, "router 20 is not in dgn20"), ({5: "x"}, r"expected \(down links")):
         with pytest.raises(ValueError, match=words):
             BatchedRoutingSim(topo, Scenario(), faults=faults)
+
+
+@pytest.mark.parametrize("scenario", [Scenario(packets=60), Scenario(packets=80, arrival="dispatch", ttl=15)])
+def test_both_ends_of_every_link_keep_the_same_replica_through_faults(scenario):
+    """No arbiter: each end settles a link from its own replica, so the two must agree in
+    everything after every tick (load and count to the bit, the ghosts still to leave, and
+    the packets on it: those one end holds heading to it are the other's outbound)."""
+    topo = load_topology("dgn20")
+    seen = {"links": 0, "ghosts": 0, "outbound": 0}
+
+    def on_tick(t, routers):
+        for r in routers.values():
+            for lk in r.links:
+                far = routers.get(r.far[lk])
+                if lk in r.down_links or far is None:
+                    continue
+                seen["links"] += 1
+                assert (r.load[lk], r.count[lk]) == (far.load[lk], far.count[lk]), (t, lk)
+                mine = {tick: v[lk] for tick, v in r.ghosts.items() if v.get(lk)}
+                assert mine == {tick: v[lk] for tick, v in far.ghosts.items() if v.get(lk)}, (t, lk)
+                seen["ghosts"] += bool(mine)
+                out = {s: (q.remaining, q.size, q.born) for s, q in r.outbound.items() if q.link == lk}
+                heading = {s: (p.remaining, p.size, p.born) for s, p in far.packets.items()
+                           if p.remaining > 0 and p.link == lk}
+                assert out == heading, (t, lk)
+                seen["outbound"] += len(out)
+
+    run_lockstep(topo, scenario, lambda r, table: None, 260, seed=2, faults=FAULTS, on_tick=on_tick)
+    assert seen["links"] > 5000 and seen["outbound"] > 1000
+    assert seen["ghosts"] > 0 or scenario.arrival == "true" and scenario.ttl == 0

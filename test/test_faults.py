@@ -122,16 +122,20 @@ def test_routers_die_the_network_keeps_delivering_unreachable_dropped_traffic_st
         pol = make_policy(policy, topo)
         spec = pol.spec
         decide = policy_node_decide(pol)
-    seen = {"hops": 0, "load_gap": 0.0}
+    seen = {"hops": 0, "load_gap": 0.0, "replicas_differ": 0}
 
     def on_tick(t, routers):
         packets = [p for r in routers.values() for p in r.packets.values()]
         seen["hops"] = max(seen["hops"], max((p.hops for p in packets), default=0))
-        for r in routers.values():  # every arbiter's load is what is on the link, or leaving it as a ghost
-            for lk in r.arbitrated:
+        for r in routers.values():  # each end's replica: what is on the link, or leaving it as a ghost
+            for lk in r.links:
+                if lk in r.down_links:
+                    continue
                 on = sum(p.size for p in packets if p.remaining > 0 and p.link == lk)
                 ghosts = sum(sum(v.get(lk, [])) for tick, v in r.ghosts.items() if tick > t)
-                seen["load_gap"] = max(seen["load_gap"], abs(r.load.get(lk, 0.0) - on - ghosts))
+                seen["load_gap"] = max(seen["load_gap"], abs(r.load[lk] - on - ghosts))
+                far = routers[r.far[lk]]  # and the other end's replica is the same, to the bit
+                seen["replicas_differ"] += (far.load[lk], far.count[lk]) != (r.load[lk], r.count[lk])
 
     res = run_lockstep(topo, Scenario(packets=40), decide, ticks, seed=4, spec=spec, faults={at: (set(), dead)},
                        on_tick=on_tick)
@@ -145,6 +149,7 @@ def test_routers_die_the_network_keeps_delivering_unreachable_dropped_traffic_st
     if policy == "shortest-bl":  # its routes never circle (a learned policy's detours are its own: 60+ hops
         assert seen["hops"] <= topo.n_routers  # without any fault)
     assert seen["load_gap"] < 1e-6  # no load left on a link by a packet that is gone
+    assert seen["replicas_differ"] == 0
     for e in res.ended:  # traffic after the fault: live sources, targets they can reach
         if e.born > at:
             assert parts[e.source] >= 0 and parts[e.source] == parts[e.target], e

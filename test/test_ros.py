@@ -20,7 +20,7 @@ from dgn_routing.learn.registry import make_policy
 
 pytestmark = pytest.mark.ros  # starts ROS processes
 
-SCHEMA = 6  # msg_schemas' SCHEMA_VERSION
+SCHEMA = 7  # msg_schemas' SCHEMA_VERSION
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -426,10 +426,10 @@ import random, sys, time
 import rclpy
 from rclpy.node import Node
 from dgn_routing_msgs.msg import Tick
-from dgn_routing.ros.common import ANSWERS, RELIABLE, BadMessageLog, init_ros, spin, subscribe
+from dgn_routing.ros.common import RELIABLE, BadMessageLog, init_ros, spin, subscribe
 init_ros()
 node = Node("burster")
-pub = node.create_publisher(Tick, "/test/burst", ANSWERS)
+pub = node.create_publisher(Tick, "/test/burst", RELIABLE)  # (ANSWERS keeps 8: a 9th would push one out)
 random.seed(0)
 
 def on_go(msg):
@@ -449,12 +449,14 @@ def test_spin_leaves_no_message_of_a_burst_unread():
     until the next one on its topic came (about 1 burst in 1500: a process's answers, 9 back
     to back to another process). Each burst here is asked for only once the last one is
     complete, so a message left unread would wait for good: common.spin's sweep must take
-    it, in every one of 1500 bursts, and soon."""
+    it, in every one of 1500 bursts, and soon. The topic keeps more than a burst: with the
+    answers' history of 8, a burst of 9 to a busy reader lost its first message for good
+    (seen once here), which no executor can read."""
     import rclpy
     from dgn_routing_msgs.msg import Tick
     from rclpy.node import Node
 
-    from dgn_routing.ros.common import ANSWERS, RELIABLE, BadMessageLog, spin, subscribe, take_waiting
+    from dgn_routing.ros.common import RELIABLE, BadMessageLog, spin, subscribe, take_waiting
 
     bursts = 1500
     echo = subprocess.Popen([sys.executable, "-c", BURSTER])
@@ -480,7 +482,7 @@ def test_spin_leaves_no_message_of_a_burst_unread():
                 if state["burst"] < bursts - 1:
                     ask()
 
-        sub = subscribe(node, Tick, "/test/burst", on_burst, ANSWERS, BadMessageLog(node.get_logger()))
+        sub = subscribe(node, Tick, "/test/burst", on_burst, RELIABLE, BadMessageLog(node.get_logger()))
 
         def check():
             if state["burst"] < 0:
@@ -652,6 +654,50 @@ class _Boom:
         return (self.log.append, ("executed",))
 
 
+@pytest.mark.parametrize("name,scenario", [("dgn:dgn20", Scenario(packets=40)),
+                                           ("shortest-bl", Scenario(packets=60, arrival="dispatch", ttl=14))])
+def test_every_round_through_its_message_bytes_the_protocol_still_equals_the_simulator(monkeypatch, name, scenario):
+    """Each round's payload is serialized as the node sends it and decoded as a receiver
+    decodes it (flat arrays, validation): the rules then see exactly the values they do in
+    memory, so a lockstep run still ends every packet as the simulator does."""
+    from dgn_routing_msgs.msg import RouterExchange
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from dgn_routing.protocol.distributed import RouterCore
+    from dgn_routing.protocol.payloads import Phase
+    from dgn_routing.ros.convert import exchange_msg, exchange_payload
+    from test_distributed import lockstep_ended
+
+    topo = load_topology("dgn20")
+    policy = make_policy(name, topo)
+    spec = getattr(policy, "spec", None)
+    if spec is not None:
+        scenario = scenario.with_(neighbours=spec.neighbours)
+    k = (spec.neighbours if spec else scenario.neighbours)
+    sent = {ph: 0 for ph in Phase}
+
+    def through_the_wire(method, phase):
+        def wrapped(self, *args):
+            payload = method(self, *args)
+            data = serialize_message(exchange_msg(phase, self.t, self.router, payload))
+            sent[phase] += 1
+            return exchange_payload(deserialize_message(data, RouterExchange), topo.n_routers, topo.n_links,
+                                    scenario.packets, self.spec.n_features, k)
+        return wrapped
+
+    for method, phase in (("obs_payload", Phase.OBS), ("relay_payload", Phase.RELAY),
+                          ("claims_payload", Phase.CLAIMS)):
+        monkeypatch.setattr(RouterCore, method, through_the_wire(getattr(RouterCore, method), phase))
+    if spec is None:
+        decide = lambda r, table: None  # noqa: E731
+    else:
+        decide = lambda r, table: policy.act(table.observation(r, topo), None)[0, : table.n_own]  # noqa: E731
+    expected = sim_ended(topo, scenario, policy, 120, 6, spec)
+    got = lockstep_ended(topo, scenario, decide, 120, 6, spec)
+    assert len(expected) > 60 and got == expected
+    assert min(sent.values()) == 120 * topo.n_routers
+
+
 def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones():
     import rclpy
     from dgn_routing_msgs.msg import InferenceRequest
@@ -801,11 +847,9 @@ def _fuzz(run, seed, count, done):
                     "response": serialize_message(InferenceResponse(schema_version=9, request_id=1)),
                     "request": serialize_message(InferenceRequest(schema_version=9))}[topic]
         else:  # NaN and out-of-range values
-            from dgn_routing_msgs.msg import ObservationRow
-
             data = {"exchange": serialize_message(RouterExchange(
-                        schema_version=SCHEMA, obs_version=1, sender=3, tick=10**6, phase=2,
-                        rows=[ObservationRow(slot=60000, features=[float("nan")] * 24, neighbours=[-7, 0, 0])])),
+                        schema_version=SCHEMA, obs_version=1, sender=3, tick=10**6, phase=2, n_features=24,
+                        n_neighbours=3, slots=[60000], features=[float("nan")] * 24, neighbours=[-7, 0, 0])),
                     "tick": serialize_message(Tick(schema_version=9, tick=10**6)),
                     "reports": serialize_message(TickReports(schema_version=SCHEMA, reports=[
                         TickReport(schema_version=SCHEMA, router=999, tick=10**6)])),

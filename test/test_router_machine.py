@@ -17,7 +17,6 @@ from dgn_routing.protocol.router_machine import (
     RouterGroup,
     RouterMachine,
     TickStart,
-    local_payload,
 )
 
 
@@ -99,7 +98,7 @@ class MemoryWire:
 
     def publish(self, machine, phase, payload):
         for n in machine.remote_neighbours:
-            self.net.between.append((n, machine.tick, phase, machine.router, local_payload(phase, payload)))
+            self.net.between.append((n, machine.tick, phase, machine.router, payload))
 
     def request(self, batch):
         self.net.questions += 1

@@ -490,7 +490,7 @@ class BatchedRoutingSim:
             done |= vacant
         else:
             release_at, ghost_link = t + self.remaining, self.link
-        ghosts = np.flatnonzero(ended_on_link)  # in (b, p) order, as the protocol's arbiters add them
+        ghosts = np.flatnonzero(ended_on_link)  # in (b, p) order, as the protocol's link ends add them
         if ghosts.size:
             gb = ghosts // p
             release = np.take(release_at, ghosts) % self._ring

@@ -1,39 +1,46 @@
 """The routing network as independent routers that only talk to their neighbours.
 
 This is the core the ROS router nodes run (no ROS here): one :class:`RouterCore` per
-router, exchanging one payload per phase with each graph neighbour, plus a
+router, exchanging one payload per round with each graph neighbour, plus a
 :class:`TrafficSource` that injects packets. Run in lockstep, it makes exactly the
 decisions of :class:`~dgn_routing.core.sim.BatchedRoutingSim` (a test checks deliveries and
-delays packet by packet), because each phase computes, from local state and neighbour
+delays packet by packet), because each round computes, from local state and neighbour
 messages only, what the batched step computes from the global arrays.
 
 Ownership. A router holds the packets whose current router is itself: those waiting
 there and those *in transit towards it* (the simulator's convention: a packet on a link
-belongs to the router it is heading to, whose links its observation describes). Every
-link's state (load, packet count, ghost loads) is held by its **arbiter, the lower-id
-end**, which settles both directions' claims.
+belongs to the router it is heading to, whose links its observation describes). Both ends
+of a link keep a **replica of its state**: its load and packet count, the packets on it in
+either direction, and the ghost loads still to leave it. Both update it from the same
+events (arrivals, both ends' claims, TTL, faults) by the same rules, so they agree without
+telling each other, and each end settles the link's claims itself.
 
-One tick ``t`` (the state is the one after tick ``t - 1`` plus that tick's injections):
+One tick ``t`` (the state is the one after tick ``t - 1`` plus that tick's injections),
+three rounds::
 
-1. ``links``: each router tells its neighbours its packets (slot, target, size, transit
-   state) and, for the links it arbitrates, their load and the ghost load leaving at ``t``.
-2. ``obs``: each router computes its own packets' features (spec v1: link loads from the
-   arbiters, "releasing" load from both ends' packets one step from arriving) and their
-   neighbourhoods (first K other packets by slot at this router or a neighbour), and
-   sends both to its neighbours.
-3. ``relay``: each router forwards what its neighbours sent in ``obs``. A router now has
-   two hops of context: what DGN's two relation layers need for its own packets (layer 2
-   of a packet attends to layer 1 of its neighbours, which attends to *their* neighbours).
-4. decide: the router's local table (own packets, then one-hop, then two-hop rows) goes
+    router   obs ──► relay ──► decide ──► claims ──► settle
+               │        │                    │
+    neighbour  ▼        ▼                    ▼
+           features  neighbourhoods,    claims, each
+                     their features     with its packet
+
+1. ``obs``: each router computes its own packets' features from its replicas (spec v1:
+   link loads, and the "releasing" load of packets one step from arriving in either
+   direction and of the ghosts leaving at ``t``) and sends them to its neighbours.
+2. ``relay``: each router sends its packets' neighbourhoods (the first K other packets by
+   slot at it or a neighbour) and forwards what its neighbours sent in ``obs``. A router
+   now has two hops of context: what DGN's two relation layers need for its own packets.
+3. decide: the router's local table (own packets, then one-hop, then two-hop rows) goes
    to the policy (the policy node; shortest-path-with-bandwidth-limit as the fallback).
-5. ``events``: transit countdown; arrivals release their link, claims ask for one; each
-   event goes to its link's arbiter (the router itself, or the neighbour at the other end).
-6. ``grants``: each arbiter settles its links' events in slot order, exactly the
-   simulator's rule (a release frees capacity only for higher slots this tick), and
-   answers the other end's claims.
-7. ``forward``: granted packets move to the far router (with any ghost loads for the
-   far end's links, under the dispatch rule or a TTL drop); ended packets are reported.
-8. The traffic source, having every router's ended slots, draws the replacements in slot
+4. ``claims``: transit countdown on its links; each own packet that claims a link sends
+   the claim with the packet itself.
+5. settle, with no further message: each end settles each of its links' events (both
+   ends' claims, arrivals in either direction) in slot order, exactly the simulator's rule
+   (a release frees capacity only for higher slots this tick). A granted packet moves to
+   the far router, which already has it from the claim; both ends add the ghost loads of
+   packets that left the link early (dispatch delivery, TTL drop). Ended packets are
+   reported.
+6. The traffic source, having every router's ended slots, draws the replacements in slot
    order from the seeded generator (the simulator's draws, in its order) and sends each
    new packet to its source router with the next tick.
 """
@@ -50,17 +57,11 @@ from ..core.observation import Observation, Observer, ObsSpec, write_dynamic_fea
 from ..core.sim import Scenario, draw_packets
 from ..core.topology import Topology
 from .payloads import (
-    EventsPayload,
-    ForwardPayload,
+    ClaimsPayload,
     GhostLoad,
-    GrantAnswer,
-    GrantsPayload,
-    LinkEvent,
-    LinkLoad,
-    LinksPayload,
     ObsRow,
-    PacketSummary,
     ProtocolViolation,
+    RelayPayload,
     RowsPayload,
 )
 
@@ -136,7 +137,7 @@ class LocalTable:
 
 
 class RouterCore:
-    """One router's state and its side of every phase (see the module docstring)."""
+    """One router's state and its side of each round (see the module docstring)."""
 
     def __init__(self, router: int, topology: Topology, scenario: Scenario, spec: ObsSpec,
                  observer: Observer | None = None) -> None:
@@ -148,25 +149,26 @@ class RouterCore:
         self.links = [int(x) for x in topology.link_of[router, :deg]]
         self.neighbours = topology.neighbours_of(router)
         self.far = dict(zip(self.links, self.neighbours))
-        # links this router arbitrates (it is the lower-id end)
-        self.arbitrated = [lk for lk, n in zip(self.links, self.neighbours) if router < n]
-        self.load = {lk: 0.0 for lk in self.arbitrated}
-        self.count = {lk: 0 for lk in self.arbitrated}
+        # this router's replica of each of its links (the far end keeps the same, from the same events)
+        self.load = {lk: 0.0 for lk in self.links}
+        self.count = {lk: 0 for lk in self.links}
         self.ghosts: dict[int, dict[int, list[float]]] = {}  # release tick -> link -> [sizes, in add order]
         self.packets: dict[int, PacketState] = {}
+        self.outbound: dict[int, PacketState] = {}  # slot -> packet on one of its links heading away from it
         self.live_neighbours = list(self.neighbours)
         self.down_links: set[int] = set()  # links of this router that carry no packets now
         self._faults: tuple[frozenset, frozenset] = (frozenset(), frozenset())
         self._fault_ghosts: list[GhostLoad] = []  # lost on live links at a fault: see apply_faults
         self._observers: dict = {}
         self.t = 0
+        self._own_features: dict[int, np.ndarray] = {}
+        self._own_targets: list[int] = []
         self._own_rows: dict = {}
-        self._obs_from: dict[int, RowsPayload] = {}
+        self._one_hop: dict[int, RelayPayload] = {}
         self._claims: list[tuple[int, int, float]] = []  # (slot, link, size) of this tick's claims
-        self._releases: list[tuple[int, int, float]] = []
-        self._blocked: list[int] = []
+        self._releases: list[tuple[int, int, float]] = []  # arrivals on its links, both directions
+        self._blocked_down: list[int] = []
         self._delivered: list[PacketState] = []
-        self._granted: dict[int, bool] = {}  # this tick's answers to own claims (grants_payload)
 
     # ------------------------------------------------------------------ packets
 
@@ -184,7 +186,7 @@ class RouterCore:
         return total, len(sizes)
 
     def add_ghosts(self, ghosts: list[GhostLoad]) -> None:
-        """Ghost loads for links this router arbitrates."""
+        """Ghost loads for this router's links, all of a tick's at once (in slot order)."""
         for g in sorted(ghosts):
             self.ghosts.setdefault(g.release_tick, {}).setdefault(g.link, []).append(g.size)
 
@@ -195,7 +197,8 @@ class RouterCore:
         paths avoid it. Returns this router's packets the change loses: in transit on a link
         that went down (``link_down``, ``router_down`` when its far end died), heading for
         a router that is down (``target_down``), and heading for a router that live routers
-        and links no longer connect to this one (``unreachable``)."""
+        and links no longer connect to this one (``unreachable``). The packets on its links
+        heading away are lost at the far end by the same rule, and the replicas follow."""
         key = (frozenset(down_links), frozenset(down_routers))
         if key == self._faults:
             return []
@@ -206,120 +209,108 @@ class RouterCore:
             self._observers[key] = Observer(topo, self.spec, self.scenario.capacity, self.scenario.neighbours,
                                             usable=None if usable.all() or not (down_links or down_routers) else usable)
         self.observer = self._observers[key]
-        self._fault_ghosts: list[tuple[int, int, int, float]] = []
+        self._fault_ghosts = []
         self.live_neighbours = [n for n in self.neighbours if n not in down_routers]
         self.down_links = {lk for lk, n in zip(self.links, self.neighbours) if lk in down_links or n in down_routers}
         part = topo.components(down_links, down_routers)
+
+        def lost_at(p: PacketState, holder: int) -> str | None:
+            if p.remaining > 0 and p.link in self.down_links:
+                return "router_down" if self.far[p.link] in down_routers else "link_down"
+            if p.target in down_routers:
+                return "target_down"
+            if part[p.target] != part[holder]:  # cut off from its target: it would wait for ever
+                return "unreachable"
+            return None
+
         lost = []
         for slot in sorted(self.packets):
             p = self.packets[slot]
-            reason = None
-            if p.remaining > 0 and p.link in self.down_links:
-                reason = "router_down" if self.far[p.link] in down_routers else "link_down"
-            elif p.target in down_routers:
-                reason = "target_down"
-            elif part[p.target] != part[self.router]:  # cut off from its target: it would wait for ever
-                reason = "unreachable"
+            reason = lost_at(p, self.router)
             if reason:
                 lost.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, reason, self.router))
                 del self.packets[slot]
                 if p.remaining > 0 and p.link not in self.down_links:
-                    # lost on a live link: its load leaves when its transit would have (a ghost,
-                    # sent to the arbiter with this tick's forward); it used to stay for good and
-                    # shut big packets out of the link
+                    # lost on a live link: its load leaves when its transit would have (a ghost);
+                    # it used to stay for good and shut big packets out of the link
                     self._fault_ghosts.append(GhostLoad(p.slot, p.link, t + p.remaining, p.size))
-        for lk in self.arbitrated:  # nothing is on a down link any more
-            if lk in self.down_links:
-                self.load[lk], self.count[lk] = 0.0, 0
-                for per_tick in self.ghosts.values():
-                    per_tick.pop(lk, None)
+        for slot in sorted(self.outbound):  # the far end's: it loses them by the same rule
+            q = self.outbound[slot]
+            if lost_at(q, self.far[q.link]):
+                del self.outbound[slot]
+                if q.link not in self.down_links:
+                    self._fault_ghosts.append(GhostLoad(q.slot, q.link, t + q.remaining, q.size))
+        for lk in self.down_links:  # nothing is on a down link any more
+            self.load[lk], self.count[lk] = 0.0, 0
+            for per_tick in self.ghosts.values():
+                per_tick.pop(lk, None)
         return lost
 
     def neighbour_down(self, router: int) -> None:
         """A neighbour died mid-tick: stop waiting for it in this tick (its claims never
-        come, claims on links it arbitrates stay unanswered, i.e. refused). The next tick's
-        fault state takes its links down."""
+        come, and claims on the link to it are refused). The next tick's fault state takes
+        its links down."""
         self.live_neighbours = [n for n in self.live_neighbours if n != router]
 
-    # ------------------------------------------------------------------ phases
+    # ------------------------------------------------------------------ rounds
 
-    def links_payload(self, t: int) -> LinksPayload:
-        """Phase 1: own packets, and arbitrated links' load and ghost load leaving at ``t``."""
+    def obs_payload(self, t: int) -> RowsPayload:
+        """Round ``obs``: the own packets' features (spec v1), from this router's replicas
+        of its links: their loads, and the "releasing" load of the packets one step from
+        arriving in either direction and of the ghosts leaving at ``t``."""
         self.t = t
-        own = sorted(self.packets.values(), key=lambda q: q.slot)
-        return LinksPayload([PacketSummary(p.slot, p.target, p.size, p.remaining, p.link) for p in own],
-                            [LinkLoad(lk, self.load[lk], self._ghost_sum(t, lk)[0]) for lk in self.arbitrated])
-
-    def obs_payload(self, t: int, links_from: dict[int, LinksPayload]) -> RowsPayload:
-        """Phase 2: own packets' features and neighbourhoods (slots, -1 where masked)."""
-        load = {lk: self.load[lk] for lk in self.arbitrated}
-        ghost_next = {lk: self._ghost_sum(t, lk)[0] for lk in self.arbitrated}
         ending: dict[int, list[tuple[int, float]]] = {lk: [] for lk in self.links}
-        for p in self.packets.values():
-            if p.remaining == 1:
-                ending[p.link].append((p.slot, p.size))
-        candidates = list(self.packets)
-        for n, payload in links_from.items():
-            for ls in payload.links:
-                if ls.link in self.far:
-                    load[ls.link], ghost_next[ls.link] = ls.load, ls.ghost_release
-            for q in payload.packets:
-                candidates.append(q.slot)
-                if q.remaining == 1 and q.link in ending:
-                    ending[q.link].append((q.slot, q.size))
-        releasing = {}
-        for lk in self.links:  # bincount order: slots ascending, summed from 0, then the ghosts
+        for q in (*self.packets.values(), *self.outbound.values()):
+            if q.remaining == 1:
+                ending[q.link].append((q.slot, q.size))
+        slot_load = np.zeros(len(self.links), np.float64)
+        slot_rel = np.zeros(len(self.links), np.float64)
+        for i, lk in enumerate(self.links):
+            if lk in self.down_links:
+                continue
             total = 0.0
-            for _, s in sorted(ending[lk]):
+            for _, s in sorted(ending[lk]):  # bincount order: slots ascending, summed from 0, then the ghosts
                 total += s
-            releasing[lk] = total + ghost_next.get(lk, 0.0)
+            slot_load[i], slot_rel[i] = self.load[lk], total + self._ghost_sum(t, lk)[0]
         own = sorted(self.packets.values(), key=lambda q: q.slot)
-        obs = self.observer
-        r, p_total = self.topology.n_routers, self.scenario.packets
-        feats = obs.static_flat[[self.router * r + p.target for p in own]].copy() if own else \
+        r = self.topology.n_routers
+        feats = self.observer.static_flat[[self.router * r + p.target for p in own]].copy() if own else \
             np.zeros((0, self.spec.n_features), np.float32)
-        slot_load = np.array([0.0 if lk in self.down_links else load.get(lk, 0.0) for lk in self.links], np.float64)
-        slot_rel = np.array([0.0 if lk in self.down_links else releasing[lk] for lk in self.links], np.float64)
         write_dynamic_features(feats, np.array([p.remaining for p in own], np.int64),
                                np.array([p.size for p in own], np.float64),
-                               np.array([p.slot for p in own], np.int64) / p_total, slot_load, slot_rel, self.spec,
-                               self.scenario.capacity)
-        cand = sorted(candidates)
+                               np.array([p.slot for p in own], np.int64) / self.scenario.packets, slot_load, slot_rel,
+                               self.spec, self.scenario.capacity)
+        self._own_features = {p.slot: feats[i] for i, p in enumerate(own)}
+        self._own_targets = [p.target for p in own]
+        return RowsPayload([ObsRow(p.slot, feats[i], []) for i, p in enumerate(own)])
+
+    def relay_payload(self, t: int, obs_from: dict[int, RowsPayload]) -> RelayPayload:
+        """Round ``relay``: the own packets' neighbourhoods (the first K other packets by
+        slot at this router or a neighbour), and what the neighbours sent in ``obs``. A
+        router then has two hops of context: what DGN's two relation layers need (layer 2
+        of a packet attends to layer 1 of its neighbours, which attends to *theirs*)."""
+        relayed = [row for n in sorted(obs_from) for row in obs_from[n].rows]
+        cand = sorted([*self._own_features, *(row.slot for row in relayed)])
         k = self.spec.neighbours
         rows = []
-        for i, p in enumerate(own):
-            nb = [s for s in cand if s != p.slot][:k]
-            rows.append(ObsRow(p.slot, feats[i], nb + [-1] * (k - len(nb))))
+        for slot, f in self._own_features.items():
+            nb = [s for s in cand if s != slot][:k]
+            rows.append(ObsRow(slot, f, nb + [-1] * (k - len(nb))))
         self._own_rows = {row.slot: (row.features, row.neighbours) for row in rows}
-        self._own_targets = [p.target for p in own]
-        return RowsPayload(rows)
+        return RelayPayload(rows, relayed)
 
-    def relay_payload(self, t: int, obs_from: dict[int, RowsPayload]) -> RowsPayload:
-        """Phase 3: what the neighbours sent in phase 2."""
-        self._obs_from = obs_from
-        rows = []
-        for n in sorted(obs_from):
-            rows.extend(obs_from[n].rows)
-        return RowsPayload(rows)
-
-    def local_table(self, relay_from: dict[int, RowsPayload]) -> LocalTable:
-        """The inference input (own, one-hop, two-hop rows) after phase 3."""
+    def local_table(self, relay_from: dict[int, RelayPayload]) -> LocalTable:
+        """The inference input after round ``relay``: own rows, then the neighbours' rows
+        (one hop, with neighbourhoods), then what they relayed (two hops, features only)."""
         f_dim, k = self.spec.n_features, self.spec.neighbours
-        table: dict[int, tuple[np.ndarray, list[int] | None]] = {}
-        order: list[int] = []
-        for slot in sorted(self._own_rows):
-            table[slot] = self._own_rows[slot]
-            order.append(slot)
-        for n in sorted(self._obs_from):
-            for row in self._obs_from[n].rows:
-                if row.slot not in table:
-                    table[row.slot] = (row.features, row.neighbours)
-                    order.append(row.slot)
-        for n in sorted(relay_from):
-            for row in relay_from[n].rows:
-                if row.slot not in table:
-                    table[row.slot] = (row.features, None)  # two hops: features only (its own layer 1 is not used)
-                    order.append(row.slot)
+        table: dict[int, tuple[np.ndarray, list[int] | None]] = dict(self._own_rows)
+        order: list[int] = list(self._own_rows)
+        for two_hop in (False, True):
+            for n in sorted(relay_from):
+                for row in relay_from[n].relayed if two_hop else relay_from[n].rows:
+                    if row.slot not in table:  # two hops: features only (its own layer 1 is not used)
+                        table[row.slot] = (row.features, None if two_hop else row.neighbours)
+                        order.append(row.slot)
         index = {s: i for i, s in enumerate(order)}
         n_rows = len(order)
         feats = np.zeros((n_rows, f_dim), np.float32)
@@ -335,21 +326,20 @@ class RouterCore:
                     nbrs[i, j], mask[i, j] = index[other], True
         exists = feats[:, slot_columns(self.spec.max_degree, Slot.EXISTS)] > 0.5
         amask = np.concatenate([np.ones((n_rows, 1), bool), exists], axis=1)
-        n_own = len(self._own_rows)
-        return LocalTable(feats, nbrs, mask, amask, np.array(order, np.int64), n_own,
+        return LocalTable(feats, nbrs, mask, amask, np.array(order, np.int64), len(self._own_rows),
                           np.array(self._own_targets, np.int64))
 
     def fallback_actions(self, table: LocalTable) -> np.ndarray:
         """Shortest path with bandwidth limit for the own packets (no policy needed)."""
         return self.observer.next_action[self.router, table.own_targets].astype(np.int64)
 
-    def events_payload(self, t: int, own_slots: np.ndarray, actions: np.ndarray) -> EventsPayload:
-        """Phase 5: countdown, arrivals, deliveries at the target, claims. Events for links
-        the other end arbitrates go out; this router's own arbitrated events stay here."""
+    def claims_payload(self, t: int, own_slots: np.ndarray, actions: np.ndarray) -> ClaimsPayload:
+        """Round ``claims``: transit countdown on its links in both directions (arrivals
+        release their link), deliveries at the target, and the own packets' claims, each
+        sent with its packet (a copy, as it is before the move)."""
         sc = self.scenario
         acts = dict(zip((int(s) for s in own_slots), (int(a) for a in actions)))
-        self._claims, self._releases, self._blocked, self._delivered = [], [], [], []
-        self._blocked_down: list[int] = []
+        self._claims, self._releases, self._delivered, self._blocked_down = [], [], [], []
         for slot in sorted(self.packets):
             p = self.packets[slot]
             moving = p.remaining > 0
@@ -369,146 +359,140 @@ class RouterCore:
             if not moving and a > 0:
                 if a > len(self.links):
                     raise ProtocolViolation(f"router {self.router}: action {a} for slot {slot}, the router has "
-                                     f"{len(self.links)} links")
+                                            f"{len(self.links)} links")
                 if self.links[a - 1] in self.down_links:
                     self._blocked_down.append(slot)  # masked for policies; refused if asked anyway
                     continue
                 self._claims.append((slot, self.links[a - 1], p.size))
-        out = []
-        for slot, lk, size in self._releases:
-            if lk not in self.load:
-                out.append(LinkEvent(lk, slot, size, False))
-        for slot, lk, size in self._claims:
-            if lk not in self.load:
-                out.append(LinkEvent(lk, slot, size, True))
-        return EventsPayload(out)
+        for slot in sorted(self.outbound):  # the far end counts them down alike
+            q = self.outbound[slot]
+            q.remaining -= 1
+            if q.remaining == 0:
+                self._releases.append((slot, q.link, q.size))
+                del self.outbound[slot]
+        return ClaimsPayload([(lk, replace(self.packets[slot])) for slot, lk, _ in self._claims])
 
-    def grants_payload(self, t: int, events_from: dict[int, EventsPayload]) -> GrantsPayload:
-        """Phase 6: settle every arbitrated link; answer the other ends' claims."""
+    def _settle(self, t: int, lk: int, events: list[tuple[int, float, bool]]) -> list[bool]:
+        """The simulator's rule for one link, on ``events`` (slot, size, is a claim) in slot
+        order: ghosts leave at the tick's start; in a contested tick a release frees room
+        only for higher slots. Returns each event's outcome; updates the replica."""
         cap = self.scenario.capacity
-        per_link: dict[int, list[tuple[int, float, bool, int]]] = {lk: [] for lk in self.arbitrated}
-        for slot, lk, size in self._releases:
-            if lk in per_link:
-                per_link[lk].append((slot, size, False, self.router))
-        for slot, lk, size in self._claims:
-            if lk in per_link:
-                per_link[lk].append((slot, size, True, self.router))
-        for n, payload in events_from.items():
-            for e in payload.events:
-                if e.link in per_link and self.far[e.link] == n:
-                    per_link[e.link].append((e.slot, e.size, bool(e.is_claim), n))
-        self._granted: dict[int, bool] = {}
-        answers = []
-        for lk in self.arbitrated:
-            ghost, ghost_n = self._ghost_sum(t, lk)  # ghosts leave at the tick's start
-            self.load[lk] -= ghost
-            self.count[lk] -= ghost_n
-            self.ghosts.get(t, {}).pop(lk, None)
-            events = sorted(per_link[lk])
-            n_claims = sum(1 for e in events if e[2])
-            contested = len(events) > 1 and n_claims > 0
-            current = self.load[lk]
-            oks = []
-            for slot, size, is_claim, owner in events:
-                if not self.scenario.enforce_capacity or not is_claim:
-                    ok = True
-                elif contested:
-                    ok = current + size <= cap
-                else:
-                    ok = self.load[lk] + size <= cap
-                if ok and contested:
-                    current += size if is_claim else -size
-                oks.append(ok)
-                if is_claim:
-                    if owner == self.router:
-                        self._granted[slot] = ok
-                    else:
-                        answers.append(GrantAnswer(lk, slot, ok))
-            delta = 0.0  # the simulator adds the accepted deltas' bincount sum, from 0, in slot order
-            for (slot, size, is_claim, owner), ok in zip(events, oks):
-                if ok:
-                    delta += size if is_claim else -size
-                    self.count[lk] += 1 if is_claim else 0
-                if not is_claim:
-                    self.count[lk] -= 1
-            self.load[lk] += delta
-            if self.count[lk] == 0:
-                self.load[lk] = 0.0
-        self.ghosts.pop(t, None)
-        return GrantsPayload(answers)
+        ghost, ghost_n = self._ghost_sum(t, lk)
+        self.load[lk] -= ghost
+        self.count[lk] -= ghost_n
+        n_claims = sum(1 for e in events if e[2])
+        contested = len(events) > 1 and n_claims > 0
+        current = self.load[lk]
+        oks = []
+        for _slot, size, is_claim in events:
+            if not self.scenario.enforce_capacity or not is_claim:
+                ok = True
+            elif contested:
+                ok = current + size <= cap
+            else:
+                ok = self.load[lk] + size <= cap
+            if ok and contested:
+                current += size if is_claim else -size
+            oks.append(ok)
+        delta = 0.0  # the simulator adds the accepted deltas' bincount sum, from 0, in slot order
+        for (_slot, size, is_claim), ok in zip(events, oks):
+            if ok:
+                delta += size if is_claim else -size
+                self.count[lk] += 1 if is_claim else 0
+            if not is_claim:
+                self.count[lk] -= 1
+        self.load[lk] += delta
+        if self.count[lk] == 0:
+            self.load[lk] = 0.0
+        return oks
 
-    def forward_payload(self, t: int, grants_from: dict[int, GrantsPayload]
-                        ) -> tuple[dict[int, ForwardPayload], list[Ended], dict]:
-        """Phase 7: move granted packets, drop by TTL, report ended ones.
-        Returns (payload per neighbour, ended packets, step info: rewards and blocked)."""
+    def settle(self, t: int, claims_from: dict[int, ClaimsPayload]) -> tuple[list[Ended], dict]:
+        """After round ``claims``: settle each link's claims from both ends, as the far end
+        does; move granted packets (those heading here come in their claims), drop by TTL,
+        and add the tick's ghosts. Returns (the packets that ended here, step info: rewards,
+        blocked, and ``problems``: claims that broke the protocol, left out)."""
         sc = self.scenario
-        for n, payload in grants_from.items():
-            for g in payload.grants:
-                if self.far.get(g.link) == n:
-                    self._granted[g.slot] = bool(g.ok)
+        # links whose far end's claims came (a neighbour dead mid-tick: its link refuses)
+        events: dict[int, list[tuple[int, float, bool]]] = {
+            lk: [] for lk in self.links if lk not in self.down_links and self.far[lk] in claims_from}
+        for slot, lk, size in self._releases:
+            if lk in events:
+                events[lk].append((slot, size, False))
+        for slot, lk, size in self._claims:
+            if lk in events:
+                events[lk].append((slot, size, True))
+        theirs: dict[int, tuple[int, PacketState]] = {}
+        problems = []
+        for n, payload in claims_from.items():
+            for lk, p in payload.claims:
+                if lk not in events or self.far[lk] != n:
+                    continue  # a claim on one of the sender's other links
+                if p.slot in self.packets or p.slot in self.outbound or p.slot in theirs:
+                    problems.append(f"router {n} claims for slot {p.slot}, which is elsewhere")
+                    continue
+                events[lk].append((p.slot, p.size, True))
+                theirs[p.slot] = (lk, p)
+        granted: dict[int, bool] = {}
+        for lk, evs in events.items():
+            evs.sort()
+            for (slot, _, is_claim), ok in zip(evs, self._settle(t, lk, evs)):
+                if is_claim:
+                    granted[slot] = ok
+        self.ghosts.pop(t, None)
+
         rewards: dict[int, float] = {}
-        moved: dict[int, list[PacketState]] = {n: [] for n in self.neighbours}
-        ghosts: dict[int, list[GhostLoad]] = {n: [] for n in self.neighbours}
+        blocked = list(self._blocked_down)
         ended: list[Ended] = []
-        own_ghosts = []
-        delivered_slots = {p.slot for p in self._delivered}
-        for slot in self._blocked_down:
-            self._blocked.append(slot)
-            rewards[slot] = sc.reward_blocked
+        ghosts, self._fault_ghosts = self._fault_ghosts, []
+        moved = []
         for slot, lk, _size in self._claims:
             p = self.packets[slot]
-            if not self._granted.get(slot, False):
-                self._blocked.append(slot)
-                rewards[slot] = sc.reward_blocked
+            if not granted.get(slot, False):
+                blocked.append(slot)
                 continue
-            far = self.far[lk]
             p.remaining, p.link, p.hops = int(self.topology.lengths[lk]), lk, p.hops + 1
-            if sc.arrival == "dispatch" and far == p.target:
+            if sc.arrival == "dispatch" and self.far[lk] == p.target:
                 self._delivered.append(p)
-                delivered_slots.add(slot)
-            moved[far].append(p)
+            moved.append(p)
+        for slot in blocked:
+            rewards[slot] = sc.reward_blocked
+        delivered = {p.slot for p in self._delivered}
         for p in self._delivered:
             rewards[p.slot] = sc.reward_delivered
             ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, t - p.born, p.hops, "delivered",
                                self.router))
         dropped = []
         if sc.ttl > 0:
-            for slot in sorted(self.packets):
-                p = self.packets[slot]
-                if slot not in delivered_slots and t - p.born >= sc.ttl:
-                    dropped.append(p)
-                    ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, "ttl", self.router))
-        lost_on_links = [GhostLoad(p.slot, p.link, t + p.remaining, p.size)
-                         for p in self._delivered + dropped if p.remaining > 0]
-        for ghost in lost_on_links + self._fault_ghosts:  # its load stays on the link until the transit would end
-            link = ghost.link
-            if min(self.router, self.far[link]) == self.router:  # arbiter: the lower-id end
-                own_ghosts.append(ghost)
-            else:
-                ghosts[self.far[link]].append(ghost)
-        self._fault_ghosts = []
-        gone = {p.slot for p in self._delivered} | {p.slot for p in dropped}
-        for n in moved:
-            moved[n] = [p for p in moved[n] if p.slot not in gone]
+            dropped = [self.packets[s] for s in sorted(self.packets)
+                       if s not in delivered and t - self.packets[s].born >= sc.ttl]
+            for p in dropped:
+                ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, "ttl", self.router))
+            for slot in [s for s, q in self.outbound.items() if t - q.born >= sc.ttl]:  # dropped at the far end
+                q = self.outbound.pop(slot)
+                ghosts.append(GhostLoad(q.slot, q.link, t + q.remaining, q.size))
+        gone = delivered | {p.slot for p in dropped}
         for p in self._delivered + dropped:
             self.packets.pop(p.slot, None)
-        for n in moved:
-            for p in moved[n]:
-                self.packets.pop(p.slot, None)
-        self._pending_own_ghosts = own_ghosts
-        ended.sort(key=lambda e: e.slot)
-        payloads = {n: ForwardPayload(moved[n], ghosts[n]) for n in self.live_neighbours}
-        return payloads, ended, {"rewards": rewards, "blocked": sorted(self._blocked)}
-
-    def receive_forward(self, forward_from: dict[int, ForwardPayload]) -> None:
-        """After phase 7: packets now heading here, and ghosts for links arbitrated here."""
-        ghosts = list(self._pending_own_ghosts)
-        for n in sorted(forward_from):
-            payload = forward_from[n]
-            self.add_packets(payload.packets)
-            ghosts.extend(payload.ghosts)
+            if p.remaining > 0:  # its load stays on the link until its transit would end
+                ghosts.append(GhostLoad(p.slot, p.link, t + p.remaining, p.size))
+        for p in moved:
+            self.packets.pop(p.slot, None)
+            if p.slot not in gone:
+                self.outbound[p.slot] = p
+        arriving = []
+        for slot in sorted(theirs):  # the far ends' granted packets, by the rules their senders apply
+            lk, p = theirs[slot]
+            if not granted[slot]:
+                continue
+            p = replace(p, remaining=int(self.topology.lengths[lk]), link=lk, hops=p.hops + 1)
+            if (sc.arrival == "dispatch" and p.target == self.router) or (sc.ttl > 0 and t - p.born >= sc.ttl):
+                ghosts.append(GhostLoad(p.slot, lk, t + p.remaining, p.size))  # ended by its sender
+            else:
+                arriving.append(p)
+        self.add_packets(arriving)
         self.add_ghosts(ghosts)
-        self._pending_own_ghosts = []
+        ended.sort(key=lambda e: e.slot)
+        return ended, {"rewards": rewards, "blocked": sorted(blocked), "problems": problems}
 
 
 class FaultSchedule:
@@ -774,24 +758,18 @@ def run_lockstep(topology: Topology, scenario: Scenario, decide, ticks: int, see
         for r in live:
             ended.extend(r.apply_faults(t, down_links, down_routers))
         nbrs = {r.router: r.live_neighbours for r in live}
-        links = {r.router: r.links_payload(t) for r in live}
-        obs = {r.router: r.obs_payload(t, {n: links[n] for n in nbrs[r.router]}) for r in live}
+        obs = {r.router: r.obs_payload(t) for r in live}
         relay = {r.router: r.relay_payload(t, {n: obs[n] for n in nbrs[r.router]}) for r in live}
-        events = {}
+        claims = {}
         for r in live:
             table = r.local_table({n: relay[n] for n in nbrs[r.router]})
             # nothing to decide with no own packet (as a ROS router asks nothing then)
             actions = decide(r.router, table) if table.n_own else np.zeros(0, np.int64)
             if actions is None:
                 actions = r.fallback_actions(table)
-            events[r.router] = r.events_payload(t, table.slots[: table.n_own], actions)
-        grants = {r.router: r.grants_payload(t, {n: events[n] for n in nbrs[r.router]}) for r in live}
-        forwards = {}
+            claims[r.router] = r.claims_payload(t, table.slots[: table.n_own], actions)
         for r in live:
-            forwards[r.router], e, _ = r.forward_payload(t, {n: grants[n] for n in nbrs[r.router]})
-            ended.extend(e)
-        for r in live:
-            r.receive_forward({n: forwards[n][r.router] for n in nbrs[r.router]})
+            ended.extend(r.settle(t, {n: claims[n] for n in nbrs[r.router]})[0])
         ended.sort(key=lambda e: e.slot)
         result.ended.extend(ended)
         waiting = deliver(traffic.draw([e.slot for e in ended], t, parts_at(t + 1)))

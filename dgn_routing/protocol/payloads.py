@@ -1,4 +1,4 @@
-"""What routers send their neighbours in each phase of a tick (:mod:`.distributed` says
+"""What routers send their neighbours in each round of a tick (:mod:`.distributed` says
 when and why): frozen dataclasses, so a payload's fields have names and a message is
 built from it field by field (``ros/convert.py``)."""
 
@@ -9,9 +9,7 @@ from enum import IntEnum
 
 import numpy as np
 
-__all__ = ["EventsPayload", "ForwardBroadcast", "ForwardPayload", "GhostLoad", "GrantAnswer", "GrantsPayload",
-           "LinkEvent", "LinkLoad", "LinksPayload", "ObsRow", "PacketSummary", "Phase", "ProtocolViolation",
-           "RowsPayload"]
+__all__ = ["ClaimsPayload", "GhostLoad", "ObsRow", "Phase", "ProtocolViolation", "RelayPayload", "RowsPayload"]
 
 
 class ProtocolViolation(ValueError):
@@ -21,46 +19,18 @@ class ProtocolViolation(ValueError):
 
 
 class Phase(IntEnum):
-    """A tick's exchange phases, in order; the values are the messages' ``PHASE_*``
+    """A tick's exchange rounds, in order; the values are the messages' ``PHASE_*``
     constants (``ros/convert.py`` checks that they agree)."""
 
-    LINKS = 1  # packets, and the links the sender arbitrates
-    OBS = 2  # its packets' observations and neighbourhoods
-    RELAY = 3  # what its neighbours sent in OBS (two hops of context)
-    EVENTS = 4  # releases and claims, to each link's arbiter
-    GRANTS = 5  # the arbiter's answers
-    FORWARD = 6  # packets handed over, ghosts for the arbiters
-
-
-@dataclass(frozen=True, slots=True)
-class PacketSummary:
-    """Phase ``links``: a packet the sender holds, as its neighbours' observations need it."""
-
-    slot: int
-    target: int
-    size: float
-    remaining: int  # transit steps left, 0 at the router
-    link: int  # the link it is in transit on, -1 at the router
-
-
-@dataclass(frozen=True, slots=True)
-class LinkLoad:
-    """Phase ``links``: a link the sender arbitrates, its load and the ghost load leaving now."""
-
-    link: int
-    load: float
-    ghost_release: float
-
-
-@dataclass(frozen=True)
-class LinksPayload:
-    packets: list[PacketSummary] = field(default_factory=list)
-    links: list[LinkLoad] = field(default_factory=list)
+    OBS = 1  # the sender's packets' observations
+    RELAY = 2  # their neighbourhoods, and what the sender's neighbours sent in OBS (two hops)
+    CLAIMS = 3  # its packets' claims on its links, each carrying its packet
 
 
 @dataclass(frozen=True, slots=True)
 class ObsRow:
-    """Phases ``obs`` and ``relay``: a packet's features and its neighbourhood (slots, -1 where masked)."""
+    """A packet's features and its neighbourhood (slots, -1 where masked; empty in the
+    ``obs`` round, which comes before the neighbourhoods can be known)."""
 
     slot: int
     features: np.ndarray
@@ -69,36 +39,27 @@ class ObsRow:
 
 @dataclass(frozen=True)
 class RowsPayload:
+    """Round ``obs``: the sender's packets' rows, features only."""
+
     rows: list[ObsRow] = field(default_factory=list)
 
 
-@dataclass(frozen=True, slots=True)
-class LinkEvent:
-    """Phase ``events``: a release (an arrival) or a claim on a link the receiver arbitrates."""
+@dataclass(frozen=True)
+class RelayPayload:
+    """Round ``relay``: the sender's packets' rows with their neighbourhoods, and the rows
+    its neighbours sent it in ``obs`` (features only: the receiver's second hop)."""
 
-    link: int
-    slot: int
-    size: float
-    is_claim: bool
+    rows: list[ObsRow] = field(default_factory=list)
+    relayed: list[ObsRow] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
-class EventsPayload:
-    events: list[LinkEvent] = field(default_factory=list)
+class ClaimsPayload:
+    """Round ``claims``: (link, packet) for each of the sender's packets that claims a link,
+    the packet as it is before the move. Both ends of a link settle its claims by the same
+    rule, so a granted packet is handed over by its claim and needs no further message."""
 
-
-@dataclass(frozen=True, slots=True)
-class GrantAnswer:
-    """Phase ``grants``: the arbiter's answer to the other end's claim."""
-
-    link: int
-    slot: int
-    ok: bool
-
-
-@dataclass(frozen=True)
-class GrantsPayload:
-    grants: list[GrantAnswer] = field(default_factory=list)
+    claims: list = field(default_factory=list)  # (link, PacketState)
 
 
 @dataclass(frozen=True, order=True, slots=True)
@@ -111,20 +72,3 @@ class GhostLoad:
     link: int
     release_tick: int
     size: float
-
-
-@dataclass(frozen=True)
-class ForwardPayload:
-    """Phase ``forward``: packets now heading to the receiver, and ghosts for links it arbitrates."""
-
-    packets: list = field(default_factory=list)  # PacketState
-    ghosts: list[GhostLoad] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class ForwardBroadcast:
-    """Phase ``forward`` as the one message a router sends all its neighbours: each packet
-    with its receiver, and the ghosts (each receiver keeps those of the links it arbitrates)."""
-
-    packets: list  # (receiver, PacketState)
-    ghosts: list[GhostLoad]

@@ -1,9 +1,9 @@
-"""The routers of one process as plain state machines: the tick, phase by phase, with no ROS.
+"""The routers of one process as plain state machines: the tick, round by round, with no ROS.
 
 A :class:`RouterMachine` is one router over :class:`~dgn_routing.protocol.distributed.RouterCore`:
-it collects its neighbours' payloads for the phase it waits for, computes its own for the
-next phase as soon as every live neighbour's is in, asks for decisions between the
-``relay`` and ``events`` phases, and reports each tick once it is complete. A
+it collects its neighbours' payloads for the round it waits for, computes its own for the
+next round as soon as every live neighbour's is in, asks for decisions between the
+``relay`` and ``claims`` rounds, and settles and reports each tick once every claim is in. A
 :class:`RouterGroup` holds the machines of one process: it hands payloads between its own
 routers directly, gathers the routers ready to decide into one question, and sends the
 tick reports together.
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -26,12 +26,11 @@ from ..core.observation import Observer, ObsSpec
 from ..core.sim import Scenario
 from ..core.topology import Topology
 from .distributed import Ended, FaultSchedule, LocalTable, PacketState, RouterCore
-from .payloads import ForwardBroadcast, ForwardPayload, Phase, ProtocolViolation
+from .payloads import Phase, ProtocolViolation
 
-__all__ = ["IDLE", "DECIDING", "MachineSettings", "RouterGroup", "RouterMachine", "TickStart", "Wire",
-           "local_payload"]
+__all__ = ["IDLE", "DECIDING", "MachineSettings", "RouterGroup", "RouterMachine", "TickStart", "Wire"]
 
-IDLE = 0  # waiting for no phase: between ticks
+IDLE = 0  # waiting for no round: between ticks
 DECIDING = "decide"  # asked for the own packets' actions, waiting for the answer
 
 
@@ -85,19 +84,11 @@ class Wire(Protocol):
         """A message that broke the protocol: counted and dropped."""
 
 
-def local_payload(phase: int, payload):
-    """The sender's payload as the receiver decodes it from the message (see
-    ``convert.exchange_payload``); forwarded packets are copies, as off the wire."""
-    if phase != Phase.FORWARD:
-        return payload
-    return ForwardBroadcast([(to, replace(p)) for to, p in payload.packets], payload.ghosts)
-
-
 class RouterGroup:
     """The routers of one process (what rclcpp calls intra-process communication, which
     rclpy lacks): a router hands its payload to a neighbour in the group directly, and to
     the wire for the others. The payload is what the neighbour would decode from the
-    message, so the rules see the same values either way.
+    message (no receiver changes a payload), so the rules see the same values either way.
 
     Deliveries are queued and run by :meth:`drain`, after the callback that made them, so a
     router's tick is never re-entered from inside itself. The routers ready to decide when
@@ -120,10 +111,8 @@ class RouterGroup:
         self.machines[machine.router] = machine
 
     def send(self, machine: "RouterMachine", phase: int, payload) -> None:
-        if machine.local_neighbours:
-            local = local_payload(phase, payload)
-            for n in machine.local_neighbours:
-                self.queue.append((n, machine.tick, phase, machine.router, local))
+        for n in machine.local_neighbours:
+            self.queue.append((n, machine.tick, phase, machine.router, payload))
         self.wire.publish(machine, phase, payload)
 
     def ask(self, router: int, table: LocalTable) -> None:
@@ -177,7 +166,7 @@ class RouterGroup:
 
 
 class RouterMachine:
-    """One router's tick as a state machine: ``waiting_for`` is the phase whose neighbour
+    """One router's tick as a state machine: ``waiting_for`` is the round whose neighbour
     payloads it waits for (:data:`IDLE` between ticks, :data:`DECIDING` while asked)."""
 
     def __init__(self, router: int, topology: Topology, scenario: Scenario, spec: ObsSpec, observer: Observer,
@@ -309,7 +298,7 @@ class RouterMachine:
         self.advance()
 
     def received(self, tick: int, phase: int, sender: int, payload) -> None:
-        """A neighbour's payload for ``phase`` of ``tick``."""
+        """A neighbour's payload for round ``phase`` of ``tick``."""
         if sender not in self.neighbours:
             raise ProtocolViolation(f"router {sender} is not a neighbour of {self.router}")
         if tick <= self.done_tick:
@@ -318,7 +307,7 @@ class RouterMachine:
         if box is None:
             box = self.inbox[(tick, phase)] = {}
         box[sender] = payload
-        # only the phase waited for can move the tick on (a later one's payloads are looked at
+        # only the round waited for can move the tick on (a later one's payloads are looked at
         # when it is reached): most payloads need no look at all
         if tick == self.tick and phase == self.waiting_for and len(box) >= len(self.core.live_neighbours):
             self.advance()
@@ -335,7 +324,7 @@ class RouterMachine:
             actions = self.core.fallback_actions(self.table)
         else:
             self.last_policy = policy
-        self._send_events(actions)
+        self._send_claims(actions)
         self.advance()
 
     # ------------------------------------------------------------------ the tick
@@ -352,7 +341,7 @@ class RouterMachine:
         self.waiting_for = phase
 
     def advance(self) -> None:
-        """Go through every phase whose neighbour payloads are in."""
+        """Go through every round whose neighbour payloads are in."""
         while True:
             if self.waiting_for == IDLE:
                 t = self.done_tick + 1
@@ -363,7 +352,7 @@ class RouterMachine:
                 self.core.add_packets(start.injected.get(self.router, []))
                 self.latency_ms, self.fallback = 0.0, False
                 self.lost = self.core.apply_faults(t, start.down_links, start.down_routers)
-                self._publish(Phase.LINKS, self.core.links_payload(t))
+                self._publish(Phase.OBS, self.core.obs_payload(t))
                 continue
             if self.waiting_for == DECIDING:
                 return
@@ -371,9 +360,7 @@ class RouterMachine:
             if got is None:
                 return
             t = self.tick
-            if self.waiting_for == Phase.LINKS:
-                self._publish(Phase.OBS, self.core.obs_payload(t, got))
-            elif self.waiting_for == Phase.OBS:
+            if self.waiting_for == Phase.OBS:
                 self._publish(Phase.RELAY, self.core.relay_payload(t, got))
             elif self.waiting_for == Phase.RELAY:
                 self.table = self.core.local_table(got)
@@ -381,19 +368,8 @@ class RouterMachine:
                     self.waiting_for = DECIDING
                     self.group.ask(self.router, self.table)  # asked with the process's others
                     return
-                self._send_events(self.core.fallback_actions(self.table))
-            elif self.waiting_for == Phase.EVENTS:
-                self._publish(Phase.GRANTS, self.core.grants_payload(t, got))
-            elif self.waiting_for == Phase.GRANTS:
-                per_nbr, ended, info = self.core.forward_payload(t, got)
-                self._publish(Phase.FORWARD, ForwardBroadcast([(n, p) for n in per_nbr for p in per_nbr[n].packets],
-                                                              [g for n in per_nbr for g in per_nbr[n].ghosts]))
-                self.ended = sorted(self.lost + ended, key=lambda e: e.slot)
-                self.lost = []
-                if self.settings.transitions:
-                    self._send_transition(t, info["rewards"], {e.slot for e in self.ended})
-                self.step_info = info
-            elif self.waiting_for == Phase.FORWARD:
+                self._send_claims(self.core.fallback_actions(self.table))
+            elif self.waiting_for == Phase.CLAIMS:
                 self._end_tick(t, got)
                 if (self.settings.free_running and self.started and not self.stopped and t + 1 not in self.ticks
                         and (time.perf_counter() - self.tick_started) * 1000.0 >= self.settings.tick_period_ms):
@@ -401,22 +377,21 @@ class RouterMachine:
                     return
 
     def _end_tick(self, t: int, got: dict) -> None:
-        mine = {}
-        for n, payload in got.items():
-            mine[n] = ForwardPayload([p for to, p in payload.packets if to == self.router],
-                                     [g for g in payload.ghosts if g.link in self.core.load
-                                      and self.core.far[g.link] == n])
-        try:
-            self.core.receive_forward(mine)
-        except ValueError as exc:
-            self.group.wire.drop("neighbour", "exchange", str(exc))
+        ended, info = self.core.settle(t, got)
+        for problem in info["problems"]:
+            self.group.wire.drop("neighbour", "exchange", problem)
+        ended = sorted(self.lost + ended, key=lambda e: e.slot)
+        self.lost = []
+        if self.settings.transitions:
+            self._send_transition(t, info["rewards"], {e.slot for e in ended})
         for key in [k for k in self.inbox if k[0] <= t]:
             del self.inbox[key]
         # the report comes once the tick is complete: what it holds now is exact
         use_policy = self.settings.use_policy and not self.fallback
         name, version = self.last_policy if use_policy else ("shortest-bl", 0)
-        self.group.report(t, self.router, self.ended, self.step_info["blocked"], self.table.n_own, name, version,
-                          self.fallback, self.latency_ms, dict(self.core.load), list(self.core.packets.values()))
+        lower_end = {lk: load for lk, load in self.core.load.items() if self.router < self.core.far[lk]}
+        self.group.report(t, self.router, ended, info["blocked"], self.table.n_own, name, version,
+                          self.fallback, self.latency_ms, lower_end, list(self.core.packets.values()))
         self.done_tick = t
         self.waiting_for = IDLE
 
@@ -427,10 +402,10 @@ class RouterMachine:
         self.group.wire.transition(self.router, t, rows, [int(self.last_actions.get(s, 0)) for s, _ in rows],
                                    [rewards.get(s, 0.0) for s, _ in rows], [s in done for s, _ in rows])
 
-    def _send_events(self, actions: np.ndarray) -> None:
+    def _send_claims(self, actions: np.ndarray) -> None:
         own = self.table.slots[: self.table.n_own]
         self.last_actions = dict(zip((int(x) for x in own), (int(a) for a in actions)))
-        self._publish(Phase.EVENTS, self.core.events_payload(self.tick, own, actions))
+        self._publish(Phase.CLAIMS, self.core.claims_payload(self.tick, own, actions))
 
     def _count_fallback(self, problem: str) -> None:
         self.fallbacks += 1

@@ -14,36 +14,17 @@ from dataclasses import dataclass
 import numpy as np
 from dgn_routing_msgs.msg import (
     Delivery,
-    Ghost,
-    Grant,
     InferenceRequest,
-    LinkEvent,
-    LinkState,
-    ObservationRow,
     Packet,
     RouterExchange,
     TickReport,
 )
 
 from ..core.observation import OBS_VERSION
-from ..protocol import payloads
 from ..protocol.distributed import Ended, LocalTable, PacketState
-from ..protocol.payloads import (
-    EventsPayload,
-    ForwardBroadcast,
-    GhostLoad,
-    GrantAnswer,
-    GrantsPayload,
-    LinkLoad,
-    LinksPayload,
-    ObsRow,
-    PacketSummary,
-    ProtocolViolation,
-    Phase,
-    RowsPayload,
-)
+from ..protocol.payloads import ClaimsPayload, ObsRow, Phase, ProtocolViolation, RelayPayload, RowsPayload
 
-__all__ = ["BadMessage", "SCHEMA_VERSION", "ForwardBroadcast", "exchange_msg", "exchange_payload", "packet_msg",
+__all__ = ["BadMessage", "SCHEMA_VERSION", "exchange_msg", "exchange_payload", "packet_msg",
            "packet_state", "request_msg", "RequestRows", "request_rows", "table_rows", "report_msg", "check_version"]
 
 SCHEMA_VERSION = RouterExchange.SCHEMA_VERSION
@@ -77,86 +58,95 @@ def packet_state(m: Packet, n_routers: int, n_links: int, packets: int) -> Packe
 
 
 def exchange_msg(phase: int, tick: int, sender: int, payload) -> RouterExchange:
-    """The message for one phase's payload, field by field."""
+    """The message for one round's payload, in flat arrays."""
     msg = RouterExchange(schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, tick=tick, phase=phase, sender=sender)
-    if phase == Phase.LINKS:
-        msg.packets = [Packet(slot=q.slot, target=q.target, size=float(q.size), remaining=q.remaining, link=q.link)
-                       for q in payload.packets]
-        msg.links = [LinkState(link=ls.link, load=float(ls.load), ghost_release=float(ls.ghost_release))
-                     for ls in payload.links]
-    elif phase in (Phase.OBS, Phase.RELAY):
-        msg.rows = [ObservationRow(slot=r.slot, features=np.asarray(r.features, np.float32),
-                                   neighbours=np.asarray(r.neighbours, np.int32)) for r in payload.rows]
-    elif phase == Phase.EVENTS:
-        msg.events = [LinkEvent(link=e.link, slot=e.slot, size=float(e.size), is_claim=bool(e.is_claim))
-                      for e in payload.events]
-    elif phase == Phase.GRANTS:
-        msg.grants = [Grant(link=g.link, slot=g.slot, ok=bool(g.ok)) for g in payload.grants]
-    elif phase == Phase.FORWARD:
-        msg.packets = [packet_msg(p) for _, p in payload.packets]
-        msg.packet_to = [int(to) for to, _ in payload.packets]
-        msg.ghosts = [Ghost(slot=g.slot, link=g.link, release_tick=g.release_tick, size=float(g.size))
-                      for g in payload.ghosts]
+    if phase in (Phase.OBS, Phase.RELAY):
+        _put_rows(msg, "", payload.rows)
+        if phase == Phase.RELAY:
+            rows = payload.rows
+            msg.n_neighbours = len(rows[0].neighbours) if rows else 0
+            msg.neighbours = _array("i", np.array([r.neighbours for r in rows], np.int64).reshape(-1))
+            _put_rows(msg, "relayed_", payload.relayed)
+    elif phase == Phase.CLAIMS:
+        claims = payload.claims
+        msg.claim_link = _array("i", np.array([lk for lk, _ in claims], np.int64))
+        for name, code in _CLAIM_FIELDS:
+            setattr(msg, f"claim_{name}", _array(code, np.array([getattr(p, name) for _, p in claims])))
     else:
         raise ValueError(f"unknown phase {phase}")
     return msg
 
 
+def _put_rows(msg: RouterExchange, prefix: str, rows: list[ObsRow]) -> None:
+    """Rows' slots and features into the message's ``{prefix}slots`` and ``{prefix}features``."""
+    if rows:
+        msg.n_features = int(rows[0].features.size)
+    setattr(msg, f"{prefix}slots", _array("H", np.array([r.slot for r in rows], np.int64)))
+    setattr(msg, f"{prefix}features", _array("f", np.array([r.features for r in rows], np.float32).reshape(-1)))
+
+
+# the claimed packets' fields, as the message's claim_* arrays hold them
+_CLAIM_FIELDS = (("pid", "I"), ("slot", "H"), ("source", "H"), ("target", "H"), ("size", "d"), ("born", "I"),
+                 ("hops", "H"))
+
+
 def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets: int, n_features: int,
                      k: int):
-    """Decode and validate one exchange message into the core's payload for its phase
-    (:class:`ForwardBroadcast` for ``forward``)."""
-    check_version(msg, f"exchange from router {msg.sender}")
+    """Decode and validate one exchange message into the core's payload for its round."""
+    who = f"exchange from router {msg.sender}"
+    check_version(msg, who)
     if msg.obs_version != OBS_VERSION:
-        raise BadMessage(f"exchange from router {msg.sender}: observation spec version {msg.obs_version}, "
-                         f"this node builds {OBS_VERSION}")
+        raise BadMessage(f"{who}: observation spec version {msg.obs_version}, this node builds {OBS_VERSION}")
     ph = msg.phase
 
-    def link_ok(lk: int) -> int:
-        if not 0 <= lk < n_links:
-            raise BadMessage(f"exchange from router {msg.sender}: link {lk} out of range")
-        return int(lk)
+    def slots_ok(values) -> np.ndarray:
+        s = np.asarray(values, np.int64)
+        if s.size and s.max() >= packets:
+            raise BadMessage(f"{who}: slot {int(s.max())} out of range (the network has {packets})")
+        return s
 
-    def slot_ok(s: int) -> int:
-        if not 0 <= s < packets:
-            raise BadMessage(f"exchange from router {msg.sender}: slot {s} out of range")
-        return int(s)
+    def rows(slot_field, feature_field) -> tuple[np.ndarray, np.ndarray]:
+        slots = slots_ok(slot_field)
+        f = np.asarray(feature_field, np.float32)
+        if slots.size and msg.n_features != n_features:
+            raise BadMessage(f"{who}: rows of {msg.n_features} features, need {n_features}")
+        if f.size != slots.size * n_features or not np.isfinite(f).all():
+            raise BadMessage(f"{who}: {f.size} feature values for {slots.size} rows, or non-finite values")
+        return slots, f.reshape(slots.size, n_features)
 
-    def size_ok(z: float) -> float:
-        if not (math.isfinite(z) and -1e-9 <= z <= 1e6):
-            raise BadMessage(f"exchange from router {msg.sender}: non-finite or negative quantity {z}")
-        return float(z)
-
-    if ph == Phase.LINKS:
-        return LinksPayload([PacketSummary(slot_ok(p.slot), int(p.target), size_ok(p.size), int(p.remaining),
-                                           int(p.link)) for p in msg.packets],
-                            [LinkLoad(link_ok(s.link), size_ok(s.load), size_ok(s.ghost_release)) for s in msg.links])
     if ph in (Phase.OBS, Phase.RELAY):
-        rows = []
-        for r in msg.rows:
-            f = np.asarray(r.features, np.float32)
-            if f.shape != (n_features,) or not np.isfinite(f).all():
-                raise BadMessage(f"exchange from router {msg.sender}: observation of slot {r.slot} has "
-                                 f"{f.size} features (need {n_features}) or non-finite values")
-            nb = [int(x) for x in r.neighbours]
-            if len(nb) != k or any(x >= packets or x < -1 for x in nb):
-                raise BadMessage(f"exchange from router {msg.sender}: bad neighbourhood for slot {r.slot}")
-            rows.append(ObsRow(slot_ok(r.slot), f, nb))
-        return RowsPayload(rows)
-    if ph == Phase.EVENTS:
-        return EventsPayload([payloads.LinkEvent(link_ok(e.link), slot_ok(e.slot), size_ok(e.size), bool(e.is_claim))
-                              for e in msg.events])
-    if ph == Phase.GRANTS:
-        return GrantsPayload([GrantAnswer(link_ok(g.link), slot_ok(g.slot), bool(g.ok)) for g in msg.grants])
-    if ph == Phase.FORWARD:
-        if len(msg.packet_to) != len(msg.packets):
-            raise BadMessage(f"exchange from router {msg.sender}: {len(msg.packets)} packets, "
-                             f"{len(msg.packet_to)} receivers")
-        return ForwardBroadcast([(int(to), packet_state(p, n_routers, n_links, packets))
-                                 for p, to in zip(msg.packets, msg.packet_to)],
-                                [GhostLoad(slot_ok(g.slot), link_ok(g.link), int(g.release_tick), size_ok(g.size))
-                                 for g in msg.ghosts])
-    raise BadMessage(f"exchange from router {msg.sender}: unknown phase {ph}")
+        slots, feats = rows(msg.slots, msg.features)
+        if ph == Phase.OBS:
+            return RowsPayload([ObsRow(int(s), f, []) for s, f in zip(slots, feats)])
+        nb = np.asarray(msg.neighbours, np.int64)
+        if slots.size and (msg.n_neighbours != k or nb.size != slots.size * k):
+            raise BadMessage(f"{who}: neighbourhoods of {msg.n_neighbours} slots ({nb.size} values for "
+                             f"{slots.size} rows), need {k} each")
+        if nb.size and (nb.max() >= packets or nb.min() < -1):
+            raise BadMessage(f"{who}: a neighbourhood names a slot out of range")
+        nb = nb.reshape(slots.size, k)
+        r_slots, r_feats = rows(msg.relayed_slots, msg.relayed_features)
+        return RelayPayload([ObsRow(int(s), f, n.tolist()) for s, f, n in zip(slots, feats, nb)],
+                            [ObsRow(int(s), f, []) for s, f in zip(r_slots, r_feats)])
+    if ph == Phase.CLAIMS:
+        cols = {name: np.asarray(getattr(msg, f"claim_{name}")) for name, _ in _CLAIM_FIELDS}
+        links = np.asarray(msg.claim_link, np.int64)
+        if any(c.size != links.size for c in cols.values()):
+            raise BadMessage(f"{who}: claim arrays of different lengths")
+        slots_ok(cols["slot"])
+        if links.size and (links.min() < 0 or links.max() >= n_links):
+            raise BadMessage(f"{who}: a claim on a link out of range")
+        if links.size and max(cols["source"].max(), cols["target"].max()) >= n_routers:
+            raise BadMessage(f"{who}: a claimed packet's source or target is out of range")
+        size = cols["size"].astype(np.float64)
+        if not (np.isfinite(size) & (size >= 0.0) & (size < 1.0)).all():
+            raise BadMessage(f"{who}: a claimed packet's size is not in [0, 1)")
+        return ClaimsPayload([(int(lk), PacketState(int(s), int(pid), int(src), int(dst), float(z), int(born), 0, -1,
+                                                    int(hops)))
+                              for lk, pid, s, src, dst, z, born, hops in zip(
+                                  links, cols["pid"], cols["slot"], cols["source"], cols["target"], size,
+                                  cols["born"], cols["hops"])])
+    raise BadMessage(f"{who}: unknown round {ph}")
 
 
 def _array(typecode: str, values: np.ndarray) -> array.array:
@@ -165,7 +155,7 @@ def _array(typecode: str, values: np.ndarray) -> array.array:
     return array.array(typecode, np.ascontiguousarray(values, _DTYPES[typecode]).tobytes())
 
 
-_DTYPES = {"f": np.float32, "i": np.int32, "H": np.uint16, "B": np.uint8}
+_DTYPES = {"f": np.float32, "d": np.float64, "i": np.int32, "I": np.uint32, "H": np.uint16, "B": np.uint8}
 
 
 def request_msg(tables: list[tuple[int, LocalTable]], request_id: int, reply_to: int, tick: int) -> InferenceRequest:

@@ -3,11 +3,11 @@
 
 The node owns every subscription, publisher and timer of the process; each router is a
 plain :class:`RouterMachine` over ``RouterCore``. A router publishes one
-:class:`RouterExchange` per phase of a tick on its own topic, and the node subscribes, for
+:class:`RouterExchange` per round of a tick on its own topic, and the node subscribes, for
 each router, to its graph neighbours' topics in other processes (nothing else about the
 network reaches it: the topology file is configuration, the state is local); a neighbour
-in the same process gets the payload handed over (:class:`RouterGroup`). A phase's output
-is computed as soon as every neighbour's message for the phase before it is in; the
+in the same process gets the payload handed over (:class:`RouterGroup`). A round's output
+is computed as soon as every neighbour's message for the round before it is in; the
 lockstep clock only starts ticks.
 
 Decisions: one :class:`InferenceRequest` with the two-hop local tables of all the routers
