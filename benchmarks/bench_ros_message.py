@@ -7,6 +7,7 @@ them), at a steady rate; another takes them as a router node does (the runtime's
 executor, a subscription, ``exchange_payload``'s decoding and checks). Each side's CPU time
 (user + system, all its threads: DDS's included) over the messages, less the same process's
 CPU over an idle stretch of the same length, divided by the messages, is its cost per event.
+A second stream, to a subscription that only takes the bytes, gives the floor under it.
 
     python benchmarks/bench_ros_message.py [--messages 6000] [--rate 1000]
 
@@ -90,7 +91,9 @@ def real_messages(ticks: int = 60) -> list[bytes]:
     return out
 
 
-def measure(messages: int, rate: float) -> dict:
+def measure(messages: int, rate: float, decode: bool = True) -> dict:
+    """One stream; ``decode`` False: the receiver's subscription only takes the bytes (the
+    floor under any decoding)."""
     import rclpy
     from dgn_routing_msgs.msg import RouterExchange
 
@@ -111,14 +114,20 @@ def measure(messages: int, rate: float) -> dict:
 
     def on_exchange(msg: RouterExchange) -> None:
         exchange_payload(msg, topo.n_routers, topo.n_links, 40, spec.n_features, spec.neighbours)  # as a router does
+        note()
+
+    def note() -> None:
         state["got"] += 1
         now, cpu = time.perf_counter(), time.process_time()
         if state["first"] is None:
             state["first"], state["cpu_first"] = now, cpu
         state["last"], state["cpu_last"] = now, cpu
 
-    subscribe(node, RouterExchange, exchange_topic(5), on_exchange, RELIABLE, BadMessageLog(node.get_logger()),
-              versioned=False)
+    if decode:
+        subscribe(node, RouterExchange, exchange_topic(5), on_exchange, RELIABLE, BadMessageLog(node.get_logger()),
+                  versioned=False)
+    else:
+        node.create_subscription(RouterExchange, exchange_topic(5), lambda raw: note(), RELIABLE, raw=True)
     ex = make_executor()
     ex.add_node(node)
     c0, t0 = time.process_time(), time.perf_counter()
@@ -141,7 +150,7 @@ def measure(messages: int, rate: float) -> dict:
     return {"messages": messages, "rate_per_s": rate, "received": state["got"],
             "distinct_messages": len(raw), "mean_bytes": round(sum(map(len, raw)) / len(raw)),
             "sender_cpu_us_per_publish": round(per_pub * 1e6, 1),
-            "receiver_cpu_us_per_take_and_decode": round(per_take * 1e6, 1),
+            "receiver_cpu_us_per_take" + ("_and_decode" if decode else "_only"): round(per_take * 1e6, 1),
             "sender_idle_cores": round(sent["idle_cpu_s"] / sent["idle_wall_s"], 4),
             "receiver_idle_cores": round(idle_rate, 4)}
 
@@ -158,7 +167,9 @@ def main() -> int:
     extra = "".join(f" --{k} {v:g}" for k, v, d in (("messages", args.messages, 6000), ("rate", args.rate, 1000.0))
                     if v != d)
     result = {"date": datetime.date.today().isoformat(), "commit": git_commit(REPO),
-              "command": "python benchmarks/bench_ros_message.py" + extra, **measure(args.messages, args.rate)}
+              "command": "python benchmarks/bench_ros_message.py" + extra,
+              "as_a_router_takes": measure(args.messages, args.rate),
+              "bytes_only": measure(args.messages, args.rate, decode=False)}
     print(json.dumps(result, indent=2))
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     return 0
