@@ -1,4 +1,4 @@
-"""The ROS runtime under load: dgn20, 20 routers, free-running, on this machine.
+"""The ROS runtime under load: dgn20 (or ``--topology``), free-running, on this machine.
 
 For each grouping of routers into processes (1, 5, 10 and 20 a process; a trailing ``c``:
 each process with its own policy node, called directly), ``--repeats`` runs of at least
@@ -308,13 +308,16 @@ def older_tree_env(tree: str | Path, python: str, drop: tuple[str, ...] = ()) ->
     return env
 
 
-def previous_run(tree: str, python: str, group: str, seconds: float, packets: int, version: int) -> dict:
+def previous_run(tree: str, python: str, group: str, seconds: float, packets: int, version: int,
+                 topology: str = "dgn20", policy: str = "dgn20") -> dict:
     """One run on an older tree: this script, its code measuring that tree's nodes (in its
     own ROS domain and log folder, as any run of this script)."""
     out = Path(tempfile.mkdtemp(prefix="bench_ros_previous_")) / "ros.json"
     env = dict(older_tree_env(tree, python, drop=("ROS_DOMAIN_ID", "ROS_LOG_DIR")), BENCH_ROS_TREE=tree)
     subprocess.run([python, str(Path(__file__).resolve()), "--seconds", str(seconds), "--groups", group,
                     "--repeats", "1", "--packets", str(packets), "--first-version", str(version), "--no-floor",
+                    "--topology", str(Path(topology).resolve()) if Path(topology).exists() else topology,
+                    "--policy", policy,
                     "--out", str(out)], cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL, timeout=900)
     return json.loads(out.read_text())["runs"][0]
 
@@ -358,6 +361,8 @@ def main() -> int:
                          "a trailing m: the markers node on (compare 20c,20cm side by side)")
     ap.add_argument("--repeats", type=int, default=3, help="runs of each grouping, in turn")
     ap.add_argument("--packets", type=int, default=40)
+    ap.add_argument("--topology", default="dgn20", help="a name or a GraphML file (Topology Zoo)")
+    ap.add_argument("--policy", default="dgn20", help="the shipped checkpoint served (dgn:NAME), and swapped to")
     ap.add_argument("--previous", help="TREE:PYTHON of an older tree to run beside this one")
     ap.add_argument("--first-version", type=int, default=70, help=argparse.SUPPRESS)
     ap.add_argument("--no-floor", action="store_true", help=argparse.SUPPRESS)
@@ -374,14 +379,15 @@ def main() -> int:
             version += 2  # each run's swap its own version
 
             def this_tree(g=g, version=version):
-                r = one_run(int(g.rstrip("cm")), args.seconds, work, packets=args.packets, colocated="c" in g,
+                r = one_run(int(g.rstrip("cm")), args.seconds, work, topology=args.topology, packets=args.packets,
+                            policy=f"dgn:{args.policy}", swap_to=args.policy, colocated="c" in g,
                             version=version, markers="m" in g)
                 print(json.dumps({k: v for k, v in r.items() if k != "per_process"}), flush=True)
                 runs.append(r)
 
             def previous_tree(g=g, version=version):
                 tree, python = args.previous.split(":", 1)
-                p = previous_run(tree, python, g, args.seconds, args.packets, version + 1)
+                p = previous_run(tree, python, g, args.seconds, args.packets, version + 1, args.topology, args.policy)
                 print("previous:", json.dumps({k: v for k, v in p.items() if k != "per_process"}), flush=True)
                 previous.append(p)
 
@@ -395,12 +401,14 @@ def main() -> int:
         "date": datetime.date.today().isoformat(),
         "command": f"python benchmarks/bench_ros.py --seconds {args.seconds:g} --groups {args.groups} "
                    f"--repeats {args.repeats}" + (f" --packets {args.packets}" if args.packets != 40 else "")
+                   + (f" --topology {args.topology}" if args.topology != "dgn20" else "")
+                   + (f" --policy {args.policy}" if args.policy != "dgn20" else "")
                    + (f" --previous {args.previous}" if args.previous else "")
                    + (f" --out {args.out}" if args.out != "benchmarks/results/ros.json" else ""),
         "commit": git_commit(REPO),
-        "setup": f"dgn20, 20 routers, {args.packets} packets, free-running "
+        "setup": f"{Path(args.topology).stem}, {runs[0]['routers']} routers, {args.packets} packets, free-running "
                  "(1 ms timers: as fast as the protocol allows), "
-                 "policy dgn:dgn20 on one policy node (groups with c: one in each router process, called "
+                 f"policy dgn:{args.policy} on one policy node (groups with c: one in each router process, called "
                  "directly), recorder on, a weights swap half way; 2-core machine",
         "targets": {"20c_packet_hops_per_s": 5000, "5_packet_hops_per_s": 1000, "1_packet_hops_per_s": 500,
                     "1_decision_p99_ms": 20, "1_swap_ms": 500},

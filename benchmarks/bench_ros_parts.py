@@ -34,10 +34,10 @@ PUBLISHER = r"""
 import random, sys, time
 import rclpy
 from dgn_routing_msgs.msg import InferenceResponse
-from dgn_routing.ros.common import ANSWERS
+from dgn_routing.ros.common import RELIABLE
 rclpy.init()
 node = rclpy.create_node("burst_pub")
-pub = node.create_publisher(InferenceResponse, "/bench/burst", ANSWERS)
+pub = node.create_publisher(InferenceResponse, "/bench/burst", RELIABLE)  # (a history deeper than a burst)
 end = time.time() + 20
 while pub.get_subscription_count() < 1 and time.time() < end:
     time.sleep(0.05)
@@ -198,7 +198,7 @@ def executor_bursts(size: int, bursts: int) -> dict:
     from dgn_routing_msgs.msg import InferenceResponse
     from rclpy.serialization import deserialize_message
 
-    from dgn_routing.ros.common import ANSWERS
+    from dgn_routing.ros.common import RELIABLE
     from dgn_routing.ros.executor import make_executor
 
     pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, str(size), str(bursts)],
@@ -213,7 +213,9 @@ def executor_bursts(size: int, bursts: int) -> dict:
         while time.perf_counter() - t < 0.0005:  # busy, as a router's callback is
             pass
 
-    node.create_subscription(InferenceResponse, "/bench/burst", on_raw, ANSWERS, raw=True)
+    # (with the answers' history of 8, a burst of 9 to a busy reader can lose its first message:
+    # a loss, not a message left unread, which this counts)
+    node.create_subscription(InferenceResponse, "/bench/burst", on_raw, RELIABLE, raw=True)
     ex = make_executor()
     ex.add_node(node)
     while pub.poll() is None:

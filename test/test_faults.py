@@ -46,12 +46,12 @@ def test_link_cut_and_router_down_every_packet_accounted_and_routed_around(polic
     run_lockstep(topo, scenario, lambda r, table: None, 99, seed=4, faults={50: ({cut}, set())}, on_tick=pick)
     dead = max((n, r) for r, n in busiest.items() if r not in topo.edges[cut])[1]
     faults = {50: ({cut}, set()), 100: ({cut}, {dead}), 150: (set(), {dead}), 200: (set(), set())}
-    arbiter = int(topo.edges[cut].min())
+    lower_end = int(topo.edges[cut].min())  # (both ends keep the link's load: one end is enough here)
     seen = {"load_while_cut": 0.0, "load_after": 0.0, "held": 0}
 
     def on_tick(t, routers):
-        if arbiter in routers:
-            load = routers[arbiter].load.get(cut, 0.0)
+        if lower_end in routers:
+            load = routers[lower_end].load.get(cut, 0.0)
             if 50 <= t < 150:
                 seen["load_while_cut"] = max(seen["load_while_cut"], load)
             elif t >= 150:

@@ -157,7 +157,8 @@ def test_lockstep_network_delivers_exactly_what_the_simulator_delivers(tmp_path,
 
 
 # the policy node apart from the routers / in the routers' process
-@pytest.mark.parametrize("per_process,colocated", [(10, False), (20, True)])
+# (5 co-located: four policy nodes, and one broadcast of the swap, the keeper's)
+@pytest.mark.parametrize("per_process,colocated", [(10, False), (5, True)])
 def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_process, colocated):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
@@ -198,6 +199,9 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_pr
     assert len(reports) == 20 * params.ticks
     assert_books_balance(totals)
     assert [w["version"] for w in totals["weights_broadcasts"]] == [2]
+    from dgn_routing.tools.analyze import read_recording
+
+    assert len(read_recording(tmp_path / "bag")["/dgn/weights"]) == 1  # broadcast once, by the keeper
 
 
 def test_policy_node_paused_routers_fall_back_then_resume_dgn(tmp_path):
@@ -979,10 +983,10 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
     assert any(len(set(topo.components(links, ()))) == 2 for links, _ in fault_at.values())  # in two halves
     got, reports = recorded_ended(tmp_path / "bag")
     cut_at, back_at = (int(f.tick) for f in msgs["/dgn/faults"] if f.link == busiest)
-    arbiter_loads = {int(r.tick): float(load) for r in reports for link, load in zip(r.links, r.loads)
+    lower_end_loads = {int(r.tick): float(load) for r in reports for link, load in zip(r.links, r.loads)
                      if link == busiest}
-    assert all(arbiter_loads[t] == 0.0 for t in range(cut_at, back_at))  # nothing crossed it while cut
-    assert any(arbiter_loads[t] > 0 for t in range(back_at, TICKS + 1))  # and it carries traffic again
+    assert all(lower_end_loads[t] == 0.0 for t in range(cut_at, back_at))  # nothing crossed it while cut
+    assert any(lower_end_loads[t] > 0 for t in range(back_at, TICKS + 1))  # and it carries traffic again
     ref = run_lockstep(topo, Scenario(packets=40), lambda r, t: None, TICKS, seed=5, faults=fault_at)
     assert any(e.reason == "unreachable" for e in ref.ended)  # the halves apart
     expected = sorted((e.tick, e.slot, e.pid, e.delay if e.reason == "delivered" else -1) for e in ref.ended)

@@ -13,12 +13,14 @@
   observation spec and model sizes equal to the running ones; shapes; finite values) and
   logged with its version; a rejected one keeps the policy in force and says why. A swap
   happens between two batches (one executor thread), so no request is dropped or
-  answered half by one policy and half by another. A swap by service call is broadcast
-  (latched) by the node that took it, so every policy node follows it. One node, the
-  keeper (``--keeper``: the launcher's ``policy_0``, or the co-located policy of the
-  process with router 0), also re-broadcasts every broadcast it accepts, and what it
-  restores after a restart, so the latest weights outlive the node that first had them;
-  the others do not (each re-broadcasting made a swap cost O(nodes²) deliveries).
+  answered half by one policy and half by another. One node, the keeper (``--keeper``:
+  the launcher's ``policy_0``, or the co-located policy of the process with router 0),
+  serves the swap service and broadcasts (latched) what it swaps to, once; every policy
+  node follows it from the weights topic. Only the keeper serves it because every server
+  of a ROS service takes each request: with a server in each of 20 processes, one swap was
+  20 broadcasts. The keeper also re-broadcasts what it takes from others (the trainer's
+  generations) and what it restores after a restart, so the latest weights outlive the
+  node that first had them; the others never re-broadcast.
 - Authority (:mod:`dgn_routing.protocol.authority`): a broadcast is taken only if it is signed by a
   key the network trusts for weights (the trainer) or swaps (the operator), for this
   network, and newer than the running version; a swap request only if the operator
@@ -141,7 +143,8 @@ class PolicyNode(Node):
         # was once never used, seen with a trainer's gen2)
         subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, WEIGHTS_READER, self.bad,
                   sender=lambda m: m.name)
-        self.create_service(SwapPolicy, SERVICE_SWAP, self._on_swap)
+        if keeper:  # one server: every server of a service takes each request, and each would broadcast it
+            self.create_service(SwapPolicy, SERVICE_SWAP, self._on_swap)
         self.swaps: list[dict] = []  # every swap tried: version, name, accepted, reason
         self.answered = 0
         self.batches = 0
@@ -340,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", default="dgn_policy")
     ap.add_argument("--state", help="folder that keeps the latest accepted weights across a restart")
     ap.add_argument("--keeper", action="store_true",
-                    help="re-broadcast the weights taken from others and restored (one node of a network)")
+                    help="serve swaps and keep the latest weights latched (one node of a network)")
     args, ros_args = ap.parse_known_args(argv)
     params = load_network_params(config_from_args(args.config, ros_args))
     topo = params.validate()

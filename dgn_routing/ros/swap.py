@@ -3,9 +3,9 @@ operator's key (:mod:`dgn_routing.protocol.authority`).
 
 - ``swap --policy dgn:<name>``: asks a policy node (``/dgn/swap_policy``) for the running
   version and the network's name, signs the checkpoint's weights as the next version for
-  that network, and sends them; the node that answers checks the signature, validates,
-  swaps and re-broadcasts them on ``/dgn/weights``, where every other policy node checks
-  the same signature and follows.
+  that network, and sends them; the keeper policy node, the one that serves the service,
+  checks the signature, validates, swaps and broadcasts them once on ``/dgn/weights``,
+  where every other policy node checks the same signature and follows.
 - ``fault link A B down|up``: a signed, once-only request to the clock, valid near its
   issue time.
 """
@@ -50,7 +50,9 @@ def swap_policy(policy: str, key: str, timeout: float = 10.0) -> tuple[bool, str
     try:
         client = node.create_client(SwapPolicy, SERVICE_SWAP)
         if not client.wait_for_service(timeout_sec=timeout):
-            return False, f"no policy node offers {SERVICE_SWAP} (is the network running with a dgn: policy?)", 0
+            return False, (f"no policy node offers {SERVICE_SWAP}: the network's keeper serves it (the launcher's "
+                           "policy_0, or the co-located policy of router 0's process; by hand: policy_node --keeper). "
+                           "Is it running, with a dgn: policy?"), 0
 
         def call(request):
             future = client.call_async(request)

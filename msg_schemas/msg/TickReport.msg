@@ -14,5 +14,5 @@ uint16[] holding         # slots of the packets this router holds after the tick
 int32[] holding_link     # ... the link each is in transit on (-1: at the router), as holding
 uint16[] holding_remaining  # ... its transit ticks left
 uint32[] holding_born    # ... the tick it was injected
-int32[] links            # the links this router arbitrates, after the tick
+int32[] links            # the links whose lower-id end this router is, after the tick
 float32[] loads          # their loads (sizes on them, both directions), as links (arrays: v4, was LinkState[])
