@@ -237,11 +237,14 @@ def main() -> int:
     ap.add_argument("--bursts", type=int, default=300)
     ap.add_argument("--out", default="benchmarks/results/ros_parts.json")
     args = ap.parse_args()
-    from bench_ros import isolated_ros_workdir  # noqa: E402 - the benchmarks' ROS isolation
+    import datetime
+
+    from bench_ros import git_commit, isolated_ros_workdir  # noqa: E402 - the benchmarks' ROS isolation
 
     isolated_ros_workdir("bench_ros_parts_", 170)
     bursts = f" --bursts {args.bursts}" if args.bursts != 300 else ""
-    result = {"command": "python benchmarks/bench_ros_parts.py" + bursts,
+    result = {"date": datetime.date.today().isoformat(), "commit": git_commit(REPO),
+              "command": "python benchmarks/bench_ros_parts.py" + bursts,
               **protocol_and_forward(), "numpy_vs_torch_actions": inference_agreement(),
               "policy_round_trip": policy_round_trip(),
               "executor": executor_bursts(9, args.bursts)}
