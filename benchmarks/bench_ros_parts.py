@@ -64,9 +64,13 @@ def protocol_and_forward(ticks: int = 100) -> dict:
 
     torch.set_num_threads(1)
     topo = load_topology("dgn20")
-    t0 = time.perf_counter()
-    run_lockstep(topo, Scenario(packets=40), lambda r, t: None, ticks, seed=1)
-    protocol_ms = (time.perf_counter() - t0) / ticks * 1000
+    run_lockstep(topo, Scenario(packets=40), lambda r, t: None, 20, seed=1)  # (first-call costs: not a tick's)
+    runs = []
+    for _ in range(3):  # the best of three: the least disturbed by the rest of the machine
+        t0 = time.perf_counter()
+        run_lockstep(topo, Scenario(packets=40), lambda r, t: None, 2 * ticks, seed=1)
+        runs.append((time.perf_counter() - t0) / (2 * ticks) * 1000)
+    protocol_ms = min(runs)
     sizes: dict[int, list] = {}
     run_lockstep(topo, Scenario(packets=40), lambda r, t: sizes.setdefault(r, []).append(t) and None, ticks, seed=1)
     # one tick's tables, as a policy node joins them (tick 50: the network is loaded)
