@@ -156,3 +156,48 @@ def test_both_ends_of_every_link_keep_the_same_replica_through_faults(scenario):
     run_lockstep(topo, scenario, lambda r, table: None, 260, seed=2, faults=FAULTS, on_tick=on_tick)
     assert seen["links"] > 5000 and seen["outbound"] > 1000
     assert seen["ghosts"] > 0 or scenario.arrival == "true" and scenario.ttl == 0
+
+
+def _router_with_one_packet(router: int, action: int):
+    """Router ``router`` of dgn20 alone, holding one packet at it that claims its link
+    ``action`` (1-based) in tick 1; returns (router, the link's far end)."""
+    from dgn_routing.core.observation import ObsSpec
+    from dgn_routing.protocol.distributed import PacketState, RouterCore
+    from dgn_routing.protocol.payloads import RelayPayload, RowsPayload
+
+    topo = load_topology("dgn20")
+    scenario = Scenario(packets=4)
+    core = RouterCore(router, topo, scenario, ObsSpec.for_topology(topo, neighbours=3))
+    far = core.neighbours[action - 1]
+    core.add_packets([PacketState(0, 0, router, far, 0.3, 0)])
+    core.obs_payload(1)
+    core.relay_payload(1, {n: RowsPayload() for n in core.neighbours})
+    table = core.local_table({n: RelayPayload() for n in core.neighbours})
+    core.claims_payload(1, table.slots[: table.n_own], np.array([action]))
+    return core, far
+
+
+def test_a_claim_on_the_link_to_a_neighbour_dead_mid_tick_is_refused_and_the_packet_stays():
+    from dgn_routing.protocol.payloads import ClaimsPayload
+
+    core, far = _router_with_one_packet(4, 1)
+    core.neighbour_down(far)  # its claims never come
+    ended, info = core.settle(1, {n: ClaimsPayload() for n in core.live_neighbours})
+    assert ended == [] and info["blocked"] == [0] and info["rewards"][0] == Scenario().reward_blocked
+    assert core.packets[0].remaining == 0 and not core.outbound  # still here, not sent to the dead
+    # the same claim with the neighbour alive is granted and the packet leaves for it
+    core, far = _router_with_one_packet(4, 1)
+    ended, info = core.settle(1, {n: ClaimsPayload() for n in core.live_neighbours})
+    assert info["blocked"] == [] and 0 not in core.packets and core.outbound[0].link == core.links[0]
+
+
+def test_a_claim_for_a_slot_the_router_holds_is_left_out_and_named():
+    from dgn_routing.protocol.distributed import PacketState
+    from dgn_routing.protocol.payloads import ClaimsPayload
+
+    core, far = _router_with_one_packet(4, 1)
+    stray = PacketState(0, 9, far, 4, 0.2, 0)  # slot 0 is this router's own packet
+    claims = {n: ClaimsPayload([(core.links[0], stray)] if n == far else []) for n in core.live_neighbours}
+    ended, info = core.settle(1, claims)
+    assert info["problems"] == [f"router {far} claims for slot 0, which is elsewhere"]
+    assert info["blocked"] == [] and core.outbound[0].pid == 0  # its own claim went through as if alone
