@@ -72,7 +72,7 @@ from .common import (
 from .convert import SCHEMA_VERSION, BadMessage, RequestRows, request_rows
 from .params import config_from_args, guarded, load_network_params
 
-__all__ = ["PolicyNode", "main", "weights_message"]
+__all__ = ["PolicyNode", "PolicyServer", "main", "weights_message"]
 
 
 def weights_message(checkpoint: str, version: int, network: str = "", signer: Signer | None = None,
@@ -103,19 +103,19 @@ def weights_authority(msg: WeightsBroadcast, trust: Trust, rights: tuple[str, ..
     return why
 
 
-class PolicyNode(Node):
-    def __init__(self, name: str, policy: str, topology, neighbours: int, state: Path | None = None,
-                 serve_requests: bool = True, trust: Trust | None = None, keeper: bool = False,
-                 parameters=None) -> None:
+class PolicyServer:
+    """A policy node's work on the node it is given: its own :class:`PolicyNode`, or a
+    router process's one node (``policy_colocated``), so that process keeps one node."""
+
+    def __init__(self, node: Node, policy: str, topology, neighbours: int, state: Path | None = None,
+                 serve_requests: bool = True, trust: Trust | None = None, keeper: bool = False) -> None:
         """``serve_requests=False``: a policy in the routers' own process (``policy_colocated``),
         asked by direct calls of :meth:`actions_for`: no request topic, no answer topics; its
         weights and swap service are those of any policy node. ``trust``: the keys whose
-        weights and swaps it takes (none: it takes none). ``keeper``: this node re-broadcasts
-        the weights it takes from others and restores (see the module's docstring).
-        ``parameters``: the network's, declared read-only (a policy of its own process)."""
-        super().__init__(name, start_parameter_services=parameters is not None)
-        if parameters is not None:
-            declare_read_only(self, parameters)
+        weights and swaps it takes (none: it takes none). ``keeper``: this node serves swaps
+        and re-broadcasts the weights it takes from others and restores (see the module's
+        docstring)."""
+        self.node = node
         self.topology = topology
         # what the routers send: the topology's degree; a model built for a higher degree
         # gets the same observations with zero extra slots (observation.embed)
@@ -127,24 +127,24 @@ class PolicyNode(Node):
         self.policy_name = policy
         self.sha = self.policy.sidecar.get("sha256", "")
         self.version = 1
-        self.bad = BadMessageLog(self.get_logger())
+        self.bad = BadMessageLog(self.node.get_logger())
         self.trust = trust or Trust()
         self.rejected = 0  # broadcasts and swap requests refused for their authority
-        self.fault_pub = self.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
+        self.fault_pub = self.node.create_publisher(FaultEvent, TOPIC_FAULTS, RELIABLE)
         self.queue: list[InferenceRequest] = []
         self.pubs: list = []
         if serve_requests:  # one answers topic per router (created now: matched before the first request)
-            self.pubs = [self.create_publisher(InferenceResponse, response_topic(r), ANSWERS)
+            self.pubs = [self.node.create_publisher(InferenceResponse, response_topic(r), ANSWERS)
                          for r in range(topology.n_routers)]
-            self.request_sub = subscribe(self, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad,
+            self.request_sub = subscribe(node, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad,
                                          versioned=False)  # request_rows checks, and the answer says why
-        self.weights_pub = self.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
+        self.weights_pub = self.node.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
         # (a broadcast the executor leaves unread is taken by common.spin's sweep: one left so
         # was once never used, seen with a trainer's gen2)
-        subscribe(self, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, WEIGHTS_READER, self.bad,
+        subscribe(node, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, WEIGHTS_READER, self.bad,
                   sender=lambda m: m.name)
         if keeper:  # one server: every server of a service takes each request, and each would broadcast it
-            self.create_service(SwapPolicy, SERVICE_SWAP, self._on_swap)
+            self.node.create_service(SwapPolicy, SERVICE_SWAP, self._on_swap)
         self.swaps: list[dict] = []  # every swap tried: version, name, accepted, reason
         self.answered = 0
         self.batches = 0
@@ -153,7 +153,7 @@ class PolicyNode(Node):
         if state is not None and (state / "swap.json").is_file():
             self._restore(state)
         self._warm_up()
-        self.get_logger().info(f"serving {self.policy_name} (version {self.version}, sha256 {self.sha[:12]})")
+        self.node.get_logger().info(f"serving {self.policy_name} (version {self.version}, sha256 {self.sha[:12]})")
 
     def _restore(self, state: Path) -> None:
         try:
@@ -164,15 +164,15 @@ class PolicyNode(Node):
                                    network=str(swap["network"]), signer=str(swap["signer"]),
                                    signature=bytes.fromhex(swap["signature"]))
         except (OSError, ValueError, KeyError, TypeError) as exc:
-            self.get_logger().warning(f"not restoring {state}: {type(exc).__name__}: {exc}")
+            self.node.get_logger().warning(f"not restoring {state}: {type(exc).__name__}: {exc}")
             return
         why = weights_authority(msg, self.trust, ("weights", "swaps"), self.topology.name)
         if why:  # a state folder is no more trusted than the wire
-            self.get_logger().warning(f"not restoring {state}: {why}")
+            self.node.get_logger().warning(f"not restoring {state}: {why}")
             return
         name, version = msg.name, int(msg.version)
         if self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, name, version, persist=None)[0]:
-            self.get_logger().info(f"restored {name} v{version} from {state}")
+            self.node.get_logger().info(f"restored {name} v{version} from {state}")
             if self.keeper:  # latched again: its first publisher may be gone
                 self.weights_pub.publish(msg)
 
@@ -281,13 +281,13 @@ class PolicyNode(Node):
         except CheckpointError as exc:
             reason = str(exc)
             self.swaps.append({"version": version, "name": name, "accepted": False, "reason": reason})
-            self.get_logger().warning(f"rejected weights {name} v{version}: {reason}; keeping {self.policy_name} "
+            self.node.get_logger().warning(f"rejected weights {name} v{version}: {reason}; keeping {self.policy_name} "
                                       f"v{self.version}")
             return False, reason
         self.policy = ServedPolicy(config, spec.fitted(self.request_spec.max_degree), name, sidecar, weights)
         self.policy_name, self.version, self.sha = name, version, sha256
         self.swaps.append({"version": version, "name": name, "accepted": True, "reason": ""})
-        self.get_logger().info(f"swapped to {name} v{version} (sha256 {sha256[:12]})")
+        self.node.get_logger().info(f"swapped to {name} v{version} (sha256 {sha256[:12]})")
         if persist is not None:
             self._persist(persist)
         return True, f"swapped to {name} v{version}"
@@ -297,7 +297,7 @@ class PolicyNode(Node):
         self.rejected += 1
         self.bad.drop(msg.signer or "(unsigned)", topic, f"{msg.name} v{msg.version} refused: {why}")
         self.fault_pub.publish(FaultEvent(schema_version=SCHEMA_VERSION, kind="unauthorized", router=-1, link=-1,
-                                          reason=f"{self.get_name()}: {topic}: {msg.name} v{msg.version}: {why}",
+                                          reason=f"{self.node.get_name()}: {topic}: {msg.name} v{msg.version}: {why}",
                                           count=self.rejected))
         return why
 
@@ -309,7 +309,7 @@ class PolicyNode(Node):
         if msg.version == self.version and msg.sha256 == self.sha:
             return  # our own broadcast, or the one we run (an older version is a replay, whatever its bytes)
         if msg.version <= self.version:  # a replay, or one overtaken by a newer one
-            self.get_logger().warning(f"ignored weights {msg.name} v{msg.version}: not newer than v{self.version}")
+            self.node.get_logger().warning(f"ignored weights {msg.name} v{msg.version}: not newer than v{self.version}")
             return
         accepted = self.try_swap(bytes(msg.safetensors), msg.sidecar_json, msg.sha256, msg.name, int(msg.version),
                                  msg)[0]
@@ -334,6 +334,18 @@ class PolicyNode(Node):
             self.weights_pub.publish(msg)  # every other policy node follows
         response.ok, response.message, response.version = ok, reason, self.version
         return response
+
+
+class PolicyNode(Node, PolicyServer):
+    """A policy node of its own (``parameters``: the network's, declared read-only)."""
+
+    def __init__(self, name: str, policy: str, topology, neighbours: int, state: Path | None = None,
+                 serve_requests: bool = True, trust: Trust | None = None, keeper: bool = False,
+                 parameters=None) -> None:
+        Node.__init__(self, name, start_parameter_services=parameters is not None)
+        if parameters is not None:
+            declare_read_only(self, parameters)
+        PolicyServer.__init__(self, self, policy, topology, neighbours, state, serve_requests, trust, keeper)
 
 
 @guarded

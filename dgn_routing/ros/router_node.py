@@ -14,8 +14,8 @@ Decisions: one :class:`InferenceRequest` with the two-hop local tables of all th
 that are ready, to the policy node(s); no answer within ``policy_deadline_ms``: shortest
 path with bandwidth limit, reported as a fallback, and the routers fall back at once from
 then on, until the policy answers a probe (a request about no packet, sent every 0.2 s
-meanwhile). With ``policy_colocated`` the process runs its own policy node and calls it
-directly instead (no request message, no deadline).
+meanwhile). With ``policy_colocated`` the process runs its own policy on this same node
+(``policy_node.PolicyServer``) and calls it directly instead (no request message, no deadline).
 
 The node is named after the process's lowest router (``router_0``); its parameters are
 the network's, read-only.
@@ -87,14 +87,18 @@ def network_spec(params: NetworkParams, topology) -> ObsSpec:
 class RouterProcessNode(Node):
     """The one node of a router process; it is the :class:`Wire` of its group."""
 
-    def __init__(self, routers: list[int], params: NetworkParams, topology, spec: ObsSpec, observer: Observer,
-                 policy=None) -> None:
+    def __init__(self, routers: list[int], params: NetworkParams, topology, spec: ObsSpec, observer: Observer) -> None:
         routers = sorted(int(r) for r in routers)
         super().__init__(f"router_{routers[0]}")
         declare_read_only(self, params)
         self.params, self.topology, self.spec = params, topology, spec
-        self.policy = policy  # policy_colocated: the process's own PolicyNode, asked by a direct call
         self.use_policy = params.policy.startswith("dgn:")
+        self.policy = None  # policy_colocated: the process's own policy, on this node, asked by a direct call
+        if params.policy_colocated and self.use_policy:
+            from .policy_node import PolicyServer
+
+            self.policy = PolicyServer(self, params.policy, topology, params.neighbours, serve_requests=False,
+                                       trust=params.trust(), keeper=0 in routers)
         self.bad = BadMessageLog(self.get_logger())
         self.group = RouterGroup(routers, self)
         settings = MachineSettings(use_policy=self.use_policy, free_running=params.mode == "free-running",
@@ -310,7 +314,7 @@ class RouterProcessNode(Node):
         return False
 
     def _decide_colocated(self, batch: list, machines: list[RouterMachine]) -> None:
-        """The process's own policy node decides, called directly: the same joined forward
+        """The process's own policy decides, called directly: the same joined forward
         pass as over DDS, with no request message, no answer message, and no deadline."""
         # (the tables are this process's own: a forward pass that fails is a bug, and ends it)
         actions = self.policy.actions_for([table_rows(batch)])[0].astype(np.int64)
@@ -382,20 +386,13 @@ def main(argv: list[str] | None = None) -> int:
     spec = network_spec(params, topo)
     observer = Observer(topo, spec, params.scenario().capacity, spec.neighbours)
     init_ros(ros_args)
-    extra, policy = [], None
-    if params.policy_colocated and params.policy.startswith("dgn:"):
-        from .policy_node import PolicyNode
-
-        policy = PolicyNode(f"dgn_policy_r{ids[0]}", params.policy, topo, params.neighbours,
-                            serve_requests=False, trust=params.trust(), keeper=0 in ids)
-        extra = [policy]
-    node = RouterProcessNode(ids, params, topo, spec, observer, policy)
+    node = RouterProcessNode(ids, params, topo, spec, observer)
     from rclpy.duration import Duration
 
     # the last reports reached the clock (it sent the stop), maybe not yet a slower recorder:
     # a reliable writer that goes away first takes them with it (seen: a test's bag short of
     # two routers' last reports)
-    spin([node] + extra, until=lambda: node.stopped, after_callback=node.group.drain,
+    spin([node], until=lambda: node.stopped, after_callback=node.group.drain,
          on_exit=lambda: node.report_pub.wait_for_all_acked(Duration(seconds=2.0)))
     return 0
 
