@@ -181,13 +181,14 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
                            routers_per_process=group, record=str(bag), status_every=50,
                            policy_deadline_ms=500.0, policy_colocated=colocated, markers_hz=10.0 if markers else 0.0,
                            router_assignment=assignment)
+    topo = params.load_topology()
     stats: dict[str, dict] = {}
     at_start: dict[str, dict] = {}  # each process's stats when the network started running
     swap: dict = {}
     swap_go, swap_done = threading.Event(), threading.Event()
     swapper = [threading.Thread(target=publish_weights, args=(version, swap, swap_to, swap_go, swap_done,
                                                                        work / f"logs_{tag}" / "keys",
-                                                                       params.load_topology().name), daemon=True)
+                                                                       topo.name), daemon=True)
                for _ in range(1 if swap_to else 0)]
     for t in swapper:
         t.start()
@@ -238,7 +239,6 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
     ticks = max(m.tick for _, m in reports)
     # exchange message events between processes: each round, a router with a neighbour in
     # another process publishes once, and each of those neighbours' processes takes it once
-    topo = params.load_topology()
     groups = topo.router_groups(list(range(topo.n_routers)), group, assignment)
     home = {r: i for i, g in enumerate(groups) for r in g}
     remote = [sum(home[n] != home[r] for n in topo.neighbours_of(r)) for r in range(topo.n_routers)]
@@ -252,7 +252,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
     procs = {name: {"cores_used": round(s["cpu_s"] / max(s["wall_s"], 1e-9), 3),
                     "peak_rss_mb": round(s["peak_rss_mb"], 1)} for name, s in stats.items()}
     return {
-        "topology": topology, "routers": int(params.load_topology().n_routers), "packets": packets, "policy": policy,
+        "topology": topology, "routers": int(topo.n_routers), "packets": packets, "policy": policy,
         "mode": mode,
         "routers_per_process": group,
         "policy_colocated": colocated,

@@ -75,19 +75,22 @@ def real_messages(ticks: int = 60) -> list[bytes]:
     topo = load_topology("dgn20")
     policy = make_policy("dgn:dgn20", topo)
     out: list[bytes] = []
-    for method, phase in (("obs_payload", Phase.OBS), ("relay_payload", Phase.RELAY),
-                          ("claims_payload", Phase.CLAIMS)):
-        original = getattr(RouterCore, method)
-
-        def wrapped(self, *args, original=original, phase=phase):
+    rounds = {"obs_payload": Phase.OBS, "relay_payload": Phase.RELAY, "claims_payload": Phase.CLAIMS}
+    originals = {method: getattr(RouterCore, method) for method in rounds}
+    for method, phase in rounds.items():
+        def wrapped(self, *args, original=originals[method], phase=phase):
             payload = original(self, *args)
             if self.router == 5:
                 out.append(serialize_message(exchange_msg(phase, self.t, self.router, payload)))
             return payload
         setattr(RouterCore, method, wrapped)
-    run_lockstep(topo, Scenario(packets=40, neighbours=policy.spec.neighbours),
-                 lambda r, table: policy.act(table.observation(r, topo), None)[0, : table.n_own], ticks, seed=1,
-                 spec=policy.spec)
+    try:
+        run_lockstep(topo, Scenario(packets=40, neighbours=policy.spec.neighbours),
+                     lambda r, table: policy.act(table.observation(r, topo), None)[0, : table.n_own], ticks, seed=1,
+                     spec=policy.spec)
+    finally:  # the rules as they were, for anything after
+        for method, original in originals.items():
+            setattr(RouterCore, method, original)
     return out
 
 

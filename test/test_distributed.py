@@ -160,7 +160,7 @@ def test_both_ends_of_every_link_keep_the_same_replica_through_faults(scenario):
 
 def _router_with_one_packet(router: int, action: int):
     """Router ``router`` of dgn20 alone, holding one packet at it that claims its link
-    ``action`` (1-based) in tick 1; returns (router, the link's far end)."""
+    ``action`` (1-based) in tick 1; returns (its RouterCore, the link's far end)."""
     from dgn_routing.core.observation import ObsSpec
     from dgn_routing.protocol.distributed import PacketState, RouterCore
     from dgn_routing.protocol.payloads import RelayPayload, RowsPayload

@@ -164,7 +164,6 @@ class RouterCore:
         self._own_features: dict[int, np.ndarray] = {}
         self._own_targets: list[int] = []
         self._own_rows: dict = {}
-        self._one_hop: dict[int, RelayPayload] = {}
         self._claims: list[tuple[int, int, float]] = []  # (slot, link, size) of this tick's claims
         self._releases: list[tuple[int, int, float]] = []  # arrivals on its links, both directions
         self._blocked_down: list[int] = []
@@ -406,6 +405,10 @@ class RouterCore:
             self.load[lk] = 0.0
         return oks
 
+    def _expired(self, p: PacketState, t: int) -> bool:
+        """The TTL rule, which both ends of a link apply to the packets on it alike."""
+        return self.scenario.ttl > 0 and t - p.born >= self.scenario.ttl
+
     def settle(self, t: int, claims_from: dict[int, ClaimsPayload]) -> tuple[list[Ended], dict]:
         """After round ``claims``: settle each link's claims from both ends, as the far end
         does; move granted packets (those heading here come in their claims), drop by TTL,
@@ -461,15 +464,12 @@ class RouterCore:
             rewards[p.slot] = sc.reward_delivered
             ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, t - p.born, p.hops, "delivered",
                                self.router))
-        dropped = []
-        if sc.ttl > 0:
-            dropped = [self.packets[s] for s in sorted(self.packets)
-                       if s not in delivered and t - self.packets[s].born >= sc.ttl]
-            for p in dropped:
-                ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, "ttl", self.router))
-            for slot in [s for s, q in self.outbound.items() if t - q.born >= sc.ttl]:  # dropped at the far end
-                q = self.outbound.pop(slot)
-                ghosts.append(GhostLoad(q.slot, q.link, t + q.remaining, q.size))
+        dropped = [p for s, p in sorted(self.packets.items()) if s not in delivered and self._expired(p, t)]
+        for p in dropped:
+            ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, "ttl", self.router))
+        for slot in [s for s, q in self.outbound.items() if self._expired(q, t)]:  # dropped at the far end
+            q = self.outbound.pop(slot)
+            ghosts.append(GhostLoad(q.slot, q.link, t + q.remaining, q.size))
         gone = delivered | {p.slot for p in dropped}
         for p in self._delivered + dropped:
             self.packets.pop(p.slot, None)
@@ -485,7 +485,7 @@ class RouterCore:
             if not granted[slot]:
                 continue
             p = replace(p, remaining=int(self.topology.lengths[lk]), link=lk, hops=p.hops + 1)
-            if (sc.arrival == "dispatch" and p.target == self.router) or (sc.ttl > 0 and t - p.born >= sc.ttl):
+            if (sc.arrival == "dispatch" and p.target == self.router) or self._expired(p, t):
                 ghosts.append(GhostLoad(p.slot, lk, t + p.remaining, p.size))  # ended by its sender
             else:
                 arriving.append(p)

@@ -141,11 +141,11 @@ def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets:
         size = cols["size"].astype(np.float64)
         if not (np.isfinite(size) & (size >= 0.0) & (size < 1.0)).all():
             raise BadMessage(f"{who}: a claimed packet's size is not in [0, 1)")
-        return ClaimsPayload([(int(lk), PacketState(int(s), int(pid), int(src), int(dst), float(z), int(born), 0, -1,
-                                                    int(hops)))
-                              for lk, pid, s, src, dst, z, born, hops in zip(
-                                  links, cols["pid"], cols["slot"], cols["source"], cols["target"], size,
-                                  cols["born"], cols["hops"])])
+        cols["size"] = size
+        names = [name for name, _ in _CLAIM_FIELDS]
+        fields = zip(*(cols[name].tolist() for name in names))  # Python numbers, as the rules use them
+        return ClaimsPayload([(lk, PacketState(**dict(zip(names, values)), remaining=0, link=-1))
+                              for lk, values in zip(links.tolist(), fields)])
     raise BadMessage(f"{who}: unknown round {ph}")
 
 
