@@ -224,10 +224,11 @@ def test_recorder_killed_and_respawned_the_record_covers_the_run_but_a_reported_
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A 1.5 MB file system: a recording fills it part of the way through the run."""
+    """A 1 MB file system: a recording fills it part of the way through the run (about two
+    thirds: the whole run takes 1.4 MB, its TickReports one a pass of each process)."""
     disk = tmp_path / "disk"
     disk.mkdir()
-    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1500k", "tmpfs", str(disk)], capture_output=True,
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1000k", "tmpfs", str(disk)], capture_output=True,
                           text=True, check=False)
     if proc.returncode != 0:
         pytest.fail(f"this test mounts a small tmpfs (as the netns tests need root): {proc.stderr.strip()}")

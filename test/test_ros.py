@@ -20,7 +20,7 @@ from dgn_routing.learn.registry import make_policy
 
 pytestmark = pytest.mark.ros  # starts ROS processes
 
-SCHEMA = 7  # msg_schemas' SCHEMA_VERSION
+SCHEMA = 8  # msg_schemas' SCHEMA_VERSION
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -658,48 +658,109 @@ class _Boom:
         return (self.log.append, ("executed",))
 
 
-@pytest.mark.parametrize("name,scenario", [("dgn:dgn20", Scenario(packets=40)),
-                                           ("shortest-bl", Scenario(packets=60, arrival="dispatch", ttl=14))])
-def test_every_round_through_its_message_bytes_the_protocol_still_equals_the_simulator(monkeypatch, name, scenario):
-    """Each round's payload is serialized as the node sends it and decoded as a receiver
-    decodes it (flat arrays, validation): the rules then see exactly the values they do in
-    memory, so a lockstep run still ends every packet as the simulator does."""
+@pytest.mark.parametrize("name,scenario,groups", [
+    ("dgn:dgn20", Scenario(packets=40), [range(0, 7), range(7, 14), range(14, 20)]),
+    ("shortest-bl", Scenario(packets=60, arrival="dispatch", ttl=14), [[r] for r in range(20)]),
+])
+def test_every_process_message_through_its_bytes_the_protocol_still_equals_the_simulator(name, scenario, groups):
+    """Each process's payloads go out as the node sends them (one message a pass, parts of
+    several routers and rounds, flat arrays) and each receiving process decodes the parts
+    it wants as the node does (validation, skipping the others): the rules then see exactly
+    the values they do in memory, so a lockstep run still ends every packet as the
+    simulator does."""
     from dgn_routing_msgs.msg import RouterExchange
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from dgn_routing.protocol.distributed import RouterCore
-    from dgn_routing.protocol.payloads import Phase
-    from dgn_routing.ros.convert import exchange_msg, exchange_payload
-    from test_distributed import lockstep_ended
+    from dgn_routing.ros.convert import exchange_msg, exchange_parts
+    from test_router_machine import MemoryNetwork, MemoryWire, rows
 
     topo = load_topology("dgn20")
     policy = make_policy(name, topo)
     spec = getattr(policy, "spec", None)
     if spec is not None:
         scenario = scenario.with_(neighbours=spec.neighbours)
-    k = (spec.neighbours if spec else scenario.neighbours)
-    sent = {ph: 0 for ph in Phase}
+    k = spec.neighbours if spec else scenario.neighbours
+    parts_a_message: list[int] = []
 
-    def through_the_wire(method, phase):
-        def wrapped(self, *args):
-            payload = method(self, *args)
-            data = serialize_message(exchange_msg(phase, self.t, self.router, payload))
-            sent[phase] += 1
-            return exchange_payload(deserialize_message(data, RouterExchange), topo.n_routers, topo.n_links,
-                                    scenario.packets, self.spec.n_features, k)
-        return wrapped
+    class BytesWire(MemoryWire):
+        def flush(self):
+            if not self.kept:
+                return
+            parts = list({(tick, phase, sender): (phase, tick, sender, payload)
+                          for _, tick, phase, sender, payload in self.kept}.values())
+            data = serialize_message(exchange_msg(self.group.leader, parts))
+            parts_a_message.append(len(parts))
+            for to_group in {id(self.net.group_of[n]): self.net.group_of[n] for n, *_ in self.kept}.values():
+                wanted = {s for s in range(topo.n_routers) if s not in to_group.routers
+                          and any(n in to_group.routers for n in topo.nbr_of[s] if n >= 0)}
+                got = {(t, ph, s): payload for t, ph, s, payload in exchange_parts(
+                    deserialize_message(data, RouterExchange), topo.n_routers, topo.n_links, scenario.packets,
+                    self.net.spec.n_features, k, wanted=lambda s, t: s in wanted)}
+                assert {s for _, _, s in got} <= wanted
+                for n, tick, phase, sender, _ in self.kept:
+                    if n in to_group.routers:
+                        self.net.between.append((n, tick, phase, sender, got[(tick, phase, sender)]))
+            self.kept = []
 
-    for method, phase in (("obs_payload", Phase.OBS), ("relay_payload", Phase.RELAY),
-                          ("claims_payload", Phase.CLAIMS)):
-        monkeypatch.setattr(RouterCore, method, through_the_wire(getattr(RouterCore, method), phase))
-    if spec is None:
-        decide = lambda r, table: None  # noqa: E731
-    else:
-        decide = lambda r, table: policy.act(table.observation(r, topo), None)[0, : table.n_own]  # noqa: E731
+    decide = None if spec is None else lambda r, table: policy.act(  # noqa: E731
+        table.observation(r, topo), None)[0, : table.n_own].astype(np.int64)
+    net = MemoryNetwork(topo, scenario, groups, decide=decide, spec=spec, wire=BytesWire)
+    got = rows(net.lockstep(120, seed=6))
     expected = sim_ended(topo, scenario, policy, 120, 6, spec)
-    got = lockstep_ended(topo, scenario, decide, 120, 6, spec)
-    assert len(expected) > 60 and got == expected
-    assert min(sent.values()) == 120 * topo.n_routers
+    assert len(expected) > 60
+    assert [(t, slot, pid, delay if reason == "delivered" else -1) for t, slot, pid, reason, delay in got] == expected
+    # a message holds several routers' parts where a process has several routers at the border
+    assert max(parts_a_message) > (1 if len(groups) < topo.n_routers else 0)
+
+
+def test_a_message_of_mixed_rounds_decodes_to_each_part_it_was_built_from_and_skips_the_unwanted():
+    """A free-running process sends whatever its routers finished in one pass: several
+    routers, rounds and ticks in one message. Each wanted part comes back as it went in,
+    wherever it lies among the others; a receiver that wants only some builds only those."""
+    from dgn_routing_msgs.msg import RouterExchange
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from dgn_routing.protocol.distributed import PacketState
+    from dgn_routing.protocol.payloads import ClaimsPayload, ObsRow, Phase, RelayPayload, RowsPayload
+    from dgn_routing.ros.convert import BadMessage, exchange_msg, exchange_parts
+
+    rng = np.random.default_rng(4)
+    f, k, packets = 6, 3, 50
+
+    def row(neighbours=True):
+        return ObsRow(int(rng.integers(packets)), rng.random(f, dtype=np.float32),
+                      rng.integers(-1, packets, k).tolist() if neighbours else [])
+
+    def claim():
+        return (int(rng.integers(30)), PacketState(int(rng.integers(packets)), int(rng.integers(10**6)),
+                                                   int(rng.integers(20)), int(rng.integers(20)), float(rng.random()),
+                                                   int(rng.integers(500)), 0, -1, int(rng.integers(30))))
+
+    parts = [(Phase.OBS, 9, 1, RowsPayload([row(False) for _ in range(3)])),
+             (Phase.RELAY, 8, 2, RelayPayload([row() for _ in range(2)], [row(False) for _ in range(4)])),
+             (Phase.CLAIMS, 8, 3, ClaimsPayload([claim() for _ in range(3)])),
+             (Phase.OBS, 9, 4, RowsPayload([])),
+             (Phase.RELAY, 9, 5, RelayPayload([row() for _ in range(3)], [row(False)])),
+             (Phase.CLAIMS, 9, 6, ClaimsPayload([]))]
+
+    def rows_equal(a, b):
+        return len(a) == len(b) and all(x.slot == y.slot and np.array_equal(x.features, y.features)
+                                        and list(x.neighbours) == list(y.neighbours) for x, y in zip(a, b))
+
+    def same(a, b):
+        if isinstance(a, ClaimsPayload):
+            return a.claims == b.claims
+        return rows_equal(a.rows, b.rows) and rows_equal(getattr(a, "relayed", []), getattr(b, "relayed", []))
+
+    msg = deserialize_message(serialize_message(exchange_msg(0, parts)), RouterExchange)
+    for wanted in (None, {2, 6}, {1, 5}, {3}, set()):
+        got = exchange_parts(msg, 20, 30, packets, f, k, wanted=None if wanted is None else lambda s, t: s in wanted)
+        want = [p for p in parts if wanted is None or p[2] in wanted]
+        assert [(t, ph, s) for t, ph, s, _ in got] == [(t, ph, s) for ph, t, s, _ in want]
+        assert all(same(a[3], b[3]) for a, b in zip(got, want))
+    msg.n_claims = [0, 0, 3, 0, 0, 1]  # a count that does not add up is the whole message's fault
+    with pytest.raises(BadMessage, match="claim arrays"):
+        exchange_parts(msg, 20, 30, packets, f, k, wanted=lambda s, t: s == 1)
 
 
 def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones():
@@ -802,6 +863,12 @@ def test_free_running_routers_on_their_own_timers_route_and_account_for_every_pa
     assert by["dgn:dgn20 v1"] >= 0.9 * sum(by.values())
 
 
+def _neighbour_processes_of_0():
+    """The processes (lowest routers) next to routers 0-4's, five a process in order."""
+    topo = load_topology("dgn20")
+    return sorted({5 * (int(n) // 5) for r in range(5) for n in topo.nbr_of[r] if n >= 5})
+
+
 def _fuzz(run, seed, count, done):
     """Publish ``count`` bad messages (seeded) on the topics the nodes subscribe to."""
     import rclpy
@@ -812,12 +879,14 @@ def _fuzz(run, seed, count, done):
 
     if not wait_for_tick(run, 20):
         return
+    neighbour_processes = _neighbour_processes_of_0()
     rng = np.random.default_rng(seed)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("fuzzer", context=ctx)
     pubs = {
-        "exchange": node.create_publisher(RouterExchange, exchange_topic(3), RELIABLE),
+        # the exchanges of router 3's process (routers 0-4)
+        "exchange": node.create_publisher(RouterExchange, exchange_topic(0), RELIABLE),
         "tick": node.create_publisher(Tick, "/dgn/tick", RELIABLE),
         "reports": node.create_publisher(TickReports, "/dgn/reports", RELIABLE),
         # router 3's process (routers 0-4) takes its answers on its leader's (router 0's) topic
@@ -828,14 +897,15 @@ def _fuzz(run, seed, count, done):
     # published before a reader is matched)
     # (the clock's ticks: each process's leader and the recorder; the other routers' readers
     # go once the network runs)
-    want = {"exchange": 3, "tick": 5, "reports": 2, "response": 2, "request": 1}
+    want = {"exchange": len(neighbour_processes), "tick": 5, "reports": 2, "response": 2, "request": 1}
     end = time.time() + 15
     while any(pubs[k].get_subscription_count() < n for k, n in want.items()) and time.time() < end:
         time.sleep(0.05)
     assert all(pubs[k].get_subscription_count() >= n for k, n in want.items()), \
         {k: pubs[k].get_subscription_count() for k in want}
     time.sleep(0.5)
-    valid = serialize_message(RouterExchange(schema_version=SCHEMA, obs_version=1, tick=5, phase=1, sender=3))
+    valid = serialize_message(RouterExchange(schema_version=SCHEMA, obs_version=1, process=0, sender=[3], tick=[5],
+                                             phase=[1], n_rows=[0], n_relayed=[0], n_claims=[0]))
     kinds = []
     for i in range(count):
         topic = list(pubs)[i % len(pubs)]
@@ -845,15 +915,16 @@ def _fuzz(run, seed, count, done):
         elif kind == 1:  # truncated
             data = valid[: int(rng.integers(1, len(valid)))]
         elif kind == 2:  # wrong schema version
-            data = {"exchange": serialize_message(RouterExchange(schema_version=9, sender=3, tick=10**6)),
+            data = {"exchange": serialize_message(RouterExchange(schema_version=9, process=0, sender=[3])),
                     "tick": serialize_message(Tick(schema_version=9, tick=10**6)),
                     "reports": serialize_message(TickReports(schema_version=9)),
                     "response": serialize_message(InferenceResponse(schema_version=9, request_id=1)),
                     "request": serialize_message(InferenceRequest(schema_version=9))}[topic]
         else:  # NaN and out-of-range values
             data = {"exchange": serialize_message(RouterExchange(
-                        schema_version=SCHEMA, obs_version=1, sender=3, tick=10**6, phase=2, n_features=24,
-                        n_neighbours=3, slots=[60000], features=[float("nan")] * 24, neighbours=[-7, 0, 0])),
+                        schema_version=SCHEMA, obs_version=1, process=0, sender=[3], tick=[10**6], phase=[2],
+                        n_rows=[1], n_relayed=[0], n_claims=[0], n_features=24, n_neighbours=3, slots=[60000],
+                        features=[float("nan")] * 24, neighbours=[-7, 0, 0])),
                     "tick": serialize_message(Tick(schema_version=9, tick=10**6)),
                     "reports": serialize_message(TickReports(schema_version=SCHEMA, reports=[
                         TickReport(schema_version=SCHEMA, router=999, tick=10**6)])),
@@ -898,11 +969,10 @@ def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
     assert got == sim_ended(topo, Scenario(packets=30), pol, ticks, seed=3, spec=pol.spec)  # routing unaffected
     logs = {p.name: p.read_text() for p in (tmp_path / "logs").glob("*.log")}
     routers = "".join(v for k, v in logs.items() if k.startswith("routers_"))
-    topo_nbrs = {int(x) for x in topo.nbr_of[3] if x >= 0}
-    droppers = {int(line.split("/dgn/router_3/exchange (router ")[1].split("'")[0]) for line in routers.splitlines()
-                if "dropped a bad message on /dgn/router_3/exchange (router " in line}
-    assert droppers == topo_nbrs  # every neighbour of router 3 (and only they) saw and dropped them
-    # (all three are in other processes: one in router 3's own would get its payloads handed over)
+    mark = "dropped a bad message on /dgn/process_0/exchange (process "
+    droppers = {int(line.split(mark)[1].split("'")[0]) for line in routers.splitlines() if mark in line}
+    # every process next to routers 0-4's (and only they) read and dropped them
+    assert droppers == set(_neighbour_processes_of_0()) and len(droppers) >= 2
     assert "dropped a bad message on /dgn/tick" in routers and "on /dgn/router_0/actions" in routers
     assert "dropped a bad message on /dgn/inference/request" in logs["policy_0.log"]
     assert "dropped a bad message on /dgn/reports" in logs["clock.log"]

@@ -25,9 +25,9 @@ class MemoryNetwork:
     Payloads between groups wait in one queue, so they arrive after the sender's work, in
     any order the queue gives: as over DDS, where no order across topics holds."""
 
-    def __init__(self, topo, scenario, groups, decide=None, settings=None, spec=None):
+    def __init__(self, topo, scenario, groups, decide=None, settings=None, spec=None, wire=None):
         self.topo, self.scenario, self.decide = topo, scenario, decide
-        spec = spec or ObsSpec.for_topology(topo, neighbours=scenario.neighbours)
+        spec = self.spec = spec or ObsSpec.for_topology(topo, neighbours=scenario.neighbours)
         observer = Observer(topo, spec, scenario.capacity, scenario.neighbours)
         settings = settings or MachineSettings(use_policy=decide is not None, free_running=False,
                                                tick_period_ms=0.0, transitions=False)
@@ -37,9 +37,9 @@ class MemoryNetwork:
         self.questions = 0
         self.groups = []
         for routers in groups:
-            wire = MemoryWire(self)
-            group = RouterGroup(routers, wire)
-            wire.group = group
+            wire_ = (wire or MemoryWire)(self)
+            group = RouterGroup(routers, wire_)
+            wire_.group = group
             for r in sorted(routers):
                 RouterMachine(r, topo, scenario, spec, observer, settings, group)
             self.groups.append(group)
@@ -93,12 +93,19 @@ class MemoryNetwork:
 
 
 class MemoryWire:
+    """What leaves a group goes at its flush only (as the node's one message a pass): a
+    group that forgot to flush stalls the run."""
+
     def __init__(self, net):
-        self.net, self.group = net, None
+        self.net, self.group, self.kept = net, None, []
 
     def publish(self, machine, phase, payload):
         for n in machine.remote_neighbours:
-            self.net.between.append((n, machine.tick, phase, machine.router, payload))
+            self.kept.append((n, machine.tick, phase, machine.router, payload))
+
+    def flush(self):
+        self.net.between.extend(self.kept)
+        self.kept = []
 
     def request(self, batch):
         self.net.questions += 1
@@ -199,3 +206,18 @@ def test_a_payload_from_a_router_that_is_not_a_neighbour_is_dropped_by_the_group
     far = next(r for r in range(20) if r not in topo.neighbours_of(0) and r != 0)
     net.groups[0].deliver(0, 1, 1, far, object())
     assert dropped and dropped[0][0] == far and "not a neighbour of 0" in dropped[0][1]
+
+
+def test_a_tick_older_than_the_clocks_newest_changes_nothing():
+    """The clock's ticks only go forward: an older one (a forged copy, say, naming this
+    router down) is ignored, where acting on it once made a running router drop its state
+    and rejoin (found by the fuzz test)."""
+    topo = load_topology("dgn20")
+    scenario = Scenario(packets=40)
+    net = MemoryNetwork(topo, scenario, [range(0, 10), range(10, 20)])
+    expected = rows(net.lockstep(30, seed=3))
+    m = net.machine(5)
+    done, packets = m.done_tick, dict(m.core.packets)
+    m.on_tick(TickStart(1, {}, frozenset(), frozenset({5})))
+    assert m.joined and m.done_tick == done and m.core.packets == packets and not net.log
+    assert expected == expected_ended(topo, scenario, lambda r, t: None, 30, seed=3)

@@ -59,7 +59,12 @@ class Wire(Protocol):
     """What a group needs from outside its process (``ros/router_node.py``: DDS)."""
 
     def publish(self, machine: "RouterMachine", phase: int, payload) -> None:
-        """The payload for the routers outside the process (and any listener)."""
+        """The payload for the routers outside the process (and any listener): kept for
+        the next :meth:`flush`."""
+
+    def flush(self) -> None:
+        """Send what :meth:`publish` kept, together (one message per pass of the group's
+        work, not one per router and round)."""
 
     def request(self, batch: list[tuple[int, LocalTable]]) -> bool:
         """Ask for the batch's actions; True: they were decided within the call (a
@@ -154,6 +159,7 @@ class RouterGroup:
         while True:
             while self.queue:
                 self.deliver(*self.queue.popleft())
+            self.wire.flush()  # before a question (a co-located policy decides within it)
             # one question in flight (or one co-located decision a call): the rest wait
             if not self.asking or decided or self.wire.awaiting_answer():
                 break
@@ -178,6 +184,7 @@ class RouterMachine:
         self.local_neighbours = [n for n in self.neighbours if n in group.routers]
         self.remote_neighbours = [n for n in self.neighbours if n not in group.routers]
         self.stopped = False
+        self.clock_tick = 0  # the newest tick the clock has named (kept when the router starts afresh)
         self.last_policy = ("shortest-bl", 0)
         self.fallbacks = 0
         self.pending_request = None  # the question id the wire waits on for it
@@ -202,6 +209,11 @@ class RouterMachine:
         self.lost: list[Ended] = []
         self.latency_ms, self.fallback = 0.0, False
 
+    @property
+    def taking_part(self) -> bool:
+        """Ticking: in step with the clock (lockstep), or on its own timer (free-running)."""
+        return self.started if self.settings.free_running else self.joined
+
     # ------------------------------------------------------------------ inputs
 
     def on_tick(self, start: TickStart | None) -> None:
@@ -210,6 +222,9 @@ class RouterMachine:
         if start is None:
             self.stopped = True
             return
+        if start.tick < self.clock_tick:  # older than one the clock has sent: a stale or forged copy,
+            return  # which must not take this router down nor start a tick again
+        self.clock_tick = start.tick
         if self.settings.free_running:
             self._on_free_running_tick(start)
             return

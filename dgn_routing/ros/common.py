@@ -47,8 +47,9 @@ def declare_read_only(node, params) -> None:
         node.declare_parameter(name, value, ParameterDescriptor(read_only=True))
 
 
-def exchange_topic(router: int) -> str:
-    return f"/dgn/router_{router}/exchange"
+def exchange_topic(process: int) -> str:
+    """The exchanges of the router process whose lowest router is ``process``."""
+    return f"/dgn/process_{process}/exchange"
 
 
 def response_topic(router: int) -> str:

@@ -24,7 +24,7 @@ from ..core.observation import OBS_VERSION
 from ..protocol.distributed import Ended, LocalTable, PacketState
 from ..protocol.payloads import ClaimsPayload, ObsRow, Phase, ProtocolViolation, RelayPayload, RowsPayload
 
-__all__ = ["BadMessage", "SCHEMA_VERSION", "exchange_msg", "exchange_payload", "packet_msg",
+__all__ = ["BadMessage", "SCHEMA_VERSION", "exchange_msg", "exchange_parts", "packet_msg",
            "packet_state", "request_msg", "RequestRows", "request_rows", "table_rows", "report_msg", "check_version"]
 
 SCHEMA_VERSION = RouterExchange.SCHEMA_VERSION
@@ -57,30 +57,44 @@ def packet_state(m: Packet, n_routers: int, n_links: int, packets: int) -> Packe
                        int(m.remaining), int(m.link), int(m.hops))
 
 
-def exchange_msg(phase: int, tick: int, sender: int, payload) -> RouterExchange:
-    """The message for one round's payload, in flat arrays."""
-    msg = RouterExchange(schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, tick=tick, phase=phase, sender=sender)
-    if phase in (Phase.OBS, Phase.RELAY):
-        _put_rows(msg, "", payload.rows)
-        if phase == Phase.RELAY:
-            rows = payload.rows
-            msg.n_neighbours = len(rows[0].neighbours) if rows else 0
-            msg.neighbours = _array("i", np.array([r.neighbours for r in rows], np.int64).reshape(-1))
-            _put_rows(msg, "relayed_", payload.relayed)
-    elif phase == Phase.CLAIMS:
-        claims = payload.claims
-        msg.claim_link = _array("i", np.array([lk for lk, _ in claims], np.int64))
-        for name, code in _CLAIM_FIELDS:
-            setattr(msg, f"claim_{name}", _array(code, np.array([getattr(p, name) for _, p in claims])))
-    else:
-        raise ValueError(f"unknown phase {phase}")
+def exchange_msg(process: int, parts: list[tuple[int, int, int, object]]) -> RouterExchange:
+    """One message for a process's round payloads, ``(phase, tick, sender, payload)``
+    parts, in flat arrays."""
+    rows, relayed, claims, neighbours = [], [], [], []
+    counts = []
+    for phase, _tick, _sender, payload in parts:
+        if phase == Phase.OBS:
+            r, rel, cl = payload.rows, (), ()
+        elif phase == Phase.RELAY:
+            r, rel, cl = payload.rows, payload.relayed, ()
+            neighbours.extend(row.neighbours for row in r)
+        elif phase == Phase.CLAIMS:
+            r, rel, cl = (), (), payload.claims
+        else:
+            raise ValueError(f"unknown phase {phase}")
+        rows.extend(r)
+        relayed.extend(rel)
+        claims.extend(cl)
+        counts.append((len(r), len(rel), len(cl)))
+    n_rows, n_relayed, n_claims = zip(*counts) if counts else ((), (), ())
+    msg = RouterExchange(
+        schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, process=process,
+        n_features=int((rows or relayed)[0].features.size) if rows or relayed else 0,
+        n_neighbours=len(neighbours[0]) if neighbours else 0,
+        sender=_array("H", np.array([p[2] for p in parts])), tick=_array("I", np.array([p[1] for p in parts])),
+        phase=_array("B", np.array([p[0] for p in parts])), n_rows=_array("I", np.array(n_rows)),
+        n_relayed=_array("I", np.array(n_relayed)), n_claims=_array("I", np.array(n_claims)),
+        neighbours=_array("i", np.array(neighbours, np.int64).reshape(-1)),
+        claim_link=_array("i", np.array([lk for lk, _ in claims], np.int64)))
+    _put_rows(msg, "", rows)
+    _put_rows(msg, "relayed_", relayed)
+    for name, code in _CLAIM_FIELDS:
+        setattr(msg, f"claim_{name}", _array(code, np.array([getattr(p, name) for _, p in claims])))
     return msg
 
 
 def _put_rows(msg: RouterExchange, prefix: str, rows: list[ObsRow]) -> None:
     """Rows' slots and features into the message's ``{prefix}slots`` and ``{prefix}features``."""
-    if rows:
-        msg.n_features = int(rows[0].features.size)
     setattr(msg, f"{prefix}slots", _array("H", np.array([r.slot for r in rows], np.int64)))
     setattr(msg, f"{prefix}features", _array("f", np.array([r.features for r in rows], np.float32).reshape(-1)))
 
@@ -90,23 +104,40 @@ _CLAIM_FIELDS = (("pid", "I"), ("slot", "H"), ("source", "H"), ("target", "H"), 
                  ("hops", "H"))
 
 
-def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets: int, n_features: int,
-                     k: int):
-    """Decode and validate one exchange message into the core's payload for its round."""
-    who = f"exchange from router {msg.sender}"
+def exchange_parts(msg: RouterExchange, n_routers: int, n_links: int, packets: int, n_features: int, k: int,
+                   wanted=None) -> list[tuple[int, int, int, object]]:
+    """Decode and validate a process's exchange message into ``(tick, phase, sender,
+    payload)`` parts, the core's payloads; ``wanted(sender, tick)`` picks the parts to build (the
+    others are for other processes: checked with the whole message, not built)."""
+    who = f"exchange from process {msg.process}"
     check_version(msg, who)
     if msg.obs_version != OBS_VERSION:
         raise BadMessage(f"{who}: observation spec version {msg.obs_version}, this node builds {OBS_VERSION}")
-    ph = msg.phase
+    sender = np.asarray(msg.sender, np.int64)
+    tick = np.asarray(msg.tick, np.int64)
+    phase = np.asarray(msg.phase, np.int64)
+    counts = [np.asarray(c, np.int64) for c in (msg.n_rows, msg.n_relayed, msg.n_claims)]
+    if any(a.size != sender.size for a in (tick, phase, *counts)):
+        raise BadMessage(f"{who}: part arrays of different lengths")
+    if sender.size and sender.max() >= n_routers:
+        raise BadMessage(f"{who}: a part from router {int(sender.max())}, not in the network")
+    if not np.isin(phase, [int(p) for p in Phase]).all():
+        raise BadMessage(f"{who}: unknown round in {sorted(set(phase.tolist()))}")
+    relay = phase == Phase.RELAY
+    if (counts[0][phase == Phase.CLAIMS] != 0).any() or (counts[1][~relay] != 0).any() \
+            or (counts[2][phase != Phase.CLAIMS] != 0).any():
+        raise BadMessage(f"{who}: a part carries entries its round has none of")
 
-    def slots_ok(values) -> np.ndarray:
+    def slots_ok(values, n: int) -> np.ndarray:
         s = np.asarray(values, np.int64)
+        if s.size != n:
+            raise BadMessage(f"{who}: {s.size} slots for {n} entries")
         if s.size and s.max() >= packets:
             raise BadMessage(f"{who}: slot {int(s.max())} out of range (the network has {packets})")
         return s
 
-    def rows(slot_field, feature_field) -> tuple[np.ndarray, np.ndarray]:
-        slots = slots_ok(slot_field)
+    def rows(slot_field, feature_field, n: int) -> tuple[np.ndarray, np.ndarray]:
+        slots = slots_ok(slot_field, n)
         f = np.asarray(feature_field, np.float32)
         if slots.size and msg.n_features != n_features:
             raise BadMessage(f"{who}: rows of {msg.n_features} features, need {n_features}")
@@ -114,39 +145,53 @@ def exchange_payload(msg: RouterExchange, n_routers: int, n_links: int, packets:
             raise BadMessage(f"{who}: {f.size} feature values for {slots.size} rows, or non-finite values")
         return slots, f.reshape(slots.size, n_features)
 
-    if ph in (Phase.OBS, Phase.RELAY):
-        slots, feats = rows(msg.slots, msg.features)
-        if ph == Phase.OBS:
-            return RowsPayload([ObsRow(int(s), f, []) for s, f in zip(slots, feats)])
-        nb = np.asarray(msg.neighbours, np.int64)
-        if slots.size and (msg.n_neighbours != k or nb.size != slots.size * k):
-            raise BadMessage(f"{who}: neighbourhoods of {msg.n_neighbours} slots ({nb.size} values for "
-                             f"{slots.size} rows), need {k} each")
-        if nb.size and (nb.max() >= packets or nb.min() < -1):
-            raise BadMessage(f"{who}: a neighbourhood names a slot out of range")
-        nb = nb.reshape(slots.size, k)
-        r_slots, r_feats = rows(msg.relayed_slots, msg.relayed_features)
-        return RelayPayload([ObsRow(int(s), f, n.tolist()) for s, f, n in zip(slots, feats, nb)],
-                            [ObsRow(int(s), f, []) for s, f in zip(r_slots, r_feats)])
-    if ph == Phase.CLAIMS:
-        cols = {name: np.asarray(getattr(msg, f"claim_{name}")) for name, _ in _CLAIM_FIELDS}
-        links = np.asarray(msg.claim_link, np.int64)
-        if any(c.size != links.size for c in cols.values()):
-            raise BadMessage(f"{who}: claim arrays of different lengths")
-        slots_ok(cols["slot"])
-        if links.size and (links.min() < 0 or links.max() >= n_links):
-            raise BadMessage(f"{who}: a claim on a link out of range")
-        if links.size and max(cols["source"].max(), cols["target"].max()) >= n_routers:
-            raise BadMessage(f"{who}: a claimed packet's source or target is out of range")
-        size = cols["size"].astype(np.float64)
-        if not (np.isfinite(size) & (size >= 0.0) & (size < 1.0)).all():
-            raise BadMessage(f"{who}: a claimed packet's size is not in [0, 1)")
-        cols["size"] = size
-        names = [name for name, _ in _CLAIM_FIELDS]
-        fields = zip(*(cols[name].tolist() for name in names))  # Python numbers, as the rules use them
-        return ClaimsPayload([(lk, PacketState(**dict(zip(names, values)), remaining=0, link=-1))
-                              for lk, values in zip(links.tolist(), fields)])
-    raise BadMessage(f"{who}: unknown round {ph}")
+    slots, feats = rows(msg.slots, msg.features, int(counts[0].sum()))
+    r_slots, r_feats = rows(msg.relayed_slots, msg.relayed_features, int(counts[1].sum()))
+    nb = np.asarray(msg.neighbours, np.int64)
+    n_relay_rows = int(counts[0][relay].sum())
+    if (n_relay_rows and msg.n_neighbours != k) or nb.size != n_relay_rows * k:
+        raise BadMessage(f"{who}: neighbourhoods of {msg.n_neighbours} slots ({nb.size} values for "
+                         f"{n_relay_rows} rows), need {k} each")
+    if nb.size and (nb.max() >= packets or nb.min() < -1):
+        raise BadMessage(f"{who}: a neighbourhood names a slot out of range")
+    nb = nb.reshape(n_relay_rows, k)
+    cols = {name: np.asarray(getattr(msg, f"claim_{name}")) for name, _ in _CLAIM_FIELDS}
+    links = np.asarray(msg.claim_link, np.int64)
+    if links.size != int(counts[2].sum()) or any(c.size != links.size for c in cols.values()):
+        raise BadMessage(f"{who}: claim arrays of different lengths, or not the parts' claims")
+    slots_ok(cols["slot"], links.size)
+    if links.size and (links.min() < 0 or links.max() >= n_links):
+        raise BadMessage(f"{who}: a claim on a link out of range")
+    if links.size and max(cols["source"].max(), cols["target"].max()) >= n_routers:
+        raise BadMessage(f"{who}: a claimed packet's source or target is out of range")
+    size = cols["size"].astype(np.float64)
+    if not (np.isfinite(size) & (size >= 0.0) & (size < 1.0)).all():
+        raise BadMessage(f"{who}: a claimed packet's size is not in [0, 1)")
+    cols["size"] = size
+    names = [name for name, _ in _CLAIM_FIELDS]
+
+    parts = []
+    row0 = rel0 = nb0 = cl0 = 0
+    for i, (s, t, ph) in enumerate(zip(sender.tolist(), tick.tolist(), phase.tolist())):
+        nr, nrel, ncl = int(counts[0][i]), int(counts[1][i]), int(counts[2][i])
+        if wanted is None or wanted(s, t):
+            if ph == Phase.OBS:
+                payload = RowsPayload([ObsRow(int(x), f, []) for x, f in zip(slots[row0:row0 + nr],
+                                                                            feats[row0:row0 + nr])])
+            elif ph == Phase.RELAY:
+                payload = RelayPayload(
+                    [ObsRow(int(x), f, n.tolist()) for x, f, n in zip(slots[row0:row0 + nr], feats[row0:row0 + nr],
+                                                                      nb[nb0:nb0 + nr])],
+                    [ObsRow(int(x), f, []) for x, f in zip(r_slots[rel0:rel0 + nrel], r_feats[rel0:rel0 + nrel])])
+            else:
+                # Python numbers, as the rules use them
+                fields = zip(*(cols[name][cl0:cl0 + ncl].tolist() for name in names))
+                payload = ClaimsPayload([(lk, PacketState(**dict(zip(names, values)), remaining=0, link=-1))
+                                         for lk, values in zip(links[cl0:cl0 + ncl].tolist(), fields)])
+            parts.append((t, ph, s, payload))
+        row0, rel0, cl0 = row0 + nr, rel0 + nrel, cl0 + ncl
+        nb0 += nr if ph == Phase.RELAY else 0
+    return parts
 
 
 def _array(typecode: str, values: np.ndarray) -> array.array:

@@ -2,13 +2,15 @@
 :mod:`dgn_routing.protocol.router_machine`.
 
 The node owns every subscription, publisher and timer of the process; each router is a
-plain :class:`RouterMachine` over ``RouterCore``. A router publishes one
-:class:`RouterExchange` per round of a tick on its own topic, and the node subscribes, for
-each router, to its graph neighbours' topics in other processes (nothing else about the
-network reaches it: the topology file is configuration, the state is local); a neighbour
-in the same process gets the payload handed over (:class:`RouterGroup`). A round's output
-is computed as soon as every neighbour's message for the round before it is in; the
-lockstep clock only starts ticks.
+plain :class:`RouterMachine` over ``RouterCore``. A neighbour in the same process gets a
+router's payload handed over (:class:`RouterGroup`); for the others the process sends one
+:class:`RouterExchange` per pass of its work (usually one round of all its routers) on its
+own topic, ``/dgn/process_<lowest router>/exchange``, and reads the topic of each process
+that holds a neighbour of its routers. Which process that is, the ROS graph says (the node
+that publishes the neighbour's alive topic); nothing else about the network reaches it (the
+topology file is configuration, the state is local). A round's output is computed as soon
+as every neighbour's payload for the round before it is in; the lockstep clock only starts
+ticks.
 
 Decisions: one :class:`InferenceRequest` with the two-hop local tables of all the routers
 that are ready, to the policy node(s); no answer within ``policy_deadline_ms``: shortest
@@ -66,8 +68,9 @@ from .common import (
 )
 from .convert import (
     SCHEMA_VERSION,
+    BadMessage,
     exchange_msg,
-    exchange_payload,
+    exchange_parts,
     packet_state,
     report_msg,
     request_msg,
@@ -105,16 +108,16 @@ class RouterProcessNode(Node):
                                    tick_period_ms=params.tick_period_ms, transitions=bool(params.trainer))
         scenario = params.scenario().with_(neighbours=spec.neighbours)
         self.machines = [RouterMachine(r, topology, scenario, spec, observer, settings, self.group) for r in routers]
-        self.pubs = {m.router: self.create_publisher(RouterExchange, exchange_topic(m.router), RELIABLE)
-                     for m in self.machines}
-        # one reader per (router, neighbour elsewhere): a writer counts its readers to know
-        # every neighbour listens (see matched)
-        self.exchange_subs = {m.router: [subscribe(self, RouterExchange, exchange_topic(n), self._for(m.router),
-                                                   RELIABLE, self.bad, versioned=False,  # exchange_payload checks
-                                                   reader=f"router {m.router}'s reader")
-                                         for n in m.remote_neighbours]
-                              for m in self.machines}
-        self.listened = {m.router: False for m in self.machines}  # a reader beyond the remote neighbours
+        # the process's exchanges: one message a pass of its work (see flush), on its own topic,
+        # read by each process that holds a neighbour of one of its routers (and any listener)
+        self.exchange_pub = self.create_publisher(RouterExchange, exchange_topic(self.group.leader), RELIABLE)
+        self.outgoing: list = []  # (phase, tick, sender, payload) parts for the next message
+        self.remote = sorted({n for m in self.machines for n in m.remote_neighbours})
+        self.readers_of = {n: [m.router for m in self.machines if n in m.remote_neighbours] for n in self.remote}
+        self.process_of: dict[int, int] = {}  # remote neighbour -> its process's lowest router (the ROS graph's)
+        self.exchange_subs: dict = {}  # process -> the reader of its exchanges
+        self.conflicts: set[int] = set()  # routers that more than one process says it serves (warned once)
+        self.listened = False  # a reader beyond the neighbouring processes (a recorder, say)
         self.tick_sub = subscribe(self, Tick, TOPIC_TICK, self._on_tick, RELIABLE, self.bad, sender="clock")
         self.report_pub = self.create_publisher(TickReports, TOPIC_REPORTS, RELIABLE)
         from std_msgs.msg import Empty
@@ -154,12 +157,15 @@ class RouterProcessNode(Node):
 
     # ------------------------------------------------------------------ readiness
 
-    def matched(self, machine: RouterMachine) -> bool:
-        """Every neighbour of ``machine`` in another process, the clock, and the policy are
+    def matched(self) -> bool:
+        """Every process with a neighbour of these routers, the clock, and the policy are
         connected."""
-        if self._exchange_readers(machine.router) < len(machine.remote_neighbours):
+        if not self._place_neighbours():
             return False
-        if any(s.get_publisher_count() < 1 for s in self.exchange_subs[machine.router]):
+        processes = set(self.process_of.values())
+        if self._exchange_readers() < len(processes):
+            return False
+        if any(self.exchange_subs[p].get_publisher_count() < 1 for p in processes):
             return False
         # the clock, the recorder (it must miss nothing) and the live view: with a count short
         # of the viz node, the recorder's reader could match late and the record miss the start
@@ -171,6 +177,33 @@ class RouterProcessNode(Node):
         if self.use_policy and self.policy is None and not self.policy_matched():
             return False
         return True
+
+    def _place_neighbours(self) -> bool:
+        """Find each remote neighbour's process in the ROS graph, and read its exchanges;
+        True once every one is placed. A router's process is the node that publishes its
+        alive topic, named after the process's lowest router: so nothing but the graph
+        needs to know how the network is split (each host's ``--routers`` lists are its own)."""
+        for n in self.remote:
+            if n in self.process_of:
+                continue
+            names = {info.node_name for info in self.get_publishers_info_by_topic(alive_topic(n))}
+            leaders = {int(name[len("router_"):]) for name in names
+                       if name.startswith("router_") and name[len("router_"):].isdigit()}
+            if len(leaders) > 1:
+                if n not in self.conflicts:
+                    self.conflicts.add(n)
+                    self.get_logger().error(f"router {n} is served by more than one process ({sorted(names)}): "
+                                            "each router belongs in one --routers list; waiting until one is left")
+                continue
+            if leaders:
+                process = leaders.pop()
+                self.process_of[n] = process
+                if process not in self.exchange_subs:
+                    self.exchange_subs[process] = subscribe(
+                        self, RouterExchange, exchange_topic(process), self._from(process), RELIABLE, self.bad,
+                        sender=lambda msg: f"process {msg.process}", versioned=False,  # exchange_parts checks
+                        reader=f"process {self.group.leader}'s reader")
+        return len(self.process_of) == len(self.remote)
 
     def policy_matched(self) -> bool:
         """The policy nodes take this process's requests, and their answers reach it: matched
@@ -203,24 +236,23 @@ class RouterProcessNode(Node):
     def _announce_ready(self) -> None:
         """Tick 0 reports say "ready" (again after a router started afresh); the clock starts
         when every router has sent one. (Every 0.2 s.)"""
-        for m in self.machines:
-            if m.tick == 0 and self.matched(m):
+        starting = [m for m in self.machines if m.tick == 0]
+        if starting and self.matched():
+            for m in starting:
                 self.group.report(0, m.router, [], [], 0, "", 0, False, 0.0)
 
-    def _exchange_readers(self, router: int) -> int:
-        """Readers of a router's exchanges; notes whether there are any beyond its remote
-        neighbours (a recorder, say), for whom it publishes on DDS too."""
-        machine = self.group.machines[router]
-        readers = self.pubs[router].get_subscription_count()
-        self.listened[router] = readers > len(machine.remote_neighbours)
+    def _exchange_readers(self) -> int:
+        """Readers of this process's exchanges; notes whether there are any beyond the
+        neighbouring processes (a recorder, say), for whom every router's parts go out too."""
+        readers = self.exchange_pub.get_subscription_count()
+        self.listened = readers > len(set(self.process_of.values()))
         return readers
 
     def _refresh_listeners(self) -> None:
-        """Look again whether anything outside the process listens to each router's
-        exchanges (a recorder, say). (Every 0.25 s: asked once a publish, it cost more than
-        the message it saved.)"""
-        for m in self.machines:
-            self._exchange_readers(m.router)
+        """Look again whether anything outside the process listens to its exchanges (a
+        recorder, say). (Every 0.25 s: asked once a publish, it cost more than the message
+        it saved.)"""
+        self._exchange_readers()
 
     # ------------------------------------------------------------------ inputs
 
@@ -247,18 +279,41 @@ class RouterProcessNode(Node):
         for m in self.machines:
             m.on_fault(msg.kind, int(msg.router), int(msg.tick), msg.reason)
 
-    def _for(self, router: int):
+    def _wanted(self, sender: int, tick: int) -> bool:
+        """A part that a router here next to ``sender`` can still use: for a tick it has not
+        finished and, once it takes part in ticks, at most one past the tick it works on. A
+        neighbour further ahead has stopped waiting for it, so the clock takes it for down and
+        it starts afresh (after a freeze, say: the backlog is not decoded)."""
+        for router in self.readers_of.get(sender, ()):
+            m = self.group.machines[router]
+            if tick > m.done_tick and (not m.taking_part or tick <= m.done_tick + 2):
+                return True
+        return False
+
+    def _from(self, process: int):
         def on_exchange(msg: RouterExchange) -> None:
-            payload = exchange_payload(msg, self.topology.n_routers, self.topology.n_links, self.params.packets,
-                                       self.spec.n_features, self.spec.neighbours)
-            self.group.machines[router].received(int(msg.tick), int(msg.phase), int(msg.sender), payload)
+            if msg.process != process:
+                raise BadMessage(f"an exchange on process {process}'s topic says it is from process {msg.process}")
+            parts = exchange_parts(msg, self.topology.n_routers, self.topology.n_links, self.params.packets,
+                                   self.spec.n_features, self.spec.neighbours, wanted=self._wanted)
+            strangers = sorted({sender for _, _, sender, _ in parts if self.process_of.get(sender) != process})
+            if strangers:
+                raise BadMessage(f"process {process} sent parts from router(s) {strangers}, which it does not serve")
+            for tick, phase, sender, payload in parts:  # decoded once, for each of its neighbours here
+                for router in self.readers_of[sender]:
+                    self.group.deliver(router, tick, phase, sender, payload)
         return on_exchange
 
     # ------------------------------------------------------------------ the wire (RouterGroup's outside)
 
     def publish(self, machine: RouterMachine, phase: int, payload) -> None:
-        if machine.remote_neighbours or self.listened[machine.router]:  # a neighbour elsewhere, or a recorder
-            self.pubs[machine.router].publish(exchange_msg(phase, machine.tick, machine.router, payload))
+        if machine.remote_neighbours or self.listened:  # a neighbour elsewhere, or a recorder
+            self.outgoing.append((phase, machine.tick, machine.router, payload))
+
+    def flush(self) -> None:
+        if self.outgoing:
+            parts, self.outgoing = self.outgoing, []
+            self.exchange_pub.publish(exchange_msg(self.group.leader, parts))
 
     def publish_reports(self, reports: list[tuple]) -> None:
         self.report_pub.publish(TickReports(schema_version=SCHEMA_VERSION, node=self.get_fully_qualified_name(),

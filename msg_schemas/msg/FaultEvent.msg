@@ -1,4 +1,4 @@
-uint16 SCHEMA_VERSION=7
+uint16 SCHEMA_VERSION=8
 uint16 schema_version
 uint32 tick
 string kind              # router_down | router_up | link_down | link_up | bad_message | fallback

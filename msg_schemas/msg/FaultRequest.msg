@@ -1,6 +1,6 @@
 # An operator's request to the clock (dgn-routing fault): signed, and valid once, near its
 # issue time (dgn_routing.authority.request_payload).
-uint16 SCHEMA_VERSION=7
+uint16 SCHEMA_VERSION=8
 uint16 schema_version
 string kind              # link_down | link_up
 int32 link

@@ -3,7 +3,7 @@
 # routers[i]'s table is rows[i] rows, its own packets' rows first (own[i] of them), then
 # one-hop and two-hop packets; the tables follow each other in the arrays, and neighbours
 # index rows of their own table (-1 = masked).
-uint16 SCHEMA_VERSION=7
+uint16 SCHEMA_VERSION=8
 uint16 schema_version
 uint32 obs_version
 uint64 request_id

@@ -1,5 +1,5 @@
 # The lockstep clock: tick t starts; the packets injected after tick t - 1 come with it.
-uint16 SCHEMA_VERSION=7
+uint16 SCHEMA_VERSION=8
 uint16 schema_version
 uint32 tick
 Packet[] injected

@@ -1,5 +1,5 @@
 # What a router did in a tick: packets that ended there, blocked claims, the policy used.
-uint16 SCHEMA_VERSION=7
+uint16 SCHEMA_VERSION=8
 uint16 schema_version
 uint32 tick
 uint16 router

@@ -1,6 +1,6 @@
 # One router-tick of experience for the trainer: own packets' rows, what they did,
 # what they got. The next observation is the same router's transition of tick + 1.
-uint16 SCHEMA_VERSION=7
+uint16 SCHEMA_VERSION=8
 uint16 schema_version
 uint16 router
 uint32 tick

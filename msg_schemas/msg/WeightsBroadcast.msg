@@ -1,6 +1,6 @@
 # A policy's weights (reliable, transient-local: a late policy node gets the latest).
 # Never pickle: the payload is a safetensors file, checked against sha256 before use.
-uint16 SCHEMA_VERSION=7
+uint16 SCHEMA_VERSION=8
 uint16 schema_version
 uint32 version
 string name
