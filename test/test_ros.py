@@ -857,7 +857,9 @@ def test_free_running_routers_on_their_own_timers_route_and_account_for_every_pa
     # a replacement enters at its source router's next tick after the clock hears of the end,
     # so fewer packets are in the network than lockstep's P less the ends of a tick
     lit = t["little"]
-    assert lit["ticks"] > 20 and 0.5 * params.packets < lit["in_network_mean"] < params.packets - lit["ended_per_tick"]
+    # (about 0.85 P here; 0.5-0.6 P when routers dropped the injections of ticks that named
+    # older reports than an earlier one: the clock's free-running ticks come in no order)
+    assert lit["ticks"] > 20 and 0.75 * params.packets < lit["in_network_mean"] < params.packets - lit["ended_per_tick"]
     by = t["decisions_by_policy"]  # DGN decides; under load a late answer may fall back (and says so)
     assert set(by) <= {"dgn:dgn20 v1", "shortest-bl v0 (fallback)"}
     assert by["dgn:dgn20 v1"] >= 0.9 * sum(by.values())

@@ -208,9 +208,9 @@ def test_a_payload_from_a_router_that_is_not_a_neighbour_is_dropped_by_the_group
     assert dropped and dropped[0][0] == far and "not a neighbour of 0" in dropped[0][1]
 
 
-def test_a_tick_older_than_the_clocks_newest_changes_nothing():
-    """The clock's ticks only go forward: an older one (a forged copy, say, naming this
-    router down) is ignored, where acting on it once made a running router drop its state
+def test_a_lockstep_tick_older_than_the_clocks_newest_changes_nothing():
+    """The lockstep clock's ticks only go forward: an older one (a forged copy, say, naming
+    this router down) is ignored, where acting on it once made a running router drop its state
     and rejoin (found by the fuzz test)."""
     topo = load_topology("dgn20")
     scenario = Scenario(packets=40)
@@ -221,3 +221,20 @@ def test_a_tick_older_than_the_clocks_newest_changes_nothing():
     m.on_tick(TickStart(1, {}, frozenset(), frozenset({5})))
     assert m.joined and m.done_tick == done and m.core.packets == packets and not net.log
     assert expected == expected_ended(topo, scenario, lambda r, t: None, 30, seed=3)
+
+
+def test_a_free_running_router_takes_injections_whatever_tick_the_message_names():
+    """Free-running, the clock's tick messages name the reports they answer, which come from
+    each process in its own time: in no order. An injection in a message that names an older
+    tick than an earlier one is still the router's (dropping it left a benchmark's network
+    with half its packets)."""
+    from dgn_routing.protocol.distributed import PacketState
+
+    topo = load_topology("dgn20")
+    settings = MachineSettings(use_policy=False, free_running=True, tick_period_ms=0.0, transitions=False)
+    net = MemoryNetwork(topo, Scenario(packets=40), [range(20)], settings=settings)
+    m = net.machine(3)
+    m.on_tick(TickStart(10, {}, frozenset(), frozenset()))
+    packet = PacketState(0, 1, 3, 7, 0.5, 0, 0, -1, 0)
+    m.on_tick(TickStart(4, {3: [packet]}, frozenset(), frozenset()))
+    assert m.injections == [packet]

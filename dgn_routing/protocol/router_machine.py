@@ -184,7 +184,7 @@ class RouterMachine:
         self.local_neighbours = [n for n in self.neighbours if n in group.routers]
         self.remote_neighbours = [n for n in self.neighbours if n not in group.routers]
         self.stopped = False
-        self.clock_tick = 0  # the newest tick the clock has named (kept when the router starts afresh)
+        self.clock_tick = 0  # lockstep: the newest tick the clock has started (kept when it starts afresh)
         self.last_policy = ("shortest-bl", 0)
         self.fallbacks = 0
         self.pending_request = None  # the question id the wire waits on for it
@@ -222,12 +222,12 @@ class RouterMachine:
         if start is None:
             self.stopped = True
             return
-        if start.tick < self.clock_tick:  # older than one the clock has sent: a stale or forged copy,
-            return  # which must not take this router down nor start a tick again
-        self.clock_tick = start.tick
-        if self.settings.free_running:
+        if self.settings.free_running:  # (its ticks name the reports they answer: in no order)
             self._on_free_running_tick(start)
             return
+        if start.tick < self.clock_tick:  # older than one the lockstep clock has sent: a stale or
+            return  # forged copy, which must not take this router down nor start a tick again
+        self.clock_tick = start.tick
         if self.router in start.down_routers:  # restarted, not yet taken back: stay out of step
             if self.joined:
                 self.start_afresh(start.tick)

@@ -59,135 +59,140 @@ def packet_state(m: Packet, n_routers: int, n_links: int, packets: int) -> Packe
 
 def exchange_msg(process: int, parts: list[tuple[int, int, int, object]]) -> RouterExchange:
     """One message for a process's round payloads, ``(phase, tick, sender, payload)``
-    parts, in flat arrays."""
+    parts, in flat arrays (only the fields its rounds use are filled)."""
     rows, relayed, claims, neighbours = [], [], [], []
-    counts = []
+    n_rows, n_relayed, n_claims = [], [], []
+    width = 0  # slots in a neighbourhood
     for phase, _tick, _sender, payload in parts:
-        if phase == Phase.OBS:
-            r, rel, cl = payload.rows, (), ()
-        elif phase == Phase.RELAY:
-            r, rel, cl = payload.rows, payload.relayed, ()
-            neighbours.extend(row.neighbours for row in r)
-        elif phase == Phase.CLAIMS:
-            r, rel, cl = (), (), payload.claims
-        else:
+        if phase == Phase.CLAIMS:
+            claims.extend(payload.claims)
+            n_rows.append(0), n_relayed.append(0), n_claims.append(len(payload.claims))
+            continue
+        if phase not in (Phase.OBS, Phase.RELAY):
             raise ValueError(f"unknown phase {phase}")
-        rows.extend(r)
-        relayed.extend(rel)
-        claims.extend(cl)
-        counts.append((len(r), len(rel), len(cl)))
-    n_rows, n_relayed, n_claims = zip(*counts) if counts else ((), (), ())
+        rows.extend(payload.rows)
+        n_rows.append(len(payload.rows)), n_claims.append(0)
+        if phase == Phase.RELAY:
+            relayed.extend(payload.relayed)
+            n_relayed.append(len(payload.relayed))
+            for row in payload.rows:
+                neighbours.extend(row.neighbours)
+                width = len(row.neighbours)
+        else:
+            n_relayed.append(0)
     msg = RouterExchange(
         schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, process=process,
-        n_features=int((rows or relayed)[0].features.size) if rows or relayed else 0,
-        n_neighbours=len(neighbours[0]) if neighbours else 0,
-        sender=_array("H", np.array([p[2] for p in parts])), tick=_array("I", np.array([p[1] for p in parts])),
-        phase=_array("B", np.array([p[0] for p in parts])), n_rows=_array("I", np.array(n_rows)),
-        n_relayed=_array("I", np.array(n_relayed)), n_claims=_array("I", np.array(n_claims)),
-        neighbours=_array("i", np.array(neighbours, np.int64).reshape(-1)),
-        claim_link=_array("i", np.array([lk for lk, _ in claims], np.int64)))
-    _put_rows(msg, "", rows)
-    _put_rows(msg, "relayed_", relayed)
-    for name, code in _CLAIM_FIELDS:
-        setattr(msg, f"claim_{name}", _array(code, np.array([getattr(p, name) for _, p in claims])))
+        sender=array.array("H", [p[2] for p in parts]), tick=array.array("I", [p[1] for p in parts]),
+        phase=array.array("B", [p[0] for p in parts]), n_rows=array.array("I", n_rows),
+        n_relayed=array.array("I", n_relayed), n_claims=array.array("I", n_claims))
+    if rows or relayed:
+        msg.n_features = int((rows or relayed)[0].features.size)
+    if rows:
+        _put_rows(msg, "", rows)
+    if relayed:
+        _put_rows(msg, "relayed_", relayed)
+    if neighbours:
+        msg.n_neighbours = width
+        msg.neighbours = array.array("i", neighbours)
+    if claims:
+        msg.claim_link = array.array("i", [lk for lk, _ in claims])
+        for name, code in _CLAIM_FIELDS:
+            setattr(msg, f"claim_{name}", array.array(code, [getattr(p, name) for _, p in claims]))
     return msg
 
 
 def _put_rows(msg: RouterExchange, prefix: str, rows: list[ObsRow]) -> None:
     """Rows' slots and features into the message's ``{prefix}slots`` and ``{prefix}features``."""
-    setattr(msg, f"{prefix}slots", _array("H", np.array([r.slot for r in rows], np.int64)))
-    setattr(msg, f"{prefix}features", _array("f", np.array([r.features for r in rows], np.float32).reshape(-1)))
+    setattr(msg, f"{prefix}slots", array.array("H", [r.slot for r in rows]))
+    setattr(msg, f"{prefix}features", array.array("f", np.concatenate([r.features for r in rows]).astype(
+        np.float32, copy=False).tobytes()))
 
 
 # the claimed packets' fields, as the message's claim_* arrays hold them
 _CLAIM_FIELDS = (("pid", "I"), ("slot", "H"), ("source", "H"), ("target", "H"), ("size", "d"), ("born", "I"),
                  ("hops", "H"))
+_ROUNDS = {int(p) for p in Phase}
 
 
 def exchange_parts(msg: RouterExchange, n_routers: int, n_links: int, packets: int, n_features: int, k: int,
                    wanted=None) -> list[tuple[int, int, int, object]]:
     """Decode and validate a process's exchange message into ``(tick, phase, sender,
-    payload)`` parts, the core's payloads; ``wanted(sender, tick)`` picks the parts to build (the
-    others are for other processes: checked with the whole message, not built)."""
+    payload)`` parts, the core's payloads; ``wanted(sender, tick)`` picks the parts to build
+    (the others are for other processes: checked with the whole message, not built)."""
     who = f"exchange from process {msg.process}"
     check_version(msg, who)
     if msg.obs_version != OBS_VERSION:
         raise BadMessage(f"{who}: observation spec version {msg.obs_version}, this node builds {OBS_VERSION}")
-    sender = np.asarray(msg.sender, np.int64)
-    tick = np.asarray(msg.tick, np.int64)
-    phase = np.asarray(msg.phase, np.int64)
-    counts = [np.asarray(c, np.int64) for c in (msg.n_rows, msg.n_relayed, msg.n_claims)]
-    if any(a.size != sender.size for a in (tick, phase, *counts)):
+    sender, tick, phase = msg.sender.tolist(), msg.tick.tolist(), msg.phase.tolist()
+    n_rows, n_relayed, n_claims = msg.n_rows.tolist(), msg.n_relayed.tolist(), msg.n_claims.tolist()
+    if not len(sender) == len(tick) == len(phase) == len(n_rows) == len(n_relayed) == len(n_claims):
         raise BadMessage(f"{who}: part arrays of different lengths")
-    if sender.size and sender.max() >= n_routers:
-        raise BadMessage(f"{who}: a part from router {int(sender.max())}, not in the network")
-    if not np.isin(phase, [int(p) for p in Phase]).all():
-        raise BadMessage(f"{who}: unknown round in {sorted(set(phase.tolist()))}")
-    relay = phase == Phase.RELAY
-    if (counts[0][phase == Phase.CLAIMS] != 0).any() or (counts[1][~relay] != 0).any() \
-            or (counts[2][phase != Phase.CLAIMS] != 0).any():
-        raise BadMessage(f"{who}: a part carries entries its round has none of")
+    if sender and max(sender) >= n_routers:
+        raise BadMessage(f"{who}: a part from router {max(sender)}, not in the network")
+    if not set(phase) <= _ROUNDS:
+        raise BadMessage(f"{who}: unknown round in {sorted(set(phase) - _ROUNDS)}")
+    relay_rows = 0
+    for ph, nr, nrel, ncl in zip(phase, n_rows, n_relayed, n_claims):
+        if (ph == Phase.CLAIMS and (nr or nrel)) or (ph != Phase.CLAIMS and ncl) or (ph == Phase.OBS and nrel):
+            raise BadMessage(f"{who}: a part carries entries its round has none of")
+        relay_rows += nr if ph == Phase.RELAY else 0
 
     def slots_ok(values, n: int) -> np.ndarray:
-        s = np.asarray(values, np.int64)
-        if s.size != n:
-            raise BadMessage(f"{who}: {s.size} slots for {n} entries")
-        if s.size and s.max() >= packets:
+        if len(values) != n:
+            raise BadMessage(f"{who}: {len(values)} slots for {n} entries")
+        s = np.frombuffer(values, np.uint16) if n else np.zeros(0, np.uint16)
+        if n and int(s.max()) >= packets:
             raise BadMessage(f"{who}: slot {int(s.max())} out of range (the network has {packets})")
         return s
 
-    def rows(slot_field, feature_field, n: int) -> tuple[np.ndarray, np.ndarray]:
-        slots = slots_ok(slot_field, n)
-        f = np.asarray(feature_field, np.float32)
-        if slots.size and msg.n_features != n_features:
+    def rows(slot_field, feature_field, n: int) -> tuple[list[int], np.ndarray]:
+        slots = slots_ok(slot_field, n).tolist()
+        if n and msg.n_features != n_features:
             raise BadMessage(f"{who}: rows of {msg.n_features} features, need {n_features}")
-        if f.size != slots.size * n_features or not np.isfinite(f).all():
-            raise BadMessage(f"{who}: {f.size} feature values for {slots.size} rows, or non-finite values")
-        return slots, f.reshape(slots.size, n_features)
+        if len(feature_field) != n * n_features:
+            raise BadMessage(f"{who}: {len(feature_field)} feature values for {n} rows")
+        f = np.frombuffer(feature_field, np.float32) if n else np.zeros(0, np.float32)
+        if n and not np.isfinite(f).all():
+            raise BadMessage(f"{who}: non-finite feature values")
+        return slots, f.reshape(n, n_features)
 
-    slots, feats = rows(msg.slots, msg.features, int(counts[0].sum()))
-    r_slots, r_feats = rows(msg.relayed_slots, msg.relayed_features, int(counts[1].sum()))
-    nb = np.asarray(msg.neighbours, np.int64)
-    n_relay_rows = int(counts[0][relay].sum())
-    if (n_relay_rows and msg.n_neighbours != k) or nb.size != n_relay_rows * k:
-        raise BadMessage(f"{who}: neighbourhoods of {msg.n_neighbours} slots ({nb.size} values for "
-                         f"{n_relay_rows} rows), need {k} each")
-    if nb.size and (nb.max() >= packets or nb.min() < -1):
+    slots, feats = rows(msg.slots, msg.features, sum(n_rows))
+    r_slots, r_feats = rows(msg.relayed_slots, msg.relayed_features, sum(n_relayed))
+    if (relay_rows and msg.n_neighbours != k) or len(msg.neighbours) != relay_rows * k:
+        raise BadMessage(f"{who}: neighbourhoods of {msg.n_neighbours} slots ({len(msg.neighbours)} values for "
+                         f"{relay_rows} rows), need {k} each")
+    nb = np.frombuffer(msg.neighbours, np.int32) if relay_rows else np.zeros(0, np.int32)
+    if relay_rows and (int(nb.max()) >= packets or int(nb.min()) < -1):
         raise BadMessage(f"{who}: a neighbourhood names a slot out of range")
-    nb = nb.reshape(n_relay_rows, k)
-    cols = {name: np.asarray(getattr(msg, f"claim_{name}")) for name, _ in _CLAIM_FIELDS}
-    links = np.asarray(msg.claim_link, np.int64)
-    if links.size != int(counts[2].sum()) or any(c.size != links.size for c in cols.values()):
-        raise BadMessage(f"{who}: claim arrays of different lengths, or not the parts' claims")
-    slots_ok(cols["slot"], links.size)
-    if links.size and (links.min() < 0 or links.max() >= n_links):
-        raise BadMessage(f"{who}: a claim on a link out of range")
-    if links.size and max(cols["source"].max(), cols["target"].max()) >= n_routers:
-        raise BadMessage(f"{who}: a claimed packet's source or target is out of range")
-    size = cols["size"].astype(np.float64)
-    if not (np.isfinite(size) & (size >= 0.0) & (size < 1.0)).all():
-        raise BadMessage(f"{who}: a claimed packet's size is not in [0, 1)")
-    cols["size"] = size
+    nb = nb.reshape(relay_rows, k).tolist()
+    total = sum(n_claims)
     names = [name for name, _ in _CLAIM_FIELDS]
+    if len(msg.claim_link) != total or any(len(getattr(msg, f"claim_{name}")) != total for name in names):
+        raise BadMessage(f"{who}: claim arrays of different lengths, or not the parts' claims")
+    links, cols = msg.claim_link.tolist(), {name: getattr(msg, f"claim_{name}").tolist() for name in names}
+    if total:
+        slots_ok(msg.claim_slot, total)
+        if min(links) < 0 or max(links) >= n_links:
+            raise BadMessage(f"{who}: a claim on a link out of range")
+        if max(max(cols["source"]), max(cols["target"])) >= n_routers:
+            raise BadMessage(f"{who}: a claimed packet's source or target is out of range")
+        if not all(0.0 <= x < 1.0 for x in cols["size"]):  # (False for NaN)
+            raise BadMessage(f"{who}: a claimed packet's size is not in [0, 1)")
 
     parts = []
     row0 = rel0 = nb0 = cl0 = 0
-    for i, (s, t, ph) in enumerate(zip(sender.tolist(), tick.tolist(), phase.tolist())):
-        nr, nrel, ncl = int(counts[0][i]), int(counts[1][i]), int(counts[2][i])
+    for s, t, ph, nr, nrel, ncl in zip(sender, tick, phase, n_rows, n_relayed, n_claims):
         if wanted is None or wanted(s, t):
             if ph == Phase.OBS:
-                payload = RowsPayload([ObsRow(int(x), f, []) for x, f in zip(slots[row0:row0 + nr],
-                                                                            feats[row0:row0 + nr])])
+                payload = RowsPayload([ObsRow(x, feats[row0 + i], []) for i, x in enumerate(slots[row0:row0 + nr])])
             elif ph == Phase.RELAY:
                 payload = RelayPayload(
-                    [ObsRow(int(x), f, n.tolist()) for x, f, n in zip(slots[row0:row0 + nr], feats[row0:row0 + nr],
-                                                                      nb[nb0:nb0 + nr])],
-                    [ObsRow(int(x), f, []) for x, f in zip(r_slots[rel0:rel0 + nrel], r_feats[rel0:rel0 + nrel])])
+                    [ObsRow(x, feats[row0 + i], nb[nb0 + i]) for i, x in enumerate(slots[row0:row0 + nr])],
+                    [ObsRow(x, r_feats[rel0 + i], []) for i, x in enumerate(r_slots[rel0:rel0 + nrel])])
             else:
-                # Python numbers, as the rules use them
-                fields = zip(*(cols[name][cl0:cl0 + ncl].tolist() for name in names))
-                payload = ClaimsPayload([(lk, PacketState(**dict(zip(names, values)), remaining=0, link=-1))
-                                         for lk, values in zip(links[cl0:cl0 + ncl].tolist(), fields)])
+                payload = ClaimsPayload([(links[j], PacketState(**{name: cols[name][j] for name in names},
+                                                                remaining=0, link=-1))
+                                         for j in range(cl0, cl0 + ncl)])
             parts.append((t, ph, s, payload))
         row0, rel0, cl0 = row0 + nr, rel0 + nrel, cl0 + ncl
         nb0 += nr if ph == Phase.RELAY else 0
