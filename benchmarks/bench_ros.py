@@ -157,6 +157,20 @@ def publish_weights(version: int, result: dict, checkpoint: str, go: threading.E
     rclpy.try_shutdown()
 
 
+def exchange_counts(logs: Path) -> float | None:
+    """Exchange message events a second (publishes and takes), summed over the router
+    processes, from the counts each logs at exit; None where none does (an older tree)."""
+    import re
+
+    rates = []
+    for log in logs.glob("routers_*.log"):
+        found = re.findall(r"exchange messages: (\d+) published, (\d+) taken in ([\d.]+) s", log.read_text())
+        if found:
+            published, taken, seconds = found[-1]
+            rates.append((int(published) + int(taken)) / max(float(seconds), 1e-9))
+    return sum(rates) if rates else None
+
+
 def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", packets: int = 40,
             policy: str = "dgn:dgn20", swap_to: str | None = "dgn20", mode: str = "free-running",
             colocated: bool = False, version: int = 70, markers: bool = False,
@@ -237,8 +251,11 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
     delivered = sum(1 for _, m in reports for e in m.ended if e.reason == "delivered")
     lat = np.array([m.latency_ms for _, m in reports if m.decisions and not m.fallback and m.latency_ms > 0])
     ticks = max(m.tick for _, m in reports)
-    # exchange message events between processes: each round, a router with a neighbour in
-    # another process publishes once, and each of those neighbours' processes takes it once
+    # exchange message events between processes: counted by each router process, which logs
+    # them at exit; a tree that does not (one message per router and round) by its protocol:
+    # each round, a router with a neighbour in another process publishes once, and each of
+    # those neighbours' processes takes it once
+    counted = exchange_counts(work / f"logs_{tag}")
     groups = topo.router_groups(list(range(topo.n_routers)), group, assignment)
     home = {r: i for i, g in enumerate(groups) for r in g}
     remote = [sum(home[n] != home[r] for n in topo.neighbours_of(r)) for r in range(topo.n_routers)]
@@ -247,6 +264,8 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
 
     rounds = len(Phase)  # the measured tree's exchange rounds a tick
     events = int(sum(router_ticks[r] * rounds * ((remote[r] > 0) + remote[r]) for r in range(topo.n_routers)))
+    if counted is not None:
+        events = counted * span
     router_cores = sum((s["cpu_s"] - at_start[name]["cpu_s"]) / max(s["wall_s"] - at_start[name]["wall_s"], 1e-9)
                        for name, s in stats.items() if name.startswith("routers_") and name in at_start)
     procs = {name: {"cores_used": round(s["cpu_s"] / max(s["wall_s"], 1e-9), 3),
@@ -268,6 +287,7 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
         "fallback_reports": int(sum(m.fallback for _, m in reports)),
         "swap_latency_ms": round((first_new - swap["published_ns"]) / 1e6, 1) if first_new and swap else None,
         "exchange_events_per_s": round(events / span, 1),
+        "exchange_events_from": "counted" if counted is not None else "per-router model",
         # every CPU second of the router processes over those events: an upper bound (it
         # includes the rules, the requests and the reports), None with no event between processes
         "router_cpu_us_per_exchange_event": round(router_cores / (events / span) * 1e6, 1) if events else None,

@@ -118,6 +118,8 @@ class RouterProcessNode(Node):
         self.exchange_subs: dict = {}  # process -> the reader of its exchanges
         self.conflicts: set[int] = set()  # routers that more than one process says it serves (warned once)
         self.listened = False  # a reader beyond the neighbouring processes (a recorder, say)
+        self.exchanges = {"published": 0, "taken": 0}  # messages, counted (logged at exit: the benchmark's)
+        self.exchanging_since: float | None = None
         self.tick_sub = subscribe(self, Tick, TOPIC_TICK, self._on_tick, RELIABLE, self.bad, sender="clock")
         self.report_pub = self.create_publisher(TickReports, TOPIC_REPORTS, RELIABLE)
         from std_msgs.msg import Empty
@@ -292,6 +294,7 @@ class RouterProcessNode(Node):
 
     def _from(self, process: int):
         def on_exchange(msg: RouterExchange) -> None:
+            self.exchanges["taken"] += 1
             if msg.process != process:
                 raise BadMessage(f"an exchange on process {process}'s topic says it is from process {msg.process}")
             parts = exchange_parts(msg, self.topology.n_routers, self.topology.n_links, self.params.packets,
@@ -314,6 +317,15 @@ class RouterProcessNode(Node):
         if self.outgoing:
             parts, self.outgoing = self.outgoing, []
             self.exchange_pub.publish(exchange_msg(self.group.leader, parts))
+            self.exchanges["published"] += 1
+            if self.exchanging_since is None:
+                self.exchanging_since = time.monotonic()
+
+    def exchange_summary(self) -> str:
+        """The exchange messages this process sent and took, and over how long."""
+        since = self.exchanging_since
+        return (f"exchange messages: {self.exchanges['published']} published, {self.exchanges['taken']} taken "
+                f"in {0.0 if since is None else time.monotonic() - since:.1f} s")
 
     def publish_reports(self, reports: list[tuple]) -> None:
         self.report_pub.publish(TickReports(schema_version=SCHEMA_VERSION, node=self.get_fully_qualified_name(),
@@ -447,8 +459,11 @@ def main(argv: list[str] | None = None) -> int:
     # the last reports reached the clock (it sent the stop), maybe not yet a slower recorder:
     # a reliable writer that goes away first takes them with it (seen: a test's bag short of
     # two routers' last reports)
-    spin([node], until=lambda: node.stopped, after_callback=node.group.drain,
-         on_exit=lambda: node.report_pub.wait_for_all_acked(Duration(seconds=2.0)))
+    def on_exit() -> None:
+        node.get_logger().info(node.exchange_summary())
+        node.report_pub.wait_for_all_acked(Duration(seconds=2.0))
+
+    spin([node], until=lambda: node.stopped, after_callback=node.group.drain, on_exit=on_exit)
     return 0
 
 
