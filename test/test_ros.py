@@ -285,6 +285,36 @@ def test_analyze_json_totals_account_for_every_packet(tmp_path):
 
 # --- bad input -------------------------------------------------------------------------
 
+def test_a_router_two_processes_claim_is_an_error_its_neighbours_name(tmp_path):
+    """Each host keeps its own --routers lists, and a router's process is found in the ROS
+    graph: a router that two processes serve (here router 5, by processes of routers 5 and
+    4-5) is an error that a neighbour's process names, and no process crashes."""
+    from dgn_routing.ros.params import NetworkParams
+
+    config = NetworkParams(policy="shortest-bl", packets=20).to_yaml(tmp_path / "network.yaml")
+    procs, logs = {}, {}
+    try:
+        for routers in ("5", "4,5", "1"):
+            logs[routers] = (tmp_path / f"routers_{routers}.log").open("w")
+            procs[routers] = subprocess.Popen([sys.executable, "-m", "dgn_routing.ros.router_node", "--config",
+                                               str(config), "--routers", routers], stdout=logs[routers],
+                                              stderr=subprocess.STDOUT, cwd=REPO)
+        text, end = "", time.time() + 30
+        while "served by more than one process" not in text and time.time() < end:
+            time.sleep(0.2)
+            text = (tmp_path / "routers_1.log").read_text()
+        assert all(p.poll() is None for p in procs.values())  # an error to fix, not a crash
+    finally:
+        for p in procs.values():
+            p.terminate()
+        for p in procs.values():
+            p.wait(timeout=20)
+        for f in logs.values():
+            f.close()
+    line = next(x for x in text.splitlines() if "served by more than one process" in x)
+    assert "router 5 is served by more than one process" in line and "router_4" in line and "router_5" in line
+
+
 def test_bad_launch_input_fails_before_anything_starts(tmp_path):
     bad_key = tmp_path / "bad_key.yaml"
     bad_key.write_text("dgn_routing:\n  ros__parameters:\n    topology: dgn20\n    packetz: 20\n")
