@@ -256,16 +256,17 @@ def one_run(group: int, seconds: float, work: Path, topology: str = "dgn20", pac
     # each round, a router with a neighbour in another process publishes once, and each of
     # those neighbours' processes takes it once
     counted = exchange_counts(work / f"logs_{tag}")
-    groups = topo.router_groups(list(range(topo.n_routers)), group, assignment)
-    home = {r: i for i, g in enumerate(groups) for r in g}
-    remote = [sum(home[n] != home[r] for n in topo.neighbours_of(r)) for r in range(topo.n_routers)]
-    router_ticks = np.bincount([m.router for _, m in reports], minlength=topo.n_routers)
-    from dgn_routing.protocol.payloads import Phase
-
-    rounds = len(Phase)  # the measured tree's exchange rounds a tick
-    events = int(sum(router_ticks[r] * rounds * ((remote[r] > 0) + remote[r]) for r in range(topo.n_routers)))
     if counted is not None:
         events = counted * span
+    else:
+        groups = topo.router_groups(list(range(topo.n_routers)), group, assignment)
+        home = {r: i for i, g in enumerate(groups) for r in g}
+        remote = [sum(home[n] != home[r] for n in topo.neighbours_of(r)) for r in range(topo.n_routers)]
+        router_ticks = np.bincount([m.router for _, m in reports], minlength=topo.n_routers)
+        from dgn_routing.protocol.payloads import Phase
+
+        rounds = len(Phase)  # the measured tree's exchange rounds a tick
+        events = int(sum(router_ticks[r] * rounds * ((remote[r] > 0) + remote[r]) for r in range(topo.n_routers)))
     router_cores = sum((s["cpu_s"] - at_start[name]["cpu_s"]) / max(s["wall_s"] - at_start[name]["wall_s"], 1e-9)
                        for name, s in stats.items() if name.startswith("routers_") and name in at_start)
     procs = {name: {"cores_used": round(s["cpu_s"] / max(s["wall_s"], 1e-9), 3),

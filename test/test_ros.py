@@ -734,7 +734,7 @@ def test_every_process_message_through_its_bytes_the_protocol_still_equals_the_s
 
     decide = None if spec is None else lambda r, table: policy.act(  # noqa: E731
         table.observation(r, topo), None)[0, : table.n_own].astype(np.int64)
-    net = MemoryNetwork(topo, scenario, groups, decide=decide, spec=spec, wire=BytesWire)
+    net = MemoryNetwork(topo, scenario, groups, decide=decide, spec=spec, wire_class=BytesWire)
     got = rows(net.lockstep(120, seed=6))
     expected = sim_ended(topo, scenario, policy, 120, 6, spec)
     assert len(expected) > 60

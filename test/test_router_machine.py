@@ -25,7 +25,7 @@ class MemoryNetwork:
     Payloads between groups wait in one queue, so they arrive after the sender's work, in
     any order the queue gives: as over DDS, where no order across topics holds."""
 
-    def __init__(self, topo, scenario, groups, decide=None, settings=None, spec=None, wire=None):
+    def __init__(self, topo, scenario, groups, decide=None, settings=None, spec=None, wire_class=None):
         self.topo, self.scenario, self.decide = topo, scenario, decide
         spec = self.spec = spec or ObsSpec.for_topology(topo, neighbours=scenario.neighbours)
         observer = Observer(topo, spec, scenario.capacity, scenario.neighbours)
@@ -37,9 +37,9 @@ class MemoryNetwork:
         self.questions = 0
         self.groups = []
         for routers in groups:
-            wire_ = (wire or MemoryWire)(self)
-            group = RouterGroup(routers, wire_)
-            wire_.group = group
+            wire = (wire_class or MemoryWire)(self)
+            group = RouterGroup(routers, wire)
+            wire.group = group
             for r in sorted(routers):
                 RouterMachine(r, topo, scenario, spec, observer, settings, group)
             self.groups.append(group)
@@ -238,3 +238,18 @@ def test_a_free_running_router_takes_injections_whatever_tick_the_message_names(
     packet = PacketState(0, 1, 3, 7, 0.5, 0, 0, -1, 0)
     m.on_tick(TickStart(4, {3: [packet]}, frozenset(), frozenset()))
     assert m.injections == [packet]
+
+
+def test_a_router_can_use_payloads_of_its_unfinished_tick_and_the_next_only_once_ticking():
+    """A neighbour that waits for this router is at most one tick ahead; a payload beyond
+    that comes from one that stopped waiting (the router is taken for down and starts
+    afresh), so the node need not decode it. Before it joins, any later tick may be its
+    first."""
+    topo = load_topology("dgn20")
+    net = MemoryNetwork(topo, Scenario(packets=40), [range(0, 10), range(10, 20)])
+    m = net.machine(5)
+    assert m.can_use(7) and not m.joined  # not ticking yet: the clock may start it there
+    net.lockstep(12, seed=1)
+    d = m.done_tick
+    assert d == 12 and m.joined
+    assert [m.can_use(t) for t in (d - 1, d, d + 1, d + 2, d + 3)] == [False, False, True, True, False]

@@ -209,10 +209,13 @@ class RouterMachine:
         self.lost: list[Ended] = []
         self.latency_ms, self.fallback = 0.0, False
 
-    @property
-    def taking_part(self) -> bool:
-        """Ticking: in step with the clock (lockstep), or on its own timer (free-running)."""
-        return self.started if self.settings.free_running else self.joined
+    def can_use(self, tick: int) -> bool:
+        """Whether a neighbour's payload for ``tick`` can still matter here: a tick not yet
+        finished and, once ticking, at most one past the tick worked on. A neighbour further
+        ahead has stopped waiting for this router, so the clock takes it for down and it
+        starts afresh (after a freeze, say): such a payload need not even be decoded."""
+        ticking = self.started if self.settings.free_running else self.joined
+        return tick > self.done_tick and (not ticking or tick <= self.done_tick + 2)
 
     # ------------------------------------------------------------------ inputs
 

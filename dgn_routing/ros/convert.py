@@ -61,25 +61,25 @@ def exchange_msg(process: int, parts: list[tuple[int, int, int, object]]) -> Rou
     """One message for a process's round payloads, ``(phase, tick, sender, payload)``
     parts, in flat arrays (only the fields its rounds use are filled)."""
     rows, relayed, claims, neighbours = [], [], [], []
-    n_rows, n_relayed, n_claims = [], [], []
+    counts = []  # (rows, relayed rows, claims) of each part
     width = 0  # slots in a neighbourhood
     for phase, _tick, _sender, payload in parts:
-        if phase == Phase.CLAIMS:
-            claims.extend(payload.claims)
-            n_rows.append(0), n_relayed.append(0), n_claims.append(len(payload.claims))
-            continue
-        if phase not in (Phase.OBS, Phase.RELAY):
-            raise ValueError(f"unknown phase {phase}")
-        rows.extend(payload.rows)
-        n_rows.append(len(payload.rows)), n_claims.append(0)
-        if phase == Phase.RELAY:
-            relayed.extend(payload.relayed)
-            n_relayed.append(len(payload.relayed))
+        if phase == Phase.OBS:
+            part_rows, part_relayed, part_claims = payload.rows, (), ()
+        elif phase == Phase.RELAY:
+            part_rows, part_relayed, part_claims = payload.rows, payload.relayed, ()
             for row in payload.rows:
                 neighbours.extend(row.neighbours)
                 width = len(row.neighbours)
+        elif phase == Phase.CLAIMS:
+            part_rows, part_relayed, part_claims = (), (), payload.claims
         else:
-            n_relayed.append(0)
+            raise ValueError(f"unknown phase {phase}")
+        rows.extend(part_rows)
+        relayed.extend(part_relayed)
+        claims.extend(part_claims)
+        counts.append((len(part_rows), len(part_relayed), len(part_claims)))
+    n_rows, n_relayed, n_claims = (list(c) for c in zip(*counts)) if counts else ([], [], [])
     msg = RouterExchange(
         schema_version=SCHEMA_VERSION, obs_version=OBS_VERSION, process=process,
         sender=array.array("H", [p[2] for p in parts]), tick=array.array("I", [p[1] for p in parts]),

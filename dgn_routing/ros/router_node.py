@@ -112,8 +112,9 @@ class RouterProcessNode(Node):
         # read by each process that holds a neighbour of one of its routers (and any listener)
         self.exchange_pub = self.create_publisher(RouterExchange, exchange_topic(self.group.leader), RELIABLE)
         self.outgoing: list = []  # (phase, tick, sender, payload) parts for the next message
-        self.remote = sorted({n for m in self.machines for n in m.remote_neighbours})
-        self.readers_of = {n: [m.router for m in self.machines if n in m.remote_neighbours] for n in self.remote}
+        # each remote neighbour -> the routers here next to it
+        self.readers_of = {n: [m.router for m in self.machines if n in m.remote_neighbours]
+                           for n in sorted({n for m in self.machines for n in m.remote_neighbours})}
         self.process_of: dict[int, int] = {}  # remote neighbour -> its process's lowest router (the ROS graph's)
         self.exchange_subs: dict = {}  # process -> the reader of its exchanges
         self.conflicts: set[int] = set()  # routers that more than one process says it serves (warned once)
@@ -185,7 +186,7 @@ class RouterProcessNode(Node):
         True once every one is placed. A router's process is the node that publishes its
         alive topic, named after the process's lowest router: so nothing but the graph
         needs to know how the network is split (each host's ``--routers`` lists are its own)."""
-        for n in self.remote:
+        for n in self.readers_of:
             if n in self.process_of:
                 continue
             names = {info.node_name for info in self.get_publishers_info_by_topic(alive_topic(n))}
@@ -205,7 +206,7 @@ class RouterProcessNode(Node):
                         self, RouterExchange, exchange_topic(process), self._from(process), RELIABLE, self.bad,
                         sender=lambda msg: f"process {msg.process}", versioned=False,  # exchange_parts checks
                         reader=f"process {self.group.leader}'s reader")
-        return len(self.process_of) == len(self.remote)
+        return len(self.process_of) == len(self.readers_of)
 
     def policy_matched(self) -> bool:
         """The policy nodes take this process's requests, and their answers reach it: matched
@@ -282,15 +283,8 @@ class RouterProcessNode(Node):
             m.on_fault(msg.kind, int(msg.router), int(msg.tick), msg.reason)
 
     def _wanted(self, sender: int, tick: int) -> bool:
-        """A part that a router here next to ``sender`` can still use: for a tick it has not
-        finished and, once it takes part in ticks, at most one past the tick it works on. A
-        neighbour further ahead has stopped waiting for it, so the clock takes it for down and
-        it starts afresh (after a freeze, say: the backlog is not decoded)."""
-        for router in self.readers_of.get(sender, ()):
-            m = self.group.machines[router]
-            if tick > m.done_tick and (not m.taking_part or tick <= m.done_tick + 2):
-                return True
-        return False
+        """A part that a router here next to ``sender`` can still use (``RouterMachine.can_use``)."""
+        return any(self.group.machines[r].can_use(tick) for r in self.readers_of.get(sender, ()))
 
     def _from(self, process: int):
         def on_exchange(msg: RouterExchange) -> None:
