@@ -288,17 +288,20 @@ def test_analyze_json_totals_account_for_every_packet(tmp_path):
 def test_a_router_two_processes_claim_is_an_error_its_neighbours_name(tmp_path):
     """Each host keeps its own --routers lists, and a router's process is found in the ROS
     graph: a router that two processes serve (here router 5, by processes of routers 5 and
-    4-5) is an error that a neighbour's process names, and no process crashes."""
+    4-5) is an error that a neighbour's process names, and no process crashes, even when
+    it had found the first before the second started (seen failing in a fresh clone)."""
     from dgn_routing.ros.params import NetworkParams
 
     config = NetworkParams(policy="shortest-bl", packets=20).to_yaml(tmp_path / "network.yaml")
     procs, logs = {}, {}
     try:
-        for routers in ("5", "4,5", "1"):
+        for routers in ("1", "5", "4,5"):  # the second claim comes after router 1's process placed 5
             logs[routers] = (tmp_path / f"routers_{routers}.log").open("w")
             procs[routers] = subprocess.Popen([sys.executable, "-m", "dgn_routing.ros.router_node", "--config",
                                                str(config), "--routers", routers], stdout=logs[routers],
                                               stderr=subprocess.STDOUT, cwd=REPO)
+            if routers == "5":
+                time.sleep(4.0)
         text, end = "", time.time() + 30
         while "served by more than one process" not in text and time.time() < end:
             time.sleep(0.2)

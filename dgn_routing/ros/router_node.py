@@ -183,16 +183,19 @@ class RouterProcessNode(Node):
 
     def _place_neighbours(self) -> bool:
         """Find each remote neighbour's process in the ROS graph, and read its exchanges;
-        True once every one is placed. A router's process is the node that publishes its
-        alive topic, named after the process's lowest router: so nothing but the graph
-        needs to know how the network is split (each host's ``--routers`` lists are its own)."""
+        True once every one is placed and none is claimed twice. A router's process is the
+        node that publishes its alive topic, named after the process's lowest router: so
+        nothing but the graph needs to know how the network is split (each host's
+        ``--routers`` lists are its own). Asked again at each look until the routers start,
+        so a second claim seen later than the first still counts."""
+        claimed_twice = False
         for n in self.readers_of:
-            if n in self.process_of:
-                continue
             names = {info.node_name for info in self.get_publishers_info_by_topic(alive_topic(n))}
             leaders = {int(name[len("router_"):]) for name in names
                        if name.startswith("router_") and name[len("router_"):].isdigit()}
             if len(leaders) > 1:
+                claimed_twice = True
+                self.process_of.pop(n, None)
                 if n not in self.conflicts:
                     self.conflicts.add(n)
                     self.get_logger().error(f"router {n} is served by more than one process ({sorted(names)}): "
@@ -206,7 +209,7 @@ class RouterProcessNode(Node):
                         self, RouterExchange, exchange_topic(process), self._from(process), RELIABLE, self.bad,
                         sender=lambda msg: f"process {msg.process}", versioned=False,  # exchange_parts checks
                         reader=f"process {self.group.leader}'s reader")
-        return len(self.process_of) == len(self.readers_of)
+        return not claimed_twice and len(self.process_of) == len(self.readers_of)
 
     def policy_matched(self) -> bool:
         """The policy nodes take this process's requests, and their answers reach it: matched
