@@ -6,6 +6,7 @@ import os
 import pickle
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -432,30 +433,47 @@ def matched_tick_topic(node, topic: str, on_tick):
     return sub, pub, bad
 
 
-def test_take_waiting_hands_unread_messages_to_the_callback_without_the_executor():
-    # the fallback for a message the EventsExecutor leaves unread (router_node._unstick)
+def test_a_turn_of_the_spin_loop_takes_every_ready_message_before_its_work():
+    """The work after a turn (a router process's deliveries, a policy node's batch) sees
+    every message that had come by then, though the executor runs one ready subscription
+    a poll: a callback publishes one message on each of 20 topics and holds the loop while
+    they arrive, and the work's first call after it must find all 20 taken."""
     import rclpy
     from dgn_routing_msgs.msg import Tick
 
-    from dgn_routing.ros.common import take_waiting
+    from dgn_routing.ros.common import RELIABLE, BadMessageLog, spin, subscribe
 
     if not rclpy.ok():
         rclpy.init()
-    node = rclpy.create_node("take_waiting_test")
-    try:
-        got = []
-        sub, pub, _ = matched_tick_topic(node, "/test/take_waiting", lambda m: got.append(int(m.tick)))
-        for t in (4, 5, 6):
+    node = rclpy.create_node("turn_test")
+    got, seen_by_work = [], []
+    bad = BadMessageLog(node.get_logger())
+    subs = [subscribe(node, Tick, f"/test/turn_{t}", lambda m: got.append(int(m.tick)), RELIABLE, bad)
+            for t in range(20)]
+    pubs = [node.create_publisher(Tick, f"/test/turn_{t}", RELIABLE) for t in range(20)]
+
+    def on_go(msg):
+        for t, pub in enumerate(pubs):
             pub.publish(Tick(schema_version=SCHEMA, tick=t))
-        end = time.time() + 5
-        while len(got) < 3 and time.time() < end:  # no executor spins here: only take_waiting reads
-            take_waiting(sub)
-            time.sleep(0.05)
-        assert got == [4, 5, 6]  # each once, in order
-        assert take_waiting(sub) == 0  # nothing left
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+        time.sleep(0.1)  # (they arrive within milliseconds)
+
+    subs.append(subscribe(node, Tick, "/test/go", on_go, RELIABLE, bad))
+    starter = rclpy.create_node("turn_test_starter")  # not spun: it only publishes, from a thread
+    go = starter.create_publisher(Tick, "/test/go", RELIABLE)
+    end = time.time() + 10
+    while any(s.get_publisher_count() < 1 for s in subs) and time.time() < end:
+        time.sleep(0.05)
+    # sent once the loop waits, so "go" comes as a message of its own turn
+    threading.Timer(0.5, lambda: go.publish(Tick(schema_version=SCHEMA, tick=0))).start()
+
+    def work():
+        seen_by_work.append(len(got))
+        return False
+
+    spin([node], until=lambda: len(got) == 20 or time.time() > end, after_callback=work,
+         on_exit=starter.destroy_node)
+    assert sorted(got) == list(range(20))
+    assert [n for n in seen_by_work if n > 0] == [20], seen_by_work
 
 
 BURSTER = r"""
@@ -482,18 +500,18 @@ spin([node])
 
 
 def test_spin_leaves_no_message_of_a_burst_unread():
-    """The kind of traffic that the EventsExecutor now and then left a message of unread
-    until the next one on its topic came (about 1 burst in 1500: a process's answers, 9 back
-    to back to another process). Each burst here is asked for only once the last one is
-    complete, so a message left unread would wait for good: common.spin's sweep must take
-    it, in every one of 1500 bursts, and soon. The topic keeps more than a burst: with the
-    answers' history of 8, a burst of 9 to a busy reader lost its first message for good
-    (seen once here), which no executor can read."""
+    """The kind of traffic that the EventsExecutor was once taken to leave a message of
+    unread (a process's answers, 9 back to back to another process). Each burst here is
+    asked for only once the last one is complete, so a message left unread would wait for
+    good, and common.spin has no read of its own besides the executor's: every one of 1500
+    bursts must be read, and soon. The topic keeps more than a burst: with the answers'
+    history of 8, a burst of 9 to a busy reader lost its first message for good (seen once
+    here), which no executor can read, and which was what had been seen."""
     import rclpy
     from dgn_routing_msgs.msg import Tick
     from rclpy.node import Node
 
-    from dgn_routing.ros.common import RELIABLE, BadMessageLog, spin, subscribe, take_waiting
+    from dgn_routing.ros.common import RELIABLE, BadMessageLog, spin, subscribe
 
     bursts = 1500
     echo = subprocess.Popen([sys.executable, "-c", BURSTER])
@@ -502,7 +520,7 @@ def test_spin_leaves_no_message_of_a_burst_unread():
             rclpy.init()
         node = Node("burst_receiver")
         go = node.create_publisher(Tick, "/test/go", RELIABLE)
-        state = {"burst": -1, "got": [], "asked_at": 0.0, "slowest": 0.0, "stalled": False, "left": -1}
+        state = {"burst": -1, "got": [], "asked_at": 0.0, "slowest": 0.0, "stalled": False}
 
         def ask():
             state["burst"] += 1
@@ -532,10 +550,7 @@ def test_spin_leaves_no_message_of_a_burst_unread():
         end = time.monotonic() + 120
 
         def done():
-            if len(state["got"]) == 9 * bursts or state["stalled"] or time.monotonic() > end:
-                state["left"] = take_waiting(sub)  # (before spin destroys the node)
-                return True
-            return False
+            return len(state["got"]) == 9 * bursts or state["stalled"] or time.monotonic() > end
 
         spin([node], until=done)
     finally:
@@ -543,8 +558,7 @@ def test_spin_leaves_no_message_of_a_burst_unread():
         echo.wait()
     assert not state["stalled"], f"burst {state['burst']} stalled with {len(state['got']) % 9} of 9 read"
     assert state["got"] == list(range(9 * bursts))  # every message once, in order
-    assert state["left"] == 0
-    assert state["slowest"] < 1.0, state["slowest"]  # (a left message waits one quiet turn, 0.05 s)
+    assert state["slowest"] < 1.0, state["slowest"]
 
 
 def test_a_subscription_drops_a_protocol_violation_and_lets_a_bug_end_the_process():

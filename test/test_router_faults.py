@@ -261,12 +261,14 @@ def test_a_clock_that_did_not_run_counts_no_silence_from_before_it_listens_again
         clock.checked_at = now - 2.5
         clock.suspects = {3: now, 4: now}  # both leases read lapsed as it goes on
         clock._check_suspects()
+        clock.after_turn()  # (as the spin loop's turn ends: free-running, a death named is declared then)
         assert not clock.down_routers  # nothing read yet: not silence
         end = time.monotonic() + SILENCE_S + 0.5
         while time.monotonic() < end and 4 not in clock.down_routers:
             clock.heard[3] = time.monotonic()  # router 3's reports are read (waiting, then new); 4 sends none
             time.sleep(SUSPECT_CHECK_S)
             clock._check_suspects()
+            clock.after_turn()
         assert clock.down_routers == {4}
     finally:
         clock.destroy_node()

@@ -124,9 +124,6 @@ class MemoryWire:
     def transition(self, *args):
         raise AssertionError("no trainer listens")
 
-    def poll_ticks(self):
-        pass
-
     def warn(self, text):
         self.net.log.append(text)
 

@@ -71,7 +71,8 @@ class Wire(Protocol):
         co-located policy), so the group asks at most once a drain."""
 
     def awaiting_answer(self) -> bool:
-        """A question is out and not answered (one in flight: see ``RouterGroup.drain``)."""
+        """A question is out and not answered (one in flight, so the routers that get ready
+        meanwhile share the next: see ``RouterGroup.drain``)."""
 
     def publish_reports(self, reports: list[tuple]) -> None:
         """The tick reports (``convert.report_msg``'s arguments), sent together."""
@@ -79,9 +80,6 @@ class Wire(Protocol):
     def transition(self, router: int, tick: int, rows: list, actions: list[int], rewards: list[float],
                    done: list[bool]) -> None:
         """The own packets' rows of a tick, what they did and got, for the trainer."""
-
-    def poll_ticks(self) -> None:
-        """Take the clock's messages that wait, before late routers start their next tick."""
 
     def warn(self, text: str) -> None: ...
 
@@ -143,15 +141,13 @@ class RouterGroup:
 
     def drain(self) -> bool:
         """Run the queued deliveries, and the decisions when they run out; True: work is
-        left for the next call, which should come after one look at the wire (no wait).
+        left for the next call, which should come after the messages that are ready (no wait).
 
         Free-running routers that end a tick late start the next one here, at the next
         call: so the process takes its messages between two ticks (an answer, the clock's
         injections, a swap) even when no router waits for anything. A co-located policy
         decides once a call, for every router that asked by the time the deliveries ran out."""
         starting, self.starting = self.starting, []
-        if starting:  # the clock's injections for these ticks, should they wait unread
-            self.wire.poll_ticks()
         for machine in starting:
             if machine.waiting_for == IDLE and not machine.stopped:  # (the timer may have started it meanwhile)
                 machine.start_free_tick()

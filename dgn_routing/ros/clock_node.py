@@ -41,7 +41,6 @@ from .common import (
     init_ros,
     spin,
     subscribe,
-    take_waiting,
 )
 from .convert import SCHEMA_VERSION, BadMessage, check_version, packet_msg, report_msg
 from .params import NetworkParams, config_from_args, guarded, load_network_params
@@ -67,6 +66,7 @@ class ClockNode(Node):
         self.bad = BadMessageLog(self.get_logger())
         self.reports_sub = subscribe(self, TickReports, TOPIC_REPORTS, self._on_reports, RELIABLE, self.bad)
         self.in_reports = False
+        self.going: list[tuple[int, str]] = []  # free-running deaths named between reports (see _gone)
         self.ready: dict[int, str] = {}  # router -> the node that reads Ticks for it (its ready report's sender)
         self.reports: dict[int, dict[int, TickReport]] = {}
         self.tick = 0
@@ -254,13 +254,24 @@ class ClockNode(Node):
                 self._gone(router)
 
     def _gone(self, router: int, why: str = "liveliness lost: process gone") -> None:
-        """Declare a router down: told to every router, its packets counted lost."""
+        """Declare a router down: told to every router, its packets counted lost.
+        Free-running, outside a batch of reports, it waits for the end of the spin loop's
+        turn (:meth:`after_turn`): the reports that came meanwhile first, since the ledger's
+        newest ticks bound what the dead handed on (DeathLedger.died)."""
         if self.params.mode == "free-running" and not self.in_reports:
-            # the reports that came meanwhile first: the ledger's newest ticks bound what the
-            # dead handed on (DeathLedger.died)
-            take_waiting(self.reports_sub)
-            if router in self.down_routers or self.finished:  # (what came meanwhile told it already)
-                return
+            self.going.append((router, why))
+            return
+        self._declare_gone(router, why)
+
+    def after_turn(self) -> bool:
+        """(After each turn of the spin loop, every ready message taken) the deaths named meanwhile."""
+        going, self.going = self.going, []
+        for router, why in going:
+            if router not in self.down_routers and not self.finished:  # (what came meanwhile may have told it)
+                self._declare_gone(router, why)
+        return False
+
+    def _declare_gone(self, router: int, why: str) -> None:
         self.alive_seen.discard(router)
         self.suspects.pop(router, None)  # its lapse is spent: a rejoined process's silence must not find it
         self.down_routers.add(router)
@@ -581,7 +592,7 @@ def main(argv: list[str] | None = None) -> int:
             stop_at.append(time.perf_counter() + 0.5)
         return bool(stop_at) and time.perf_counter() > stop_at[0]
 
-    spin([node], until=until)
+    spin([node], until=until, after_callback=node.after_turn)
     return 0
 
 

@@ -14,12 +14,12 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
-from .executor import make_executor
+from .executor import make_executor, short_timer_slack
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
            "LATCHED", "WEIGHTS_READER", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic",
-           "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "take_waiting", "note_message", "sweep"]
+           "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "note_message"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
@@ -113,49 +113,39 @@ def init_ros(argv: list[str] | None = None) -> None:
 
 
 _MESSAGES = [0]  # messages handed to a callback in this process (see spin)
-SWEEP_S = 0.25  # a busy process reads every subscription to the end at least this often
+TURN_MESSAGES = 256  # a turn takes at most this many messages before the work runs (a flood must not starve it)
 
 
 def note_message() -> None:
-    """A subscription callback has a message: counted, so :func:`spin` knows a turn ran one."""
+    """A subscription callback has a message: counted, so :func:`spin` knows a poll ran one."""
     _MESSAGES[0] += 1
 
 
-def sweep(nodes) -> int:
-    """Take every message that waits in any subscription of ``nodes`` (level, not edge)."""
-    return sum(take_waiting(sub) for node in nodes for sub in node.subscriptions)
-
-
 def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None, activity=None, on_exit=None) -> None:
-    """Drive the nodes until ``until()`` or shutdown (Ctrl-C, SIGTERM); ``after_callback()``
-    runs after each executor step (the routers' in-process deliveries); when it returns
-    True it has work left, and the next step only polls the executor (no wait) before it
-    is called again.
-
-    After every turn that handed no message to a callback (a timer's turn, or a wait that
-    timed out), and at least every ``SWEEP_S`` in a process that is never without one,
-    every subscription is read until it is empty: the ``EventsExecutor`` is edge-triggered
-    and now and then leaves a message unread until the next one on its topic comes
-    (``executor.py``), which on a quiet topic (a fault request, a weights broadcast) may be
-    never. Busy turns cost nothing more. ``activity()``
-    (a count of messages handled, for the recorder): after SIGTERM, go on while it still
-    grows (up to 3 s), so what was already sent is not lost at the stop. ``on_exit()`` runs
-    last, before the nodes go, while the context is still up."""
+    """Drive the nodes until ``until()`` or shutdown (Ctrl-C, SIGTERM), in turns: wait for
+    the first event, then take every message that is ready (the executor runs one event a
+    ``spin_once``: poll without waiting until a poll runs none), then ``after_callback()``
+    (the routers' in-process deliveries, the policy's batched forward pass). So the work
+    of a turn sees everything that had come by then, and batches of it need no reads of
+    their own. When ``after_callback`` returns True it has work left, and the next turn
+    does not wait. ``activity()`` (a count of messages handled, for the recorder): after
+    SIGTERM, go on while it still grows (up to 3 s), so what was already sent is not lost
+    at the stop. ``on_exit()`` runs last, before the nodes go, while the context is still up."""
     from rclpy._rclpy_pybind11 import RCLError
 
+    short_timer_slack()
     ex = make_executor()
     for n in nodes:
         ex.add_node(n)
     try:
         more = False
-        swept_at = time.monotonic()
         while rclpy.ok() and not _TERMINATED and not until():
-            before, waited = _MESSAGES[0], not more
             ex.spin_once(timeout_sec=0.0 if more else timeout)
-            # (a poll between two passes of after_callback is busy, not quiet: no sweep)
-            if (waited and _MESSAGES[0] == before) or time.monotonic() - swept_at >= SWEEP_S:
-                sweep(nodes)
-                swept_at = time.monotonic()
+            for _ in range(TURN_MESSAGES):
+                before = _MESSAGES[0]
+                ex.spin_once(timeout_sec=0.0)
+                if _MESSAGES[0] == before:
+                    break
             if after_callback is not None:
                 more = bool(after_callback())
         if _TERMINATED and activity is not None:
@@ -212,21 +202,6 @@ def now_ms() -> float:
 def log_dir_ok() -> None:
     if not os.environ.get("ROS_LOG_DIR") and not os.environ.get("HOME"):
         sys.stderr.write("set ROS_LOG_DIR (or HOME): rclpy needs a writable log folder\n")
-
-
-def take_waiting(sub, limit: int = 64) -> int:
-    """Hand the messages waiting in ``sub`` to its callback without the executor; returns
-    how many (the EventsExecutor, edge-triggered, now and then leaves one unread: see
-    :func:`spin`; a node also takes what waits where it wants a batch)."""
-    n = 0
-    while n < limit:
-        with sub.handle:
-            taken = sub.handle.take_message(sub.msg_type, sub.raw)
-        if taken is None:
-            break
-        sub.callback(taken[0])
-        n += 1
-    return n
 
 
 def subscribe(node, msg_type, topic: str, callback, qos, bad: BadMessageLog, sender=None, versioned: bool = True,

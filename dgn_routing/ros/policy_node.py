@@ -67,7 +67,6 @@ from .common import (
     response_topic,
     spin,
     subscribe,
-    take_waiting,
 )
 from .convert import SCHEMA_VERSION, BadMessage, RequestRows, request_rows
 from .params import config_from_args, guarded, load_network_params
@@ -139,8 +138,6 @@ class PolicyServer:
             self.request_sub = subscribe(node, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad,
                                          versioned=False)  # request_rows checks, and the answer says why
         self.weights_pub = self.node.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
-        # (a broadcast the executor leaves unread is taken by common.spin's sweep: one left so
-        # was once never used, seen with a trainer's gen2)
         subscribe(node, WeightsBroadcast, TOPIC_WEIGHTS, self._on_weights, WEIGHTS_READER, self.bad,
                   sender=lambda m: m.name)
         if keeper:  # one server: every server of a service takes each request, and each would broadcast it
@@ -197,13 +194,12 @@ class PolicyServer:
         self.queue.append(msg)
 
     def flush(self) -> None:
-        """(After each executor step) answer every request that has arrived, in one batch:
-        the ones still waiting in the subscription are taken first, so requests that came
-        together share a forward pass, and none waits for a timer (a 0.5 ms flush timer
-        cost about 1 ms a request here)."""
+        """(After each turn of the spin loop, which has taken every message that was ready)
+        answer every request that has arrived, in one batch: requests that came together
+        share a forward pass, and none waits for a timer (a 0.5 ms flush timer cost about
+        1 ms a request here)."""
         if not self.queue:
             return
-        take_waiting(self.request_sub)
         batch, self.queue = self.queue, []
         spec = self.request_spec
         requests = []  # (msg, its tables' rows)

@@ -64,7 +64,6 @@ from .common import (
     response_topic,
     spin,
     subscribe,
-    take_waiting,
 )
 from .convert import (
     SCHEMA_VERSION,
@@ -137,10 +136,8 @@ class RouterProcessNode(Node):
             # the fallback at once, and probes go out until one is answered (a dead policy node
             # would otherwise cost every tick the deadline: DDS lists it until its lease ends)
             self.silent_since: int | None = None
-            # one request in flight per process (see RouterGroup.drain), so its topic never
-            # holds two answers at once: the EventsExecutor here now and then leaves a message
-            # that arrived right behind another unread until a third comes (measured, bursts on
-            # one topic: about 1 in 300), which held a process's routers to the deadline
+            # one request in flight per process (see RouterGroup.drain): the routers that get
+            # ready meanwhile go together in the next one
             self.response_sub = subscribe(self, InferenceResponse, response_topic(self.group.leader),
                                           self._on_response, ANSWERS, self.bad)
             # requests past their deadline, every tenth of it
@@ -327,9 +324,6 @@ class RouterProcessNode(Node):
     def publish_reports(self, reports: list[tuple]) -> None:
         self.report_pub.publish(TickReports(schema_version=SCHEMA_VERSION, node=self.get_fully_qualified_name(),
                                             reports=[report_msg(*args) for args in reports]))
-
-    def poll_ticks(self) -> None:
-        take_waiting(self.tick_sub)
 
     def warn(self, text: str) -> None:
         self.get_logger().warning(text)
