@@ -286,6 +286,49 @@ def test_analyze_json_totals_account_for_every_packet(tmp_path):
 
 # --- bad input -------------------------------------------------------------------------
 
+LATE_LISTENER = r"""
+import sys, time
+import rclpy
+from dgn_routing_msgs.msg import RouterExchange
+from dgn_routing.ros.common import RELIABLE
+rclpy.init()
+node = rclpy.create_node("late_listener")
+parts = []
+node.create_subscription(RouterExchange, "/dgn/process_0/exchange", lambda m: parts.append(len(m.sender)), RELIABLE)
+end = time.time() + float(sys.argv[1])
+while time.time() < end:
+    rclpy.spin_once(node, timeout_sec=0.05)
+print(len(parts), sum(parts))
+"""
+
+
+def test_a_listener_that_joins_a_running_network_sees_the_exchanges_of_one_process(tmp_path):
+    """All routers in one process send no exchange message while nobody listens; a listener
+    (``ros2 topic echo``, say) that joins mid-run gets each round's parts from then on: its
+    writer's matched event tells the process, with no timer that looks."""
+    from dgn_routing.ros.launch import launch
+    from dgn_routing.ros.params import NetworkParams
+
+    params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW, policy="shortest-bl", packets=20,
+                           ticks=300, routers_per_process=20, status_every=10)
+    heard = {}
+
+    def listen(run):
+        if wait_for_tick(run, 60):
+            heard["at"] = last_tick(run)
+            heard["out"] = subprocess.run([sys.executable, "-c", LATE_LISTENER, "3"], capture_output=True,
+                                          text=True, timeout=60).stdout
+
+    run = launch(params, duration=240, workdir=tmp_path / "logs", quiet=False, on_started=listen)
+    assert_clean(run)
+    messages, parts = (int(x) for x in heard["out"].split())
+    assert messages > 10 and parts >= 20 * messages // 2, heard  # rounds of all 20 routers, from 3 s of ticks
+    log = (tmp_path / "logs" / "routers_0-19.log").read_text()
+    published = int(log.split("exchange messages: ")[1].split(" published")[0])
+    # none before the listener came (at tick 60 or later, 3 rounds a tick at most)
+    assert messages <= published <= 3 * (params.ticks - heard["at"]), (published, heard)
+
+
 def test_a_router_two_processes_claim_is_an_error_its_neighbours_name(tmp_path):
     """Each host keeps its own --routers lists, and a router's process is found in the ROS
     graph: a router that two processes serve (here router 5, by processes of routers 5 and

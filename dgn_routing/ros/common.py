@@ -19,7 +19,7 @@ from .executor import make_executor, short_timer_slack
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
            "LATCHED", "WEIGHTS_READER", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic",
-           "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "note_message"]
+           "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "note_message", "GREETING", "greeting_id"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
@@ -50,6 +50,16 @@ def declare_read_only(node, params) -> None:
 def exchange_topic(process: int) -> str:
     """The exchanges of the router process whose lowest router is ``process``."""
     return f"/dgn/process_{process}/exchange"
+
+
+GREETING = 1 << 63  # request_id bit of a policy node's greeting (policy_node.PolicyServer._greet)
+
+
+def greeting_id(node_name: str) -> int:
+    """The request id a policy node greets with: one per node name, never a request's."""
+    import zlib
+
+    return GREETING | zlib.crc32(node_name.encode())
 
 
 def response_topic(router: int) -> str:

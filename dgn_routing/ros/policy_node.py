@@ -62,6 +62,7 @@ from .common import (
     TOPIC_FAULTS,
     TOPIC_REQUEST,
     TOPIC_WEIGHTS,
+    greeting_id,
     BadMessageLog,
     init_ros,
     response_topic,
@@ -133,8 +134,13 @@ class PolicyServer:
         self.queue: list[InferenceRequest] = []
         self.pubs: list = []
         if serve_requests:  # one answers topic per router (created now: matched before the first request)
-            self.pubs = [self.node.create_publisher(InferenceResponse, response_topic(r), ANSWERS)
-                         for r in range(topology.n_routers)]
+            from rclpy.event_handler import PublisherEventCallbacks
+
+            self.greeting = greeting_id(self.node.get_fully_qualified_name())
+            self.pubs = [self.node.create_publisher(
+                InferenceResponse, response_topic(r), ANSWERS,
+                event_callbacks=PublisherEventCallbacks(matched=lambda e, r=r: self._greet(r, e)))
+                for r in range(topology.n_routers)]
             self.request_sub = subscribe(node, InferenceRequest, TOPIC_REQUEST, self._on_request, RELIABLE, self.bad,
                                          versioned=False)  # request_rows checks, and the answer says why
         self.weights_pub = self.node.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
@@ -246,6 +252,16 @@ class PolicyServer:
             return np.zeros(0, np.uint8)
         q = self.policy.numpy_net.q_rows(features, neighbours, neighbour_mask, action_mask, rows)
         return q.argmax(-1).astype(np.uint8)
+
+    def _greet(self, router: int, event) -> None:
+        """This node's writer of ``router``'s answers has matched a reader (a router process
+        that starts, or starts again): an answer about nothing, with this node's greeting id,
+        tells that process its answers reach it (matched as seen from here, which its own
+        view of the graph cannot tell). Latched, so a reader that matches later gets it too."""
+        if event.current_count_change > 0:
+            self.pubs[router].publish(InferenceResponse(
+                schema_version=SCHEMA_VERSION, request_id=self.greeting, router=router, tick=0, actions=b"",
+                policy_name=self.policy_name, policy_version=self.version, policy_sha256=self.sha, error=""))
 
     def _respond(self, msg: InferenceRequest, actions: bytes, error: str = "") -> None:
         router = getattr(msg, "router", -1)

@@ -15,8 +15,8 @@ ticks.
 Decisions: one :class:`InferenceRequest` with the two-hop local tables of all the routers
 that are ready, to the policy node(s); no answer within ``policy_deadline_ms``: shortest
 path with bandwidth limit, reported as a fallback, and the routers fall back at once from
-then on, until the policy answers a probe (a request about no packet, sent every 0.2 s
-meanwhile). With ``policy_colocated`` the process runs its own policy on this same node
+then on, still asking but not waiting, until an answer comes again. With
+``policy_colocated`` the process runs its own policy on this same node
 (``policy_node.PolicyServer``) and calls it directly instead (no request message, no deadline).
 
 The node is named after the process's lowest router (``router_0``); its parameters are
@@ -50,6 +50,7 @@ from ..protocol.router_machine import MachineSettings, RouterGroup, RouterMachin
 from .common import (
     ALIVE,
     ANSWERS,
+    GREETING,
     RELIABLE,
     TOPIC_FAULTS,
     TOPIC_REPORTS,
@@ -109,7 +110,11 @@ class RouterProcessNode(Node):
         self.machines = [RouterMachine(r, topology, scenario, spec, observer, settings, self.group) for r in routers]
         # the process's exchanges: one message a pass of its work (see flush), on its own topic,
         # read by each process that holds a neighbour of one of its routers (and any listener)
-        self.exchange_pub = self.create_publisher(RouterExchange, exchange_topic(self.group.leader), RELIABLE)
+        from rclpy.event_handler import PublisherEventCallbacks
+
+        self.exchange_pub = self.create_publisher(  # (a reader that comes or goes: look again who listens)
+            RouterExchange, exchange_topic(self.group.leader), RELIABLE,
+            event_callbacks=PublisherEventCallbacks(matched=lambda _: self._exchange_readers()))
         self.outgoing: list = []  # (phase, tick, sender, payload) parts for the next message
         # each remote neighbour -> the routers here next to it
         self.readers_of = {n: [m.router for m in self.machines if n in m.remote_neighbours]
@@ -131,11 +136,13 @@ class RouterProcessNode(Node):
         self.request_id = 0
         if self.use_policy and self.policy is None:
             self.req_pub = self.create_publisher(InferenceRequest, TOPIC_REQUEST, RELIABLE)
-            self.probe_id, self.probe_sent, self.probe_answered = routers[0] << 40, -1.0, False  # see policy_matched
-            # a request past its deadline: the policy is taken for silent, the routers decide by
-            # the fallback at once, and probes go out until one is answered (a dead policy node
-            # would otherwise cost every tick the deadline: DDS lists it until its lease ends)
+            self.greeted: set[int] = set()  # the policy nodes whose greeting came (see policy_matched)
+            # a request past its deadline: the policy is taken for silent, and the routers decide
+            # by the fallback at once, their requests still sent, until an answer comes again (a
+            # dead policy node would otherwise cost every tick the deadline: DDS lists it until
+            # its lease ends)
             self.silent_since: int | None = None
+            self.unwaited_at: float | None = None  # when the request sent while silent went
             # one request in flight per process (see RouterGroup.drain): the routers that get
             # ready meanwhile go together in the next one
             self.response_sub = subscribe(self, InferenceResponse, response_topic(self.group.leader),
@@ -149,7 +156,6 @@ class RouterProcessNode(Node):
             # early (and the first), and never wakes the process more often than every 20 ms
             self.create_timer(max(params.tick_period_ms, 20.0) / 1000.0, self._on_tick_timer)
         self.create_timer(0.2, self._announce_ready)
-        self.create_timer(0.25, self._refresh_listeners)
 
     @property
     def stopped(self) -> bool:
@@ -210,31 +216,15 @@ class RouterProcessNode(Node):
 
     def policy_matched(self) -> bool:
         """The policy nodes take this process's requests, and their answers reach it: matched
-        both ways as seen from here, and a probe (a request that asks about no packet)
-        answered. Seen from here is not enough: a policy node's writer may not have matched
-        our reader from its side yet, and answers sent then came after the deadline (seen
-        with 23 processes starting at once: one process's first two requests)."""
-        if not (self.req_pub.get_subscription_count() >= self.params.policy_nodes
-                and self.response_sub.get_publisher_count() >= self.params.policy_nodes):
-            return False
-        if self.probe_answered:
-            return True
-        self._probe()
-        return False
-
-    def _probe(self) -> None:
-        """Ask the policy about no packet, at most every 0.2 s: an answer says it takes this
-        process's requests and its answers reach it."""
-        now = time.perf_counter()
-        if now - self.probe_sent < 0.2:
-            return
-        self.probe_sent = now
-        spec = self.spec
-        empty = LocalTable(np.zeros((0, spec.n_features), np.float32), np.zeros((0, spec.neighbours), np.int64),
-                           np.zeros((0, spec.neighbours), bool), np.zeros((0, spec.n_actions), bool),
-                           np.zeros(0, np.int64), 0, np.zeros(0, np.int64))
-        self.req_pub.publish(request_msg([(self.group.leader, empty)], self.probe_id, self.group.leader,
-                                         self.machines[0].tick))
+        both ways as seen from here, and each policy node's greeting come (it greets a reader
+        of its answers when its writer matches it). Seen from here is not enough: a policy
+        node's writer may not have matched our reader from its side yet, and answers sent
+        then came after the deadline (seen with 23 processes starting at once: one process's
+        first two requests). Requests need no such word: reliable delivery repeats one until
+        the policy's reader has matched its writer and taken it."""
+        return (self.req_pub.get_subscription_count() >= self.params.policy_nodes
+                and self.response_sub.get_publisher_count() >= self.params.policy_nodes
+                and len(self.greeted) >= self.params.policy_nodes)
 
     def _announce_ready(self) -> None:
         """Tick 0 reports say "ready" (again after a router started afresh); the clock starts
@@ -250,12 +240,6 @@ class RouterProcessNode(Node):
         readers = self.exchange_pub.get_subscription_count()
         self.listened = readers > len(set(self.process_of.values()))
         return readers
-
-    def _refresh_listeners(self) -> None:
-        """Look again whether anything outside the process listens to its exchanges (a
-        recorder, say). (Every 0.25 s: asked once a publish, it cost more than the message
-        it saved.)"""
-        self._exchange_readers()
 
     # ------------------------------------------------------------------ inputs
 
@@ -359,17 +343,25 @@ class RouterProcessNode(Node):
                 m.decided(None, "no policy node is running")
             return False
         if self.silent_since is not None:
-            self._probe()
+            # asked but not waited for, one at a time (a slow policy must not get a backlog):
+            # its answer says the policy is back
+            if self.unwaited_at is None or (t0 - self.unwaited_at) * 1000.0 >= self.params.policy_deadline_ms:
+                self.unwaited_at = t0
+                self._send_request(batch, machines)
             for m in machines:
                 m.decided(None, f"the policy has not answered since tick {self.silent_since}")
             return False
-        self.request_id += 1
-        rid = (self.group.leader << 40) | self.request_id
+        rid = self._send_request(batch, machines)
         for m in machines:
             m.pending_request = rid
         self.asked[rid] = ([(r, table.n_own) for r, table in batch], t0)
-        self.req_pub.publish(request_msg(batch, rid, self.group.leader, machines[0].tick))
         return False
+
+    def _send_request(self, batch: list[tuple[int, LocalTable]], machines: list[RouterMachine]) -> int:
+        self.request_id += 1
+        rid = (self.group.leader << 40) | self.request_id
+        self.req_pub.publish(request_msg(batch, rid, self.group.leader, machines[0].tick))
+        return rid
 
     def _decide_colocated(self, batch: list, machines: list[RouterMachine]) -> None:
         """The process's own policy decides, called directly: the same joined forward
@@ -389,13 +381,13 @@ class RouterProcessNode(Node):
     def _on_response(self, msg: InferenceResponse) -> None:
         if msg.router != self.group.leader:
             return
-        if msg.request_id == self.probe_id:
-            self.probe_answered = True
-            if self.silent_since is not None:
-                self.get_logger().info(f"tick {self.machines[0].tick}: the policy answers again (silent since tick "
-                                       f"{self.silent_since}); it decides from the next request")
-                self.silent_since = None
+        if msg.request_id & GREETING:
+            self.greeted.add(int(msg.request_id))
             return
+        if self.silent_since is not None:
+            self.get_logger().info(f"tick {self.machines[0].tick}: the policy answers again (silent since tick "
+                                   f"{self.silent_since}); it decides from the next request")
+            self.silent_since = self.unwaited_at = None
         routers = self._answered(msg.request_id)
         if routers is None:
             return  # stale (answered already, or past its deadline)
@@ -418,9 +410,7 @@ class RouterProcessNode(Node):
             self.silent_since = self.machines[0].tick
             self.get_logger().warning(f"tick {self.silent_since}: no policy answer within "
                                       f"{self.params.policy_deadline_ms:.0f} ms; the routers decide by the "
-                                      "fallback until it answers a probe")
-        if self.silent_since is not None:
-            self._probe()
+                                      "fallback until it answers again")
         for rid in late:
             for r, _ in self._answered(rid) or []:
                 m = self.group.machines[r]
