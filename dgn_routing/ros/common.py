@@ -133,8 +133,9 @@ def note_message() -> None:
 
 def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None, activity=None, on_exit=None) -> None:
     """Drive the nodes until ``until()`` or shutdown (Ctrl-C, SIGTERM), in turns: wait for
-    the first event, then take every message that is ready (the executor runs one event a
-    ``spin_once``: poll without waiting until a poll runs none), then ``after_callback()``
+    the first event; if it was a message, take every other message that is ready too (the
+    executor runs one ready subscription a ``spin_once``: poll without waiting until a poll
+    runs none; a turn of a timer or of no event polls no more), then ``after_callback()``
     (the routers' in-process deliveries, the policy's batched forward pass). So the work
     of a turn sees everything that had come by then, and batches of it need no reads of
     their own. When ``after_callback`` returns True it has work left, and the next turn
@@ -150,12 +151,14 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
     try:
         more = False
         while rclpy.ok() and not _TERMINATED and not until():
+            before = _MESSAGES[0]
             ex.spin_once(timeout_sec=0.0 if more else timeout)
-            for _ in range(TURN_MESSAGES):
-                before = _MESSAGES[0]
-                ex.spin_once(timeout_sec=0.0)
-                if _MESSAGES[0] == before:
-                    break
+            if _MESSAGES[0] != before:  # a message came: so may others, on other topics
+                for _ in range(TURN_MESSAGES):
+                    before = _MESSAGES[0]
+                    ex.spin_once(timeout_sec=0.0)
+                    if _MESSAGES[0] == before:
+                        break
             if after_callback is not None:
                 more = bool(after_callback())
         if _TERMINATED and activity is not None:
