@@ -180,3 +180,31 @@ def test_the_competitor_columns_are_the_lower_index_claims_on_each_link_on_both_
                 seen += claims > 0
     assert seen > 10  # packets did compete for links
     assert spec.n_features == ids_start(d) + 2 * d
+
+
+def test_a_topology_with_read_only_tables_runs_on_the_kernels_already_compiled():
+    """Ray hands a topology over with read-only arrays, a signature of its own to Numba: the
+    simulator takes writable copies, so nothing compiles again (a trainer's first
+    generation was 8-10 s late, compiling), and the run is the same."""
+    import copy
+
+    topo = load_topology("dgn20")
+    topo.degree, topo.closed_nbhd, topo.next_action  # (computed now, so the copy holds them too)
+    frozen = copy.copy(topo)
+    for name, value in vars(topo).items():  # every table read-only, as unpickled from Ray's store
+        if isinstance(value, np.ndarray):
+            value = value.copy()
+            value.flags.writeable = False
+            setattr(frozen, name, value)
+    assert not frozen.degree.flags.writeable
+    runs = []
+    for t in (topo, frozen):
+        sim = BatchedRoutingSim(t, Scenario(30, ttl=12), batch=2, seed=5, engine="compiled")
+        rng = np.random.default_rng(5)
+        for _ in range(25):
+            sim.step(RandomPolicy().act(observe(sim), rng))
+        runs.append((sim.node.copy(), sim.stats.delivered.copy()))
+        if t is topo:  # every kernel's signatures after a run on writable tables ...
+            seen = {k: len(getattr(kernels, k).get().signatures) for k in ("step_core", "observe_core", "inject_core")}
+    assert {k: len(getattr(kernels, k).get().signatures) for k in seen} == seen  # ... and none new after
+    assert all((a == b).all() for a, b in zip(runs[0], runs[1]))

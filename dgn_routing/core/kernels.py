@@ -27,7 +27,7 @@ import numpy as np
 
 from .features import SLOT_FEATURES, Own, Slot, slot_column
 
-__all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "inject_core", "observe_core",
+__all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "inject_core", "observe_core", "owned",
            "random_allowed", "resolve_engine", "step_core", "warm"]
 
 ENGINES = ("compiled", "numpy")
@@ -92,6 +92,13 @@ def resolve_engine(engine: str | None) -> str:
                       file=sys.stderr)
             return "numpy"
     return engine
+
+
+def owned(a: np.ndarray) -> np.ndarray:
+    """``a`` as a table a kernel takes: C-contiguous and writable (a copy only where it is
+    not). A read-only array, as Ray hands a topology over, is another signature, and Numba
+    compiled the kernels again for it (seen: a trainer's first generation 8-10 s late)."""
+    return a if a.flags.c_contiguous and a.flags.writeable else np.array(a, order="C")
 
 
 class _Kernel:

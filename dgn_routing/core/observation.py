@@ -36,7 +36,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from .features import OWN_FEATURES, SLOT_FEATURES, Own, Slot, ids_start, slot_columns
-from .kernels import observe_core
+from .kernels import observe_core, owned
 from .sim import BatchedRoutingSim
 from .topology import Topology, shortest_path_tables
 
@@ -361,8 +361,9 @@ class Observer:
         b, p = sim.node.shape
         if self._kernel_tables is None:  # what the kernel reads besides the sim's state, built once
             topo = self.topology
-            self._kernel_tables = (self.static_flat, self._link_of, self._allowed, self.next_action.reshape(-1),
-                                   topo.degree, topo.closed_nbhd, topo.n_routers, topo.max_degree,
+            self._kernel_tables = (self.static_flat, self._link_of, self._allowed,
+                                   owned(self.next_action.reshape(-1)),
+                                   owned(topo.degree), owned(topo.closed_nbhd), topo.n_routers, topo.max_degree,
                                    1.0 / self.spec.length_scale, 1.0 / self.capacity, self.spec.neighbours)
         k, d, n_features = self.spec.neighbours, self.spec.max_degree, self._n_features
         feats = np.empty((b, p, n_features), np.float32)

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from .kernels import inject_core, resolve_engine, step_core
+from .kernels import inject_core, owned, resolve_engine, step_core
 from .topology import Topology
 
 __all__ = ["ARRIVAL_RULES", "LOSS_REASONS", "BatchedRoutingSim", "Scenario", "StepResult", "check_faults",
@@ -224,13 +224,13 @@ class BatchedRoutingSim:
         self.scenario = scenario
         self.batch = int(batch)
         self.seed = seed
-        self._lengths = topology.lengths
+        self._lengths = owned(topology.lengths)
         # flat (router * max_degree + slot) tables: np.take on flat indices is several times
         # faster than NumPy's fancy indexing with two index arrays
         self._max_degree = topology.link_of.shape[1]
-        self._link_of = np.ascontiguousarray(topology.link_of).reshape(-1)
-        self._nbr_of = np.ascontiguousarray(topology.nbr_of).reshape(-1)
-        self._degree = topology.degree
+        self._link_of = owned(topology.link_of).reshape(-1)
+        self._nbr_of = owned(topology.nbr_of).reshape(-1)
+        self._degree = owned(topology.degree)
         # Ring of ghost releases, indexed by (release step) % ring: a packet credited at
         # dispatch or dropped on a link leaves its load there until its transit would end.
         self._ring = topology.max_length + 1

@@ -22,6 +22,7 @@ import platform
 import numpy as np
 from torch import nn
 
+from ..core.kernels import compiled_unavailable, warm
 from ..core.observation import ObsSpec
 from ..core.rollout import run_policy
 from ..core.sim import Scenario
@@ -51,6 +52,10 @@ class OnlineLearners:
 
     def __init__(self, base: RoutingQNet, spec: ObsSpec, cfg: DQNConfig, members: int, seed) -> None:
         self.spec, self.cfg = spec, cfg
+        # the simulator's kernels for fitness(), loaded or compiled now, before the trainer
+        # listens: a first generation that compiled them stalled 12 s mid-run (an empty cache)
+        if compiled_unavailable() is None:
+            warm()
         self.learners = []
         for _ in range(members):
             model = RoutingQNet(base.config)
