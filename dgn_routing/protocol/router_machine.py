@@ -109,8 +109,6 @@ class RouterGroup:
         self.asking: list = []  # (router, LocalTable) waiting for the next question
         self.reports: list = []  # report_msg arguments, sent together when the work runs out
         self.starting: list = []  # free-running routers late for their next tick: started at the next drain
-        # free-running routers whose tick ended before its period did: (when it does, the router)
-        self.early: list = []
 
     def add(self, machine: "RouterMachine") -> None:
         self.machines[machine.router] = machine
@@ -133,14 +131,6 @@ class RouterGroup:
         (a question sent for it would find no table to act on)."""
         self.asking = [(r, t) for r, t in self.asking if r != router]
         self.starting = [m for m in self.starting if m.router != router]
-        self.early = [(due, m) for due, m in self.early if m.router != router]
-
-    def until_due(self) -> float | None:
-        """Seconds until the first router that ended its tick early may start the next (None:
-        none waits), so the process's wait for messages ends then."""
-        if not self.early:
-            return None
-        return max(0.0, min(due for due, _ in self.early) - time.perf_counter())
 
     def deliver(self, to: int, tick: int, phase: int, sender: int, payload) -> None:
         """A neighbour's payload for router ``to``; a protocol violation is dropped."""
@@ -158,10 +148,6 @@ class RouterGroup:
         injections, a swap) even when no router waits for anything. A co-located policy
         decides once a call, for every router that asked by the time the deliveries ran out."""
         starting, self.starting = self.starting, []
-        if self.early:  # those whose period is over start now, with the late ones
-            now = time.perf_counter()
-            starting += [m for due, m in self.early if due <= now]
-            self.early = [(due, m) for due, m in self.early if due > now]
         for machine in starting:
             if machine.waiting_for == IDLE and not machine.stopped:  # (the timer may have started it meanwhile)
                 machine.start_free_tick()
@@ -399,14 +385,9 @@ class RouterMachine:
                 self._send_claims(self.core.fallback_actions(self.table))
             elif self.waiting_for == Phase.CLAIMS:
                 self._end_tick(t, got)
-                if self.settings.free_running and self.started and not self.stopped and t + 1 not in self.ticks:
-                    # the next tick starts once this one's period is over: at once if it is,
-                    # else when the process's wait for messages ends at that time (until_due)
-                    due = self.tick_started + self.settings.tick_period_ms / 1000.0
-                    if time.perf_counter() >= due:
-                        self.group.starting.append(self)
-                    else:  # (a tick the timer started meanwhile left an entry: one a router)
-                        self.group.early = [(d, m) for d, m in self.group.early if m is not self] + [(due, self)]
+                if (self.settings.free_running and self.started and not self.stopped and t + 1 not in self.ticks
+                        and (time.perf_counter() - self.tick_started) * 1000.0 >= self.settings.tick_period_ms):
+                    self.group.starting.append(self)  # late already: no need to wait for the timer
                     return
 
     def _end_tick(self, t: int, got: dict) -> None:

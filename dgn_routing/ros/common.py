@@ -131,8 +131,7 @@ def note_message() -> None:
     _MESSAGES[0] += 1
 
 
-def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None, activity=None, on_exit=None,
-         until_due=None) -> None:
+def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None, activity=None, on_exit=None) -> None:
     """Drive the nodes until ``until()`` or shutdown (Ctrl-C, SIGTERM), in turns: wait for
     the first event; if it was a message, take every other message that is ready too (the
     executor runs one ready subscription a ``spin_once``: poll without waiting until a poll
@@ -140,8 +139,7 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
     (the routers' in-process deliveries, the policy's batched forward pass). So the work
     of a turn sees everything that had come by then, and batches of it need no reads of
     their own. When ``after_callback`` returns True it has work left, and the next turn
-    does not wait; ``until_due()`` (seconds, or None) shortens a wait to when work falls due
-    without a message. ``activity()`` (a count of messages handled, for the recorder): after
+    does not wait. ``activity()`` (a count of messages handled, for the recorder): after
     SIGTERM, go on while it still grows (up to 3 s), so what was already sent is not lost
     at the stop. ``on_exit()`` runs last, before the nodes go, while the context is still up."""
     from rclpy._rclpy_pybind11 import RCLError
@@ -154,11 +152,7 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
         more = False
         while rclpy.ok() and not _TERMINATED and not until():
             before = _MESSAGES[0]
-            wait = 0.0 if more else timeout
-            if until_due is not None and not more:
-                due = until_due()
-                wait = timeout if due is None else min(timeout, due)
-            ex.spin_once(timeout_sec=wait)
+            ex.spin_once(timeout_sec=0.0 if more else timeout)
             if _MESSAGES[0] != before:  # a message came: so may others, on other topics
                 for _ in range(TURN_MESSAGES):
                     before = _MESSAGES[0]

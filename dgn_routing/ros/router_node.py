@@ -152,9 +152,8 @@ class RouterProcessNode(Node):
         if params.trainer:
             self.transition_pub = self.create_publisher(Transition, TOPIC_TRANSITIONS, RELIABLE)
         if params.mode == "free-running":
-            # a tick that ends late starts the next at once, one that ended early when its period
-            # is over (RouterGroup.until_due ends the wait then); the timer starts the first
-            # (and one a restart left idle), and never wakes the process more often than every 20 ms
+            # a tick that ends late starts the next at once; the timer starts one that ended
+            # early (and the first), and never wakes the process more often than every 20 ms
             self.create_timer(max(params.tick_period_ms, 20.0) / 1000.0, self._on_tick_timer)
         self.create_timer(0.2, self._announce_ready)
 
@@ -445,8 +444,7 @@ def main(argv: list[str] | None = None) -> int:
         node.get_logger().info(node.exchange_summary())
         node.report_pub.wait_for_all_acked(Duration(seconds=2.0))
 
-    spin([node], until=lambda: node.stopped, after_callback=node.group.drain, on_exit=on_exit,
-         until_due=node.group.until_due)
+    spin([node], until=lambda: node.stopped, after_callback=node.group.drain, on_exit=on_exit)
     return 0
 
 
