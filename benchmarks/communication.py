@@ -9,13 +9,18 @@ that scenario, and no DGN training time is spent on it. Where there is, DGN (def
 observation, its messages its only extra) is trained with the same budget and seeds, and
 its verdict says whether it beats DQN and how much of the ceiling it reaches.
 
-Scenario (b) of the issue: equal-cost paths, a 6 x 6 torus of equal lengths at 1.5 and 2
-packets per router. Each run is evaluated as the README's tables are (held-out seeds,
-``dgn_routing.tools.evaluate``), beside shortest-bl and the adaptive baseline.
+Scenario (a) of the issue: the original's information (``--observation original``: router
+ids, and per link the far router, length and load; no distance or next-hop columns) on dgn20
+at 40 and 60 packets, where CommNet is trained beside DGN and DQN. Scenario (b): equal-cost
+paths, a 6 x 6 torus of equal lengths at 1.5 and 2 packets per router. Each run is evaluated
+as the README's tables are (held-out seeds, ``dgn_routing.tools.evaluate``), beside
+shortest-bl and the adaptive baseline.
 
-    python benchmarks/communication.py [--steps 8000] [--train-seeds 3] [--jobs 2]
+    python benchmarks/communication.py [--steps 8000] [--train-seeds 3] [--jobs 2] [--scenarios a,b]
 
-Runs already finished in --runs are reused (delete a folder to retrain it). Writes
+Runs already finished in --runs are reused (delete a folder to retrain it). A scenario not
+run this time keeps its section from the last results file, with its own date and commit.
+Writes
 benchmarks/results/communication.json and communication.md.
 """
 
@@ -25,6 +30,7 @@ import argparse
 import datetime
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -34,9 +40,17 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 TORUS = "torus:rows=6,cols=6,length=2"
-SCENARIOS = {"torus-54": (TORUS, 54), "torus-72": (TORUS, 72)}
+ORIGINAL = ["--observation", "original"]
+# name -> (part of the issue, topology, packets, training arguments of every run, variants)
+SCENARIOS = {
+    "original-40": ("a", "dgn20", 40, ORIGINAL, ("dqn", "dqn+competitors", "commnet", "dgn")),
+    "original-60": ("a", "dgn20", 60, ORIGINAL, ("dqn", "dqn+competitors", "commnet", "dgn")),
+    "torus-54": ("b", TORUS, 54, [], ("dqn", "dqn+competitors", "dgn")),
+    "torus-72": ("b", TORUS, 72, [], ("dqn", "dqn+competitors", "dgn")),
+}
 # name -> (algorithm, extra training arguments)
-VARIANTS = {"dqn": ("dqn", []), "dqn+competitors": ("dqn", ["--competitors", "true"]), "dgn": ("dgn", [])}
+VARIANTS = {"dqn": ("dqn", []), "dqn+competitors": ("dqn", ["--competitors", "true"]), "commnet": ("commnet", []),
+            "dgn": ("dgn", [])}
 # the ceiling says "something to win" when the privileged DQN's delay is lower than the plain
 # DQN's on every training seed by more than the evaluation's 95% CI half-widths together
 RULE = ("privileged ahead on every training seed, by more than the two evaluation CIs' half-widths together")
@@ -52,21 +66,21 @@ def run_wall(folder: Path) -> float:
     return float(dict(zip(rows[0].split(","), rows[-1].split(",")))["wall_s"])
 
 
-def train_all(runs: Path, steps: int, seeds: int, jobs: int) -> None:
+def train_all(runs: Path, scenarios: list[str], steps: int, seeds: int, jobs: int) -> None:
     """Train every missing run, ``jobs`` at a time (one thread each)."""
-    pending = [(sc, var, s) for sc in SCENARIOS for var in VARIANTS for s in range(seeds)
+    pending = [(sc, var, s) for sc in scenarios for var in SCENARIOS[sc][4] for s in range(seeds)
                if not (run_folder(runs, sc, var, s) / "summary.json").is_file()]
     procs = []
     runs.mkdir(parents=True, exist_ok=True)
     while pending or procs:
         while pending and len(procs) < jobs:
             sc, var, s = pending.pop(0)
-            topo, packets = SCENARIOS[sc]
+            _, topo, packets, common, _ = SCENARIOS[sc]
             out = run_folder(runs, sc, var, s)
             algo, extra = VARIANTS[var]
             cmd = [sys.executable, "-m", "dgn_routing.cli", "train", "--algo", algo, "--topology", topo,
                    "--packets", str(packets), "--steps", str(steps), "--seed", str(s), "--eval-every", "1000",
-                   "--threads", "1", "--out", str(out), "--quiet", *extra]
+                   "--threads", "1", "--out", str(out), "--quiet", *common, *extra]
             print("+", " ".join(cmd), file=sys.stderr)
             log = open(runs / f"{out.name}.log", "w")  # noqa: SIM115 - closed when the run ends
             procs.append((out.name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ)),
@@ -88,69 +102,106 @@ def main() -> int:
     ap.add_argument("--train-seeds", type=int, default=3)
     ap.add_argument("--eval-seeds", type=int, default=5)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--scenarios", default="a,b", help="the issue's parts to run: a, b or a,b")
     ap.add_argument("--runs", default="runs/communication")
     ap.add_argument("--results", default="benchmarks/results")
     args = ap.parse_args()
+    parts = set(args.scenarios.split(","))
+    if not parts or parts - {"a", "b"}:
+        ap.error(f"--scenarios {args.scenarios!r}: name parts a and/or b")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from dgn_routing.tools.evaluate import evaluate, parse_scenarios
 
-    runs = Path(args.runs)
-    train_all(runs, args.steps, args.train_seeds, args.jobs)
-    walls = {run_folder(runs, sc, var, s).name: run_wall(run_folder(runs, sc, var, s))
-             for sc in SCENARIOS for var in VARIANTS for s in range(args.train_seeds)}
-    rows, verdicts = [], {}
-    for sc, (topo, packets) in SCENARIOS.items():
-        policies = ["shortest-bl", "adaptive"] + [f"dgn:{run_folder(runs, sc, var, s)}/best"
-                                                  for var in VARIANTS for s in range(args.train_seeds)]
-        got = evaluate(policies, parse_scenarios(f"{topo}@{packets}"), seeds=args.eval_seeds)
-        by = {r["policy"]: r for r in got}
-        for r in got:
-            r["scenario"] = sc
-        rows += got
-
-        def side(var):
-            return [by[f"dgn:{run_folder(runs, sc, var, s)}/best"] for s in range(args.train_seeds)]
-
-        plain, oracle, dgn = side("dqn"), side("dqn+competitors"), side("dgn")
-        ahead, gain, more = compare(plain, oracle)
-        dgn_ahead, dgn_gain, dgn_more = compare(plain, dgn)
-        reached = dgn_gain / gain if gain > 0 else float("nan")
-        verdicts[sc] = {
-            "something_to_win": bool(ahead),
-            "delay_gain_of_privileged": round(float(gain), 4),
-            "throughput_gain_of_privileged": round(float(more), 4),
-            # the size is said with the verdict: a clear gain can still be a small one
-            "verdict": (f"the privileged DQN is ahead on every training seed, by {gain:.1%} in delay and {more:.1%} "
-                        "in throughput: there is something to win, and that is its size. Perfect knowledge of the "
-                        "other packets' claims is worth this much over DQN here: what messages that carry them "
-                        "could bring (coordination beyond them, packets changing their plans together, is not "
-                        "bounded by this)"
-                        if ahead else
-                        f"the privileged DQN is not ahead on every training seed by the rule ({gain:+.1%} delay, "
-                        f"{more:+.1%} throughput on average): by this rule, perfect knowledge of the other packets' "
-                        "claims gives no measurable gain here for messages to win"),
-            "dgn_ahead_of_dqn": bool(dgn_ahead),
-            "delay_gain_of_dgn": round(float(dgn_gain), 4),
-            "throughput_gain_of_dgn": round(float(dgn_more), 4),
-            "share_of_ceiling_reached": round(float(reached), 3),
-            "dgn_verdict": (f"DGN is ahead of DQN on every training seed, by {dgn_gain:.1%} in delay and "
-                            f"{dgn_more:+.1%} in throughput ({reached:.0%} of the privileged DQN's gain)"
-                            if dgn_ahead else
-                            f"DGN is not clearly ahead of DQN ({dgn_gain:+.1%} delay, {dgn_more:+.1%} throughput, "
-                            f"{reached:.0%} of the privileged DQN's gain)"
-                            + (": its messages did not win what the ceiling says there is" if ahead else "")),
-        }
+    runs, out = Path(args.runs), Path(args.results)
+    chosen = [sc for sc, spec in SCENARIOS.items() if spec[0] in parts]
+    train_all(runs, chosen, args.steps, args.train_seeds, args.jobs)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                             text=True).stdout.strip()
-    result = {"date": datetime.datetime.now().strftime("%Y-%m-%d %H:%M"), "commit": commit,
-              "command": f"python benchmarks/communication.py --steps {args.steps} --train-seeds {args.train_seeds} "
-                         f"--eval-seeds {args.eval_seeds}",
-              "rule": RULE, "train_wall_s": walls, "verdicts": verdicts, "rows": rows}
-    out = Path(args.results)
+    command = (f"python benchmarks/communication.py --steps {args.steps} --train-seeds {args.train_seeds} "
+               f"--eval-seeds {args.eval_seeds} --scenarios {args.scenarios}")
+    date = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
+    sections = previous_sections(out / "communication.json")
+    for sc in chosen:
+        _, topo, packets, _, variants = SCENARIOS[sc]
+        names = {var: [f"dgn:{run_folder(runs, sc, var, s)}/best" for s in range(args.train_seeds)]
+                 for var in variants}
+        got = evaluate(["shortest-bl", "adaptive", *(n for var in variants for n in names[var])],
+                       parse_scenarios(f"{topo}@{packets}"), seeds=args.eval_seeds)
+        by = {r["policy"]: r for r in got}
+        for r in got:
+            r["policy"] = r["policy"].replace(f"dgn:{args.runs}/", "")
+        side = {var: [by[n] for n in names[var]] for var in variants}
+        walls = {var: round(float(np.mean([run_wall(run_folder(runs, sc, var, s)) for s in range(args.train_seeds)])))
+                 for var in variants}
+        sections[sc] = {"date": date, "commit": commit, "command": command, "steps": args.steps,
+                        "train_seeds": args.train_seeds, "eval_seeds": args.eval_seeds, "train_wall_s": walls,
+                        **verdicts(side), "rows": got}
+    result = {"rule": RULE, "scenarios": sections}
     (out / "communication.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
-    (out / "communication.md").write_text(render(result, args))
+    (out / "communication.md").write_text(render(result))
     print((out / "communication.md").read_text())
     return 0
+
+
+def previous_sections(path: Path) -> dict:
+    """The scenarios of the last results file (its older layout: one date for all)."""
+    if not path.is_file():
+        return {}
+    old = json.loads(path.read_text())
+    if "scenarios" in old:
+        return old["scenarios"]
+    m = re.search(r"--steps (\d+) --train-seeds (\d+) --eval-seeds (\d+)", old["command"])
+    steps, train_seeds, eval_seeds = (int(x) for x in m.groups())
+    sections = {}
+    for sc, v in old["verdicts"].items():
+        walls = {var: round(float(np.mean([w for name, w in old["train_wall_s"].items()
+                                           if name.startswith(f"{sc}-{var}-s")])))
+                 for var in SCENARIOS[sc][4]}
+        rows = [{**r, "policy": r["policy"].replace("dgn:runs/communication/", "")} for r in old["rows"]
+                if r["scenario"] == sc]
+        sections[sc] = {"date": old["date"], "commit": old["commit"], "command": old["command"], "steps": steps,
+                        "train_seeds": train_seeds, "eval_seeds": eval_seeds, "train_wall_s": walls,
+                        "ceiling": {"ahead": v["something_to_win"], "delay_gain": v["delay_gain_of_privileged"],
+                                    "throughput_gain": v["throughput_gain_of_privileged"], "verdict": v["verdict"]},
+                        "dgn": {"ahead": v["dgn_ahead_of_dqn"], "delay_gain": v["delay_gain_of_dgn"],
+                                "throughput_gain": v["throughput_gain_of_dgn"],
+                                "share_of_ceiling": v["share_of_ceiling_reached"], "verdict": v["dgn_verdict"]},
+                        "rows": rows}
+    return sections
+
+
+def verdicts(side: dict[str, list[dict]]) -> dict:
+    """The ceiling's verdict (privileged DQN against DQN), then each communicating model's
+    (against DQN, and its share of the ceiling's gain)."""
+    ahead, gain, more = compare(side["dqn"], side["dqn+competitors"])
+    out = {"ceiling": {
+        "ahead": bool(ahead), "delay_gain": round(gain, 4), "throughput_gain": round(more, 4),
+        # the size is said with the verdict: a clear gain can still be a small one
+        "verdict": (f"the privileged DQN is ahead on every training seed, by {gain:.1%} in delay and {more:.1%} "
+                    "in throughput: there is something to win, and that is its size. Perfect knowledge of the "
+                    "other packets' claims is worth this much over DQN here: what messages that carry them "
+                    "could bring (coordination beyond them, packets changing their plans together, is not "
+                    "bounded by this)"
+                    if ahead else
+                    f"the privileged DQN is not ahead on every training seed by the rule ({gain:+.1%} delay, "
+                    f"{more:+.1%} throughput on average): by this rule, perfect knowledge of the other packets' "
+                    "claims gives no measurable gain here for messages to win")}}
+    for var in ("commnet", "dgn"):
+        if var not in side:
+            continue
+        m_ahead, m_gain, m_more = compare(side["dqn"], side[var])
+        reached = m_gain / gain if gain > 0 else float("nan")
+        name = {"dgn": "DGN", "commnet": "CommNet"}[var]
+        out[var] = {
+            "ahead": bool(m_ahead), "delay_gain": round(m_gain, 4), "throughput_gain": round(m_more, 4),
+            "share_of_ceiling": round(float(reached), 3),
+            "verdict": (f"{name} is ahead of DQN on every training seed, by {m_gain:.1%} in delay and "
+                        f"{m_more:+.1%} in throughput ({reached:.0%} of the privileged DQN's gain)"
+                        if m_ahead else
+                        f"{name} is not clearly ahead of DQN ({m_gain:+.1%} delay, {m_more:+.1%} throughput, "
+                        f"{reached:.0%} of the privileged DQN's gain)"
+                        + (": its messages did not win what the ceiling says there is" if ahead else ""))}
+    return out
 
 
 def compare(base: list[dict], other: list[dict]) -> tuple[bool, float, float]:
@@ -163,32 +214,26 @@ def compare(base: list[dict], other: list[dict]) -> tuple[bool, float, float]:
     return ahead, float(gain), float(more)
 
 
-def render(result: dict, args) -> str:
-    lines = [f"# Could communication help? ({result['date']}, commit {result['commit']})", "",
-             f"`{result['command']}`", "",
-             f"DQN trained {args.steps} steps ({args.train_seeds} training seeds) with the default observation and "
-             "with the privileged competitor columns (`--competitors true`), and DGN with the default observation, "
-             "the same steps and seeds; each run's best checkpoint is evaluated "
-             f"on {args.eval_seeds} held-out seeds (3000 steps, 500 warm-up, 2 networks each; ± = 95% CI over "
-             "seeds). Verdict rule: " + result["rule"] + ".", ""]
-    if result["train_wall_s"]:
-        walls = {var: [w for name, w in result["train_wall_s"].items()
-                       if name.split("-", 2)[2].rsplit("-s", 1)[0] == var] for var in VARIANTS}
-        lines += ["Training wall time, mean per run (its own log; two runs at a time, one thread each): " + ", ".join(
-            f"{var} {np.mean(w):.0f} s" for var, w in walls.items() if w) + ".", ""]
-    for sc, v in result["verdicts"].items():
-        lines += [f"## {sc}: {SCENARIOS[sc][0]}, {SCENARIOS[sc][1]} packets", "", f"**Ceiling:** {v['verdict']}.", "",
-                  f"**DGN:** {v['dgn_verdict']}.", "",
-                  "| policy | mean delay | throughput |", "|---|---|---|"]
-        for r in result["rows"]:
-            if r["scenario"] == sc:
-                name = r["policy"].replace(f"dgn:{args.runs}/", "")
-                lines.append(f"| {name} | {r['mean_delay']:.2f} ± {r['mean_delay_ci95']:.2f} | "
-                             f"{r['throughput']:.3f} ± {r['throughput_ci95']:.3f} |")
+def render(result: dict) -> str:
+    lines = ["# Could communication help?", "",
+             "Each scenario: DQN trained with its observation and with the privileged competitor columns "
+             "(`--competitors true`), and the communicating models with the same observation, steps and training "
+             "seeds; each run's best checkpoint is evaluated on held-out seeds (3000 steps, 500 warm-up, 2 networks "
+             "each; ± = 95% CI over seeds). Verdict rule: " + result["rule"] + ".", ""]
+    for sc, v in result["scenarios"].items():
+        part, topo, packets, common, _ = SCENARIOS[sc]
+        lines += [f"## ({part}) {sc}: {topo}, {packets} packets" + (f", `{' '.join(common)}`" if common else ""), "",
+                  f"{v['date']}, commit {v['commit']}: `{v['command']}` ({v['steps']} steps, {v['train_seeds']} "
+                  f"training seeds, {v['eval_seeds']} evaluation seeds).", "",
+                  "Training wall time, mean per run (its own log; two runs at a time, one thread each): "
+                  + ", ".join(f"{var} {w} s" for var, w in v["train_wall_s"].items()) + ".", "",
+                  f"**Ceiling:** {v['ceiling']['verdict']}.", ""]
+        lines += [f"**{name}:** {v[var]['verdict']}." for var, name in (("commnet", "CommNet"), ("dgn", "DGN"))
+                  if var in v]
+        lines += ["", "| policy | mean delay | throughput |", "|---|---|---|"]
+        lines += [f"| {r['policy']} | {r['mean_delay']:.2f} ± {r['mean_delay_ci95']:.2f} | "
+                  f"{r['throughput']:.3f} ± {r['throughput_ci95']:.3f} |" for r in v["rows"]]
         lines.append("")
-    lines += ["## Not run here", "",
-              "- (a) the original's information (router ids, far router, length and load; no distance or next-hop "
-              "columns) with DGN, DQN and CommNet: not run in this stop.", ""]
     return "\n".join(lines)
 
 

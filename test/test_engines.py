@@ -66,6 +66,14 @@ def test_a_wider_spec_than_the_graph_observes_the_same_on_both_engines():
     assert_same_run(topo, Scenario(30, neighbours=2), None, 60, spec=ObsSpec(max_degree=5, neighbours=2), batch=2)
 
 
+def test_the_original_information_observes_the_same_on_both_engines_under_faults():
+    topo = load_topology("dgn20")
+    spec = ObsSpec.for_topology(topo, router_ids=True, info="original")
+    sims = assert_same_run(topo, Scenario(40), {20: ({3}, {6})}, 60, spec=spec, batch=2)
+    f = observe(sims[0], spec).features[..., spec.far_ids_start:].reshape(2, 40, topo.max_degree, -1)
+    assert not f[..., 6].any()  # router 6 is down: no link names it as its far end
+
+
 def test_a_bad_action_is_refused_alike_and_the_compiled_sim_is_unchanged():
     topo = load_topology("dgn20")
     for engine in ("numpy", "compiled"):

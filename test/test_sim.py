@@ -193,12 +193,13 @@ def test_capacity_lifted_never_blocks():
 
 
 @pytest.mark.parametrize("topo_spec", ["dgn20", "waxman:n=30,alpha=0.3,beta=0.5,seed=3"])
-@pytest.mark.parametrize("router_ids", [False, True])
+@pytest.mark.parametrize("info", ["shortest", "ids", "original"])
 @pytest.mark.parametrize("packets", [45, 100])  # <= 64: bit-set neighbourhoods; above: bucket merge
-def test_observation_equals_reference_loop(topo_spec, router_ids, packets):
+def test_observation_equals_reference_loop(topo_spec, info, packets):
     topo = load_topology(topo_spec)
     scenario = Scenario(packets, neighbours=4)
-    spec = ObsSpec.for_topology(topo, neighbours=4, router_ids=router_ids)
+    spec = ObsSpec.for_topology(topo, neighbours=4, router_ids=info != "shortest",
+                                info="original" if info == "original" else "shortest")
     batched = BatchedRoutingSim(topo, scenario, batch=1, seed=2)
     ref = ReferenceLoopSim(topo, scenario, seed=2)
     rng = np.random.default_rng(3)
@@ -244,6 +245,27 @@ def test_spec_mismatch_is_refused():
         observe(sim, ObsSpec(max_degree=3))
     with pytest.raises(ValueError, match="one-hot encodes 20 routers"):
         observe(sim, ObsSpec(max_degree=topo.max_degree, router_ids=20))
+    with pytest.raises(ValueError, match="info 'original' names routers by id: it needs router_ids"):
+        ObsSpec(max_degree=topo.max_degree, info="original")
+    with pytest.raises(ValueError, match="observation info 'nearest': choose one of shortest, original"):
+        ObsSpec(max_degree=topo.max_degree, info="nearest")
+
+
+def test_the_original_information_has_far_routers_and_no_distances():
+    topo = dgn20()
+    sim = BatchedRoutingSim(topo, Scenario(40), batch=2, seed=4)
+    spec = ObsSpec.for_topology(topo, router_ids=True, info="original")
+    obs = observe(sim, spec)
+    f, r, d = obs.features, topo.n_routers, topo.max_degree
+    assert f.shape[2] == 6 + 6 * d + 2 * r + d * r
+    for field in (Slot.FAR_DIST, Slot.ON_PATH):
+        assert not f[..., slot_columns(d, field)].any()
+    assert not f[..., Own.TARGET_DIST].any()
+    far = f[..., spec.far_ids_start:].reshape(2, 40, d, r)
+    exists = f[..., slot_columns(d, Slot.EXISTS)] > 0.5
+    assert np.array_equal(far.sum(-1), exists)  # one far router per link, none beyond the degree
+    nbr = np.take(topo.nbr_of, sim.node, axis=0)
+    assert np.array_equal(np.where(exists, far.argmax(-1), -1), np.where(exists, nbr, -1))
 
 
 @pytest.mark.parametrize("n_routers", [2, 20, 197, 70000])

@@ -139,5 +139,32 @@ def test_router_ids_train_a_topology_tied_model_that_routes(tmp_path):
     pol = make_policy(f"dgn:{r.final_checkpoint}", topo)  # (60 steps: it runs, it has not learned much)
     acc = run_policy(topo, Scenario(packets=10), pol, 200, 20, 1, 5, spec=pol.spec).accounting
     assert acc["injected"] == acc["delivered"] + acc["dropped"] + acc["in_flight"] and acc["delivered"] > 0
-    with pytest.raises(ValueError, match="router_ids needs one fixed topology"):
+    with pytest.raises(ValueError, match="router_ids .* need one fixed topology"):
         train(tiny(router_ids=True, topology="mix:8-14", max_degree=6), tmp_path / "mix", progress=False)
+
+
+@pytest.mark.parametrize("algo", ["dqn", "evo-shared"])
+def test_the_original_information_trains_a_model_that_observes_it(tmp_path, algo):
+    from dgn_routing.core.rollout import run_policy
+    from dgn_routing.core.sim import Scenario
+    from dgn_routing.core.topology import load_topology
+    from dgn_routing.learn.registry import make_policy
+
+    if algo == "dqn":
+        final = train(tiny(observation="original", steps=60), tmp_path / "orig", progress=False).final_checkpoint
+    else:
+        from dgn_routing.learn.evolution import EvoConfig, train_population
+        evo = EvoConfig(algo=algo, population=2, interval=1, episode_steps=30, workers=1,
+                        dqn=tiny(observation="original", steps=60))
+        final = train_population(evo, tmp_path / "evo", progress=False).final_checkpoint
+    _, spec, _ = load_checkpoint(final)
+    assert spec.info == "original" and spec.router_ids == 20
+    assert spec.n_features == 24 + 2 * 20 + 3 * 20  # ids, a far router per slot
+    topo = load_topology("dgn20")
+    pol = make_policy(f"dgn:{final}", topo)
+    acc = run_policy(topo, Scenario(packets=10), pol, 200, 20, 1, 5, spec=pol.spec).accounting
+    assert acc["injected"] == acc["delivered"] + acc["dropped"] + acc["in_flight"]
+    if algo == "dqn":  # (60 steps of evolution have not learned to move yet)
+        assert acc["delivered"] > 0
+    with pytest.raises(ValueError, match="--observation 'oracle': choose one of shortest, original"):
+        train(tiny(observation="oracle"), tmp_path / "bad", progress=False)

@@ -16,6 +16,10 @@ one-hot block. The columns have names in :mod:`dgn_routing.core.features` (``Own
   capacity (both end routers know it). Slots beyond the router's degree are all zero;
 - optional (``router_ids = R``): one-hot current router (R) then one-hot target (R). Only
   for models tied to one topology; off for models meant to generalise;
+- with ``info = "original"`` (the original code's information: router ids, and per link the
+  far router, length and load): the shortest-distance and next-hop columns (target_dist,
+  far_dist, on_shortest_path) read 0, and after the ids comes one one-hot far router (R) per
+  link slot (0 for a slot beyond the degree). Needs ``router_ids``;
 - optional (``competitors``), an experiment's ceiling, not an observation a router can build
   from its neighbours' messages: per link slot, the load that lower-index packets at either
   end claim on the link this step, were they to take their shortest path (/ capacity), then
@@ -40,10 +44,11 @@ from .kernels import observe_core, owned
 from .sim import BatchedRoutingSim
 from .topology import Topology, shortest_path_tables
 
-__all__ = ["OBS_VERSION", "ObsSpec", "Observation", "Observer", "compatible", "embed", "neighbourhoods", "observe",
-           "write_dynamic_features"]
+__all__ = ["OBS_INFO", "OBS_VERSION", "ObsSpec", "Observation", "Observer", "compatible", "embed", "neighbourhoods",
+           "observe", "write_dynamic_features"]
 
 OBS_VERSION = 1
+OBS_INFO = ("shortest", "original")
 
 
 @dataclass(frozen=True)
@@ -60,10 +65,28 @@ class ObsSpec:
     # any degree, and max_degree is only the layout it was trained with
     any_degree: bool = False
     competitors: bool = False  # the privileged columns after the ids (see the module docstring)
+    # "shortest": distance and next-hop columns; "original": the original code's information
+    # (router ids, far routers; see the module docstring)
+    info: str = "shortest"
+
+    def __post_init__(self) -> None:
+        if self.info not in OBS_INFO:
+            raise ValueError(f"observation info {self.info!r}: choose one of {', '.join(OBS_INFO)}")
+        if self.info == "original" and not self.router_ids:
+            raise ValueError("observation info 'original' names routers by id: it needs router_ids")
+
+    @property
+    def far_ids_start(self) -> int:
+        """The first column of the per-slot far-router one-hots (``info="original"``)."""
+        return ids_start(self.max_degree) + 2 * self.router_ids
+
+    @property
+    def competitors_start(self) -> int:
+        return self.far_ids_start + (self.max_degree * self.router_ids if self.info == "original" else 0)
 
     @property
     def n_features(self) -> int:
-        return ids_start(self.max_degree) + 2 * self.router_ids + (2 * self.max_degree if self.competitors else 0)
+        return self.competitors_start + (2 * self.max_degree if self.competitors else 0)
 
     @property
     def n_actions(self) -> int:
@@ -271,18 +294,24 @@ class Observer:
         lengths = np.where(exists, topology.lengths[np.maximum(topology.link_of, 0)], 0)
         dist_far = np.where(exists[:, :, None], dist[np.maximum(topology.nbr_of, 0)], 0)  # (R, Dt, T)
         static = np.zeros((r, r, spec.n_features), np.float32)
-        static[:, :, Own.TARGET_DIST] = dist / spec.dist_scale
+        shortest = spec.info == "shortest"  # "original": no distance or next-hop columns
+        static[:, :, Own.TARGET_DIST] = dist / spec.dist_scale if shortest else 0.0
         static[:, :, Own.AT_TARGET] = np.eye(r)
         slots = static[:, :, OWN_FEATURES : ids_start(d)].reshape(r, r, d, SLOT_FEATURES)
         slots[:, :, :dt, Slot.EXISTS] = exists[:, None, :]
         slots[:, :, :dt, Slot.LENGTH] = (lengths / spec.length_scale)[:, None, :]
-        slots[:, :, :dt, Slot.FAR_DIST] = dist_far.transpose(0, 2, 1) / spec.dist_scale
-        slots[:, :, :dt, Slot.ON_PATH] = exists[:, None, :] & (np.arange(dt)[None, None, :] + 1 == best[:, :, None])
+        if shortest:
+            slots[:, :, :dt, Slot.FAR_DIST] = dist_far.transpose(0, 2, 1) / spec.dist_scale
+            slots[:, :, :dt, Slot.ON_PATH] = exists[:, None, :] & (np.arange(dt)[None, None, :] + 1 == best[:, :, None])
         if spec.router_ids:
             base = ids_start(d)
             here, target = np.indices((r, r))
             static[here, target, base + here] = 1.0
             static[here, target, base + r + target] = 1.0
+        if spec.info == "original":  # one-hot far router per usable link slot
+            for k in range(dt):
+                at = np.flatnonzero(exists[:, k])
+                static[at, :, spec.far_ids_start + k * r + topology.nbr_of[at, k]] = 1.0
         self.static_flat = static.reshape(r * r, -1)  # row node * R + target
         # link slots padded with a column that always reads load 0
         self._link_of = np.where(exists, topology.link_of, topology.n_links)
@@ -315,7 +344,7 @@ class Observer:
         free = f[..., slot_columns(dt, Slot.EXISTS)] > 0.5
         load = f[..., slot_columns(dt, Slot.LOAD)] - f[..., slot_columns(dt, Slot.RELEASING)]
         fits = free & (load + claims + (obs.size / self.capacity)[..., None] <= 1.0 + 1e-9)
-        start = ids_start(d) + 2 * self.spec.router_ids
+        start = self.spec.competitors_start
         f[..., start : start + dt] = np.where(here[..., None] & free, claims, 0.0)
         f[..., start + d : start + d + dt] = here[..., None] & fits
 
@@ -403,9 +432,11 @@ def compatible(spec: ObsSpec, model_spec: ObsSpec) -> str | None:
     then zero, exactly what the model would see on a router of that lower degree)."""
     if spec.version != model_spec.version:
         return f"observation spec version {model_spec.version}, the routers build {spec.version}"
-    for key in ("neighbours", "router_ids", "length_scale", "dist_scale", "competitors"):
+    for key in ("neighbours", "router_ids", "length_scale", "dist_scale", "competitors", "info"):
         if getattr(spec, key) != getattr(model_spec, key):
             return f"{key} {getattr(model_spec, key)}, the routers use {getattr(spec, key)}"
+    if spec.info == "original" and spec.max_degree != model_spec.max_degree:  # its far-router blocks
+        return f"model max degree {model_spec.max_degree}, the network's {spec.max_degree} (info 'original')"
     if model_spec.max_degree < spec.max_degree and not model_spec.any_degree:
         return f"model max degree {model_spec.max_degree} below the network's {spec.max_degree}"
     return None

@@ -92,7 +92,8 @@ class ReferenceLoopSim:
             f[Own.IN_TRANSIT] = float(p.edge != -1)
             f[Own.TRANSIT_LEFT] = p.time / spec.length_scale
             f[Own.SIZE] = p.size
-            f[Own.TARGET_DIST] = topo.dist[p.now, p.target] / spec.dist_scale
+            shortest = spec.info == "shortest"  # "original": no distance or next-hop columns
+            f[Own.TARGET_DIST] = topo.dist[p.now, p.target] / spec.dist_scale if shortest else 0.0
             f[Own.AT_TARGET] = float(p.now == p.target)
             f[Own.PRIORITY] = i / len(self.packets)
             best = topo.next_action[p.now, p.target]
@@ -104,10 +105,12 @@ class ReferenceLoopSim:
                     1.0,
                     edge.load / self.sc.capacity,
                     edge.length / spec.length_scale,
-                    topo.dist[far, p.target] / spec.dist_scale,
-                    float(best == k + 1),
+                    topo.dist[far, p.target] / spec.dist_scale if shortest else 0.0,
+                    float(best == k + 1) if shortest else 0.0,
                     releasing.get(e, 0.0) / self.sc.capacity,
                 ]
+                if not shortest:
+                    f[spec.far_ids_start + k * spec.router_ids + far] = 1.0
             if spec.router_ids:
                 base = ids_start(d)
                 f[base + p.now] = 1.0

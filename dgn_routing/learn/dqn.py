@@ -22,7 +22,7 @@ import torch
 
 from ..core.features import Own, Slot, slot_columns
 from ..core.files import CheckpointError
-from ..core.observation import ObsSpec, observe
+from ..core.observation import OBS_INFO, ObsSpec, observe
 from ..core.sim import BatchedRoutingSim, Scenario
 from ..core.topology import Topology, TopologyError, load_topology, nearest_neighbour, random_regular, waxman
 from .checkpoint import save_checkpoint
@@ -175,18 +175,7 @@ def train(
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
 
-    mix = parse_mix(cfg.topology)
-    fixed = None if mix else load_topology(cfg.topology)
-    max_degree = cfg.max_degree or (6 if mix else fixed.max_degree)
-    eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
-    if cfg.router_ids and (mix or eval_topo.n_routers != fixed.n_routers):
-        raise ValueError("router_ids needs one fixed topology (it one-hot encodes that topology's routers)")
-    if cfg.encoder == "slots" and (cfg.router_ids or cfg.competitors):
-        raise ValueError("encoder 'slots' reads link slots only; router_ids and competitors need the flat encoder")
-    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours,
-                   router_ids=eval_topo.n_routers if cfg.router_ids else 0, any_degree=cfg.encoder == "slots",
-                   competitors=cfg.competitors)
-    spec.check(eval_topo, cfg.neighbours)
+    spec, mix, fixed, max_degree, eval_topo = training_spec(cfg)
     scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
 
     learner = DQNLearner(cfg, spec)
@@ -276,6 +265,30 @@ def _meta(cfg, eval_topo, scenario, step, n_envs, wall_s, metrics: dict, command
                      "config": asdict(cfg)},
         "metrics": metrics,
     }
+
+
+def training_spec(cfg: DQNConfig) -> tuple[ObsSpec, tuple | None, Topology | None, int, Topology]:
+    """The observation spec a model trained by ``cfg`` is built for, with what it comes from:
+    (spec, the topology mix or None, the fixed topology or None, the training degree, the
+    evaluation topology). Raises ValueError naming an option that cannot be met."""
+    mix = parse_mix(cfg.topology)
+    fixed = None if mix else load_topology(cfg.topology)
+    max_degree = cfg.max_degree or (6 if mix else fixed.max_degree)
+    eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
+    if cfg.observation not in OBS_INFO:
+        raise ValueError(f"--observation {cfg.observation!r}: choose one of {', '.join(OBS_INFO)}")
+    router_ids = cfg.router_ids or cfg.observation == "original"  # the original names routers by id
+    if router_ids and (mix or eval_topo.n_routers != fixed.n_routers):
+        raise ValueError("router_ids (and --observation original) need one fixed topology "
+                         "(they one-hot encode that topology's routers)")
+    if cfg.encoder == "slots" and (router_ids or cfg.competitors):
+        raise ValueError("encoder 'slots' reads link slots only; router_ids, --observation original and "
+                         "competitors need the flat encoder")
+    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours,
+                   router_ids=eval_topo.n_routers if router_ids else 0, any_degree=cfg.encoder == "slots",
+                   competitors=cfg.competitors, info=cfg.observation)
+    spec.check(eval_topo, cfg.neighbours)
+    return spec, mix, fixed, max_degree, eval_topo
 
 
 def guide_actions(features: np.ndarray, spec: ObsSpec, wait_when_full: bool = True) -> np.ndarray:

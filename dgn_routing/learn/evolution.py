@@ -53,7 +53,7 @@ from ..core.observation import Observation, ObsSpec
 from ..core.sim import Scenario
 from ..core.topology import Topology, load_topology
 from .checkpoint import save_checkpoint
-from .dqn import ParallelNetworks, TopologyPool, parse_mix, select_actions
+from .dqn import ParallelNetworks, TopologyPool, parse_mix, select_actions, training_spec
 from .eval_log import EvalLog
 from .hparams import DQNConfig
 from .dgn import RoutingQNet
@@ -430,13 +430,7 @@ def member_config(evo: EvoConfig, i: int) -> DQNConfig:
 def population_setup(evo: EvoConfig) -> tuple[ObsSpec, Scenario, Topology]:
     """The observation spec every member is built for, the scenario and the evaluation topology."""
     cfg = evo.dqn
-    mix = parse_mix(cfg.topology)
-    fixed = None if mix else load_topology(cfg.topology)
-    max_degree = cfg.max_degree or (6 if mix else fixed.max_degree)
-    eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
-    spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours,
-                   any_degree=cfg.encoder == "slots")
-    spec.check(eval_topo, cfg.neighbours)
+    spec, _, _, _, eval_topo = training_spec(cfg)
     return spec, Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours), eval_topo
 
 

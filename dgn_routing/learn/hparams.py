@@ -42,6 +42,9 @@ class DQNConfig:
     # the privileged per-link columns of the other packets' claims (ObsSpec.competitors): an
     # experiment's ceiling of what communication could give; such a model runs in the simulator only
     competitors: bool = False
+    # "shortest" (distance and next-hop columns) or "original": the original code's information,
+    # router ids and each link's far router, length and load (ObsSpec.info; implies router_ids)
+    observation: str = "shortest"
     guide: float = 0.0  # share of decisions taken by the shortest-path rule at the start ...
     guide_steps: int = 5000  # ... decaying linearly to 0 over these steps
     double_q: bool = True  # next action by the online network, valued by the target network
