@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dgn_routing.core.kernels import ENGINE_VARIABLE
-from dgn_routing.core.observation import observe
+from dgn_routing.core.observation import ObsSpec, observe
 from dgn_routing.core.rollout import policy_rng
 from dgn_routing.core.sim import LOSS_REASONS, BatchedRoutingSim, Scenario
 from dgn_routing.core.topology import load_topology
@@ -64,6 +64,62 @@ def test_dgn_from_two_hop_local_tables_equals_the_batched_simulator(name, packet
     got = lockstep_ended(topo, scenario, decide, 150, seed=5, spec=policy.spec)
     assert len(expected) > 100
     assert got == expected
+
+
+@pytest.mark.parametrize("topo_spec,packets,faults", [
+    ("dgn20", 40, None), ("waxman:n=25,alpha=0.5,beta=0.4,seed=2", 70, {30: ({3}, {4}), 90: (set(), set())})])
+def test_relevance_and_relations_from_neighbour_messages_equal_the_batched_observation(topo_spec, packets, faults):
+    # every router's own rows (relation codes included) and their neighbourhoods, tick by tick
+    topo = load_topology(topo_spec, largest_component=True)
+    spec = ObsSpec.for_topology(topo, neighbours=4, neighbourhood="relevance", relations=True)
+    scenario = Scenario(packets=packets, neighbours=4)
+    sim = BatchedRoutingSim(topo, scenario, batch=1, seed=4, faults=faults)
+    policy = make_policy("shortest-bl", topo)
+    seen = []
+    for _ in range(120):
+        obs = observe(sim, spec)
+        seen.append((obs.features[0].copy(), [obs.neighbours[0, i][obs.neighbour_mask[0, i]].tolist()
+                                               for i in range(packets)]))
+        sim.step(policy.act(obs, None))
+    tick = [0]
+    checked = [0, 0]
+
+    def decide(router, table):
+        features, neighbours = seen[tick[0]]
+        for i in range(table.n_own):
+            slot = int(table.slots[i])
+            assert np.array_equal(table.features[i], features[slot]), (tick[0], router, slot)
+            assert table.slots[table.neighbours[i][table.neighbour_mask[i]]].tolist() == neighbours[slot]
+            checked[0] += 1
+            checked[1] += int((table.features[i, spec.relations_start:] % 16 >= 8).any())  # a competitor
+        return None
+
+    run_lockstep(topo, scenario, decide, 120, 4, spec, faults=faults,
+                 on_tick=lambda t, routers: tick.__setitem__(0, t))
+    assert checked[0] > 100 * packets // 2 and checked[1] > checked[0] // 4
+
+
+def test_a_dgn_with_relations_from_local_tables_equals_the_batched_simulator(tmp_path):
+    from dgn_routing.learn.dqn import train
+    from dgn_routing.learn.hparams import config_from
+
+    # a briefly trained model (an untrained one jams the network, and too little is decided)
+    cfg = config_from(packets=40, steps=200, envs=2, hidden=32, heads=4, minibatch=4, buffer_size=500,
+                      learning_starts=50, eval_every=200, eval_steps=60, eval_envs=1, threads=1,
+                      neighbourhood="relevance", relations=True)
+    final = train(cfg, tmp_path / "relations", progress=False).final_checkpoint
+    topo = load_topology("dgn20")
+    policy = make_policy(f"dgn:{final}", topo)
+    spec = policy.spec
+    assert spec.relations and spec.neighbourhood == "relevance"
+    scenario = Scenario(packets=40, neighbours=3)
+
+    def decide(router, table):
+        return policy.act(table.observation(router, topo), None)[0, : table.n_own]
+
+    expected = sim_ended(topo, scenario, policy, 150, seed=6, spec=spec)
+    assert len(expected) > 50
+    assert lockstep_ended(topo, scenario, decide, 150, seed=6, spec=spec) == expected
 
 
 def test_a_generated_graph_of_mixed_degree_also_matches():

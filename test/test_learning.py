@@ -14,12 +14,12 @@ from dgn_routing.learn.dgn import MASKED_Q, ModelConfig, RoutingQNet
 from dgn_routing.learn.replay import StepReplay
 
 
-def batch_obs(topo_spec="waxman:n=30,alpha=0.4,beta=0.4,seed=0", packets=25, batch=3, seed=0):
+def batch_obs(topo_spec="waxman:n=30,alpha=0.4,beta=0.4,seed=0", packets=25, batch=3, seed=0, **spec_kw):
     topo = load_topology(topo_spec)
     sim = BatchedRoutingSim(topo, Scenario(packets), batch=batch, seed=seed)
     for _ in range(5):
         sim.step(topo.next_action[sim.node, sim.target])
-    spec = ObsSpec.for_topology(topo)
+    spec = ObsSpec.for_topology(topo, **spec_kw)
     o = observe(sim, spec)
     t = lambda a: torch.from_numpy(a)  # noqa: E731
     return spec, (t(o.features), t(o.neighbours), t(o.neighbour_mask), t(o.action_mask)), o
@@ -49,20 +49,23 @@ def test_models_mask_actions_and_handle_variable_degree(kind):
         assert attn == []
 
 
-@pytest.mark.parametrize("kind,slot_head,layers,encoder", [
-    ("dgn", False, 2, "flat"), ("dgn", True, 2, "flat"), ("dgn-m", False, 2, "flat"), ("commnet", False, 2, "flat"),
-    ("dqn", False, 2, "flat"), ("dgn", False, 3, "flat"), ("dgn", True, 2, "slots"), ("commnet", True, 2, "slots")])
-def test_numpy_inference_equals_the_full_forward_at_those_rows(kind, slot_head, layers, encoder):
+@pytest.mark.parametrize("kind,slot_head,layers,encoder,relations", [
+    ("dgn", False, 2, "flat", False), ("dgn", True, 2, "flat", False), ("dgn-m", False, 2, "flat", False),
+    ("commnet", False, 2, "flat", False), ("dqn", False, 2, "flat", False), ("dgn", False, 3, "flat", False),
+    ("dgn", True, 2, "slots", False), ("commnet", True, 2, "slots", False), ("dgn", False, 2, "flat", True),
+    ("dgn", True, 2, "slots", True), ("dgn-m", True, 2, "slots", True)])
+def test_numpy_inference_equals_the_full_forward_at_those_rows(kind, slot_head, layers, encoder, relations):
     # the policy nodes compute only their requests' own packets, in NumPy, from the weights
     # as a checkpoint holds them (no torch); it must give what the torch forward gives at those rows
     from dgn_routing.learn.inference import NumpyQNet
     from dgn_routing.learn.model_config import state_shapes
 
-    spec, (f, nb, m, am), _ = batch_obs(packets=40, batch=1)
+    spec, (f, nb, m, am), _ = batch_obs(packets=40, batch=1, neighbourhood="relevance" if relations else "index",
+                                        relations=relations)
     torch.manual_seed(1)
     model = RoutingQNet(ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=32,
                                     heads=4, slot_head=slot_head, relation_layers=layers, allow_stay=False,
-                                    encoder=encoder))
+                                    encoder=encoder, relations=spec.neighbours if relations else 0))
     rows = torch.tensor([3, 0, 17, 39, 21])
     with torch.no_grad():
         full, _ = model(f, nb, m, am)
@@ -72,7 +75,27 @@ def test_numpy_inference_equals_the_full_forward_at_those_rows(kind, slot_head, 
     fast = net.q_rows(f[0].numpy(), nb[0].numpy(), m[0].numpy(), am[0].numpy(), rows.numpy())
     assert fast.dtype == np.float32 and fast.shape == (5, spec.n_actions)
     assert np.allclose(fast, full[0, rows].numpy(), atol=1e-5)
-    assert (fast.argmax(-1) == full[0, rows].argmax(-1).numpy()).all()
+    top2 = np.sort(full[0, rows].numpy(), -1)[:, -2:]
+    clear = top2[:, 1] - top2[:, 0] > 1e-4  # (two links alike in every column tie, in either order)
+    assert (fast.argmax(-1) == full[0, rows].argmax(-1).numpy())[clear].all()
+
+
+def test_relations_move_dgn_attention_and_are_not_read_as_features():
+    spec, (f, nb, mask, am), _ = batch_obs(packets=30, batch=1, neighbourhood="relevance", relations=True)
+    torch.manual_seed(2)
+    config = ModelConfig(n_features=spec.n_features, n_actions=spec.n_actions, hidden=32, heads=4,
+                         relations=spec.neighbours)
+    model = RoutingQNet(config)
+    assert model.encoder[0].in_features == spec.n_features - spec.neighbours  # codes are no feature
+    codes = f[..., spec.relations_start:]
+    assert (codes[mask] > 0).all() and (codes[~mask] == 0).all()
+    q, attn = model(f, nb, mask, am)
+    blank = f.clone()
+    blank[..., spec.relations_start:] = 0  # every neighbour's relation taken away
+    q0, attn0 = model(blank, nb, mask, am)
+    assert not torch.allclose(attn[0], attn0[0]) and not torch.allclose(q, q0)
+    with pytest.raises(ValueError, match="relations feed attention: model kind 'commnet' has none"):
+        ModelConfig(kind="commnet", n_features=spec.n_features, n_actions=spec.n_actions, relations=3)
 
 
 def test_dgn_is_equivariant_to_packet_order():

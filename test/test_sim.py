@@ -193,13 +193,16 @@ def test_capacity_lifted_never_blocks():
 
 
 @pytest.mark.parametrize("topo_spec", ["dgn20", "waxman:n=30,alpha=0.3,beta=0.5,seed=3"])
-@pytest.mark.parametrize("info", ["shortest", "ids", "original"])
+@pytest.mark.parametrize("info", ["shortest", "ids", "original", "relevance", "relations", "relevance+relations",
+                                  "original+relevance+relations"])
 @pytest.mark.parametrize("packets", [45, 100])  # <= 64: bit-set neighbourhoods; above: bucket merge
 def test_observation_equals_reference_loop(topo_spec, info, packets):
     topo = load_topology(topo_spec)
     scenario = Scenario(packets, neighbours=4)
-    spec = ObsSpec.for_topology(topo, neighbours=4, router_ids=info != "shortest",
-                                info="original" if info == "original" else "shortest")
+    spec = ObsSpec.for_topology(topo, neighbours=4, router_ids=info.startswith(("ids", "original")),
+                                info="original" if "original" in info else "shortest",
+                                neighbourhood="relevance" if "relevance" in info else "index",
+                                relations="relations" in info)
     batched = BatchedRoutingSim(topo, scenario, batch=1, seed=2)
     ref = ReferenceLoopSim(topo, scenario, seed=2)
     rng = np.random.default_rng(3)

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-__all__ = ["OWN_FEATURES", "SLOT_FEATURES", "Own", "Slot", "ids_start", "slot_column", "slot_columns"]
+__all__ = ["COMPETES", "OWN_FEATURES", "RELATION_KINDS", "SLOT_FEATURES", "Own", "Relation", "Slot", "ids_start",
+           "relation_code", "relation_parts", "slot_column", "slot_columns"]
 
 
 class Own(IntEnum):
@@ -53,3 +54,31 @@ def slot_columns(max_degree: int, field: Slot) -> slice:
 def ids_start(max_degree: int) -> int:
     """The first column of the one-hot router ids (the row's end without them)."""
     return OWN_FEATURES + SLOT_FEATURES * max_degree
+
+
+class Relation(IntEnum):
+    """How a neighbour stands to a packet (the packet's current router: the one it waits at
+    or heads to); see the module docstring."""
+
+    SAME = 1  # waiting at the same router
+    ARRIVING = 2  # in transit on one of my router's links, towards it
+    LEAVING = 3  # in transit on one of my router's links, away from it
+    FAR = 4  # waiting at the far end of one of my router's links
+    BEYOND = 5  # heading to a neighbouring router on a link not my router's
+
+
+COMPETES = 8  # added to the kind: it waits to claim one of my router's links this step
+RELATION_KINDS = 16  # distinct (kind, competes) values, 0 (self or none) included
+
+
+def relation_code(kind: int, competes: bool, slot: int) -> int:
+    """One neighbour's relation as its column holds it (``slot`` -1: none)."""
+    return int(kind) + COMPETES * bool(competes) + RELATION_KINDS * (slot + 1)
+
+
+def relation_parts(codes):
+    """(kind index in [0, RELATION_KINDS), slot or -1) of relation codes (an array of
+    integers or of their float columns; NumPy or torch alike)."""
+    codes = codes.round()
+    codes = codes.long() if hasattr(codes, "long") else codes.astype("int64")  # (torch, NumPy)
+    return codes % RELATION_KINDS, codes // RELATION_KINDS - 1

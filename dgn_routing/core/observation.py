@@ -29,8 +29,22 @@ one-hot block. The columns have names in :mod:`dgn_routing.core.features` (``Own
 
 Neighbourhood: the first K other packets, by index, whose current router is the packet's
 router or adjacent to it (``neighbours`` (B, P, K) int, ``neighbour_mask`` (B, P, K) bool,
-padding index 0 where masked). Action mask (B, P, 1 + max_degree): stay is always allowed,
-send on slot k where the router has a k-th link.
+padding index 0 where masked). With ``neighbourhood = "relevance"`` the packets that compete
+for the router's links come first (by index), then the others (by index): a competitor waits
+at the router with a next hop, or waits at a neighbouring router with its next hop over the
+link to this one (the next hop read from its on_shortest_path columns, so a router knows it
+from its neighbours' rows; with ``info = "original"`` nobody is known to compete).
+
+Relations (``relations``): K more columns at the row's end, the relation of each neighbour
+to the packet, one code each (0 where masked): ``kind + 8 * competes + 16 * (slot + 1)``,
+``slot`` the packet's link slot the relation is about (-1: none), ``kind``
+(:class:`Relation`): waiting at the same router (slot: the link it will claim, if it
+competes); arriving on my link; leaving on my link; waiting at the far end of my link;
+beyond (heading to a neighbouring router on a link not mine). A model reads these columns
+as codes, never as quantities (:func:`relation_parts`).
+
+Action mask (B, P, 1 + max_degree): stay is always allowed, send on slot k where the router
+has a k-th link.
 """
 
 from __future__ import annotations
@@ -39,16 +53,18 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from .features import OWN_FEATURES, SLOT_FEATURES, Own, Slot, ids_start, slot_columns
+from .features import (COMPETES, OWN_FEATURES, RELATION_KINDS, SLOT_FEATURES, Own, Relation, Slot, ids_start,
+                       slot_columns)
 from .kernels import observe_core, owned
 from .sim import BatchedRoutingSim
 from .topology import Topology, shortest_path_tables
 
-__all__ = ["OBS_INFO", "OBS_VERSION", "ObsSpec", "Observation", "Observer", "compatible", "embed", "neighbourhoods",
-           "observe", "write_dynamic_features"]
+__all__ = ["NEIGHBOURHOODS", "OBS_INFO", "OBS_VERSION", "ObsSpec", "Observation", "Observer", "codes_of_all",
+           "compatible", "embed", "neighbourhoods", "observe", "relate", "write_dynamic_features"]
 
 OBS_VERSION = 1
 OBS_INFO = ("shortest", "original")
+NEIGHBOURHOODS = ("index", "relevance")
 
 
 @dataclass(frozen=True)
@@ -68,10 +84,14 @@ class ObsSpec:
     # "shortest": distance and next-hop columns; "original": the original code's information
     # (router ids, far routers; see the module docstring)
     info: str = "shortest"
+    neighbourhood: str = "index"  # "relevance": the packets that compete for my links first
+    relations: bool = False  # K relation codes at the row's end (see the module docstring)
 
     def __post_init__(self) -> None:
         if self.info not in OBS_INFO:
             raise ValueError(f"observation info {self.info!r}: choose one of {', '.join(OBS_INFO)}")
+        if self.neighbourhood not in NEIGHBOURHOODS:
+            raise ValueError(f"neighbourhood {self.neighbourhood!r}: choose one of {', '.join(NEIGHBOURHOODS)}")
         if self.info == "original" and not self.router_ids:
             raise ValueError("observation info 'original' names routers by id: it needs router_ids")
 
@@ -85,8 +105,12 @@ class ObsSpec:
         return self.far_ids_start + (self.max_degree * self.router_ids if self.info == "original" else 0)
 
     @property
-    def n_features(self) -> int:
+    def relations_start(self) -> int:
         return self.competitors_start + (2 * self.max_degree if self.competitors else 0)
+
+    @property
+    def n_features(self) -> int:
+        return self.relations_start + (self.neighbours if self.relations else 0)
 
     @property
     def n_actions(self) -> int:
@@ -271,6 +295,85 @@ def write_dynamic_features(feats: np.ndarray, remaining: np.ndarray, size: np.nd
     feats[..., slot_columns(degree, Slot.RELEASING)] = slot_releasing * (1.0 / capacity)
 
 
+def _link_slot(topology: Topology) -> np.ndarray:
+    """(R, L + 1) int: the slot of each link at each router, -1 where it is not the router's
+    (column L: no link)."""
+    r = topology.n_routers
+    table = np.full((r, topology.n_links + 1), -1, np.int64)
+    rows, slots = np.nonzero(topology.link_of >= 0)
+    table[rows, topology.link_of[rows, slots]] = slots
+    return table
+
+
+def codes_of_all(features: np.ndarray, node: np.ndarray, link: np.ndarray, spec: ObsSpec,
+                 topology: Topology) -> np.ndarray:
+    """(B, P, P) int: the relation code of packet j to packet i (see the module docstring),
+    for every pair whose routers are the same or adjacent; 0 for any other pair."""
+    b, p = node.shape
+    slot_at = topology.__dict__.get("_link_slot")
+    if slot_at is None:
+        slot_at = topology.__dict__["_link_slot"] = _link_slot(topology)
+    d = spec.max_degree
+    transit = features[..., Own.IN_TRANSIT] > 0.5
+    on_path = features[..., slot_columns(d, Slot.ON_PATH)] > 0.5
+    hop = np.where(on_path.any(-1), on_path.argmax(-1), -1)  # next slot at its own router
+    dt = topology.max_degree
+    link_of = np.concatenate([topology.link_of, np.full((topology.n_routers, 1), -1)], axis=1)
+    nl = np.where(~transit & (hop >= 0) & (hop < dt), link_of[node, np.where(hop >= 0, hop, dt)], -1)  # next link
+    lk = np.where(transit, link, -1)
+    n_links = topology.n_links
+    u = node[:, :, None]  # receiver's router (B, P, 1); the neighbour's along the last axis
+    v = node[:, None, :]
+    # the receiver's slot for the neighbour's next link, its transit link, and the link to its router
+    slot_next = slot_at[u, np.where(nl >= 0, nl, n_links)[:, None, :]]
+    slot_transit = slot_at[u, np.where(lk >= 0, lk, n_links)[:, None, :]]
+    adjacency = np.full((topology.n_routers, topology.n_routers), -1, np.int64)
+    rr, kk = np.nonzero(topology.nbr_of >= 0)
+    adjacency[rr, topology.nbr_of[rr, kk]] = kk  # the slot at r of the link to its neighbour
+    slot_to = adjacency[u, v]
+    same = u == v
+    tr = transit[:, None, :]
+    competes = ~tr & (slot_next >= 0)
+    kind = np.where(same, np.where(tr, Relation.ARRIVING, Relation.SAME),
+                    np.where(tr, np.where(slot_transit >= 0, Relation.LEAVING, Relation.BEYOND), Relation.FAR))
+    slot = np.where(same, np.where(tr, slot_transit, np.where(competes, slot_next, -1)),
+                    np.where(tr, slot_transit, slot_to))
+    near = same | (slot_to >= 0)
+    code = kind + COMPETES * competes + RELATION_KINDS * (slot + 1)
+    return np.where(near, code, 0)
+
+
+def relate(features: np.ndarray, node: np.ndarray, link: np.ndarray, spec: ObsSpec, topology: Topology,
+           present: np.ndarray | None = None,
+           by_index: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Relevance-first neighbourhoods (``neighbours`` (B, P, K), their mask), or the given
+    ``by_index`` ones, and the relation codes of their members (B, P, K), from the
+    observation's rows and the packets' routers and transit links (see the module
+    docstring). Dense over pairs: (B, P, P)."""
+    b, p = node.shape
+    k = spec.neighbours
+    codes = codes_of_all(features, node, link, spec, topology)
+    if by_index is not None:
+        nb, mask = by_index
+        return nb, mask, np.where(mask, np.take_along_axis(codes, nb, -1), 0)
+    near = codes > 0
+    near &= ~np.eye(p, dtype=bool)[None]
+    if present is not None:
+        near &= present[:, None, :] & present[:, :, None]
+    competes = (codes % RELATION_KINDS) >= COMPETES
+    j = np.arange(p)[None, None, :]
+    key = np.where(near, np.where(competes, j, p + j), 2 * p + j)
+    order = np.argsort(key, axis=-1, kind="stable")[..., :k]
+    mask = np.take_along_axis(key, order, -1) < 2 * p
+    nb = np.where(mask, order, 0)
+    if nb.shape[-1] < k:  # fewer packets than K
+        pad = k - nb.shape[-1]
+        nb = np.pad(nb, ((0, 0), (0, 0), (0, pad)))
+        mask = np.pad(mask, ((0, 0), (0, 0), (0, pad)))
+    rel = np.where(mask, np.take_along_axis(codes, nb, -1), 0)
+    return nb.astype(np.int64), mask, rel
+
+
 class Observer:
     """Builds observations for one (topology, spec, capacity). Everything that depends
     only on (current router, target) is precomputed in one table, so a step costs one
@@ -326,6 +429,14 @@ class Observer:
         obs = self._compiled(sim) if getattr(sim, "engine", "numpy") == "compiled" else self._numpy(sim)
         if self.spec.competitors:
             self._write_competitors(obs, getattr(sim, "vacant", None))
+        if self.spec.neighbourhood == "relevance" or self.spec.relations:
+            vacant = getattr(sim, "vacant", None)
+            by_index = None if self.spec.neighbourhood == "relevance" else (obs.neighbours, obs.neighbour_mask)
+            obs.neighbours, obs.neighbour_mask, codes = relate(obs.features, sim.node, sim.link, self.spec,
+                                                               self.topology, None if vacant is None else ~vacant,
+                                                               by_index)
+            if self.spec.relations:
+                obs.features[..., self.spec.relations_start:] = codes
         return obs
 
     def _write_competitors(self, obs: Observation, vacant: np.ndarray | None) -> None:
@@ -432,11 +543,13 @@ def compatible(spec: ObsSpec, model_spec: ObsSpec) -> str | None:
     then zero, exactly what the model would see on a router of that lower degree)."""
     if spec.version != model_spec.version:
         return f"observation spec version {model_spec.version}, the routers build {spec.version}"
-    for key in ("neighbours", "router_ids", "length_scale", "dist_scale", "competitors", "info"):
+    for key in ("neighbours", "router_ids", "length_scale", "dist_scale", "competitors", "info", "neighbourhood",
+                "relations"):
         if getattr(spec, key) != getattr(model_spec, key):
             return f"{key} {getattr(model_spec, key)}, the routers use {getattr(spec, key)}"
-    if spec.info == "original" and spec.max_degree != model_spec.max_degree:  # its far-router blocks
-        return f"model max degree {model_spec.max_degree}, the network's {spec.max_degree} (info 'original')"
+    if (spec.info == "original" or spec.competitors) and spec.max_degree != model_spec.max_degree:
+        # their blocks' widths follow the degree
+        return f"model max degree {model_spec.max_degree}, the network's {spec.max_degree} (per-slot blocks)"
     if model_spec.max_degree < spec.max_degree and not model_spec.any_degree:
         return f"model max degree {model_spec.max_degree} below the network's {spec.max_degree}"
     return None

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .features import SLOT_FEATURES, Own, Slot, ids_start, slot_column
+from .features import SLOT_FEATURES, Own, Relation, Slot, ids_start, relation_code, slot_column
 from .observation import ObsSpec
 from .sim import Scenario
 from .topology import Topology
@@ -118,13 +118,35 @@ class ReferenceLoopSim:
             feats.append(f)
             near = {p.now, *(int(x) for x in topo.nbr_of[p.now] if x >= 0)}
             found = []
+            if spec.neighbourhood == "relevance":  # the packets that compete for my links first
+                for j, q in enumerate(self.packets):
+                    if len(found) < spec.neighbours and j != i and q.now in near and self._relation(p, q, spec)[1]:
+                        found.append(j)
             for j, q in enumerate(self.packets):
                 if len(found) == spec.neighbours:
                     break
-                if j != i and q.now in near:
+                if j != i and q.now in near and j not in found:
                     found.append(j)
+            if spec.relations:
+                for m, j in enumerate(found):
+                    f[spec.relations_start + m] = float(relation_code(*self._relation(p, self.packets[j], spec)))
             neighbours.append(found)
         return feats, neighbours
+
+    def _relation(self, p: _Packet, q: _Packet, spec: ObsSpec) -> tuple[Relation, bool, int]:
+        """(kind, competes, my slot) of packet ``q`` to packet ``p``, at the same or an adjacent router."""
+        mine = self.router_edges[p.now]
+        if q.edge != -1:  # in transit: towards my router, or on one of my links away from it, or beyond
+            if q.now == p.now:
+                return Relation.ARRIVING, False, mine.index(q.edge)
+            return (Relation.LEAVING, False, mine.index(q.edge)) if q.edge in mine else (Relation.BEYOND, False, -1)
+        best = int(self.topo.next_action[q.now, q.target]) if spec.info == "shortest" else 0
+        nxt = self.router_edges[q.now][best - 1] if best > 0 else -1  # the link it will claim
+        competes = nxt in mine
+        if q.now == p.now:
+            return Relation.SAME, competes, mine.index(nxt) if competes else -1
+        to_q = next(e for e in mine if q.now in (self.edges[e].a, self.edges[e].b))
+        return Relation.FAR, competes, mine.index(to_q)
 
     def step(self, actions: list[int]) -> tuple[list[float], list[int]]:
         """One step; returns (rewards, delays) with delay 0 where nothing was delivered."""

@@ -38,9 +38,9 @@ import torch
 from torch import nn
 
 from ..core.features import OWN_FEATURES as OWN_FEATURES_IN
+from ..core.features import RELATION_KINDS, Slot
 from ..core.features import SLOT_FEATURES as SLOT_FEATURES_IN
-from ..core.features import Slot
-from .model_config import ENCODERS, MASKED_Q, MODEL_KINDS, ModelConfig, slot_blocks
+from .model_config import ENCODERS, MASKED_Q, MODEL_KINDS, ModelConfig, relation_inputs, slot_blocks
 
 __all__ = ["ENCODERS", "MASKED_Q", "MODEL_KINDS", "ModelConfig", "RoutingQNet", "SlotSetEncoder",
            "gather_neighbourhood", "slot_blocks"]
@@ -65,7 +65,7 @@ class AttentionRelation(nn.Module):
     """One DGN convolution: multi-head dot-product attention of each packet (query) over
     its neighbourhood (keys/values), heads concatenated, then a dense ReLU layer."""
 
-    def __init__(self, hidden: int, heads: int, mean_kernel: bool = False) -> None:
+    def __init__(self, hidden: int, heads: int, mean_kernel: bool = False, relations: bool = False) -> None:
         super().__init__()
         self.heads, self.dh = heads, hidden // heads
         self.mean_kernel = mean_kernel
@@ -73,12 +73,20 @@ class AttentionRelation(nn.Module):
         self.k = nn.Linear(hidden, hidden)
         self.v = nn.Linear(hidden, hidden)
         self.out = nn.Linear(hidden, hidden)
+        if relations:  # a neighbour's key|value moves by its relation to me and by my link it is about
+            self.rel_kind = nn.Embedding(RELATION_KINDS, 2 * hidden)
+            self.rel_slot = nn.Linear(SLOT_FEATURES_IN, 2 * hidden, bias=False)
 
-    def forward(self, h, neighbours, mask):
+    def forward(self, h, neighbours, mask, relations=None):
         # project every packet once, then gather its neighbourhood's keys and values
         # (the same maths as projecting the gathered rows, 1 + K times cheaper)
-        kv = torch.relu(torch.cat([self.k(h), self.v(h)], dim=-1))
-        rows, full_mask = gather_neighbourhood(kv, neighbours, mask)  # (N,P,1+K,2D)
+        kv = torch.cat([self.k(h), self.v(h)], dim=-1)
+        if relations is None:
+            rows, full_mask = gather_neighbourhood(torch.relu(kv), neighbours, mask)  # (N,P,1+K,2D)
+        else:  # the relation is the pair's, so it is added after the gather
+            kind, slot = relations
+            rows, full_mask = gather_neighbourhood(kv, neighbours, mask)
+            rows = torch.relu(rows + self.rel_kind(kind) + self.rel_slot(slot))
         out, weights = self._attend(h, rows, full_mask)
         return out, weights.permute(0, 1, 3, 2)  # attention (N,P,H,1+K)
 
@@ -110,7 +118,7 @@ class CommRelation(nn.Module):
         self.h = nn.Linear(hidden, hidden)
         self.c = nn.Linear(hidden, hidden, bias=False)
 
-    def forward(self, h, neighbours, mask):
+    def forward(self, h, neighbours, mask, relations=None):
         rows, full_mask = gather_neighbourhood(h, neighbours, mask)
         return self._combine(h, rows, full_mask), None
 
@@ -165,10 +173,10 @@ class RoutingQNet(nn.Module):
             self.encoder = SlotSetEncoder(c.hidden)
         else:
             self.encoder = nn.Sequential(
-                nn.Linear(c.n_features, c.hidden), nn.ReLU(), nn.Linear(c.hidden, c.hidden), nn.ReLU()
+                nn.Linear(c.row_features, c.hidden), nn.ReLU(), nn.Linear(c.hidden, c.hidden), nn.ReLU()
             )
         if c.kind in ("dgn", "dgn-m"):
-            layers = [AttentionRelation(c.hidden, c.heads, mean_kernel=c.kind == "dgn-m")
+            layers = [AttentionRelation(c.hidden, c.heads, mean_kernel=c.kind == "dgn-m", relations=bool(c.relations))
                       for _ in range(c.relation_layers)]
         elif c.kind == "commnet":
             layers = [CommRelation(c.hidden) for _ in range(c.relation_layers)]
@@ -206,10 +214,11 @@ class RoutingQNet(nn.Module):
         return parts
 
     def forward(self, features, neighbours, neighbour_mask, action_mask, return_hidden: bool = False):
+        features, relations = relation_inputs(features, self.config, torch)
         h = self.encoder(features)
         outputs, attentions = [h], []
         for layer in self.relations:
-            h, attn = layer(h, neighbours, neighbour_mask)
+            h, attn = layer(h, neighbours, neighbour_mask, relations)
             outputs.append(h)
             if attn is not None:
                 attentions.append(attn)

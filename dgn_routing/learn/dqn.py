@@ -22,7 +22,7 @@ import torch
 
 from ..core.features import Own, Slot, slot_columns
 from ..core.files import CheckpointError
-from ..core.observation import OBS_INFO, ObsSpec, observe
+from ..core.observation import NEIGHBOURHOODS, OBS_INFO, ObsSpec, observe
 from ..core.sim import BatchedRoutingSim, Scenario
 from ..core.topology import Topology, TopologyError, load_topology, nearest_neighbour, random_regular, waxman
 from .checkpoint import save_checkpoint
@@ -277,6 +277,10 @@ def training_spec(cfg: DQNConfig) -> tuple[ObsSpec, tuple | None, Topology | Non
     eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
     if cfg.observation not in OBS_INFO:
         raise ValueError(f"--observation {cfg.observation!r}: choose one of {', '.join(OBS_INFO)}")
+    if cfg.neighbourhood not in NEIGHBOURHOODS:
+        raise ValueError(f"--neighbourhood {cfg.neighbourhood!r}: choose one of {', '.join(NEIGHBOURHOODS)}")
+    if cfg.relations and cfg.algo not in ("dgn", "dgn-r", "dgn-m"):
+        raise ValueError(f"--relations feed attention: --algo {cfg.algo} has none (use dgn, dgn-r or dgn-m)")
     router_ids = cfg.router_ids or cfg.observation == "original"  # the original names routers by id
     if router_ids and (mix or eval_topo.n_routers != fixed.n_routers):
         raise ValueError("router_ids (and --observation original) need one fixed topology "
@@ -286,7 +290,8 @@ def training_spec(cfg: DQNConfig) -> tuple[ObsSpec, tuple | None, Topology | Non
                          "competitors need the flat encoder")
     spec = ObsSpec(max_degree=max(max_degree, eval_topo.max_degree), neighbours=cfg.neighbours,
                    router_ids=eval_topo.n_routers if router_ids else 0, any_degree=cfg.encoder == "slots",
-                   competitors=cfg.competitors, info=cfg.observation)
+                   competitors=cfg.competitors, info=cfg.observation, neighbourhood=cfg.neighbourhood,
+                   relations=cfg.relations)
     spec.check(eval_topo, cfg.neighbours)
     return spec, mix, fixed, max_degree, eval_topo
 

@@ -45,6 +45,8 @@ class DQNConfig:
     # "shortest" (distance and next-hop columns) or "original": the original code's information,
     # router ids and each link's far router, length and load (ObsSpec.info; implies router_ids)
     observation: str = "shortest"
+    neighbourhood: str = "index"  # "relevance": the packets that compete for my router's links first
+    relations: bool = False  # each neighbour's relation to me, added to attention's keys and values (DGN)
     guide: float = 0.0  # share of decisions taken by the shortest-path rule at the start ...
     guide_steps: int = 5000  # ... decaying linearly to 0 over these steps
     double_q: bool = True  # next action by the online network, valued by the target network

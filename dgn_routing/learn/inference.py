@@ -23,7 +23,7 @@ import numpy as np
 from ..core.features import OWN_FEATURES, SLOT_FEATURES, Slot
 from ..core.observation import ObsSpec
 from ..core.topology import Topology
-from .model_config import MASKED_Q, ModelConfig, slot_blocks
+from .model_config import MASKED_Q, ModelConfig, relation_inputs, slot_blocks
 from .registry import resolve_checkpoint
 from .weights import fit_to, read_checkpoint_files, weights_from_bytes
 
@@ -54,7 +54,7 @@ class NumpyQNet:
 
     def __init__(self, config: ModelConfig, weights: dict[str, np.ndarray]) -> None:
         c = config
-        self.kind, self.allow_stay = c.kind, c.allow_stay
+        self.config, self.kind, self.allow_stay = c, c.kind, c.allow_stay
 
         def linear(name: str) -> Linear:
             bias = weights.get(f"{name}.bias")
@@ -72,9 +72,12 @@ class NumpyQNet:
                 self.relations.append(("comm", linear(f"{at}.h"), linear(f"{at}.c")))
                 continue
             (wk, bk), (wv, bv) = linear(f"{at}.k"), linear(f"{at}.v")
+            rel = None
+            if c.relations:  # (kind -> key|value offset table, my slot's block -> offset)
+                rel = (np.asarray(weights[f"{at}.rel_kind.weight"], np.float32).copy(), linear(f"{at}.rel_slot"))
             self.relations.append(("attention", c.heads, c.kind == "dgn-m",
                                    (np.ascontiguousarray(np.concatenate([wk, wv], 1)), np.concatenate([bk, bv])),
-                                   linear(f"{at}.q"), linear(f"{at}.out")))
+                                   linear(f"{at}.q"), linear(f"{at}.out"), rel))
         if c.slot_head:
             w1, b1 = linear("q_head.score.0")
             z_dim = w1.shape[0] - SLOT_FEATURES
@@ -94,6 +97,7 @@ class NumpyQNet:
         rows = np.asarray(rows, np.int64)
         if len(rows) == 0:
             return np.zeros((0, action_mask.shape[1]), np.float32)
+        features, relations = relation_inputs(features, self.config, np)
         # where each layer is needed: the last at ``rows``, each one before also at the
         # neighbours of where the next is needed; the encoder where the first layer looks
         queried = [rows]
@@ -105,7 +109,7 @@ class NumpyQNet:
         h[at] = self._encode(features[at])
         outputs = [h[rows]]
         for layer, at in zip(self.relations, queried[1:]):
-            out = self._relation(layer, h, neighbours, neighbour_mask, at)
+            out = self._relation(layer, h, neighbours, neighbour_mask, at, relations)
             h = np.zeros((p, out.shape[1]), np.float32)
             h[at] = out
             outputs.append(out if at is rows else h[rows])
@@ -132,7 +136,7 @@ class NumpyQNet:
 
     @staticmethod
     def _relation(layer, h: np.ndarray, neighbours: np.ndarray, neighbour_mask: np.ndarray,
-                  at: np.ndarray) -> np.ndarray:
+                  at: np.ndarray, relations) -> np.ndarray:
         idx = np.concatenate([at[:, None], neighbours[at]], axis=1)  # (n, 1+K): itself first
         full = np.concatenate([np.ones((len(at), 1), bool), neighbour_mask[at]], axis=1)
         if layer[0] == "comm":
@@ -141,14 +145,18 @@ class NumpyQNet:
             comm = (h[idx[:, 1:]] * others[..., None]).sum(1) / np.maximum(others.sum(1, keepdims=True), 1.0)
             y = _apply(h[at], wh) + _apply(comm, wc)
             return np.maximum(y, 0.0, out=y)
-        _, heads, mean_kernel, wkv, wq, wo = layer
+        _, heads, mean_kernel, wkv, wq, wo, rel = layer
         d = h.shape[1]
         dh = d // heads
         need = _distinct(idx[full], h.shape[0])
         kv = np.zeros((h.shape[0], 2 * d), np.float32)
-        kv[need] = _apply(h[need], wkv, relu=True)
+        kv[need] = _apply(h[need], wkv, relu=rel is None)
         g = kv[idx]  # (n, 1+K, 2D): keys | values of the neighbourhood
         n = len(at)
+        if rel is not None:  # each pair's relation moves its key|value (after the gather)
+            kind, slot = relations
+            g += rel[0][kind[at]] + _apply(slot[at].reshape(-1, slot.shape[-1]), rel[1]).reshape(g.shape)
+            np.maximum(g, 0.0, out=g)
         v = g[..., d:].reshape(n, -1, heads, dh)
         if mean_kernel:
             w = full.astype(np.float32)

@@ -28,7 +28,8 @@ def model_config(cfg: DQNConfig, spec: ObsSpec) -> ModelConfig:
     """The model ``cfg.algo`` trains, for observations of ``spec``."""
     kind = "dgn" if cfg.algo == "dgn-r" else cfg.algo
     return ModelConfig(kind=kind, n_features=spec.n_features, n_actions=spec.n_actions, hidden=cfg.hidden,
-                       heads=cfg.heads, allow_stay=cfg.allow_stay, slot_head=cfg.slot_head, encoder=cfg.encoder)
+                       heads=cfg.heads, allow_stay=cfg.allow_stay, slot_head=cfg.slot_head, encoder=cfg.encoder,
+                       relations=spec.neighbours if spec.relations else 0)
 
 
 def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:

@@ -8,9 +8,11 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from ..core.features import OWN_FEATURES, SLOT_FEATURES
+import numpy as np
 
-__all__ = ["ENCODERS", "MASKED_Q", "MODEL_KINDS", "ModelConfig", "slot_blocks", "state_shapes"]
+from ..core.features import OWN_FEATURES, RELATION_KINDS, SLOT_FEATURES, relation_parts
+
+__all__ = ["ENCODERS", "MASKED_Q", "MODEL_KINDS", "ModelConfig", "relation_inputs", "slot_blocks", "state_shapes"]
 
 MODEL_KINDS = ("dgn", "dgn-m", "dqn", "commnet")
 ENCODERS = ("flat", "slots")
@@ -28,6 +30,9 @@ class ModelConfig:
     allow_stay: bool = True  # False: the policy never idles on purpose; it waits only when refused
     slot_head: bool = False  # True: one shared scorer per link slot (see RoutingQNet)
     encoder: str = "flat"  # "slots": link slots as a set (SlotSetEncoder), any degree
+    # the row's last columns hold this many relation codes (ObsSpec.relations: one per
+    # neighbour), which attention adds to its keys and values; no layer reads them as features
+    relations: int = 0
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -39,6 +44,13 @@ class ModelConfig:
                              "a linear head fixes the degree")
         if self.kind in ("dgn", "dgn-m") and self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+        if self.relations and self.kind not in ("dgn", "dgn-m"):
+            raise ValueError(f"relations feed attention: model kind {self.kind!r} has none (use dgn or dgn-m)")
+
+    @property
+    def row_features(self) -> int:
+        """The columns a layer reads as features: the row without its relation codes."""
+        return self.n_features - self.relations
 
     @property
     def any_degree(self) -> bool:
@@ -58,6 +70,27 @@ def slot_blocks(features, slots: int | None = None):
     return block.reshape(*features.shape[:-1], slots, SLOT_FEATURES)
 
 
+def relation_inputs(features, config: ModelConfig, xp):
+    """Split a row into (features, relations): relations None without them, else (kind
+    (..., 1 + K) int, the receiver's slot block each is about (..., 1 + K, SLOT_FEATURES),
+    zero for none), with the packet itself first (kind 0, no slot). ``xp``: numpy or torch."""
+    if not config.relations:
+        return features, None
+    codes, features = features[..., -config.relations:], features[..., :-config.relations]
+    kind, slot = relation_parts(codes)
+    blocks = slot_blocks(features, None if config.any_degree else config.n_actions - 1)
+    lead = tuple(kind.shape[:-1])
+    if xp.__name__ == "torch":
+        kind = xp.cat([xp.zeros(lead + (1,), dtype=kind.dtype), kind], -1)
+        slot = xp.cat([xp.full(lead + (1,), -1, dtype=slot.dtype), slot], -1)
+        picked = xp.take_along_dim(blocks, slot.clamp(min=0).unsqueeze(-1), dim=-2)
+        return features, (kind, picked * (slot >= 0).unsqueeze(-1).to(blocks.dtype))
+    kind = np.concatenate([np.zeros(lead + (1,), kind.dtype), kind], -1)
+    slot = np.concatenate([np.full(lead + (1,), -1, slot.dtype), slot], -1)
+    picked = np.take_along_axis(blocks, np.maximum(slot, 0)[..., None], -2)
+    return features, (kind, picked * (slot >= 0)[..., None])
+
+
 def state_shapes(c: ModelConfig) -> dict[str, tuple[int, ...]]:
     """The model's weights, by ``state_dict`` name, and their shapes (``RoutingQNet``'s)."""
     shapes: dict[str, tuple[int, ...]] = {}
@@ -73,7 +106,7 @@ def state_shapes(c: ModelConfig) -> dict[str, tuple[int, ...]]:
         linear("encoder.slot", SLOT_FEATURES, h)
         linear("encoder.out", h, h)
     else:
-        linear("encoder.0", c.n_features, h)
+        linear("encoder.0", c.row_features, h)
         linear("encoder.2", h, h)
     layers = 0 if c.kind == "dqn" else c.relation_layers
     for i in range(layers):
@@ -83,6 +116,9 @@ def state_shapes(c: ModelConfig) -> dict[str, tuple[int, ...]]:
         else:
             for part in ("q", "k", "v", "out"):
                 linear(f"relations.{i}.{part}", h, h)
+            if c.relations:  # each relation kind's key|value offset, and one from my slot it is about
+                shapes[f"relations.{i}.rel_kind.weight"] = (RELATION_KINDS, 2 * h)
+                linear(f"relations.{i}.rel_slot", SLOT_FEATURES, 2 * h, bias=False)
     head_in = h * (1 + layers) if c.kind in ("dgn", "dgn-m") else h
     if c.slot_head:
         linear("q_head.stay", head_in, 1)

@@ -52,7 +52,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..core.features import Own, Slot, slot_columns
+from ..core.features import COMPETES, RELATION_KINDS, Own, Relation, Slot, relation_code, slot_columns
 from ..core.observation import Observation, Observer, ObsSpec, write_dynamic_features
 from ..core.sim import Scenario, draw_packets
 from ..core.topology import Topology
@@ -290,13 +290,44 @@ class RouterCore:
         of a packet attends to layer 1 of its neighbours, which attends to *theirs*)."""
         relayed = [row for n in sorted(obs_from) for row in obs_from[n].rows]
         cand = sorted([*self._own_features, *(row.slot for row in relayed)])
-        k = self.spec.neighbours
+        k, spec = self.spec.neighbours, self.spec
+        codes: dict[int, int] = {}
+        if spec.neighbourhood == "relevance" or spec.relations:  # (one code per candidate: it is the router's)
+            codes = {slot: self._relation(slot, self.router, f) for slot, f in self._own_features.items()}
+            codes.update((row.slot, self._relation(row.slot, n, row.features))
+                         for n in sorted(obs_from) for row in obs_from[n].rows)
+        if spec.neighbourhood == "relevance":  # the packets that compete for my links first
+            cand.sort(key=lambda s: (codes[s] % RELATION_KINDS < COMPETES, s))
         rows = []
         for slot, f in self._own_features.items():
             nb = [s for s in cand if s != slot][:k]
+            if spec.relations:  # (a copy: the obs round's row went out as it was)
+                f = f.copy()
+                f[spec.relations_start:] = 0.0
+                f[spec.relations_start : spec.relations_start + len(nb)] = [codes[s] for s in nb]
             rows.append(ObsRow(slot, f, nb + [-1] * (k - len(nb))))
         self._own_rows = {row.slot: (row.features, row.neighbours) for row in rows}
         return RelayPayload(rows, relayed)
+
+    def _relation(self, slot: int, holder: int, features: np.ndarray) -> int:
+        """The relation code (:mod:`dgn_routing.core.observation`) to this router's packets of
+        packet ``slot``, held by this router or by its neighbour ``holder``, from its row."""
+        in_transit = features[Own.IN_TRANSIT] > 0.5
+        on_path = np.flatnonzero(features[slot_columns(self.spec.max_degree, Slot.ON_PATH)] > 0.5)
+        hop = int(on_path[0]) if on_path.size else -1  # its next slot at its router
+        if holder == self.router:
+            if in_transit:
+                return relation_code(Relation.ARRIVING, False, self.links.index(self.packets[slot].link))
+            competes = 0 <= hop < len(self.links)
+            return relation_code(Relation.SAME, competes, hop if competes else -1)
+        if in_transit:  # on my link away from me (I sent it), or beyond
+            leaving = self.outbound.get(slot)
+            return (relation_code(Relation.LEAVING, False, self.links.index(leaving.link)) if leaving is not None
+                    else relation_code(Relation.BEYOND, False, -1))
+        to_it = self.neighbours.index(holder)
+        theirs = self.topology.link_of[holder]
+        competes = 0 <= hop < len(theirs) and int(theirs[hop]) == self.links[to_it]
+        return relation_code(Relation.FAR, competes, to_it)
 
     def local_table(self, relay_from: dict[int, RelayPayload]) -> LocalTable:
         """The inference input after round ``relay``: own rows, then the neighbours' rows
