@@ -67,22 +67,31 @@ def run_wall(folder: Path) -> float:
 
 
 def train_all(runs: Path, scenarios: list[str], steps: int, seeds: int, jobs: int) -> None:
-    """Train every missing run, ``jobs`` at a time (one thread each)."""
-    pending = [(sc, var, s) for sc in scenarios for var in SCENARIOS[sc][4] for s in range(seeds)
-               if not (run_folder(runs, sc, var, s) / "summary.json").is_file()]
+    """Train every missing run of ``scenarios``, ``jobs`` at a time (one thread each)."""
+    pending = []
+    for sc in scenarios:
+        _, topo, packets, common, variants = SCENARIOS[sc]
+        for var in variants:
+            algo, extra = VARIANTS[var]
+            pending += [(run_folder(runs, sc, var, s), ["--algo", algo, "--topology", topo, "--packets", str(packets),
+                                                         "--steps", str(steps), "--seed", str(s), *common, *extra])
+                        for s in range(seeds)]
+    train_runs(pending, jobs)
+
+
+def train_runs(pending: list[tuple[Path, list[str]]], jobs: int) -> None:
+    """Train each (folder, ``train`` arguments) whose folder has no summary yet, ``jobs`` at
+    a time, one thread each; a run's output goes to ``<folder>.log``."""
+    pending = [(out, argv) for out, argv in pending if not (out / "summary.json").is_file()]
     procs = []
-    runs.mkdir(parents=True, exist_ok=True)
     while pending or procs:
         while pending and len(procs) < jobs:
-            sc, var, s = pending.pop(0)
-            _, topo, packets, common, _ = SCENARIOS[sc]
-            out = run_folder(runs, sc, var, s)
-            algo, extra = VARIANTS[var]
-            cmd = [sys.executable, "-m", "dgn_routing.cli", "train", "--algo", algo, "--topology", topo,
-                   "--packets", str(packets), "--steps", str(steps), "--seed", str(s), "--eval-every", "1000",
-                   "--threads", "1", "--out", str(out), "--quiet", *common, *extra]
+            out, argv = pending.pop(0)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            cmd = [sys.executable, "-m", "dgn_routing.cli", "train", *argv, "--eval-every", "1000", "--threads", "1",
+                   "--out", str(out), "--quiet"]
             print("+", " ".join(cmd), file=sys.stderr)
-            log = open(runs / f"{out.name}.log", "w")  # noqa: SIM115 - closed when the run ends
+            log = open(out.parent / f"{out.name}.log", "w")  # noqa: SIM115 - closed when the run ends
             procs.append((out.name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ)),
                           time.time(), log))
         time.sleep(2)
@@ -92,7 +101,7 @@ def train_all(runs: Path, scenarios: list[str], steps: int, seeds: int, jobs: in
                 procs.remove(item)
                 log.close()
                 if proc.returncode:
-                    raise SystemExit(f"{name}: training failed (exit {proc.returncode}), see {runs / name}.log")
+                    raise SystemExit(f"{name}: training failed (exit {proc.returncode}), see {name}.log")
                 print(f"{name}: done in {time.time() - t0:.0f} s", file=sys.stderr)
 
 
