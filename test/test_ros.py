@@ -899,6 +899,28 @@ def test_policy_node_answers_requests_the_same_as_in_process_and_counts_bad_ones
         rclpy.try_shutdown()
 
 
+def test_a_request_whose_relation_codes_are_not_codes_is_refused_naming_them():
+    from dgn_routing.core.observation import ObsSpec
+    from dgn_routing.ros.convert import BadMessage, request_msg, request_rows
+
+    spec = ObsSpec.for_topology(load_topology("dgn20"), neighbours=3, relations=True)
+    table = _random_table(np.random.default_rng(1), spec)
+    table.features[:, spec.relations_start:] = [[9, 16 * 3 + 4, 0]]  # same router competing; far end of slot 2
+    args = (spec.n_features, spec.neighbours, spec.n_actions, 20, spec.relations_start)
+    assert request_rows(request_msg([(3, table)], 1, 3, 1), *args).features.shape == table.features.shape
+    for code in (2.5, -16, 16 * spec.n_actions):
+        bad = table.features.copy()
+        bad[4, spec.relations_start + 1] = code
+        with pytest.raises(BadMessage, match="relation code that is not a whole number in \\[0, 64\\)"):
+            request_rows(request_msg([(3, replace_features(table, bad))], 2, 3, 1), *args)
+
+
+def replace_features(table, features):
+    from dataclasses import replace
+
+    return replace(table, features=features)
+
+
 def _random_table(rng, spec, rows: int = 9):
     from dgn_routing.protocol.distributed import LocalTable
 

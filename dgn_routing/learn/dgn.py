@@ -14,6 +14,10 @@ Kinds:
   are left out of the softmax, so any degree works); Q head on [encoder, layer 1, layer 2].
   (``dgn-r`` is the same network trained with the temporal relation regulariser.)
 - ``dgn-m``: the relation layers average V over the neighbourhood instead of attending.
+- With ``relations`` (``ModelConfig.relations`` = K), the row's last K columns are each
+  neighbour's relation code (:mod:`dgn_routing.core.observation`); attention adds a learned
+  offset per relation kind, and a linear map of the receiver's link slot the relation is
+  about, to that neighbour's key and value. No layer reads the codes as features.
 - ``dqn``: encoder and Q head only, no communication.
 - ``commnet``: two communication layers ``h' = relu(W_h h + W_c mean(neighbours' h))``, Q
   head on the last one (Sukhbaatar et al. 2016, over the same neighbourhoods).

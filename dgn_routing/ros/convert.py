@@ -20,6 +20,7 @@ from dgn_routing_msgs.msg import (
     TickReport,
 )
 
+from ..core.features import RELATION_KINDS
 from ..core.observation import OBS_VERSION
 from ..protocol.distributed import Ended, LocalTable, PacketState
 from ..protocol.payloads import ClaimsPayload, ObsRow, Phase, ProtocolViolation, RelayPayload, RowsPayload
@@ -245,9 +246,11 @@ def table_rows(tables: list[tuple[int, LocalTable]]) -> RequestRows:
                        np.array([t.n_own for _, t in tables], np.int64))
 
 
-def request_rows(msg: InferenceRequest, n_features: int, k: int, n_actions: int, n_routers: int) -> RequestRows:
+def request_rows(msg: InferenceRequest, n_features: int, k: int, n_actions: int, n_routers: int,
+                 relations_start: int | None = None) -> RequestRows:
     """Decode and validate an inference request against the policy's observation spec
-    (BadMessage naming the problem)."""
+    (BadMessage naming the problem); ``relations_start``: where the rows' relation codes
+    begin, for a policy that reads them."""
     check_version(msg, f"inference request {msg.request_id}")
     if msg.obs_version != OBS_VERSION:
         raise BadMessage(f"request {msg.request_id}: observation spec version {msg.obs_version}, "
@@ -271,6 +274,11 @@ def request_rows(msg: InferenceRequest, n_features: int, k: int, n_actions: int,
         raise BadMessage(f"request {msg.request_id}: array lengths do not match {n} rows")
     if not np.isfinite(feats).all():
         raise BadMessage(f"request {msg.request_id}: non-finite features")
+    if relations_start is not None:  # whole codes, each about one of the router's link slots at most
+        codes = feats.reshape(n, n_features)[:, relations_start:]
+        if ((codes != np.rint(codes)) | (codes < 0) | (codes >= RELATION_KINDS * (n_actions))).any():
+            raise BadMessage(f"request {msg.request_id}: a relation code that is not a whole number in "
+                             f"[0, {RELATION_KINDS * n_actions})")
     nb = nb.reshape(n, k)
     bad = ((nb >= np.repeat(rows, rows)[:, None]) | (nb < -1)).any(axis=1)
     if bad.any():

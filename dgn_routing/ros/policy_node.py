@@ -212,7 +212,8 @@ class PolicyServer:
         for msg in batch:
             try:
                 requests.append((msg, request_rows(msg, spec.n_features, spec.neighbours, spec.n_actions,
-                                                   self.topology.n_routers)))
+                                                   self.topology.n_routers,
+                                                   spec.relations_start if spec.relations else None)))
             except BadMessage as exc:
                 self.bad.drop(getattr(msg, "router", "?"), TOPIC_REQUEST, str(exc))
                 self._respond(msg, b"", error=str(exc))
