@@ -295,30 +295,33 @@ def write_dynamic_features(feats: np.ndarray, remaining: np.ndarray, size: np.nd
     feats[..., slot_columns(degree, Slot.RELEASING)] = slot_releasing * (1.0 / capacity)
 
 
-def _link_slot(topology: Topology) -> np.ndarray:
-    """(R, L + 1) int: the slot of each link at each router, -1 where it is not the router's
-    (column L: no link)."""
-    r = topology.n_routers
-    table = np.full((r, topology.n_links + 1), -1, np.int64)
-    rows, slots = np.nonzero(topology.link_of >= 0)
-    table[rows, topology.link_of[rows, slots]] = slots
-    return table
+def _slot_tables(topology: Topology) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R, L + 1): the slot of each link at each router, -1 where it is not the router's
+    (column L: no link); (R, R): the slot at each router of its link to each neighbour, -1
+    for a router that is none; (R, D + 1): ``link_of`` with a column of -1. Made once a topology."""
+    cached = topology.__dict__.get("_slot_tables")
+    if cached is None:
+        r = topology.n_routers
+        link_slot = np.full((r, topology.n_links + 1), -1, np.int64)
+        rows, slots = np.nonzero(topology.link_of >= 0)
+        link_slot[rows, topology.link_of[rows, slots]] = slots
+        slot_to = np.full((r, r), -1, np.int64)
+        slot_to[rows, topology.nbr_of[rows, slots]] = slots
+        link_of = np.concatenate([topology.link_of, np.full((r, 1), -1)], axis=1)
+        cached = topology.__dict__["_slot_tables"] = (link_slot, slot_to, link_of)
+    return cached
 
 
 def codes_of_all(features: np.ndarray, node: np.ndarray, link: np.ndarray, spec: ObsSpec,
                  topology: Topology) -> np.ndarray:
     """(B, P, P) int: the relation code of packet j to packet i (see the module docstring),
     for every pair whose routers are the same or adjacent; 0 for any other pair."""
-    b, p = node.shape
-    slot_at = topology.__dict__.get("_link_slot")
-    if slot_at is None:
-        slot_at = topology.__dict__["_link_slot"] = _link_slot(topology)
+    slot_at, adjacency, link_of = _slot_tables(topology)
     d = spec.max_degree
     transit = features[..., Own.IN_TRANSIT] > 0.5
     on_path = features[..., slot_columns(d, Slot.ON_PATH)] > 0.5
     hop = np.where(on_path.any(-1), on_path.argmax(-1), -1)  # next slot at its own router
     dt = topology.max_degree
-    link_of = np.concatenate([topology.link_of, np.full((topology.n_routers, 1), -1)], axis=1)
     nl = np.where(~transit & (hop >= 0) & (hop < dt), link_of[node, np.where(hop >= 0, hop, dt)], -1)  # next link
     lk = np.where(transit, link, -1)
     n_links = topology.n_links
@@ -327,10 +330,7 @@ def codes_of_all(features: np.ndarray, node: np.ndarray, link: np.ndarray, spec:
     # the receiver's slot for the neighbour's next link, its transit link, and the link to its router
     slot_next = slot_at[u, np.where(nl >= 0, nl, n_links)[:, None, :]]
     slot_transit = slot_at[u, np.where(lk >= 0, lk, n_links)[:, None, :]]
-    adjacency = np.full((topology.n_routers, topology.n_routers), -1, np.int64)
-    rr, kk = np.nonzero(topology.nbr_of >= 0)
-    adjacency[rr, topology.nbr_of[rr, kk]] = kk  # the slot at r of the link to its neighbour
-    slot_to = adjacency[u, v]
+    slot_to = adjacency[u, v]  # the receiver's slot of the link to the neighbour's router
     same = u == v
     tr = transit[:, None, :]
     competes = ~tr & (slot_next >= 0)
