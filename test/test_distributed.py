@@ -99,17 +99,36 @@ def test_relevance_and_relations_from_neighbour_messages_equal_the_batched_obser
     assert checked[0] > 100 * packets // 2 and checked[1] > checked[0] // 4
 
 
-def test_a_dgn_with_relations_from_local_tables_equals_the_batched_simulator(tmp_path):
+@pytest.fixture(scope="module")
+def relations_checkpoint(tmp_path_factory):
+    """A briefly trained DGN with relations (an untrained one jams the network, and too little is decided)."""
     from dgn_routing.learn.dqn import train
     from dgn_routing.learn.hparams import config_from
 
-    # a briefly trained model (an untrained one jams the network, and too little is decided)
     cfg = config_from(packets=40, steps=200, envs=2, hidden=32, heads=4, minibatch=4, buffer_size=500,
                       learning_starts=50, eval_every=200, eval_steps=60, eval_envs=1, threads=1,
                       neighbourhood="relevance", relations=True)
-    final = train(cfg, tmp_path / "relations", progress=False).final_checkpoint
+    return train(cfg, tmp_path_factory.mktemp("relations"), progress=False).final_checkpoint
+
+
+def test_a_network_whose_routers_build_other_rows_than_its_policy_reads_is_refused(relations_checkpoint):
+    from dgn_routing.core.config import ConfigError
+    from dgn_routing.ros.params import NetworkParams
+
+    policy = f"dgn:{relations_checkpoint}"
+    with pytest.raises(ConfigError, match="neighbourhood relevance, the routers use index .*must be the policy's: "
+                                          "3, relevance, true"):
+        NetworkParams(policy=policy).validate()
+    NetworkParams(policy=policy, neighbourhood="relevance", relations=True).validate()
+    with pytest.raises(ConfigError, match="relations False, the routers use True"):
+        NetworkParams(neighbourhood="index", relations=True).validate()  # (the shipped dgn20 has none)
+    with pytest.raises(ConfigError, match="neighbourhood 'nearest': choose one of index, relevance"):
+        NetworkParams(neighbourhood="nearest").validate()
+
+
+def test_a_dgn_with_relations_from_local_tables_equals_the_batched_simulator(relations_checkpoint):
     topo = load_topology("dgn20")
-    policy = make_policy(f"dgn:{final}", topo)
+    policy = make_policy(f"dgn:{relations_checkpoint}", topo)
     spec = policy.spec
     assert spec.relations and spec.neighbourhood == "relevance"
     scenario = Scenario(packets=40, neighbours=3)

@@ -15,6 +15,7 @@ from conftest import REPO, spawn_cli
 from test_distributed import sim_ended
 from test_faults import busiest_link
 
+from dgn_routing.core.observation import ObsSpec
 from dgn_routing.core.sim import Scenario
 from dgn_routing.core.topology import load_topology
 from dgn_routing.learn.registry import make_policy
@@ -136,25 +137,42 @@ def recorded_ended(bag):
     return ended, reports
 
 
+@pytest.fixture(scope="module")
+def relations_checkpoint(tmp_path_factory):
+    """A briefly trained DGN with the relevance-first neighbourhood and relation codes."""
+    from dgn_routing.learn.dqn import train
+    from dgn_routing.learn.hparams import config_from
+
+    cfg = config_from(packets=40, steps=300, envs=2, hidden=32, heads=4, minibatch=4, buffer_size=800,
+                      learning_starts=50, eval_every=300, eval_steps=60, eval_envs=1, threads=1,
+                      neighbourhood="relevance", relations=True)
+    return f"dgn:{train(cfg, tmp_path_factory.mktemp('relations'), progress=False).final_checkpoint}"
+
+
 @pytest.mark.parametrize("policy,per_process,packets,policy_nodes,colocated", [
     ("shortest-bl", 1, 40, 1, False),  # one process per router: 20 router processes
     ("dgn:dgn20", 5, 40, 2, False),  # routers grouped, DGN from two policy nodes (both answer; they must agree)
     ("dgn:dgn20", 10, 40, 1, True),  # two processes, each with its own policy node called directly
+    ("relations", 4, 40, 1, False),  # rows with relation codes, neighbourhoods by relevance, across processes
 ])
 def test_lockstep_network_delivers_exactly_what_the_simulator_delivers(tmp_path, policy, per_process, packets,
-                                                                       policy_nodes, colocated):
+                                                                       policy_nodes, colocated, request):
+    observation = {}
+    if policy == "relations":
+        policy = request.getfixturevalue("relations_checkpoint")
+        observation = dict(neighbourhood="relevance", relations=True)
     ticks = 150
     bag = run_network(tmp_path, "net", policy=policy, routers_per_process=per_process, packets=packets, ticks=ticks,
-                      seed=7, policy_nodes=policy_nodes, policy_colocated=colocated)
+                      seed=7, policy_nodes=policy_nodes, policy_colocated=colocated, **observation)
     got, reports = recorded_ended(bag)
     topo = load_topology("dgn20")
     pol = make_policy(policy, topo)
     expected = sim_ended(topo, Scenario(packets=packets), pol, ticks, seed=7, spec=getattr(pol, "spec", None))
-    assert len(expected) > 300
+    assert len(expected) > 200
     assert got == expected
     assert len(reports) == 20 * ticks and not any(r.fallback for r in reports)
     if policy.startswith("dgn:"):
-        assert {r.policy_name for r in reports if r.decisions} == {"dgn:dgn20"}
+        assert {r.policy_name for r in reports if r.decisions} == {policy}
 
 
 # the policy node apart from the routers / in the routers' process
@@ -404,7 +422,8 @@ def _policy_node(trust=None):
 
     if not rclpy.ok():
         rclpy.init()
-    return PolicyNode("test_policy_node", "dgn:dgn20", load_topology("dgn20"), 3, trust=trust)
+    topo = load_topology("dgn20")
+    return PolicyNode("test_policy_node", "dgn:dgn20", topo, ObsSpec.for_topology(topo), trust=trust)
 
 
 def test_one_keeper_re_broadcasts_weights_the_others_follow_and_a_late_node_gets_them(tmp_path):
@@ -422,7 +441,8 @@ def test_one_keeper_re_broadcasts_weights_the_others_follow_and_a_late_node_gets
     if not rclpy.ok():
         rclpy.init()
     topo = load_topology("dgn20")
-    nodes = [PolicyNode(f"policy_{i}", "dgn:dgn20", topo, 3, serve_requests=False, trust=trust, keeper=i == 0)
+    nodes = [PolicyNode(f"policy_{i}", "dgn:dgn20", topo, ObsSpec.for_topology(topo), serve_requests=False,
+                        trust=trust, keeper=i == 0)
              for i in range(3)]
     sender = rclpy.create_node("test_trainer")
     seen = []
@@ -449,7 +469,8 @@ def test_one_keeper_re_broadcasts_weights_the_others_follow_and_a_late_node_gets
         assert seen == [5, 5]  # the trainer's, and the keeper's: no other node sent it again
         ex.remove_node(sender)
         sender.destroy_node()  # its first publisher gone ...
-        late = PolicyNode("policy_late", "dgn:dgn20", topo, 3, serve_requests=False, trust=trust)
+        late = PolicyNode("policy_late", "dgn:dgn20", topo, ObsSpec.for_topology(topo), serve_requests=False,
+                          trust=trust)
         nodes.append(late)
         ex.add_node(late)
         assert spin_until(lambda: late.version == 5) and late.policy_name == "dgn:general"  # ... the keeper's copy

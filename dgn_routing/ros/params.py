@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 from ..core.config import ConfigError, load_params
+from ..core.observation import NEIGHBOURHOODS, ObsSpec
 from ..core.sim import ARRIVAL_RULES, Scenario
 from ..core.topology import ROUTER_ASSIGNMENTS, Topology, load_topology
 
@@ -23,6 +24,10 @@ class NetworkParams:
     arrival: str = "true"
     ttl: int = 0
     neighbours: int = 3
+    # what each router's messages hold (ObsSpec): "relevance" takes the packets that compete for
+    # its links first; relations adds each neighbour's relation code. A dgn policy must match.
+    neighbourhood: str = "index"
+    relations: bool = False
     seed: int = 0
     mode: str = "lockstep"  # lockstep: a clock ticks every router; free-running: each router on its own timer
     ticks: int = 0  # lockstep: stop after this many ticks (0: until stopped)
@@ -115,6 +120,8 @@ class NetworkParams:
             raise ConfigError("policy_deadline_ms and tick_period_ms must be > 0")
         self.scenario()
         self.trust()
+        if self.neighbourhood not in NEIGHBOURHOODS:
+            raise ConfigError(f"neighbourhood {self.neighbourhood!r}: choose one of {', '.join(NEIGHBOURHOODS)}")
         if self.trainer_backend not in ("local", "ray"):
             raise ConfigError(f"trainer_backend {self.trainer_backend!r}: choose local or ray")
         if self.trainer_address and self.trainer_backend != "ray":
@@ -137,17 +144,26 @@ class NetworkParams:
         if self.policy != "shortest-bl" and not self.policy.startswith("dgn:"):
             raise ConfigError(f"policy {self.policy!r}: the network runs shortest-bl or dgn:<name>")
         if self.policy.startswith("dgn:"):  # the checkpoint's sidecar only: no torch in router processes
-            from ..core.observation import ObsSpec, compatible
+            from ..core.observation import compatible
             from ..learn.registry import read_sidecar
 
             try:
                 spec = ObsSpec(**read_sidecar(self.policy[4:])["obs_spec"])
             except (KeyError, TypeError) as exc:
                 raise ConfigError(f"policy {self.policy}: its sidecar has no valid obs_spec ({exc})") from None
-            problem = compatible(ObsSpec.for_topology(topo, neighbours=self.neighbours), spec)
+            problem = compatible(self.obs_spec(topo), spec)
             if problem:
-                raise ConfigError(f"policy {self.policy}: {problem}")
+                raise ConfigError(f"policy {self.policy}: {problem} (the network's neighbours, neighbourhood and "
+                                  f"relations must be the policy's: {spec.neighbours}, {spec.neighbourhood}, "
+                                  f"{str(spec.relations).lower()})")
         return topo
+
+    def obs_spec(self, topology: Topology) -> ObsSpec:
+        """What every router builds and sends: the topology's degree and this network's
+        neighbourhood (a policy built for a higher degree reads the same with zero extra
+        slots, see observation.embed)."""
+        return ObsSpec.for_topology(topology, neighbours=self.neighbours, neighbourhood=self.neighbourhood,
+                                    relations=self.relations)
 
     def to_yaml(self, path: Path, node: str = "dgn_routing") -> Path:
         import yaml

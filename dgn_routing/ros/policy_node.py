@@ -107,19 +107,20 @@ class PolicyServer:
     """A policy node's work on the node it is given: its own :class:`PolicyNode`, or a
     router process's one node (``policy_colocated``), so that process keeps one node."""
 
-    def __init__(self, node: Node, policy: str, topology, neighbours: int, state: Path | None = None,
+    def __init__(self, node: Node, policy: str, topology, request_spec: ObsSpec, state: Path | None = None,
                  serve_requests: bool = True, trust: Trust | None = None, keeper: bool = False) -> None:
-        """``serve_requests=False``: a policy in the routers' own process (``policy_colocated``),
-        asked by direct calls of :meth:`actions_for`: no request topic, no answer topics; its
-        weights and swap service are those of any policy node. ``trust``: the keys whose
+        """``request_spec``: what the routers send (``NetworkParams.obs_spec``: the topology's
+        degree; a model built for a higher degree gets the same observations with zero extra
+        slots, observation.embed). ``serve_requests=False``: a policy in the routers' own
+        process (``policy_colocated``), asked by direct calls of :meth:`actions_for`: no
+        request topic, no answer topics; its weights and swap service are those of any policy
+        node. ``trust``: the keys whose
         weights and swaps it takes (none: it takes none). ``keeper``: this node serves swaps
         and re-broadcasts the weights it takes from others and restores (see the module's
         docstring)."""
         self.node = node
         self.topology = topology
-        # what the routers send: the topology's degree; a model built for a higher degree
-        # gets the same observations with zero extra slots (observation.embed)
-        self.request_spec = ObsSpec.for_topology(topology, neighbours=neighbours)
+        self.request_spec = request_spec
         self.policy = load_served_policy(policy[4:] if policy.startswith("dgn:") else policy, topology)
         problem = compatible(self.request_spec, self.policy.spec)
         if problem:
@@ -352,13 +353,13 @@ class PolicyServer:
 class PolicyNode(Node, PolicyServer):
     """A policy node of its own (``parameters``: the network's, declared read-only)."""
 
-    def __init__(self, name: str, policy: str, topology, neighbours: int, state: Path | None = None,
+    def __init__(self, name: str, policy: str, topology, request_spec: ObsSpec, state: Path | None = None,
                  serve_requests: bool = True, trust: Trust | None = None, keeper: bool = False,
                  parameters=None) -> None:
         Node.__init__(self, name, start_parameter_services=parameters is not None)
         if parameters is not None:
             declare_read_only(self, parameters)
-        PolicyServer.__init__(self, self, policy, topology, neighbours, state, serve_requests, trust, keeper)
+        PolicyServer.__init__(self, self, policy, topology, request_spec, state, serve_requests, trust, keeper)
 
 
 @guarded
@@ -376,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"policy {params.policy!r} needs no policy node", file=sys.stderr)
         return 2
     init_ros(ros_args)
-    node = PolicyNode(args.name, params.policy, topo, params.neighbours, Path(args.state) if args.state else None,
+    node = PolicyNode(args.name, params.policy, topo, params.obs_spec(topo), Path(args.state) if args.state else None,
                       trust=params.trust(), keeper=args.keeper, parameters=params)
     spin([node], after_callback=node.flush)
     return 0

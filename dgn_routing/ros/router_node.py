@@ -78,13 +78,9 @@ from .convert import (
 )
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
-__all__ = ["RouterProcessNode", "main", "network_spec"]
+__all__ = ["RouterProcessNode", "main"]
 
 
-def network_spec(params: NetworkParams, topology) -> ObsSpec:
-    """What every router builds: the topology's degree and the configured K (a policy
-    built for a higher degree reads the same with zero extra slots, see observation.embed)."""
-    return ObsSpec.for_topology(topology, neighbours=params.neighbours)
 
 
 class RouterProcessNode(Node):
@@ -100,7 +96,7 @@ class RouterProcessNode(Node):
         if params.policy_colocated and self.use_policy:
             from .policy_node import PolicyServer
 
-            self.policy = PolicyServer(self, params.policy, topology, params.neighbours, serve_requests=False,
+            self.policy = PolicyServer(self, params.policy, topology, spec, serve_requests=False,
                                        trust=params.trust(), keeper=0 in routers)
         self.bad = BadMessageLog(self.get_logger())
         self.group = RouterGroup(routers, self)
@@ -431,7 +427,7 @@ def main(argv: list[str] | None = None) -> int:
     if bad or not ids:
         print(f"router id(s) {bad or args.routers!r} not in {topo.name} (0..{topo.n_routers - 1})", file=sys.stderr)
         return 2
-    spec = network_spec(params, topo)
+    spec = params.obs_spec(topo)
     observer = Observer(topo, spec, params.scenario().capacity, spec.neighbours)
     init_ros(ros_args)
     node = RouterProcessNode(ids, params, topo, spec, observer)

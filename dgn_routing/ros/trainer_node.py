@@ -38,7 +38,7 @@ import torch
 from dgn_routing_msgs.msg import Transition, WeightsBroadcast
 from rclpy.node import Node
 
-from ..core.observation import ObsSpec, embed
+from ..core.observation import embed
 from ..learn.checkpoint import resume_generation, save_generation
 from ..learn.evolution import select
 from ..learn.hparams import config_from
@@ -70,7 +70,7 @@ class TrainerNode(Node):
         declare_read_only(self, params)  # the network's, read-only
         self.params, self.topology, self.out = params, topology, out
         out.mkdir(parents=True, exist_ok=True)
-        self.net_spec = ObsSpec.for_topology(topology, neighbours=params.neighbours)
+        self.net_spec = params.obs_spec(topology)
         base = load_policy(params.policy[4:], topology)
         self.generation, self.version = 0, 1
         # a restarted trainer resumes from its newest whole checkpoint (latest, or the
