@@ -142,8 +142,6 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
     does not wait. ``activity()`` (a count of messages handled, for the recorder): after
     SIGTERM, go on while it still grows (up to 3 s), so what was already sent is not lost
     at the stop. ``on_exit()`` runs last, before the nodes go, while the context is still up."""
-    from rclpy._rclpy_pybind11 import RCLError
-
     short_timer_slack()
     ex = make_executor()
     for n in nodes:
@@ -167,8 +165,13 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
                 ex.spin_once(timeout_sec=0.05)
                 if activity() != last:
                     last, quiet_since = activity(), time.time()
-    except (KeyboardInterrupt, ExternalShutdownException, RCLError):
+    except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # a context shut down under a wait (Ctrl-C) fails it with rcl's own error; anything
+        # raised while the context is still up is a bug, and ends the process
+        if rclpy.ok():
+            raise
     finally:
         if on_exit is not None and rclpy.ok():
             try:
