@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -239,6 +241,22 @@ def test_action_mask_follows_degree():
     wide = ObsSpec(max_degree=topo.max_degree + 2, neighbours=3)
     o2 = observe(sim, wide)
     assert o2.features.shape[2] == wide.n_features and not o2.action_mask[:, :, -2:].any()
+
+
+@pytest.mark.parametrize("extra", [dict(router_ids=True), dict(neighbourhood="relevance", relations=True)])
+def test_rows_embedded_for_a_wider_model_are_what_the_wider_spec_observes(extra):
+    from dgn_routing.core.observation import embed
+
+    topo = dgn20()
+    sim = BatchedRoutingSim(topo, Scenario(40), batch=2, seed=3)
+    for _ in range(20):
+        sim.step(topo.next_action[sim.node, sim.target])
+    narrow = ObsSpec.for_topology(topo, **extra)
+    wide = replace(narrow, max_degree=topo.max_degree + 2)
+    o, w = observe(sim, narrow), observe(sim, wide)
+    features, mask = embed(o.features, o.action_mask, narrow, wide)
+    assert np.array_equal(features, w.features) and np.array_equal(mask, w.action_mask)
+    assert features[..., ids_start(wide.max_degree):].any()  # the tail (ids, codes) came along
 
 
 def test_spec_mismatch_is_refused():

@@ -564,8 +564,8 @@ def embed(features: np.ndarray, action_mask: np.ndarray, spec: ObsSpec,
     lead = features.shape[:-1]
     out = np.zeros(lead + (model_spec.n_features,), np.float32)
     out[..., : ids_start(d)] = features[..., : ids_start(d)]
-    if spec.router_ids:
-        out[..., ids_start(big) :] = features[..., ids_start(d) :]
+    # what follows the link slots (router ids, relation codes) does not depend on the degree
+    out[..., ids_start(big) :] = features[..., ids_start(d) :]
     mask = np.zeros(lead + (model_spec.n_actions,), bool)
     mask[..., : 1 + d] = action_mask
     return out, mask
