@@ -59,8 +59,8 @@ from .kernels import observe_core, owned
 from .sim import BatchedRoutingSim
 from .topology import Topology, shortest_path_tables
 
-__all__ = ["NEIGHBOURHOODS", "OBS_INFO", "OBS_VERSION", "ObsSpec", "Observation", "Observer", "codes_of_all",
-           "compatible", "embed", "neighbourhoods", "observe", "relate", "write_dynamic_features"]
+__all__ = ["NEIGHBOURHOODS", "OBS_INFO", "OBS_VERSION", "ObsSpec", "Observation", "Observer", "compatible", "embed",
+           "neighbourhoods", "observe", "relate", "write_dynamic_features"]
 
 OBS_VERSION = 1
 OBS_INFO = ("shortest", "original")
@@ -295,10 +295,16 @@ def write_dynamic_features(feats: np.ndarray, remaining: np.ndarray, size: np.nd
     feats[..., slot_columns(degree, Slot.RELEASING)] = slot_releasing * (1.0 / capacity)
 
 
-def _slot_tables(topology: Topology) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+# as plain ints: NumPy converts an IntEnum member slowly, several times a step
+_SAME, _ARRIVING, _LEAVING, _FAR, _BEYOND = (int(x) for x in (Relation.SAME, Relation.ARRIVING, Relation.LEAVING,
+                                                             Relation.FAR, Relation.BEYOND))
+
+
+def _slot_tables(topology: Topology) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(R, L + 1): the slot of each link at each router, -1 where it is not the router's
     (column L: no link); (R, R): the slot at each router of its link to each neighbour, -1
-    for a router that is none; (R, D + 1): ``link_of`` with a column of -1. Made once a topology."""
+    for a router that is none; (R, D + 1): ``nbr_of`` with a column of -1; (R, R) bool: the
+    closed neighbourhoods. Made once a topology."""
     cached = topology.__dict__.get("_slot_tables")
     if cached is None:
         r = topology.n_routers
@@ -307,40 +313,10 @@ def _slot_tables(topology: Topology) -> tuple[np.ndarray, np.ndarray, np.ndarray
         link_slot[rows, topology.link_of[rows, slots]] = slots
         slot_to = np.full((r, r), -1, np.int64)
         slot_to[rows, topology.nbr_of[rows, slots]] = slots
-        link_of = np.concatenate([topology.link_of, np.full((r, 1), -1)], axis=1)
-        cached = topology.__dict__["_slot_tables"] = (link_slot, slot_to, link_of)
+        nbr_of = np.concatenate([topology.nbr_of, np.full((r, 1), -1)], axis=1)
+        closed = (slot_to >= 0) | np.eye(r, dtype=bool)
+        cached = topology.__dict__["_slot_tables"] = (link_slot, slot_to, nbr_of, closed)
     return cached
-
-
-def codes_of_all(features: np.ndarray, node: np.ndarray, link: np.ndarray, spec: ObsSpec,
-                 topology: Topology) -> np.ndarray:
-    """(B, P, P) int: the relation code of packet j to packet i (see the module docstring),
-    for every pair whose routers are the same or adjacent; 0 for any other pair."""
-    slot_at, adjacency, link_of = _slot_tables(topology)
-    d = spec.max_degree
-    transit = features[..., Own.IN_TRANSIT] > 0.5
-    on_path = features[..., slot_columns(d, Slot.ON_PATH)] > 0.5
-    hop = np.where(on_path.any(-1), on_path.argmax(-1), -1)  # next slot at its own router
-    dt = topology.max_degree
-    nl = np.where(~transit & (hop >= 0) & (hop < dt), link_of[node, np.where(hop >= 0, hop, dt)], -1)  # next link
-    lk = np.where(transit, link, -1)
-    n_links = topology.n_links
-    u = node[:, :, None]  # receiver's router (B, P, 1); the neighbour's along the last axis
-    v = node[:, None, :]
-    # the receiver's slot for the neighbour's next link, its transit link, and the link to its router
-    slot_next = slot_at[u, np.where(nl >= 0, nl, n_links)[:, None, :]]
-    slot_transit = slot_at[u, np.where(lk >= 0, lk, n_links)[:, None, :]]
-    slot_to = adjacency[u, v]  # the receiver's slot of the link to the neighbour's router
-    same = u == v
-    tr = transit[:, None, :]
-    competes = ~tr & (slot_next >= 0)
-    kind = np.where(same, np.where(tr, Relation.ARRIVING, Relation.SAME),
-                    np.where(tr, np.where(slot_transit >= 0, Relation.LEAVING, Relation.BEYOND), Relation.FAR))
-    slot = np.where(same, np.where(tr, slot_transit, np.where(competes, slot_next, -1)),
-                    np.where(tr, slot_transit, slot_to))
-    near = same | (slot_to >= 0)
-    code = kind + COMPETES * competes + RELATION_KINDS * (slot + 1)
-    return np.where(near, code, 0)
 
 
 def relate(features: np.ndarray, node: np.ndarray, link: np.ndarray, spec: ObsSpec, topology: Topology,
@@ -349,29 +325,65 @@ def relate(features: np.ndarray, node: np.ndarray, link: np.ndarray, spec: ObsSp
     """Relevance-first neighbourhoods (``neighbours`` (B, P, K), their mask), or the given
     ``by_index`` ones, and the relation codes of their members (B, P, K), from the
     observation's rows and the packets' routers and transit links (see the module
-    docstring). Dense over pairs: (B, P, P)."""
+    docstring). A packet competes at two routers at most, its own and its next hop's, so
+    each (network, router) ranks its candidates once: (B, R, P), then each packet takes its
+    router's list without itself."""
     b, p = node.shape
     k = spec.neighbours
-    codes = codes_of_all(features, node, link, spec, topology)
+    link_slot, slot_to, nbr_of, closed = _slot_tables(topology)
+    dt = topology.max_degree
+    transit = features[..., Own.IN_TRANSIT] > 0.5
+    on_path = features[..., slot_columns(spec.max_degree, Slot.ON_PATH)] > 0.5
+    hop = np.where(on_path.any(-1), on_path.argmax(-1), dt)  # next slot at its router (dt: none)
+    wants = ~transit & (hop < dt)  # it will claim a link this step
+    if present is not None:
+        wants &= present
+    ahead = nbr_of[node, np.minimum(hop, dt)]  # the router at the far end of that link (-1: none)
+    nets = np.arange(b)[:, None, None]
     if by_index is not None:
         nb, mask = by_index
-        return nb, mask, np.where(mask, np.take_along_axis(codes, nb, -1), 0)
-    near = codes > 0
-    near &= ~np.eye(p, dtype=bool)[None]
-    if present is not None:
-        near &= present[:, None, :] & present[:, :, None]
-    competes = (codes % RELATION_KINDS) >= COMPETES
-    j = np.arange(p)[None, None, :]
-    key = np.where(near, np.where(competes, j, p + j), 2 * p + j)
-    order = np.argsort(key, axis=-1, kind="stable")[..., :k]
-    mask = np.take_along_axis(key, order, -1) < 2 * p
-    nb = np.where(mask, order, 0)
-    if nb.shape[-1] < k:  # fewer packets than K
-        pad = k - nb.shape[-1]
-        nb = np.pad(nb, ((0, 0), (0, 0), (0, pad)))
-        mask = np.pad(mask, ((0, 0), (0, 0), (0, pad)))
-    rel = np.where(mask, np.take_along_axis(codes, nb, -1), 0)
-    return nb.astype(np.int64), mask, rel
+    else:
+        r = topology.n_routers
+        routers = np.arange(r)[None, :, None]
+        near = closed[routers, node[:, None, :]]  # (B, R, P): packet j at or next to router u
+        if present is not None:
+            near &= present[:, None, :]
+        competes = wants[:, None, :] & ((node[:, None, :] == routers) | (ahead[:, None, :] == routers))
+        j = np.arange(p)[None, None, :]
+        key = np.where(competes, j, np.where(near, p + j, 2 * p + j))
+        first = min(k + 1, p)
+        order = np.argsort(key, axis=-1, kind="stable")[..., :first]  # each router's first k + 1
+        ok = np.take_along_axis(key, order, -1) < 2 * p
+        cand = order[nets, node[:, :, None], np.arange(first)]  # (B, P, k + 1): the packet's router's
+        cand_ok = ok[nets, node[:, :, None], np.arange(first)]
+        me = np.arange(p)[None, :, None]
+        past = np.cumsum(cand == me, axis=-1) > 0  # at or after itself in its router's list
+        nb = np.zeros((b, p, k), np.int64)
+        mask = np.zeros((b, p, k), bool)
+        shift = np.concatenate([cand[..., 1:], np.zeros((b, p, 1), cand.dtype)], -1)
+        shift_ok = np.concatenate([cand_ok[..., 1:], np.zeros((b, p, 1), bool)], -1)
+        take = min(k, first)
+        nb[..., :take] = np.where(past, shift, cand)[..., :take]
+        mask[..., :take] = np.where(past, shift_ok, cand_ok)[..., :take]
+        if present is not None:
+            mask &= present[:, :, None]
+        nb = np.where(mask, nb, 0)
+    # the members' relations to the packet: (B, P, K)
+    u = node[:, :, None]
+    jj = nb
+    v = node[nets, jj]
+    tr = transit[nets, jj]
+    lk = np.where(tr, link[nets, jj], topology.n_links)
+    same = v == u
+    slot_transit = link_slot[u, lk]
+    comp = wants[nets, jj] & (same | (ahead[nets, jj] == u))
+    hop_j = hop[nets, jj]
+    to_v = slot_to[u, v]
+    kind = np.where(same, np.where(tr, _ARRIVING, _SAME),
+                    np.where(tr, np.where(slot_transit >= 0, _LEAVING, _BEYOND), _FAR))
+    slot = np.where(same, np.where(tr, slot_transit, np.where(comp, hop_j, -1)), np.where(tr, slot_transit, to_v))
+    code = kind + COMPETES * comp + RELATION_KINDS * (slot + 1)
+    return nb, mask, np.where(mask, code, 0)
 
 
 class Observer:
