@@ -79,17 +79,17 @@ def train_all(runs: Path, scenarios: list[str], steps: int, seeds: int, jobs: in
     train_runs(pending, jobs)
 
 
-def train_runs(pending: list[tuple[Path, list[str]]], jobs: int) -> None:
+def train_runs(pending: list[tuple[Path, list[str]]], jobs: int, threads: int = 1) -> None:
     """Train each (folder, ``train`` arguments) whose folder has no summary yet, ``jobs`` at
-    a time, one thread each; a run's output goes to ``<folder>.log``."""
+    a time, ``threads`` each; a run's output goes to ``<folder>.log``."""
     pending = [(out, argv) for out, argv in pending if not (out / "summary.json").is_file()]
     procs = []
     while pending or procs:
         while pending and len(procs) < jobs:
             out, argv = pending.pop(0)
             out.parent.mkdir(parents=True, exist_ok=True)
-            cmd = [sys.executable, "-m", "dgn_routing.cli", "train", *argv, "--eval-every", "1000", "--threads", "1",
-                   "--out", str(out), "--quiet"]
+            cmd = [sys.executable, "-m", "dgn_routing.cli", "train", *argv, "--eval-every", "1000",
+                   "--threads", str(threads), "--out", str(out), "--quiet"]
             print("+", " ".join(cmd), file=sys.stderr)
             log = open(out.parent / f"{out.name}.log", "w")  # noqa: SIM115 - closed when the run ends
             procs.append((out.name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ)),
@@ -111,18 +111,19 @@ def main() -> int:
     ap.add_argument("--train-seeds", type=int, default=3)
     ap.add_argument("--eval-seeds", type=int, default=5)
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--scenarios", default="a,b", help="the issue's parts to run: a, b or a,b")
+    ap.add_argument("--scenarios", default="a,b",
+                    help="the issue's parts to run (a, b or a,b), or scenarios by name (original-40,torus-54)")
     ap.add_argument("--runs", default="runs/communication")
     ap.add_argument("--results", default="benchmarks/results")
     args = ap.parse_args()
     parts = set(args.scenarios.split(","))
-    if not parts or parts - {"a", "b"}:
-        ap.error(f"--scenarios {args.scenarios!r}: name parts a and/or b")
+    if not parts or parts - {"a", "b"} - set(SCENARIOS):
+        ap.error(f"--scenarios {args.scenarios!r}: name parts a and/or b, or scenarios of {', '.join(SCENARIOS)}")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from dgn_routing.tools.evaluate import evaluate, parse_scenarios
 
     runs, out = Path(args.runs), Path(args.results)
-    chosen = [sc for sc, spec in SCENARIOS.items() if spec[0] in parts]
+    chosen = [sc for sc, spec in SCENARIOS.items() if spec[0] in parts or sc in parts]
     train_all(runs, chosen, args.steps, args.train_seeds, args.jobs)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                             text=True).stdout.strip()
@@ -143,7 +144,8 @@ def main() -> int:
         walls = {var: round(float(np.mean([run_wall(run_folder(runs, sc, var, s)) for s in range(args.train_seeds)])))
                  for var in variants}
         sections[sc] = {"date": date, "commit": commit, "command": command, "steps": args.steps,
-                        "train_seeds": args.train_seeds, "eval_seeds": args.eval_seeds, "train_wall_s": walls,
+                        "train_seeds": args.train_seeds, "eval_seeds": args.eval_seeds, "jobs": args.jobs,
+                        "train_wall_s": walls,
                         **verdicts(side), "rows": got}
     result = {"rule": RULE, "scenarios": sections}
     (out / "communication.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
@@ -234,7 +236,8 @@ def render(result: dict) -> str:
         lines += [f"## ({part}) {sc}: {topo}, {packets} packets" + (f", `{' '.join(common)}`" if common else ""), "",
                   f"{v['date']}, commit {v['commit']}: `{v['command']}` ({v['steps']} steps, {v['train_seeds']} "
                   f"training seeds, {v['eval_seeds']} evaluation seeds).", "",
-                  "Training wall time, mean per run (its own log; two runs at a time, one thread each): "
+                  f"Training wall time, mean per run (its own log; {v.get('jobs', 2)} run(s) at a time, one "
+                  "thread each): "
                   + ", ".join(f"{var} {w} s" for var, w in v["train_wall_s"].items()) + ".", "",
                   f"**Ceiling:** {v['ceiling']['verdict']}.", ""]
         lines += [f"**{name}:** {v[var]['verdict']}." for var, name in (("commnet", "CommNet"), ("dgn", "DGN"))

@@ -10,8 +10,10 @@ seeds, ``dgn_routing.tools.evaluate``), beside shortest-bl, the adaptive baselin
 shipped ``dgn:dgn20``.
 
     python benchmarks/relations.py [--packets 60] [--steps 8000] [--train-seeds 2] [--jobs 2]
+                                   [--variants k3,k3+relations,...] [--train-only] [--threads 1]
 
-Runs already finished in --runs are reused. Writes benchmarks/results/relations.json and
+Runs already finished in --runs are reused, so the variants can be trained apart
+(``--train-only``) and evaluated together. Writes benchmarks/results/relations.json and
 relations.md.
 """
 
@@ -46,7 +48,13 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--runs", default="runs/relations")
     ap.add_argument("--results", default="benchmarks/results")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="a comma list of " + ", ".join(VARIANTS))
+    ap.add_argument("--train-only", action="store_true", help="train the missing runs and stop")
+    ap.add_argument("--threads", type=int, default=1, help="threads of each training run")
     args = ap.parse_args()
+    chosen = {var: VARIANTS[var] for var in args.variants.split(",") if var in VARIANTS}
+    if len(chosen) != len(args.variants.split(",")):
+        ap.error(f"--variants {args.variants!r}: choose from {', '.join(VARIANTS)}")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from dgn_routing.tools.evaluate import evaluate, parse_scenarios
 
@@ -57,20 +65,22 @@ def main() -> int:
 
     train_runs([(folder(var, s), ["--algo", "dgn", "--topology", "dgn20", "--packets", str(args.packets),
                                   "--steps", str(args.steps), "--seed", str(s), *extra])
-                for s in range(args.train_seeds) for var, extra in VARIANTS.items()], args.jobs)
-    names = {var: [f"dgn:{folder(var, s)}/best" for s in range(args.train_seeds)] for var in VARIANTS}
+                for s in range(args.train_seeds) for var, extra in chosen.items()], args.jobs, args.threads)
+    if args.train_only:
+        return 0
+    names = {var: [f"dgn:{folder(var, s)}/best" for s in range(args.train_seeds)] for var in chosen}
     # a policy's neighbourhood size is its own (the checkpoint's spec), whatever the scenario says
-    got = evaluate(["shortest-bl", "adaptive", "dgn:dgn20", *(n for var in VARIANTS for n in names[var])],
+    got = evaluate(["shortest-bl", "adaptive", "dgn:dgn20", *(n for var in chosen for n in names[var])],
                    parse_scenarios(f"dgn20@{args.packets}"), seeds=args.eval_seeds)
     by = {r["policy"]: r for r in got}
-    side = {var: [by[n] for n in names[var]] for var in VARIANTS}
+    side = {var: [by[n] for n in names[var]] for var in chosen}
     verdicts = []
-    for var, base in VERDICTS:
+    for var, base in (pair for pair in VERDICTS if set(pair) <= set(chosen)):
         ahead, gain, more = compare(side[base], side[var])
         verdicts.append({"variant": var, "against": base, "ahead": bool(ahead), "delay_gain": round(gain, 4),
                          "throughput_gain": round(more, 4)})
     bl = by["shortest-bl"]["mean_delay"]
-    best = min(VARIANTS, key=lambda v: np.mean([r["mean_delay"] for r in side[v]]))
+    best = min(chosen, key=lambda v: np.mean([r["mean_delay"] for r in side[v]]))
     for r in got:
         r["policy"] = r["policy"].replace(f"dgn:{args.runs}/", "")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
@@ -78,10 +88,10 @@ def main() -> int:
     result = {
         "date": datetime.datetime.now().strftime("%Y-%m-%d %H:%M"), "commit": commit,
         "command": f"python benchmarks/relations.py --packets {args.packets} --steps {args.steps} "
-                   f"--train-seeds {args.train_seeds} --eval-seeds {args.eval_seeds}",
+                   f"--train-seeds {args.train_seeds} --eval-seeds {args.eval_seeds} --variants {args.variants}",
         "rule": RULE,
         "train_wall_s": {var: round(float(np.mean([run_wall(folder(var, s)) for s in range(args.train_seeds)])))
-                         for var in VARIANTS},
+                         for var in chosen},
         "verdicts": verdicts,
         "best_variant": best,
         "best_delay_vs_shortest_bl": round(float(np.mean([r["mean_delay"] for r in side[best]]) / bl), 4),
@@ -104,7 +114,8 @@ def render(result: dict, args) -> str:
              "`+relations` that neighbourhood and each neighbour's relation code added to its key and value. Each "
              f"run's best checkpoint is evaluated on {args.eval_seeds} held-out seeds (3000 steps, 500 warm-up, 2 "
              "networks each; ± = 95% CI over seeds). Verdict rule: " + result["rule"] + ".", "",
-             "Training wall time, mean per run (two runs at a time, one thread each): "
+             "Training wall time, mean per run (its own log; runs trained side by side, so each figure depends on "
+             "what ran beside it): "
              + ", ".join(f"{v} {w} s" for v, w in result["train_wall_s"].items()) + ".", "",
              f"Best variant by mean delay: `{result['best_variant']}`, at {result['best_delay_vs_shortest_bl']:.3f}x "
              f"shortest-bl's delay and {result['best_delay_vs_adaptive']:.3f}x the adaptive baseline's.", "",

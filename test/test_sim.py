@@ -194,9 +194,13 @@ def test_capacity_lifted_never_blocks():
     assert sim.load.max() > 1.0
 
 
-@pytest.mark.parametrize("topo_spec", ["dgn20", "waxman:n=30,alpha=0.3,beta=0.5,seed=3"])
-@pytest.mark.parametrize("info", ["shortest", "ids", "original", "relevance", "relations", "relevance+relations",
-                                  "original+relevance+relations"])
+WAXMAN = "waxman:n=30,alpha=0.3,beta=0.5,seed=3"
+# every option on dgn20; on a second network the plain rows and the options that change most
+# with the degrees (relevance and relations, the original's per-slot far routers)
+@pytest.mark.parametrize("topo_spec,info", [
+    *(("dgn20", info) for info in ("shortest", "ids", "original", "relevance", "relations", "relevance+relations",
+                                   "original+relevance+relations")),
+    *((WAXMAN, info) for info in ("shortest", "relevance+relations", "original+relevance+relations"))])
 @pytest.mark.parametrize("packets", [45, 100])  # <= 64: bit-set neighbourhoods; above: bucket merge
 def test_observation_equals_reference_loop(topo_spec, info, packets):
     topo = load_topology(topo_spec)
