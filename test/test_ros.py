@@ -351,7 +351,8 @@ def test_a_router_two_processes_claim_is_an_error_its_neighbours_name(tmp_path):
     """Each host keeps its own --routers lists, and a router's process is found in the ROS
     graph: a router that two processes serve (here router 5, by processes of routers 5 and
     4-5) is an error that a neighbour's process names, and no process crashes, even when
-    it had found the first before the second started (seen failing in a fresh clone)."""
+    it had found the first before the second started (seen failing in a fresh clone). A
+    process that cannot start says what it waits for."""
     from dgn_routing.ros.params import NetworkParams
 
     config = NetworkParams(policy="shortest-bl", packets=20).to_yaml(tmp_path / "network.yaml")
@@ -364,8 +365,9 @@ def test_a_router_two_processes_claim_is_an_error_its_neighbours_name(tmp_path):
                                               stderr=subprocess.STDOUT, cwd=REPO)
             if routers == "5":
                 time.sleep(4.0)
-        text, end = "", time.time() + 30
-        while "served by more than one process" not in text and time.time() < end:
+        text, end = "", time.time() + 40
+        # the error, then (10 s into the wait) what the process still waits for
+        while not ("served by more than one process" in text and "not ready after" in text) and time.time() < end:
             time.sleep(0.2)
             text = (tmp_path / "routers_1.log").read_text()
         assert all(p.poll() is None for p in procs.values())  # an error to fix, not a crash
@@ -378,6 +380,9 @@ def test_a_router_two_processes_claim_is_an_error_its_neighbours_name(tmp_path):
             f.close()
     line = next(x for x in text.splitlines() if "served by more than one process" in x)
     assert "router 5 is served by more than one process" in line and "router_4" in line and "router_5" in line
+    # router 1's neighbours 2 and 15 have no process, and 5 has two: the wait names all three
+    waiting = next(x for x in text.splitlines() if "not ready after" in x)
+    assert "waiting for the processes of neighbouring routers [2, 5, 15]" in waiting, waiting
 
 
 def test_bad_launch_input_fails_before_anything_starts(tmp_path):

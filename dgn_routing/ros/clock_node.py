@@ -36,6 +36,7 @@ from .common import (
     TOPIC_REPORTS,
     TOPIC_TICK,
     BadMessageLog,
+    StartWait,
     alive_topic,
     declare_read_only,
     init_ros,
@@ -129,11 +130,25 @@ class ClockNode(Node):
         self.tick_sent_at = 0.0
         if self.poisson and params.mode == "free-running":
             self.create_timer(params.tick_period_ms / 1000.0, self._free_poisson)
+        self.start_wait = StartWait(self.get_logger(), "not started")
         self.create_timer(0.1, self._maybe_start)
 
     def _maybe_start(self) -> None:
-        if self.tick > 0 or len(self.ready) < self.n:
+        if self.tick > 0:
             return
+        waiting = self._waiting_for()
+        self.start_wait.note(waiting)
+        if waiting is not None:
+            return
+        self.get_logger().info(f"all {self.n} routers connected; starting")
+        self.t_start = time.perf_counter()
+        self._send(1, self._arrivals([], 0) if self.poisson else self.traffic.initial())
+
+    def _waiting_for(self) -> str | None:
+        """What the first tick still waits for, in words; None once every router said it is
+        ready and every reader that must see the first tick has matched."""
+        if len(self.ready) < self.n:
+            return f"ready reports of routers {sorted(set(range(self.n)) - set(self.ready))}"
         # a recording must not miss the first tick: wait for the recorder's own readers by
         # name (counts were fooled by other readers of the same topics, the viz node's)
         recorded = not self.params.record or all(
@@ -145,11 +160,15 @@ class ClockNode(Node):
         processes = set(self.ready.values())
         readers = {f"{i.node_namespace.rstrip('/')}/{i.node_name}"
                    for i in self.get_subscriptions_info_by_topic(TOPIC_TICK)}
-        if (processes <= readers and self.pub.get_subscription_count() >= len(processes) + others
-                and recorded and self.count_subscribers(TOPIC_REPORTS) >= 1 + others):
-            self.get_logger().info(f"all {self.n} routers connected; starting")
-            self.t_start = time.perf_counter()
-            self._send(1, self._arrivals([], 0) if self.poisson else self.traffic.initial())
+        if not processes <= readers:
+            return f"the tick readers of {sorted(processes - readers)}"
+        if self.pub.get_subscription_count() < len(processes) + others:
+            return f"{len(processes) + others} readers of the ticks, {self.pub.get_subscription_count()} matched"
+        if not recorded:
+            return "the recorder's readers"
+        if self.count_subscribers(TOPIC_REPORTS) < 1 + others:
+            return f"{1 + others} readers of the reports"
+        return None
 
     def _lost_with(self, done: dict) -> TickReport:
         """The packets that went with routers that died in this tick: every packet in the

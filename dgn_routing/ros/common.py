@@ -19,7 +19,8 @@ from .executor import make_executor, short_timer_slack
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
            "LATCHED", "WEIGHTS_READER", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic",
-           "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "note_message", "GREETING", "greeting_id"]
+           "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "note_message", "GREETING", "greeting_id",
+           "StartWait"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
@@ -45,6 +46,26 @@ def declare_read_only(node, params) -> None:
         if isinstance(value, (list, tuple)):
             value = [str(v) for v in value] or [""]
         node.declare_parameter(name, value, ParameterDescriptor(read_only=True))
+
+
+class StartWait:
+    """Says, every ``every_s`` while a node's start waits, what it waits for: so a network
+    that never starts tells which connection is missing. ``note(None)``: nothing waits."""
+
+    def __init__(self, logger, what: str, every_s: float = 10.0) -> None:
+        self.logger, self.what, self.every_s = logger, what, every_s
+        self.since: float | None = None
+        self.logged = 0.0
+
+    def note(self, waiting: str | None) -> None:
+        now = time.monotonic()
+        if waiting is None:
+            self.since = None
+        elif self.since is None:
+            self.since = self.logged = now
+        elif now - self.logged >= self.every_s:
+            self.logged = now
+            self.logger.warning(f"{self.what} after {now - self.since:.0f} s: waiting for {waiting}")
 
 
 def exchange_topic(process: int) -> str:

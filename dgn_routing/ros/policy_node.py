@@ -53,17 +53,17 @@ from ..learn.registry import resolve_checkpoint
 from ..learn.weights import weights_from_bytes
 from ..protocol.authority import Signer, Trust, weights_payload
 from .common import (
-    declare_read_only,
     ANSWERS,
     LATCHED,
-    WEIGHTS_READER,
     RELIABLE,
     SERVICE_SWAP,
     TOPIC_FAULTS,
     TOPIC_REQUEST,
     TOPIC_WEIGHTS,
-    greeting_id,
+    WEIGHTS_READER,
     BadMessageLog,
+    declare_read_only,
+    greeting_id,
     init_ros,
     response_topic,
     spin,

@@ -28,16 +28,16 @@ from rclpy.node import Node
 
 from ..tools.bag import FLUSH_S, BagWriter, qos_yaml
 from .common import (
-    declare_read_only,
     ANSWERS,
     LATCHED,
-    WEIGHTS_READER,
     RELIABLE,
     TOPIC_FAULTS,
     TOPIC_MARKERS,
     TOPIC_REPORTS,
     TOPIC_TICK,
     TOPIC_WEIGHTS,
+    WEIGHTS_READER,
+    declare_read_only,
     init_ros,
     note_message,
     response_topic,

@@ -58,6 +58,7 @@ from .common import (
     TOPIC_TICK,
     TOPIC_TRANSITIONS,
     BadMessageLog,
+    StartWait,
     alive_topic,
     declare_read_only,
     exchange_topic,
@@ -79,8 +80,6 @@ from .convert import (
 from .params import NetworkParams, config_from_args, guarded, load_network_params
 
 __all__ = ["RouterProcessNode", "main"]
-
-
 
 
 class RouterProcessNode(Node):
@@ -151,6 +150,7 @@ class RouterProcessNode(Node):
             # a tick that ends late starts the next at once; the timer starts one that ended
             # early (and the first), and never wakes the process more often than every 20 ms
             self.create_timer(max(params.tick_period_ms, 20.0) / 1000.0, self._on_tick_timer)
+        self.start_wait = StartWait(self.get_logger(), "not ready")
         self.create_timer(0.2, self._announce_ready)
 
     @property
@@ -159,26 +159,35 @@ class RouterProcessNode(Node):
 
     # ------------------------------------------------------------------ readiness
 
-    def matched(self) -> bool:
-        """Every process with a neighbour of these routers, the clock, and the policy are
-        connected."""
+    def waiting_for(self) -> str | None:
+        """What this process still waits for before its routers say ready, in words; None
+        once every process with a neighbour of these routers, the clock, the listeners and
+        the policy are connected."""
         if not self._place_neighbours():
-            return False
+            unplaced = sorted(set(self.readers_of) - set(self.process_of)) or sorted(self.conflicts)
+            return f"the processes of neighbouring routers {unplaced}"
         processes = set(self.process_of.values())
         if self._exchange_readers() < len(processes):
-            return False
-        if any(self.exchange_subs[p].get_publisher_count() < 1 for p in processes):
-            return False
+            return f"readers of this process's exchanges in the processes of routers {sorted(processes)}"
+        silent = sorted(p for p in processes if self.exchange_subs[p].get_publisher_count() < 1)
+        if silent:
+            return f"the exchanges of the processes of routers {silent}"
         # the clock, the recorder (it must miss nothing) and the live view: with a count short
         # of the viz node, the recorder's reader could match late and the record miss the start
         listeners = 1 + (1 if self.params.record else 0) + (1 if self.params.markers_hz > 0 else 0)
-        if self.tick_sub.get_publisher_count() < 1 or self.report_pub.get_subscription_count() < listeners:
-            return False
+        if self.tick_sub.get_publisher_count() < 1:
+            return "the clock's ticks"
+        if self.report_pub.get_subscription_count() < listeners:
+            return f"{listeners} readers of the reports (the clock, the recorder, the live view)"
         if self.params.trainer and self.transition_pub.get_subscription_count() < 1:
-            return False
+            return "the trainer"
         if self.use_policy and self.policy is None and not self.policy_matched():
-            return False
-        return True
+            return (f"{self.params.policy_nodes} policy node(s): {self.req_pub.get_subscription_count()} read the "
+                    f"requests, {self.response_sub.get_publisher_count()} answer, {len(self.greeted)} greeted")
+        return None
+
+    def matched(self) -> bool:
+        return self.waiting_for() is None
 
     def _place_neighbours(self) -> bool:
         """Find each remote neighbour's process in the ROS graph, and read its exchanges;
@@ -226,7 +235,12 @@ class RouterProcessNode(Node):
         """Tick 0 reports say "ready" (again after a router started afresh); the clock starts
         when every router has sent one. (Every 0.2 s.)"""
         starting = [m for m in self.machines if m.tick == 0]
-        if starting and self.matched():
+        if not starting:
+            self.start_wait.note(None)
+            return
+        waiting = self.waiting_for()
+        self.start_wait.note(waiting)
+        if waiting is None:
             for m in starting:
                 self.group.report(0, m.router, [], [], 0, "", 0, False, 0.0)
 

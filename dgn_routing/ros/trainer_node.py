@@ -47,10 +47,10 @@ from ..learn.policy import QNetPolicy, load_policy
 from ..protocol.authority import Signer
 from .common import (
     LATCHED,
-    WEIGHTS_READER,
     RELIABLE,
     TOPIC_TRANSITIONS,
     TOPIC_WEIGHTS,
+    WEIGHTS_READER,
     BadMessageLog,
     declare_read_only,
     init_ros,
