@@ -486,6 +486,44 @@ def test_one_keeper_re_broadcasts_weights_the_others_follow_and_a_late_node_gets
         rclpy.try_shutdown()  # no writer of this test may outlive it: later networks share the domain
 
 
+def test_a_policy_node_greets_a_process_whose_reader_matched_before_the_node_spun():
+    """A router process that starts before the policy node matches its answers writer while
+    the node is still loading: the EventsExecutor then reports that match with a change of 0.
+    The process is ready only once greeted, so a node that greeted only on a change of 1 left
+    it waiting for good (seen in CI: a network that never started)."""
+    import rclpy
+    from dgn_routing_msgs.msg import InferenceResponse
+
+    from dgn_routing.ros.common import ANSWERS, GREETING, response_topic
+    from dgn_routing.ros.executor import make_executor
+
+    if not rclpy.ok():
+        rclpy.init()
+    process = rclpy.create_node("test_router_process")
+    greetings = []
+    process.create_subscription(InferenceResponse, response_topic(0),
+                                lambda m: greetings.append(int(m.request_id)) if m.request_id & GREETING else None,
+                                ANSWERS)
+    policy = _policy_node()
+    ex = make_executor()
+    try:
+        end = time.time() + 10
+        while policy.pubs[0].get_subscription_count() < 1 and time.time() < end:
+            time.sleep(0.05)  # matched from the writer's side, with no executor yet
+        assert policy.pubs[0].get_subscription_count() == 1
+        for n in (policy, process):
+            ex.add_node(n)
+        end = time.time() + 5
+        while not greetings and time.time() < end:
+            ex.spin_once(timeout_sec=0.05)
+        assert greetings and all(g == policy.greeting for g in greetings)
+    finally:
+        ex.shutdown()
+        for n in (policy, process):
+            n.destroy_node()
+        rclpy.try_shutdown()
+
+
 def matched_tick_topic(node, topic: str, on_tick):
     """A guarded subscription (common.subscribe) to ``topic`` on ``node``, and a publisher of
     Ticks on it, matched: (subscription, publisher, its bad-message log)."""

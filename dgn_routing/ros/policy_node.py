@@ -259,8 +259,10 @@ class PolicyServer:
         """This node's writer of ``router``'s answers has matched a reader (a router process
         that starts, or starts again): an answer about nothing, with this node's greeting id,
         tells that process its answers reach it (matched as seen from here, which its own
-        view of the graph cannot tell). Latched, so a reader that matches later gets it too."""
-        if event.current_count_change > 0:
+        view of the graph cannot tell). Latched, so a reader that matches later gets it too.
+        Any event while a reader is matched greets: the EventsExecutor reports a match made
+        before this node was spun (a process that started first) with a change of 0."""
+        if event.current_count > 0:
             self.pubs[router].publish(InferenceResponse(
                 schema_version=SCHEMA_VERSION, request_id=self.greeting, router=router, tick=0, actions=b"",
                 policy_name=self.policy_name, policy_version=self.version, policy_sha256=self.sha, error=""))
