@@ -246,6 +246,12 @@ def render(result: dict) -> str:
         lines += [f"| {r['policy']} | {r['mean_delay']:.2f} ± {r['mean_delay_ci95']:.2f} | "
                   f"{r['throughput']:.3f} ± {r['throughput_ci95']:.3f} |" for r in v["rows"]]
         lines.append("")
+    missing = [sc for sc in SCENARIOS if sc not in result["scenarios"]]
+    if missing:  # said, so a reader does not take a missing scenario for a silent one
+        lines += ["## Not run yet", ""]
+        lines += [f"- ({SCENARIOS[sc][0]}) {sc}: `python benchmarks/communication.py --scenarios {sc}`"
+                  for sc in missing]
+        lines.append("")
     return "\n".join(lines)
 
 

@@ -98,6 +98,7 @@ def main() -> int:
         "best_delay_vs_adaptive": round(float(np.mean([r["mean_delay"] for r in side[best]])
                                               / by["adaptive"]["mean_delay"]), 4),
         "rows": got,
+        "not_run": [var for var in VARIANTS if var not in chosen],
     }
     out = Path(args.results)
     (out / "relations.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
@@ -125,6 +126,10 @@ def render(result: dict, args) -> str:
     lines += ["", "| policy | mean delay | throughput |", "|---|---|---|"]
     lines += [f"| {r['policy']} | {r['mean_delay']:.2f} ± {r['mean_delay_ci95']:.2f} | "
               f"{r['throughput']:.3f} ± {r['throughput_ci95']:.3f} |" for r in result["rows"]]
+    if result["not_run"]:  # said, so a missing variant is not read as a silent verdict
+        lines += ["", "Not run in this file: " + ", ".join(f"`{v}`" for v in result["not_run"])
+                  + f": `python benchmarks/relations.py --packets {args.packets} --train-seeds {args.train_seeds} "
+                  f"--variants {','.join(VARIANTS)}` runs them beside these (finished runs are reused)."]
     return "\n".join(lines) + "\n"
 
 
