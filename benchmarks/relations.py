@@ -27,13 +27,15 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
-from communication import REPO, RULE, compare, run_wall, train_runs
+from communication import REPO, compare, run_wall, train_runs
 
 RELATIONS = ["--neighbourhood", "relevance", "--relations", "true"]
 # name -> extra training arguments (every variant is DGN)
 VARIANTS = {"k3": ["--neighbours", "3"], "k3+relevance": ["--neighbours", "3", "--neighbourhood", "relevance"],
             "k3+relations": ["--neighbours", "3", *RELATIONS], "k8": ["--neighbours", "8"],
             "k8+relations": ["--neighbours", "8", *RELATIONS]}
+# communication.RULE's test (communication.compare), said of a variant, not of the privileged DQN
+RULE = "the variant ahead on every training seed, by more than the two evaluation CIs' half-widths together"
 # (variant, against): each verdict says whether the first is ahead of the second by the rule
 VERDICTS = [("k3+relations", "k3"), ("k8+relations", "k8"), ("k3+relevance", "k3"), ("k3+relations", "k3+relevance"),
             ("k8", "k3"), ("k8+relations", "k3+relations")]
