@@ -186,9 +186,6 @@ class RouterProcessNode(Node):
                     f"requests, {self.response_sub.get_publisher_count()} answer, {len(self.greeted)} greeted")
         return None
 
-    def matched(self) -> bool:
-        return self.waiting_for() is None
-
     def _place_neighbours(self) -> bool:
         """Find each remote neighbour's process in the ROS graph, and read its exchanges;
         True once every one is placed and none is claimed twice. A router's process is the
