@@ -206,14 +206,18 @@ def test_live_swap_mid_run_new_version_after_no_request_dropped(tmp_path, per_pr
     _, reports = recorded_ended(tmp_path / "bag")
     switch = timeline[1]["first_tick"]
     assert switch > 100
-    for r in reports:
+    # each policy node swaps between its batches, and co-located ones each take the broadcast when it
+    # reaches their process: a tick's routers may straddle the swap, but no router ever goes back
+    used = {}
+    for r in sorted(reports, key=lambda r: r.tick):
         if r.decisions:
-            expected = ("dgn:dgn20", 1) if r.tick < switch else ("dgn:general", 2)
-            # the policy node swaps between batches: a tick's routers may straddle the swap, never go back
-            if r.tick > switch:
-                assert (r.policy_name, r.policy_version) == expected, (r.tick, r.policy_name)
-            elif r.tick < switch:
-                assert (r.policy_name, r.policy_version) == expected
+            used.setdefault(r.router, []).append((r.policy_name, r.policy_version))
+    assert len(used) == 20
+    for router, versions in used.items():
+        assert ("dgn:general", 2) in versions, router
+        first_new = versions.index(("dgn:general", 2))
+        assert set(versions[:first_new]) == {("dgn:dgn20", 1)}, router
+        assert set(versions[first_new:]) == {("dgn:general", 2)}, router
     assert totals["fallback_decisions"] == 0  # every request was answered
     assert len(reports) == 20 * params.ticks
     assert_books_balance(totals)
