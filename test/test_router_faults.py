@@ -21,7 +21,9 @@ from test_ros import (  # noqa: F401 - ros_env: autouse fixture
     wait_for_tick,
 )
 
-pytestmark = pytest.mark.ros  # starts ROS processes
+# starts ROS processes, and judges rates and detection times by the clock: a test running
+# beside it would change what it measures
+pytestmark = [pytest.mark.ros, pytest.mark.solo]
 
 TICKS, KILL_AT = 390, 130
 
