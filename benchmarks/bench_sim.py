@@ -1,7 +1,8 @@
 """Simulator speed: full steps (observation + neighbourhoods + random actions + step) on
 dgn20 at 20/40/60 packets and batch 1..1024, pinned to one core, for both engines, against
 the original code's loop (:class:`dgn_routing.tools.bench.OriginalLoop`) measured in the same run;
-the project's richer reference loop is a second row. Also: Cogentco at 400 packets, memory
+the project's richer reference loop is a second row. Also: Cogentco at 400 packets, the rows with
+relation codes beside the plain ones, memory
 as steps grow, and the compiled engine's compile time and first-call cost (fresh processes).
 
     python benchmarks/bench_sim.py [--out benchmarks/results/sim.json] [--min-seconds 1.0]
@@ -25,6 +26,7 @@ from pathlib import Path
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(var, "1")
 
+from dgn_routing.core.observation import ObsSpec  # noqa: E402
 from dgn_routing.core.sim import Scenario  # noqa: E402
 from dgn_routing.core.topology import dgn20, load_topology  # noqa: E402
 from dgn_routing.tools.bench import bench_original, bench_reference, bench_sim  # noqa: E402
@@ -81,6 +83,27 @@ print(*rss)
     return {"peak_rss_mb_after_200_steps": round(after_200, 1), "peak_rss_mb_after_2000_steps": round(after_2000, 1)}
 
 
+def relations_rows(topo, cogentco, min_seconds: float) -> list[dict]:
+    """Full steps observing relevance-first neighbourhoods with relation codes (the
+    relations benchmark's rows), on both engines, beside the same step with the plain rows:
+    what relating costs, in NumPy and compiled."""
+    cases = [(topo, 60, 256, 3), (topo, 60, 256, 8)]
+    if cogentco is not None:
+        cases.append((cogentco, 300, 64, 3))
+    rows = []
+    for graph, packets, batch, k in cases:
+        scenario = Scenario(packets, neighbours=k)
+        related = ObsSpec.for_topology(graph, neighbours=k, neighbourhood="relevance", relations=True)
+        plain = ObsSpec.for_topology(graph, neighbours=k)
+        for engine in ("numpy", "compiled"):
+            for label, spec in (("plain", plain), ("relations", related)):
+                r = bench_sim(graph, scenario, batch=batch, steps=5, min_seconds=min_seconds, engine=engine, spec=spec)
+                r.update(neighbours=k, rows=label)
+                rows.append(r)
+                print(f"  {graph.name} K={k} {engine:8s} {label:9s}: {r['packet_steps_per_s']:.3g}", file=sys.stderr)
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="benchmarks/results/sim.json")
@@ -130,6 +153,7 @@ def main() -> int:
                 r = bench_sim(big, Scenario(400), batch=batch, steps=10, min_seconds=args.min_seconds, engine=engine)
                 cogentco.append(r)
                 print(f"  Cogentco {engine:8s} batch {batch}: {r['packet_steps_per_s']:.3g}", file=sys.stderr)
+    relations = relations_rows(topo, big if COGENTCO.exists() else None, args.min_seconds)
     memory = {engine: memory_growth(engine) for engine in ("numpy", "compiled")}
 
     def at60(engine: str) -> list[dict]:
@@ -166,6 +190,7 @@ def main() -> int:
         "loops_packet_steps_per_s": loops,
         "rows": rows,
         "cogentco_400": cogentco,
+        "relations": relations,
         "memory": memory,
         "compiled_first_call": costs,
         "summary_60_packets": summary,
@@ -189,6 +214,11 @@ def main() -> int:
         lines += ["", "Cogentco (197 routers), 400 packets:", "", "| engine | batch | packet-steps/s |",
                   "|---|---|---|"]
         lines += [f"| {r['engine']} | {r['batch']} | {r['packet_steps_per_s']:.3g} |" for r in cogentco]
+    lines += ["", "Relevance-first neighbourhoods with relation codes, beside the plain rows (full steps):", "",
+              "| topology | packets | batch | K | engine | rows | packet-steps/s | peak traced MB |",
+              "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['topology']} | {r['packets']} | {r['batch']} | {r['neighbours']} | {r['engine']} | {r['rows']} | "
+              f"{r['packet_steps_per_s']:.3g} | {r['peak_traced_mb']} |" for r in relations]
     lines += ["", f"Compiled engine, first calls in a fresh process: {json.dumps(costs)}", "",
               f"Memory (peak RSS, batch 256, 60 packets): {json.dumps(memory)}", "",
               "Targets: " + ", ".join(f"{k}: {'n/a' if v is None else 'yes' if v else 'NO'}" for k, v in meets.items())]

@@ -74,6 +74,24 @@ def test_the_original_information_observes_the_same_on_both_engines_under_faults
     assert not f[..., 6].any()  # router 6 is down: no link names it as its far end
 
 
+@pytest.mark.parametrize("neighbourhood", ["relevance", "index"])
+@pytest.mark.parametrize("topo_spec,packets,k,policy", [
+    ("dgn20", 40, 3, "random"),
+    ("nearest:n=40,degree=6,seed=1", 90, 8, "random"),  # above 64 packets; more than k + 1 compete at busy routers
+    ("dgn20", 4, 5, "shortest-bl"),  # fewer packets than k + 1 (routed: a random walk rarely arrives)
+])
+def test_relation_codes_and_relevance_neighbourhoods_are_the_same_on_both_engines(topo_spec, packets, k, policy,
+                                                                                  neighbourhood):
+    """The compiled relate kernel against the NumPy statement, every step, under faults
+    (vacant slots, routers down and back, a cut link)."""
+    topo = load_topology(topo_spec)
+    spec = ObsSpec.for_topology(topo, neighbours=k, neighbourhood=neighbourhood, relations=True)
+    sims = assert_same_run(topo, Scenario(packets, neighbours=k), {15: ({2}, {4}), 40: ((), {1, 9}), 70: ((), ())},
+                           100, policy, spec=spec)
+    codes = observe(sims[1], spec).features[..., spec.relations_start:]
+    assert (codes >= 16).any()  # relations about a link slot came up (a competitor on one, or a far end)
+
+
 def test_a_bad_action_is_refused_alike_and_the_compiled_sim_is_unchanged():
     topo = load_topology("dgn20")
     for engine in ("numpy", "compiled"):

@@ -25,10 +25,10 @@ import sys
 
 import numpy as np
 
-from .features import SLOT_FEATURES, Own, Slot, slot_column
+from .features import COMPETES, RELATION_KINDS, SLOT_FEATURES, Own, Relation, Slot, slot_column
 
 __all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "inject_core", "observe_core", "owned",
-           "random_allowed", "resolve_engine", "step_core", "warm"]
+           "random_allowed", "relate_core", "resolve_engine", "step_core", "warm"]
 
 ENGINES = ("compiled", "numpy")
 ENGINE_VARIABLE = "DGN_ROUTING_ENGINE"
@@ -37,7 +37,7 @@ numba = None  # imported on first need: every process imports this module, few s
 _IMPORT_ERROR: str | None = None
 _tried = False
 _warned: set[str] = set()
-_HELPERS = ("_pairwise_block", "_pairwise_sum", "_refusal")  # callees first
+_HELPERS = ("_pairwise_block", "_pairwise_sum", "_refusal", "_take_without")  # callees first
 
 
 def _cache_dir() -> str:
@@ -376,6 +376,20 @@ if (_IN_TRANSIT_COL, _TRANSIT_LEFT_COL, _SIZE_COL, _PRIORITY_COL, _LOAD_COL, _RE
                       "dgn_routing.core.features; update them in kernels.py")
 
 
+def _take_without(b, i, ranked, n, nb, nb_mask):
+    """Packet ``i``'s neighbourhood: the first k of ``ranked[:n]`` (its router's packets in
+    neighbourhood order) without itself, masked after them."""
+    filled = 0
+    for c in range(n):
+        if filled < nb.shape[2] and ranked[c] != i:
+            nb[b, i, filled] = ranked[c]
+            nb_mask[b, i, filled] = True
+            filled += 1
+    for c in range(filled, nb.shape[2]):
+        nb[b, i, c] = 0
+        nb_mask[b, i, c] = False
+
+
 def _trailing_zeros(m):
     """Index of the lowest set bit of a nonzero uint64 (64 for zero); replaced by the CPU's
     instruction (Numba's intrinsic) when the kernels compile."""
@@ -503,20 +517,198 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
                 taken += 1
             n_first[r] = taken
         for i in range(p_n):
-            filled = 0
-            if not vacant[b, i]:
-                r = node[b, i]
-                for c in range(n_first[r]):
-                    if filled < k_nbrs and first[r, c] != i:
-                        nb[b, i, filled] = first[r, c]
-                        nb_mask[b, i, filled] = True
-                        filled += 1
-            for c in range(filled, k_nbrs):
-                nb[b, i, c] = 0
-                nb_mask[b, i, c] = False
+            r = node[b, i]
+            _take_without(b, i, first[r], 0 if vacant[b, i] else n_first[r], nb, nb_mask)
 
 
 observe_core = _Kernel(_observe_core)
+
+
+# The relation codes' constants, stated here for the same reason as the columns above.
+_SAME, _ARRIVING, _LEAVING, _FAR, _BEYOND, _COMPETES, _RELATION_KINDS = 1, 2, 3, 4, 5, 8, 16
+if (_SAME, _ARRIVING, _LEAVING, _FAR, _BEYOND, _COMPETES, _RELATION_KINDS) != (
+        Relation.SAME, Relation.ARRIVING, Relation.LEAVING, Relation.FAR, Relation.BEYOND, COMPETES, RELATION_KINDS):
+    raise ImportError("dgn_routing.core.kernels: the relation codes differ from dgn_routing.core.features; "
+                      "update them in kernels.py")
+
+
+def _relate_core(features, transit_col, on_path_cols, node, link, present, link_slot, slot_to, nbr_of, closed_nbhd,
+                 degree_of, n_links, dt, by_index, nb, nb_mask, codes):
+    """:func:`~dgn_routing.core.observation.relate` after its first lines, in place. With
+    ``by_index`` False the neighbourhoods are chosen here: per router, the packets that
+    compete for its links in index order (those at it that will claim a link, merged with
+    those whose claim ends at it), then the others at or next to it in index order (its
+    closed neighbourhood's packet lists merged), the first k + 1 of them; a packet takes its
+    router's without itself (up to 64 packets as bit sets, above by merging index-ordered
+    lists). A packet's next slot at its router is its first on-path column (``dt``: none)."""
+    b_n, p_n = node.shape
+    k_nbrs = nb.shape[2]
+    n_routers = closed_nbhd.shape[0]
+    width = closed_nbhd.shape[1]
+    first = min(k_nbrs + 1, p_n)
+    transit = np.empty(p_n, np.bool_)
+    hop = np.empty(p_n, np.int64)
+    wants = np.empty(p_n, np.bool_)
+    ahead = np.empty(p_n, np.int64)
+    at_start = np.empty(n_routers + 1, np.int64)
+    at_order = np.empty(p_n, np.int64)
+    to_start = np.empty(n_routers + 1, np.int64)
+    to_order = np.empty(p_n, np.int64)
+    fill = np.empty(n_routers, np.int64)
+    heads = np.empty(width, np.int64)
+    listed = np.empty((n_routers, first), np.int64)
+    n_listed = np.zeros(n_routers, np.int64)
+    at_bits = np.empty(n_routers, np.uint64)
+    competing = np.empty(n_routers, np.uint64)
+    one = np.uint64(1)
+    zero = np.uint64(0)
+    for b in range(b_n):
+        for i in range(p_n):
+            transit[i] = features[b, i, transit_col] > 0.5
+            hop[i] = dt
+            for c in range(on_path_cols.shape[0]):
+                if features[b, i, on_path_cols[c]] > 0.5:
+                    hop[i] = c
+                    break
+            wants[i] = (not transit[i]) and hop[i] < dt and present[b, i]
+            ahead[i] = nbr_of[node[b, i], min(hop[i], dt)]
+        if not by_index and p_n <= 64:
+            # as 64-bit sets of packet indices (as the observation kernel's): those that
+            # compete for each router's links, and those at or next to it; a packet takes
+            # the lowest bits of the first without itself, then of the second without the first
+            for r in range(n_routers):
+                at_bits[r] = zero
+                competing[r] = zero
+            for i in range(p_n):
+                bit = one << np.uint64(i)
+                if present[b, i]:
+                    at_bits[node[b, i]] |= bit
+                if wants[i]:
+                    competing[node[b, i]] |= bit
+                    if ahead[i] >= 0:
+                        competing[ahead[i]] |= bit
+            for i in range(p_n):
+                filled = 0
+                if present[b, i]:
+                    u = node[b, i]
+                    near = zero
+                    for j in range(1 + degree_of[u]):
+                        near |= at_bits[closed_nbhd[u, j]]
+                    me = ~(one << np.uint64(i))
+                    first_bits = competing[u] & me
+                    then_bits = near & ~competing[u] & me
+                    while filled < k_nbrs and first_bits != zero:
+                        nb[b, i, filled] = _trailing_zeros(first_bits)
+                        nb_mask[b, i, filled] = True
+                        first_bits &= first_bits - one
+                        filled += 1
+                    while filled < k_nbrs and then_bits != zero:
+                        nb[b, i, filled] = _trailing_zeros(then_bits)
+                        nb_mask[b, i, filled] = True
+                        then_bits &= then_bits - one
+                        filled += 1
+                for c in range(filled, k_nbrs):
+                    nb[b, i, c] = 0
+                    nb_mask[b, i, c] = False
+        elif not by_index:
+            # each router's present packets, and the wanting packets whose claim ends at
+            # it, in index order (counting sorts)
+            for r in range(n_routers + 1):
+                at_start[r] = 0
+                to_start[r] = 0
+            for i in range(p_n):
+                if present[b, i]:
+                    at_start[node[b, i] + 1] += 1
+                if wants[i] and ahead[i] >= 0:  # (a claim always has a far end)
+                    to_start[ahead[i] + 1] += 1
+            for r in range(n_routers):
+                at_start[r + 1] += at_start[r]
+                to_start[r + 1] += to_start[r]
+            for r in range(n_routers):
+                fill[r] = at_start[r]
+            for i in range(p_n):
+                if present[b, i]:
+                    at_order[fill[node[b, i]]] = i
+                    fill[node[b, i]] += 1
+            for r in range(n_routers):
+                fill[r] = to_start[r]
+            for i in range(p_n):
+                if wants[i] and ahead[i] >= 0:
+                    to_order[fill[ahead[i]]] = i
+                    fill[ahead[i]] += 1
+            for u in range(n_routers):
+                n_listed[u] = 0
+                if at_start[u + 1] == at_start[u]:
+                    continue  # nobody here asks
+                taken = 0
+                # those that compete: wanting packets at u merged with those heading to u
+                x, x_end = at_start[u], at_start[u + 1]
+                y, y_end = to_start[u], to_start[u + 1]
+                while taken < first:
+                    while x < x_end and not wants[at_order[x]]:
+                        x += 1
+                    if x < x_end and (y >= y_end or at_order[x] < to_order[y]):
+                        listed[u, taken] = at_order[x]
+                        x += 1
+                    elif y < y_end:
+                        listed[u, taken] = to_order[y]
+                        y += 1
+                    else:
+                        break
+                    taken += 1
+                # then the others at or next to u, its closed neighbourhood's lists merged
+                around = 1 + degree_of[u]
+                for j in range(around):
+                    heads[j] = at_start[closed_nbhd[u, j]]
+                while taken < first:
+                    best = p_n
+                    pick = -1
+                    for j in range(around):
+                        q = closed_nbhd[u, j]
+                        while heads[j] < at_start[q + 1]:
+                            c = at_order[heads[j]]
+                            if wants[c] and (node[b, c] == u or ahead[c] == u):
+                                heads[j] += 1  # listed already, among those that compete
+                            else:
+                                break
+                        if heads[j] < at_start[q + 1] and at_order[heads[j]] < best:
+                            best = at_order[heads[j]]
+                            pick = j
+                    if pick < 0:
+                        break
+                    listed[u, taken] = best
+                    heads[pick] += 1
+                    taken += 1
+                n_listed[u] = taken
+            for i in range(p_n):
+                u = node[b, i]
+                _take_without(b, i, listed[u], n_listed[u] if present[b, i] else 0, nb, nb_mask)
+        # the members' relations to the packet
+        for i in range(p_n):
+            u = node[b, i]
+            for c in range(k_nbrs):
+                if not nb_mask[b, i, c]:
+                    codes[b, i, c] = 0
+                    continue
+                j = nb[b, i, c]
+                v = node[b, j]
+                tr = transit[j]
+                slot_transit = link_slot[u, link[b, j] if tr else n_links]
+                same = v == u
+                comp = wants[j] and (same or ahead[j] == u)
+                if same:
+                    kind = _ARRIVING if tr else _SAME
+                    slot = slot_transit if tr else (hop[j] if comp else -1)
+                elif tr:
+                    kind = _LEAVING if slot_transit >= 0 else _BEYOND
+                    slot = slot_transit
+                else:
+                    kind = _FAR
+                    slot = slot_to[u, v]
+                codes[b, i, c] = kind + _COMPETES * comp + _RELATION_KINDS * (slot + 1)
+
+
+relate_core = _Kernel(_relate_core)
 
 
 # ---------------------------------------------------------------------------- policies

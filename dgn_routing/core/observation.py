@@ -55,12 +55,12 @@ import numpy as np
 
 from .features import (COMPETES, OWN_FEATURES, RELATION_KINDS, SLOT_FEATURES, Own, Relation, Slot, ids_start,
                        slot_columns)
-from .kernels import observe_core, owned
+from .kernels import observe_core, owned, relate_core
 from .sim import BatchedRoutingSim
 from .topology import Topology, shortest_path_tables
 
 __all__ = ["NEIGHBOURHOODS", "OBS_INFO", "OBS_VERSION", "ObsSpec", "Observation", "Observer", "compatible", "embed",
-           "neighbourhoods", "observe", "relate", "write_dynamic_features"]
+           "neighbourhoods", "observe", "relate", "relate_compiled", "write_dynamic_features"]
 
 OBS_VERSION = 1
 OBS_INFO = ("shortest", "original")
@@ -386,6 +386,27 @@ def relate(features: np.ndarray, node: np.ndarray, link: np.ndarray, spec: ObsSp
     return nb, mask, np.where(mask, code, 0)
 
 
+def relate_compiled(features: np.ndarray, node: np.ndarray, link: np.ndarray, spec: ObsSpec, topology: Topology,
+                    present: np.ndarray | None = None,
+                    by_index: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`relate` by the compiled kernel (:func:`dgn_routing.core.kernels.relate_core`):
+    one pass a network instead of (B, R, P) arrays, the same results."""
+    b, p = node.shape
+    k = spec.neighbours
+    link_slot, slot_to, nbr_of, _ = _slot_tables(topology)
+    on_path = np.arange(spec.max_degree) * SLOT_FEATURES + OWN_FEATURES + Slot.ON_PATH
+    if by_index is None:
+        nb, mask = np.empty((b, p, k), np.int64), np.empty((b, p, k), bool)
+    else:
+        nb, mask = (np.ascontiguousarray(a) for a in by_index)
+    codes = np.empty((b, p, k), np.int64)
+    relate_core.get()(np.ascontiguousarray(features), int(Own.IN_TRANSIT), on_path, node, link,
+                      np.ones((b, p), bool) if present is None else np.ascontiguousarray(present),
+                      link_slot, slot_to, nbr_of, owned(topology.closed_nbhd), owned(topology.degree),
+                      topology.n_links, topology.max_degree, by_index is not None, nb, mask, codes)
+    return nb, mask, codes
+
+
 class Observer:
     """Builds observations for one (topology, spec, capacity). Everything that depends
     only on (current router, target) is precomputed in one table, so a step costs one
@@ -444,9 +465,10 @@ class Observer:
         if self.spec.neighbourhood == "relevance" or self.spec.relations:
             vacant = getattr(sim, "vacant", None)
             by_index = None if self.spec.neighbourhood == "relevance" else (obs.neighbours, obs.neighbour_mask)
-            obs.neighbours, obs.neighbour_mask, codes = relate(obs.features, sim.node, sim.link, self.spec,
-                                                               self.topology, None if vacant is None else ~vacant,
-                                                               by_index)
+            rule = relate_compiled if getattr(sim, "engine", "numpy") == "compiled" else relate
+            obs.neighbours, obs.neighbour_mask, codes = rule(obs.features, sim.node, sim.link, self.spec,
+                                                             self.topology, None if vacant is None else ~vacant,
+                                                             by_index)
             if self.spec.relations:
                 obs.features[..., self.spec.relations_start:] = codes
         return obs

@@ -42,22 +42,23 @@ def bench_sim(
     reference: bool = False,
     min_seconds: float = 0.5,
     engine: str | None = None,
+    spec: ObsSpec | None = None,
 ) -> dict:
-    """Packet-steps per second of full batched steps, and the peak traced memory of one
-    step (NumPy reports its buffers to tracemalloc), measured in a separate short run so
-    tracing does not slow the timed one."""
+    """Packet-steps per second of full batched steps (observing with ``spec``, default the
+    scenario's), and the peak traced memory of one step (NumPy reports its buffers to
+    tracemalloc), measured in a separate short run so tracing does not slow the timed one."""
     sim = BatchedRoutingSim(topology, scenario, batch=batch, seed=seed, engine=engine)
     policy = RandomPolicy()
     rng = np.random.default_rng(seed)
 
     def step() -> None:
-        sim.step(policy.act(observe(sim), rng))
+        sim.step(policy.act(observe(sim, spec), rng))
 
     n, elapsed = _timed_steps(step, steps, min_seconds)
     tracemalloc.start()
     probe = BatchedRoutingSim(topology, scenario, batch=batch, seed=seed, engine=engine)
     for _ in range(3):
-        probe.step(policy.act(observe(probe), rng))
+        probe.step(policy.act(observe(probe, spec), rng))
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     result = {
