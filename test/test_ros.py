@@ -1124,6 +1124,7 @@ def _fuzz(run, seed, count, done):
     done.extend(kinds)
 
 
+@pytest.mark.solo  # a flood, then every answer within the 2 s deadline: judged by the clock
 def test_fuzzed_topics_no_node_crashes_each_bad_message_is_dropped(tmp_path):
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams

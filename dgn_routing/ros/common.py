@@ -18,8 +18,8 @@ from .executor import make_executor, short_timer_slack
 
 __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TOPIC_WEIGHTS", "TOPIC_FAULTS",
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
-           "LATCHED", "WEIGHTS_READER", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ALIVE", "alive_topic",
-           "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "note_message", "GREETING", "greeting_id",
+           "LATCHED", "WEIGHTS_READER", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ANSWERS_READER", "ALIVE",
+           "alive_topic", "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "note_message", "GREETING", "greeting_id",
            "StartWait"]
 
 TOPIC_TICK = "/dgn/tick"
@@ -98,6 +98,10 @@ RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=R
 # answers come on its lowest router's topic, one request in flight: a short history is enough.
 ANSWERS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=8, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# ... and a reader of them keeps a deep history: anyone may publish on the topic, and a burst
+# of bad answers must not push a good one out of a short queue before the router takes it
+ANSWERS_READER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # The latest weights for late joiners.
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)

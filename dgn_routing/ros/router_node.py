@@ -49,7 +49,7 @@ from ..protocol.payloads import ProtocolViolation
 from ..protocol.router_machine import MachineSettings, RouterGroup, RouterMachine, TickStart
 from .common import (
     ALIVE,
-    ANSWERS,
+    ANSWERS_READER,
     GREETING,
     RELIABLE,
     TOPIC_FAULTS,
@@ -141,7 +141,7 @@ class RouterProcessNode(Node):
             # one request in flight per process (see RouterGroup.drain): the routers that get
             # ready meanwhile go together in the next one
             self.response_sub = subscribe(self, InferenceResponse, response_topic(self.group.leader),
-                                          self._on_response, ANSWERS, self.bad)
+                                          self._on_response, ANSWERS_READER, self.bad)
             # requests past their deadline, every tenth of it
             self.create_timer(params.policy_deadline_ms / 10000.0, self._on_deadline)
         if params.trainer:
