@@ -528,6 +528,44 @@ def test_a_policy_node_greets_a_process_whose_reader_matched_before_the_node_spu
         rclpy.try_shutdown()
 
 
+def test_a_burst_of_strangers_answers_does_not_push_out_a_good_one_before_the_router_takes_it():
+    """Anyone may publish on a router's answers topic. A good answer, then a burst of 60 bad
+    ones from another writer, all before the router's turn: the reader still holds the good
+    one (a keep-last-8 reader, as before, had only the burst's last 8)."""
+    import rclpy
+    from dgn_routing_msgs.msg import InferenceResponse
+
+    from dgn_routing.ros.common import ANSWERS, ANSWERS_READER, response_topic
+    from dgn_routing.ros.executor import make_executor
+
+    if not rclpy.ok():
+        rclpy.init()
+    router = rclpy.create_node("test_router_answers")
+    got = []
+    router.create_subscription(InferenceResponse, response_topic(0), lambda m: got.append(int(m.request_id)),
+                               ANSWERS_READER)
+    policy, stranger = (router.create_publisher(InferenceResponse, response_topic(0), ANSWERS) for _ in range(2))
+    ex = make_executor()
+    try:
+        end = time.time() + 10
+        while min(policy.get_subscription_count(), stranger.get_subscription_count()) < 1 and time.time() < end:
+            time.sleep(0.05)
+        policy.publish(InferenceResponse(request_id=7))
+        time.sleep(0.3)  # delivered to the reader's history, not yet taken
+        for i in range(60):
+            stranger.publish(InferenceResponse(request_id=1000 + i))
+        time.sleep(0.5)
+        ex.add_node(router)
+        end = time.time() + 5
+        while len(got) < 61 and time.time() < end:
+            ex.spin_once(timeout_sec=0.05)
+        assert 7 in got and len(got) == 61, got[:10]
+    finally:
+        ex.shutdown()
+        router.destroy_node()
+        rclpy.try_shutdown()
+
+
 def matched_tick_topic(node, topic: str, on_tick):
     """A guarded subscription (common.subscribe) to ``topic`` on ``node``, and a publisher of
     Ticks on it, matched: (subscription, publisher, its bad-message log)."""
