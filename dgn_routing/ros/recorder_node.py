@@ -28,6 +28,7 @@ from rclpy.node import Node
 
 from ..tools.bag import FLUSH_S, BagWriter, qos_yaml
 from .common import (
+    ANSWERS,
     ANSWERS_READER,
     LATCHED,
     RELIABLE,
@@ -68,10 +69,11 @@ class RecorderNode(Node):
         self.failed: OSError | None = None  # the write error that ended the recording
         for topic, msgtype in topics.items():
             package, _, name = msgtype.split("/")
-            qos = LATCHED if topic == TOPIC_WEIGHTS else ANSWERS_READER if name == "InferenceResponse" else RELIABLE
+            # the bag records the writers' QoS; the readers keep bursts whole (of weights, of answers)
+            qos = LATCHED if topic == TOPIC_WEIGHTS else ANSWERS if name == "InferenceResponse" else RELIABLE
             self.writer.add_topic(topic, msgtype, qos_yaml(qos.depth, qos is not RELIABLE))
             msg_class = getattr(importlib.import_module(f"{package}.msg"), name)
-            reader = WEIGHTS_READER if topic == TOPIC_WEIGHTS else qos  # a burst of weights is kept whole
+            reader = WEIGHTS_READER if topic == TOPIC_WEIGHTS else ANSWERS_READER if qos is ANSWERS else qos
             self.create_subscription(msg_class, topic, self._callback(topic), reader, raw=True)
         self.writer.flush()  # the file's header and schemas are on disk before the first message
         self.create_timer(FLUSH_S, self._flush)
