@@ -538,7 +538,9 @@ class Observer:
             self._kernel_tables = (self.static_flat, self._link_of, self._allowed,
                                    owned(self.next_action.reshape(-1)),
                                    owned(topo.degree), owned(topo.closed_nbhd), topo.n_routers, topo.max_degree,
-                                   1.0 / self.spec.length_scale, 1.0 / self.capacity, self.spec.neighbours)
+                                   1.0 / self.spec.length_scale, 1.0 / self.capacity,
+                                   # relevance-first neighbourhoods come from relate: none by index here
+                                   0 if self.spec.neighbourhood == "relevance" else self.spec.neighbours)
         k, d, n_features = self.spec.neighbours, self.spec.max_degree, self._n_features
         feats = np.empty((b, p, n_features), np.float32)
         nb = np.empty((b, p, k), np.int64)
