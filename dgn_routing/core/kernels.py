@@ -405,16 +405,10 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
     n_links = load.shape[1]
     n_feat = static_flat.shape[1]
     n_act = allowed.shape[1]
-    width = closed_nbhd.shape[1]
     releasing = np.empty(n_links + 1, np.float64)
     bucket = np.empty(n_routers, np.uint64)
     near = np.empty(n_routers, np.uint64)
-    start = np.empty(n_routers + 1, np.int64)
-    fill = np.empty(n_routers, np.int64)
-    order = np.empty(p_n, np.int64)
-    heads = np.empty(width, np.int64)
-    ends = np.empty(width, np.int64)
-    first = np.empty((n_routers, k_nbrs + 1), np.int64)
+    first = np.empty((n_routers, k_nbrs + 2), np.int64)  # the first k + 1, then a spare column
     n_first = np.empty(n_routers, np.int64)
     one = np.uint64(1)
     zero = np.uint64(0)
@@ -478,44 +472,23 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
                     nb_mask[b, i, c] = found
                     m &= m - one
             continue
-        # more than 64 packets: each router's packets in index order (a counting sort), then
-        # per router the first k + 1 of its closed neighbourhood by merging those lists; a
-        # packet takes them without itself
-        for r in range(n_routers + 1):
-            start[r] = 0
-        for i in range(p_n):
-            if not vacant[b, i]:
-                start[node[b, i] + 1] += 1
+        # more than 64 packets: one pass over the packets in index order, each appended to
+        # its router's list and its neighbours' (a closed neighbourhood is symmetric), so
+        # each list holds the first k + 1 by index at or next to its router; a full list
+        # takes no more (the write lands in a spare column), without a branch on the counts.
+        # (Faster at 400 packets than merging per-router lists; below 64 bit sets are, as
+        # their loops run the same way each step where this one's trip counts are random.)
         for r in range(n_routers):
-            start[r + 1] += start[r]
-            fill[r] = start[r]
+            n_first[r] = 0
         for i in range(p_n):
-            if not vacant[b, i]:
-                r = node[b, i]
-                order[fill[r]] = i
-                fill[r] += 1
-        for r in range(n_routers):
-            if start[r + 1] == start[r]:
-                continue  # nobody here asks
-            around = 1 + degree_of[r]  # the router, then its neighbours (padding after them)
-            for j in range(around):
-                q = closed_nbhd[r, j]
-                heads[j] = start[q] if q >= 0 else 0
-                ends[j] = start[q + 1] if q >= 0 else 0
-            taken = 0
-            while taken <= k_nbrs:
-                best = p_n
-                pick = -1
-                for j in range(around):
-                    if heads[j] < ends[j] and order[heads[j]] < best:
-                        best = order[heads[j]]
-                        pick = j
-                if pick < 0:
-                    break
-                first[r, taken] = best
-                heads[pick] += 1
-                taken += 1
-            n_first[r] = taken
+            if vacant[b, i]:
+                continue
+            q = node[b, i]
+            for j in range(1 + degree_of[q]):
+                r = closed_nbhd[q, j]
+                c = n_first[r]
+                first[r, c] = i
+                n_first[r] = c + (c <= k_nbrs)
         for i in range(p_n):
             r = node[b, i]
             _take_without(b, i, first[r], 0 if vacant[b, i] else n_first[r], nb, nb_mask)
@@ -538,24 +511,22 @@ def _relate_core(features, transit_col, on_path_cols, node, link, present, link_
     ``by_index`` False the neighbourhoods are chosen here: per router, the packets that
     compete for its links in index order (those at it that will claim a link, merged with
     those whose claim ends at it), then the others at or next to it in index order (its
-    closed neighbourhood's packet lists merged), the first k + 1 of them; a packet takes its
-    router's without itself (up to 64 packets as bit sets, above by merging index-ordered
-    lists). A packet's next slot at its router is its first on-path column (``dt``: none)."""
+    closed neighbourhood's), the first k + 1 of them; a packet takes its router's without
+    itself (up to 64 packets as bit sets, above by appending each packet to the lists of the
+    routers around it). A packet's next slot at its router is its first on-path column
+    (``dt``: none)."""
     b_n, p_n = node.shape
     k_nbrs = nb.shape[2]
     n_routers = closed_nbhd.shape[0]
-    width = closed_nbhd.shape[1]
     first = min(k_nbrs + 1, p_n)
     transit = np.empty(p_n, np.bool_)
     hop = np.empty(p_n, np.int64)
     wants = np.empty(p_n, np.bool_)
     ahead = np.empty(p_n, np.int64)
-    at_start = np.empty(n_routers + 1, np.int64)
-    at_order = np.empty(p_n, np.int64)
-    to_start = np.empty(n_routers + 1, np.int64)
-    to_order = np.empty(p_n, np.int64)
-    fill = np.empty(n_routers, np.int64)
-    heads = np.empty(width, np.int64)
+    comp_list = np.empty((n_routers, first + 1), np.int64)  # and a spare column
+    other_list = np.empty((n_routers, first + 1), np.int64)
+    n_comp = np.empty(n_routers, np.int64)
+    n_other = np.empty(n_routers, np.int64)
     listed = np.empty((n_routers, first), np.int64)
     n_listed = np.zeros(n_routers, np.int64)
     at_bits = np.empty(n_routers, np.uint64)
@@ -611,73 +582,35 @@ def _relate_core(features, transit_col, on_path_cols, node, link, present, link_
                     nb[b, i, c] = 0
                     nb_mask[b, i, c] = False
         elif not by_index:
-            # each router's present packets, and the wanting packets whose claim ends at
-            # it, in index order (counting sorts)
-            for r in range(n_routers + 1):
-                at_start[r] = 0
-                to_start[r] = 0
-            for i in range(p_n):
-                if present[b, i]:
-                    at_start[node[b, i] + 1] += 1
-                if wants[i] and ahead[i] >= 0:  # (a claim always has a far end)
-                    to_start[ahead[i] + 1] += 1
+            # more than 64 packets: one pass over the packets in index order (as the
+            # observation kernel's), each appended to the competitors' list of the routers it
+            # competes at (its own and its claim's far end) and to the others' list of the rest
+            # of its closed neighbourhood; a full list takes no more (a spare column)
             for r in range(n_routers):
-                at_start[r + 1] += at_start[r]
-                to_start[r + 1] += to_start[r]
-            for r in range(n_routers):
-                fill[r] = at_start[r]
+                n_comp[r] = 0
+                n_other[r] = 0
             for i in range(p_n):
-                if present[b, i]:
-                    at_order[fill[node[b, i]]] = i
-                    fill[node[b, i]] += 1
-            for r in range(n_routers):
-                fill[r] = to_start[r]
-            for i in range(p_n):
-                if wants[i] and ahead[i] >= 0:
-                    to_order[fill[ahead[i]]] = i
-                    fill[ahead[i]] += 1
-            for u in range(n_routers):
-                n_listed[u] = 0
-                if at_start[u + 1] == at_start[u]:
-                    continue  # nobody here asks
-                taken = 0
-                # those that compete: wanting packets at u merged with those heading to u
-                x, x_end = at_start[u], at_start[u + 1]
-                y, y_end = to_start[u], to_start[u + 1]
-                while taken < first:
-                    while x < x_end and not wants[at_order[x]]:
-                        x += 1
-                    if x < x_end and (y >= y_end or at_order[x] < to_order[y]):
-                        listed[u, taken] = at_order[x]
-                        x += 1
-                    elif y < y_end:
-                        listed[u, taken] = to_order[y]
-                        y += 1
+                if not present[b, i]:
+                    continue
+                q = node[b, i]
+                w = wants[i]
+                for j in range(1 + degree_of[q]):
+                    r = closed_nbhd[q, j]
+                    comp = w and (r == q or r == ahead[i])
+                    c = n_comp[r] if comp else n_other[r]
+                    if comp:
+                        comp_list[r, c] = i
+                        n_comp[r] = c + (c < first)
                     else:
-                        break
-                    taken += 1
-                # then the others at or next to u, its closed neighbourhood's lists merged
-                around = 1 + degree_of[u]
-                for j in range(around):
-                    heads[j] = at_start[closed_nbhd[u, j]]
-                while taken < first:
-                    best = p_n
-                    pick = -1
-                    for j in range(around):
-                        q = closed_nbhd[u, j]
-                        while heads[j] < at_start[q + 1]:
-                            c = at_order[heads[j]]
-                            if wants[c] and (node[b, c] == u or ahead[c] == u):
-                                heads[j] += 1  # listed already, among those that compete
-                            else:
-                                break
-                        if heads[j] < at_start[q + 1] and at_order[heads[j]] < best:
-                            best = at_order[heads[j]]
-                            pick = j
-                    if pick < 0:
-                        break
-                    listed[u, taken] = best
-                    heads[pick] += 1
+                        other_list[r, c] = i
+                        n_other[r] = c + (c < first)
+            # a router's list: its competitors, then the others, the first k + 1 of them
+            for u in range(n_routers):
+                taken = n_comp[u]
+                for c in range(taken):
+                    listed[u, c] = comp_list[u, c]
+                for c in range(min(n_other[u], first - taken)):
+                    listed[u, taken] = other_list[u, c]
                     taken += 1
                 n_listed[u] = taken
             for i in range(p_n):
