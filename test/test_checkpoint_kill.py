@@ -71,5 +71,7 @@ def test_sigkill_during_checkpoint_writes_always_leaves_a_whole_checkpoint(tmp_p
                 json.loads(f.read_text())
             elif f.suffix == ".safetensors":
                 tensors_from_bytes(f.read_bytes())
-    assert resumed_from == sorted(resumed_from) and resumed_from[-1] > 8  # each life went on from the last
+    # each life saved at least once, so each went on past the last one's start (a count of
+    # saves beyond that depends on how fast the machine is, and asserting it failed under load)
+    assert all(later > earlier for earlier, later in zip(resumed_from, resumed_from[1:])), resumed_from
     assert not list(out.glob(".*.tmp"))  # killed writes' temporary files are cleared on resume
