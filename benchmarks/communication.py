@@ -53,7 +53,11 @@ VARIANTS = {"dqn": ("dqn", []), "dqn+competitors": ("dqn", ["--competitors", "tr
             "dgn": ("dgn", [])}
 # the ceiling says "something to win" when the privileged DQN's delay is lower than the plain
 # DQN's on every training seed by more than the evaluation's 95% CI half-widths together
-RULE = ("privileged ahead on every training seed, by more than the two evaluation CIs' half-widths together")
+RULE = ("ahead on every training seed in mean delay and in throughput, each by more than the two evaluation "
+        "CIs' half-widths together (sections dated before 2026-12-24 04:50 were judged on delay alone). Both, "
+        "because the packet count is fixed: by Little's law throughput x delay is the number of packets that "
+        "get delivered, so a policy that strands packets shows a low delay and a low throughput, and the "
+        "table's last column, throughput x delay / packets, says how many of them it keeps moving (1: all)")
 
 
 def run_folder(runs: Path, scenario: str, variant: str, seed: int) -> Path:
@@ -184,7 +188,7 @@ def previous_sections(path: Path) -> dict:
 def verdicts(side: dict[str, list[dict]]) -> dict:
     """The ceiling's verdict (privileged DQN against DQN), then each communicating model's
     (against DQN, and its share of the ceiling's gain)."""
-    ahead, gain, more = compare(side["dqn"], side["dqn+competitors"])
+    ahead, gain, more, split = compare(side["dqn"], side["dqn+competitors"])
     out = {"ceiling": {
         "ahead": bool(ahead), "delay_gain": round(gain, 4), "throughput_gain": round(more, 4),
         # the size is said with the verdict: a clear gain can still be a small one
@@ -196,33 +200,49 @@ def verdicts(side: dict[str, list[dict]]) -> dict:
                     if ahead else
                     f"the privileged DQN is not ahead on every training seed by the rule ({gain:+.1%} delay, "
                     f"{more:+.1%} throughput on average): by this rule, perfect knowledge of the other packets' "
-                    "claims gives no measurable gain here for messages to win")}}
+                    "claims gives no measurable gain here for messages to win" + split)}}
     for var in ("commnet", "dgn"):
         if var not in side:
             continue
-        m_ahead, m_gain, m_more = compare(side["dqn"], side[var])
-        reached = m_gain / gain if gain > 0 else float("nan")
+        m_ahead, m_gain, m_more, m_split = compare(side["dqn"], side[var])
+        # a share of the ceiling's gain only where the ceiling gained (in both measures)
+        reached = m_gain / gain if ahead else None
+        share = f", {reached:.0%} of the privileged DQN's delay gain" if reached is not None else ""
         name = {"dgn": "DGN", "commnet": "CommNet"}[var]
         out[var] = {
             "ahead": bool(m_ahead), "delay_gain": round(m_gain, 4), "throughput_gain": round(m_more, 4),
-            "share_of_ceiling": round(float(reached), 3),
+            "share_of_ceiling": None if reached is None else round(float(reached), 3),
             "verdict": (f"{name} is ahead of DQN on every training seed, by {m_gain:.1%} in delay and "
-                        f"{m_more:+.1%} in throughput ({reached:.0%} of the privileged DQN's gain)"
+                        f"{m_more:+.1%} in throughput{share}"
                         if m_ahead else
-                        f"{name} is not clearly ahead of DQN ({m_gain:+.1%} delay, {m_more:+.1%} throughput, "
-                        f"{reached:.0%} of the privileged DQN's gain)"
-                        + (": its messages did not win what the ceiling says there is" if ahead else ""))}
+                        f"{name} is not clearly ahead of DQN ({m_gain:+.1%} delay, {m_more:+.1%} throughput{share})"
+                        + (": its messages did not win what the ceiling says there is" if ahead else "")
+                        + m_split)}
     return out
 
 
-def compare(base: list[dict], other: list[dict]) -> tuple[bool, float, float]:
+def compare(base: list[dict], other: list[dict]) -> tuple[bool, float, float, str]:
     """Whether ``other`` is ahead of ``base`` on every training seed (paired by seed) by the
-    rule, and its mean gains in delay and throughput."""
-    ahead = all(b["mean_delay"] - o["mean_delay"] > b["mean_delay_ci95"] + o["mean_delay_ci95"]
-                for b, o in zip(base, other))
+    rule, in delay and in throughput; its mean gains in both; and, where the two measures
+    disagree on every seed, a sentence that says so (else "")."""
+    def by_rule(b: dict, o: dict, key: str, sign: float) -> int:
+        """1: ``o`` ahead of ``b`` in ``key`` by the rule, -1: behind by it, 0: neither."""
+        diff, ci = sign * (o[key] - b[key]), b[f"{key}_ci95"] + o[f"{key}_ci95"]
+        return 1 if diff > ci else (-1 if diff < -ci else 0)
+
+    delay = [by_rule(b, o, "mean_delay", -1.0) for b, o in zip(base, other)]
+    thru = [by_rule(b, o, "throughput", 1.0) for b, o in zip(base, other)]
+    ahead = all(d == 1 and t == 1 for d, t in zip(delay, thru))
     gain = 1 - np.mean([o["mean_delay"] for o in other]) / np.mean([b["mean_delay"] for b in base])
     more = np.mean([o["throughput"] for o in other]) / np.mean([b["throughput"] for b in base]) - 1
-    return ahead, float(gain), float(more)
+    split = ""
+    if all(t == 1 for t in thru) and all(d == -1 for d in delay):
+        split = ("; the measures disagree: it delivers more on every seed, at a higher delay, so the "
+                 "other strands packets (the last column)")
+    elif all(d == 1 for d in delay) and all(t == -1 for t in thru):
+        split = ("; the measures disagree: its delay is lower on every seed and so is its throughput, so it "
+                 "strands packets (the last column)")
+    return ahead, float(gain), float(more), split
 
 
 def render(result: dict) -> str:
@@ -242,9 +262,10 @@ def render(result: dict) -> str:
                   f"**Ceiling:** {v['ceiling']['verdict']}.", ""]
         lines += [f"**{name}:** {v[var]['verdict']}." for var, name in (("commnet", "CommNet"), ("dgn", "DGN"))
                   if var in v]
-        lines += ["", "| policy | mean delay | throughput |", "|---|---|---|"]
+        lines += ["", "| policy | mean delay | throughput | throughput x delay / packets |", "|---|---|---|---|"]
         lines += [f"| {r['policy']} | {r['mean_delay']:.2f} ± {r['mean_delay_ci95']:.2f} | "
-                  f"{r['throughput']:.3f} ± {r['throughput_ci95']:.3f} |" for r in v["rows"]]
+                  f"{r['throughput']:.3f} ± {r['throughput_ci95']:.3f} | "
+                  f"{r['throughput'] * r['mean_delay'] / packets:.2f} |" for r in v["rows"]]
         lines.append("")
     missing = [sc for sc in SCENARIOS if sc not in result["scenarios"]]
     if missing:  # said, so a reader does not take a missing scenario for a silent one
