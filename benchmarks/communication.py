@@ -224,7 +224,7 @@ def verdicts(side: dict[str, list[dict]]) -> dict:
 def compare(base: list[dict], other: list[dict]) -> tuple[bool, float, float, str]:
     """Whether ``other`` is ahead of ``base`` on every training seed (paired by seed) by the
     rule, in delay and in throughput; its mean gains in both; and, where the two measures
-    disagree on every seed, a sentence that says so (else "")."""
+    disagree on every seed, a sentence that says so (else ""). ``base`` is DQN's runs."""
     def by_rule(b: dict, o: dict, key: str, sign: float) -> int:
         """1: ``o`` ahead of ``b`` in ``key`` by the rule, -1: behind by it, 0: neither."""
         diff, ci = sign * (o[key] - b[key]), b[f"{key}_ci95"] + o[f"{key}_ci95"]
@@ -237,11 +237,11 @@ def compare(base: list[dict], other: list[dict]) -> tuple[bool, float, float, st
     more = np.mean([o["throughput"] for o in other]) / np.mean([b["throughput"] for b in base]) - 1
     split = ""
     if all(t == 1 for t in thru) and all(d == -1 for d in delay):
-        split = ("; the measures disagree: it delivers more on every seed, at a higher delay, so the "
-                 "other strands packets (the last column)")
-    elif all(d == 1 for d in delay) and all(t == -1 for t in thru):
-        split = ("; the measures disagree: its delay is lower on every seed and so is its throughput, so it "
+        split = ("; the measures disagree: it delivers more on every seed, at a higher delay, because DQN "
                  "strands packets (the last column)")
+    elif all(d == 1 for d in delay) and all(t == -1 for t in thru):
+        split = ("; the measures disagree: its delay is lower on every seed and so is its throughput, "
+                 "because it strands packets (the last column)")
     return ahead, float(gain), float(more), split
 
 
