@@ -2,8 +2,9 @@
 
 Picks the held-out set by a fixed rule before anything is evaluated: every Zoo network
 whose largest component has 10 to 200 routers and a maximum degree of 3 to 20, sorted by
-(max degree, routers, name), then 24 evenly spaced along that order. None of them is used
-in training (generated graphs) or model selection (dgn20). Each runs at packets = 2 x
+(max degree, routers, name), then 24 evenly spaced along that order
+(:mod:`dgn_routing.tools.zoo_split`). None of them is used in training (generated graphs) or
+model selection (dgn20, or the split's validation networks). Each runs at packets = 2 x
 routers (at most 400), 5 held-out seeds, against shortest-bl and the adaptive baseline;
 ``--previous`` adds an older checkpoint where it fits (a fixed-degree model refuses
 networks above its degree: that is counted, not hidden).
@@ -23,30 +24,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from dgn_routing.core.files import CheckpointError  # noqa: E402
-from dgn_routing.core.topology import load_topology  # noqa: E402
 from dgn_routing.tools.evaluate import ScenarioSpec, evaluate  # noqa: E402
-
-HELD_OUT = 24
-
-
-def held_out(zoo: Path) -> tuple[list[dict], list[dict]]:
-    """(every candidate, the chosen ones), each {name, path, routers, max_degree}."""
-    candidates = []
-    for f in sorted(zoo.glob("*.graphml")):
-        t = load_topology(str(f), largest_component=True)
-        if 10 <= t.n_routers <= 200 and 3 <= t.max_degree <= 20:
-            candidates.append({"name": f.stem, "path": str(f), "routers": int(t.n_routers),
-                               "max_degree": int(t.max_degree)})
-    candidates.sort(key=lambda c: (c["max_degree"], c["routers"], c["name"]))
-    picks = sorted(set(np.linspace(0, len(candidates) - 1, HELD_OUT).round().astype(int)))
-    return candidates, [candidates[i] for i in picks]
-
+from dgn_routing.tools.zoo_split import RULE, split  # noqa: E402
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -58,7 +42,7 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--out", default="benchmarks/results/eval_any_degree")
     args = ap.parse_args()
-    candidates, chosen = held_out(Path(args.zoo))
+    candidates, chosen, _ = split(Path(args.zoo))
     policies = ["shortest-bl", "adaptive", args.policy] + ([args.previous] if args.previous else [])
     rows, refused = [], []
     start = time.time()
@@ -99,8 +83,7 @@ def main() -> int:
         "date": datetime.datetime.now().strftime("%Y-%m-%d %H:%M"), "commit": commit,
         "command": "python benchmarks/eval_any_degree.py" + (f" --previous {args.previous}" if args.previous else "")
                    + (f" --steps {args.steps}" if args.steps != 800 else ""),
-        "rule": "Zoo networks with 10-200 routers and max degree 3-20 (largest component), sorted by "
-                f"(max degree, routers, name), {HELD_OUT} evenly spaced",
+        "rule": RULE,
         "candidates": candidates, "chosen": [c["name"] for c in chosen],
         "seeds": args.seeds, "steps": args.steps, "warmup": args.warmup, "rows": rows, "refused": refused,
         "verdict": {"better_in_both_than_shortest_bl": better, "networks": len(chosen),

@@ -249,3 +249,22 @@ def test_router_process_names_say_their_routers():
     assert process_name([0, 1, 2, 3, 4]) == "routers_0-4"
     assert process_name([10, 2, 4, 11, 12, 13]) == "routers_2,4,10-13"
     assert process_name([7]) == "routers_7"
+
+
+def test_zoo_split_validation_shares_no_operator_with_the_held_out_set(zoo, tmp_path):
+    from dgn_routing.tools.zoo_split import HELD_OUT, VALIDATION, operator, same_operator, split
+
+    every, held, validation = split(zoo)
+    assert (len(held), len(validation)) == (HELD_OUT, VALIDATION)
+    assert all(10 <= c["routers"] <= 200 and 3 <= c["max_degree"] <= 20 for c in every)
+    held_ops = {operator(c["name"]) for c in held}
+    assert not any(same_operator(v["name"], op) for v in validation for op in held_ops)
+    assert {c["name"] for c in validation} <= {c["name"] for c in every}
+    # the sets span the degree order: both hold the lowest and near the highest degrees
+    assert held[0]["max_degree"] == validation[0]["max_degree"] == every[0]["max_degree"]
+    assert validation[-1]["max_degree"] >= 15
+    assert split(zoo) == (every, held, validation)  # a fixed rule, not a draw
+    assert same_operator("Garr201103", "Garr") and same_operator("RoedunetFibre", "Roedunet")
+    assert not same_operator("Airtel", "Ai")  # Ai3's operator is Ai, not every name starting so
+    with pytest.raises(FileNotFoundError, match="no Topology Zoo network"):
+        split(tmp_path)
