@@ -21,6 +21,8 @@ import json
 import subprocess
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +35,17 @@ from dgn_routing.tools.zoo_split import VALIDATION_RULE, split  # noqa: E402
 
 FLOOR = 0.97
 FIRST_SEED = 3_000_000  # the held-out evaluation uses 2_000_000 on
+
+
+def evaluate_network(net: dict, policies: list[str], seeds: int, steps: int, warmup: int) -> list[dict]:
+    import torch
+
+    torch.set_num_threads(1)
+    spec = ScenarioSpec(net["path"], min(2 * net["routers"], 400))
+    got = evaluate(policies, [spec], seeds=seeds, steps=steps, warmup=warmup, first_seed=FIRST_SEED)
+    for r in got:
+        r.update(network=net["name"], routers=net["routers"], max_degree=net["max_degree"])
+    return got
 
 
 def score(per_network: list[dict]) -> dict:
@@ -57,19 +70,18 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--steps", type=int, default=800)
     ap.add_argument("--warmup", type=int, default=200)
+    ap.add_argument("--jobs", type=int, default=2, help="networks evaluated at once, one thread each")
     ap.add_argument("--out", default="benchmarks/results/select_general")
     args = ap.parse_args()
     _, held, validation = split(Path(args.zoo))
     start = time.time()
     rows = []
-    for net in validation:
-        spec = ScenarioSpec(net["path"], min(2 * net["routers"], 400))
-        got = evaluate(["shortest-bl", *args.candidates], [spec], seeds=args.seeds, steps=args.steps,
-                       warmup=args.warmup, first_seed=FIRST_SEED)
-        for r in got:
-            r.update(network=net["name"], routers=net["routers"], max_degree=net["max_degree"])
-        rows.extend(got)
-        print(f"{net['name']} done ({time.time() - start:.0f} s)", file=sys.stderr, flush=True)
+    run = partial(evaluate_network, policies=["shortest-bl", *args.candidates], seeds=args.seeds,
+                  steps=args.steps, warmup=args.warmup)
+    with ProcessPoolExecutor(args.jobs) as pool:  # networks are independent; each keeps its seeds
+        for net, got in zip(validation, pool.map(run, validation)):
+            rows.extend(got)
+            print(f"{net['name']} done ({time.time() - start:.0f} s)", file=sys.stderr, flush=True)
 
     per_candidate = {}
     for cand in args.candidates:
@@ -82,7 +94,7 @@ def main() -> int:
                                 "better_in_both": bool(m["mean_delay"] < bl["mean_delay"]
                                                        and m["throughput"] > bl["throughput"])})
         per_candidate[cand] = {"per_network": per_network, **score(per_network)}
-    chosen = pick({c: v for c, v in per_candidate.items()})
+    chosen = pick(per_candidate)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                             text=True).stdout.strip()
     result = {"date": datetime.datetime.now().strftime("%Y-%m-%d %H:%M"), "commit": commit,
