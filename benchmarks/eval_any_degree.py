@@ -3,7 +3,7 @@
 Picks the held-out set by a fixed rule before anything is evaluated: every Zoo network
 whose largest component has 10 to 200 routers and a maximum degree of 3 to 20, sorted by
 (max degree, routers, name), then 24 evenly spaced along that order
-(:mod:`dgn_routing.tools.zoo_split`). None of them is used in training (generated graphs) or
+(:mod:`dgn_routing.core.zoo_split`). None of them is used in training (generated graphs) or
 model selection (dgn20, or the split's validation networks). Each runs at packets = 2 x
 routers (at most 400), 5 held-out seeds, against shortest-bl and the adaptive baseline;
 ``--previous`` adds an older checkpoint where it fits (a fixed-degree model refuses
@@ -30,7 +30,7 @@ sys.path.insert(0, str(REPO))
 
 from dgn_routing.core.files import CheckpointError  # noqa: E402
 from dgn_routing.tools.evaluate import ScenarioSpec, evaluate  # noqa: E402
-from dgn_routing.tools.zoo_split import RULE, split  # noqa: E402
+from dgn_routing.core.zoo_split import RULE, split  # noqa: E402
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

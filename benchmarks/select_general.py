@@ -1,7 +1,7 @@
 """Choose a general (any-degree) checkpoint on the validation networks, never the held-out ones.
 
 Each candidate checkpoint runs on the 12 validation Topology Zoo networks of
-:mod:`dgn_routing.tools.zoo_split` (no network, snapshot or layer of an operator in the
+:mod:`dgn_routing.core.zoo_split` (no network, snapshot or layer of an operator in the
 held-out set) at packets = 2 x routers (at most 400), beside shortest-bl, on seeds apart from
 the held-out evaluation's. The rule that picks, stated before any run: first the candidates
 whose throughput is at least 0.97x shortest-bl's on every validation network (issue 15's
@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from dgn_routing.tools.evaluate import ScenarioSpec, evaluate  # noqa: E402
-from dgn_routing.tools.zoo_split import VALIDATION_RULE, split  # noqa: E402
+from dgn_routing.core.zoo_split import VALIDATION_RULE, split  # noqa: E402
 
 FLOOR = 0.97
 FIRST_SEED = 3_000_000  # the held-out evaluation uses 2_000_000 on

@@ -252,7 +252,7 @@ def test_router_process_names_say_their_routers():
 
 
 def test_zoo_split_validation_shares_no_operator_with_the_held_out_set(zoo, tmp_path):
-    from dgn_routing.tools.zoo_split import HELD_OUT, VALIDATION, operator, same_operator, split
+    from dgn_routing.core.zoo_split import HELD_OUT, VALIDATION, operator, same_operator, split
 
     every, held, validation = split(zoo)
     assert (len(held), len(validation)) == (HELD_OUT, VALIDATION)

@@ -79,6 +79,31 @@ def test_mix_of_generated_graphs_trains_and_resumes(tmp_path):
     assert spec.max_degree == 6 and spec.router_ids == 0 and sidecar["eval_topology"] == "dgn20"
 
 
+def test_zoo_pool_trains_only_on_networks_apart_from_the_held_out_and_validation_sets(tmp_path, zoo):
+    from dgn_routing.core.topology import TopologyError
+    from dgn_routing.core.zoo_split import operator, split
+    from dgn_routing.learn.dqn import ZooPool, make_pool
+
+    _, held, validation = split(zoo)
+    kept = {operator(c["name"]) for c in held + validation}
+    pool = make_pool(f"zoo:20-30:{zoo}", 8, seed=1)
+    assert isinstance(pool, ZooPool) and len(pool.networks) >= 5
+    drawn = [pool.draw() for _ in range(200)]
+    assert {t.name for t in drawn} == {t.name for t in pool.networks}  # every one is drawn, nothing else
+    assert all(20 <= t.n_routers <= 30 and t.max_degree <= 8 for t in drawn)
+    assert not any(operator(t.name) in kept for t in drawn)
+    same = make_pool(f"zoo:20-30:{zoo}", 8, seed=1)
+    assert [same.draw().name for _ in range(200)] == [t.name for t in drawn]  # seeded
+    r = train(tiny(topology=f"zoo:20-30:{zoo}", steps=60, topology_every=30, max_degree=8, encoder="slots",
+                   slot_head=True), tmp_path / "zoo", progress=False)
+    _, spec, sidecar = load_checkpoint(r.final_checkpoint)
+    assert spec.max_degree == 8 and spec.any_degree and sidecar["eval_topology"] == "dgn20"
+    for bad, why in ((f"zoo:30-20:{zoo}", "4 <= LO <= HI"), ("zoo:20-30", "expected zoo:LO-HI:DIR"),
+                     (f"zoo:20-30:{tmp_path}/none", "not a folder"), (f"zoo:4-5:{zoo}", "no trainable network")):
+        with pytest.raises(TopologyError, match=why):
+            make_pool(bad, 8, seed=1)
+
+
 def test_attention_kl_is_zero_for_equal_and_positive_otherwise():
     p = torch.softmax(torch.randn(2, 3, 4, 5), dim=-1)
     assert attention_kl(p, p).abs() < 1e-6

@@ -10,7 +10,9 @@ checkpoints, summary). ``out/state`` holds everything a resumed run needs to con
 
 from __future__ import annotations
 
+import functools
 import json
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -25,6 +27,7 @@ from ..core.files import CheckpointError
 from ..core.observation import NEIGHBOURHOODS, OBS_INFO, ObsSpec, observe
 from ..core.sim import BatchedRoutingSim, Scenario
 from ..core.topology import Topology, TopologyError, load_topology, nearest_neighbour, random_regular, waxman
+from ..core.zoo_split import training as zoo_training
 from .checkpoint import save_checkpoint
 from .dgn import RoutingQNet
 from .eval_log import EvalLog
@@ -35,7 +38,8 @@ from .replay import StepReplay
 from .train_state import (config_differences, learner_tensors, load_learner_tensors, load_networks_state,
                           networks_state, prefixed, read_state, write_state)
 
-__all__ = ["ALGOS", "PRESETS", "DQNConfig", "ParallelNetworks", "TopologyPool", "TrainResult", "parse_mix",
+__all__ = ["ALGOS", "PRESETS", "DQNConfig", "ParallelNetworks", "TopologyPool", "TrainResult", "ZooPool",
+           "make_pool", "parse_mix", "parse_zoo",
            "select_actions", "train"]
 
 
@@ -69,6 +73,49 @@ class TopologyPool:
         raise TopologyError(f"could not draw a graph of {self.lo}..{self.hi} routers with degree <= {self.max_degree}")
 
 
+class ZooPool:
+    """Seeded draws from the Topology Zoo networks that may be trained on
+    (:func:`dgn_routing.core.zoo_split.training`: ``lo``..``hi`` routers, no operator of the
+    held-out or validation sets), largest component kept, max degree at most ``max_degree``."""
+
+    def __init__(self, lo: int, hi: int, zoo: str, max_degree: int, seed: int) -> None:
+        self.networks = [t for t in zoo_networks(lo, hi, zoo) if t.max_degree <= max_degree]
+        if not self.networks:
+            raise TopologyError(f"zoo:{lo}-{hi}:{zoo}: no trainable network of {lo}..{hi} routers and degree "
+                                f"<= {max_degree}")
+        self.rng = np.random.default_rng([seed, 7])
+
+    def draw(self) -> Topology:
+        return self.networks[int(self.rng.integers(len(self.networks)))]
+
+
+@functools.lru_cache(maxsize=4)
+def zoo_networks(lo: int, hi: int, zoo: str) -> tuple[Topology, ...]:
+    return tuple(load_topology(c["path"], largest_component=True) for c in zoo_training(Path(zoo), lo, hi))
+
+
+def parse_zoo(spec: str) -> tuple[int, int, str] | None:
+    """``zoo:LO-HI:DIR``: (LO, HI, DIR), or None for another kind of spec."""
+    if not spec.startswith("zoo:"):
+        return None
+    m = re.fullmatch(r"zoo:(\d+)-(\d+):(.+)", spec)
+    if m is None or not 4 <= int(m[1]) <= int(m[2]):
+        raise TopologyError(f"{spec!r}: expected zoo:LO-HI:DIR with 4 <= LO <= HI, e.g. "
+                            "zoo:20-60:../shared/topologies/topology-zoo")
+    if not Path(m[3]).is_dir():
+        raise TopologyError(f"{spec!r}: {m[3]} is not a folder of Topology Zoo GraphML files")
+    return int(m[1]), int(m[2]), m[3]
+
+
+def make_pool(topology: str, max_degree: int, seed: int) -> TopologyPool | ZooPool | None:
+    """The graph pool a ``mix:`` or ``zoo:`` spec names, or None for one fixed topology."""
+    mix = parse_mix(topology)
+    if mix:
+        return TopologyPool(mix[0], mix[1], max_degree, seed)
+    zoo = parse_zoo(topology)
+    return ZooPool(*zoo, max_degree, seed) if zoo else None
+
+
 def parse_mix(spec: str) -> tuple[int, int] | None:
     if not spec.startswith("mix:"):
         return None
@@ -95,7 +142,7 @@ class ParallelNetworks:
     on graphs drawn from a pool (replaced every ``topology_every`` steps)."""
 
     def __init__(self, cfg: DQNConfig, scenario: Scenario, spec: ObsSpec, fixed: Topology | None,
-                 pool: TopologyPool | None):
+                 pool: TopologyPool | ZooPool | None):
         self.cfg, self.scenario, self.spec, self.pool = cfg, scenario, spec, pool
         if fixed is not None:
             self.sims = [BatchedRoutingSim(fixed, scenario, batch=cfg.envs, seed=cfg.seed)]
@@ -175,12 +222,11 @@ def train(
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
 
-    spec, mix, fixed, max_degree, eval_topo = training_spec(cfg)
+    spec, _, fixed, max_degree, eval_topo = training_spec(cfg)
     scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
 
     learner = DQNLearner(cfg, spec)
-    pool = TopologyPool(mix[0], mix[1], max_degree, cfg.seed) if mix else None
-    envs = ParallelNetworks(cfg, scenario, spec, fixed, pool)
+    envs = ParallelNetworks(cfg, scenario, spec, fixed, make_pool(cfg.topology, max_degree, cfg.seed))
     n_envs = cfg.envs
     replay = StepReplay(cfg.buffer_size, cfg.packets, spec.n_features, cfg.neighbours, spec.max_degree)
     rng = np.random.default_rng([cfg.seed, 3])
@@ -269,11 +315,16 @@ def _meta(cfg, eval_topo, scenario, step, n_envs, wall_s, metrics: dict, command
 
 def training_spec(cfg: DQNConfig) -> tuple[ObsSpec, tuple | None, Topology | None, int, Topology]:
     """The observation spec a model trained by ``cfg`` is built for, with what it comes from:
-    (spec, the topology mix or None, the fixed topology or None, the training degree, the
-    evaluation topology). Raises ValueError naming an option that cannot be met."""
-    mix = parse_mix(cfg.topology)
+    (spec, the pool's spec parsed or None, the fixed topology or None, the training degree,
+    the evaluation topology). Raises ValueError naming an option that cannot be met."""
+    mix = parse_mix(cfg.topology) or parse_zoo(cfg.topology)
     fixed = None if mix else load_topology(cfg.topology)
-    max_degree = cfg.max_degree or (6 if mix else fixed.max_degree)
+    if cfg.max_degree:
+        max_degree = cfg.max_degree
+    elif mix and len(mix) == 3:  # a Zoo pool: its networks' largest degree
+        max_degree = max(t.max_degree for t in zoo_networks(*mix))
+    else:
+        max_degree = 6 if mix else fixed.max_degree
     eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
     if cfg.observation not in OBS_INFO:
         raise ValueError(f"--observation {cfg.observation!r}: choose one of {', '.join(OBS_INFO)}")

@@ -53,7 +53,7 @@ from ..core.observation import Observation, ObsSpec
 from ..core.sim import Scenario
 from ..core.topology import Topology, load_topology
 from .checkpoint import save_checkpoint
-from .dqn import ParallelNetworks, TopologyPool, parse_mix, select_actions, training_spec
+from .dqn import ParallelNetworks, make_pool, select_actions, training_spec
 from .eval_log import EvalLog
 from .hparams import DQNConfig
 from .dgn import RoutingQNet
@@ -136,11 +136,10 @@ def select(rewards, eta: float, rng: np.random.Generator, parts: int = 1) -> Gen
 
 
 def _member_networks(cfg: DQNConfig, scenario: Scenario, spec: ObsSpec) -> ParallelNetworks:
-    """A member's own parallel networks: its topology, or its graph pool (``mix:LO-HI``) of
+    """A member's own parallel networks: its topology, or its graph pool (``mix:LO-HI`` or ``zoo:LO-HI:DIR``) of
     graphs up to the spec's degree, with its traffic seed."""
-    mix = parse_mix(cfg.topology)
-    fixed = None if mix else load_topology(cfg.topology)
-    pool = TopologyPool(mix[0], mix[1], spec.max_degree, cfg.seed) if mix else None
+    pool = make_pool(cfg.topology, spec.max_degree, cfg.seed)
+    fixed = None if pool else load_topology(cfg.topology)
     return ParallelNetworks(cfg, scenario, spec, fixed, pool)
 
 

@@ -13,7 +13,7 @@ ALGOS = ("dgn", "dgn-r", "dgn-m", "dqn", "commnet")
 @dataclass
 class DQNConfig:
     algo: str = "dgn"
-    topology: str = "dgn20"  # a topology spec, or mix:N1-N2 for generated graphs of 10..N routers
+    topology: str = "dgn20"  # a topology spec; mix:LO-HI (generated graphs) or zoo:LO-HI:DIR (Zoo networks)
     eval_topology: str = ""  # default: the training topology (dgn20 for a mix)
     packets: int = 40
     steps: int = 20000  # simulator steps; each steps every parallel network once

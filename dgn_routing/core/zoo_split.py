@@ -6,6 +6,7 @@ evenly spaced along that order; it is only ever evaluated, never trained on or s
 The validation set is 12 of the rest, evenly spaced the same way, leaving out every
 snapshot or layer of a held-out operator's network (Garr201103 when Garr201101 is held out): checkpoints of a
 general model are chosen on it, so that a choice never looks at the held-out networks.
+The rest, less every operator of either set, may be trained on (``training``).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.topology import load_topology
+from .topology import load_topology
 
 HELD_OUT = 24
 VALIDATION = 12
@@ -61,3 +62,11 @@ def same_operator(name: str, op: str) -> bool:
 def operator(name: str) -> str:
     """The network's operator: its name without the trailing digits of a dated snapshot."""
     return re.sub(r"\d+$", "", name)
+
+
+def training(zoo: Path, lo: int, hi: int) -> list[dict]:
+    """The candidates of ``lo``..``hi`` routers that may be trained on: no network, snapshot
+    or layer of an operator in the held-out or the validation set."""
+    every, held, validation = split(zoo)
+    kept = {operator(c["name"]) for c in held + validation}
+    return [c for c in every if lo <= c["routers"] <= hi and not any(same_operator(c["name"], op) for op in kept)]
