@@ -32,6 +32,7 @@ sys.path.insert(0, str(REPO))
 
 from dgn_routing.tools.evaluate import ScenarioSpec, evaluate  # noqa: E402
 from dgn_routing.core.zoo_split import VALIDATION_RULE, split  # noqa: E402
+from dgn_routing.learn.registry import read_sidecar  # noqa: E402
 
 FLOOR = 0.97
 FIRST_SEED = 3_000_000  # the held-out evaluation uses 2_000_000 on
@@ -94,6 +95,10 @@ def main() -> int:
                                 "better_in_both": bool(m["mean_delay"] < bl["mean_delay"]
                                                        and m["throughput"] > bl["throughput"])})
         per_candidate[cand] = {"per_network": per_network, **score(per_network)}
+    for cand in args.candidates:  # what each is: its training command, and which evaluation step
+        sidecar = read_sidecar(cand.removeprefix("dgn:"))
+        per_candidate[cand]["trained_by"] = sidecar.get("command", "")
+        per_candidate[cand]["step"] = sidecar.get("metrics", {}).get("eval", {}).get("step")
     chosen = pick(per_candidate)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                             text=True).stdout.strip()
@@ -120,6 +125,8 @@ def main() -> int:
     for cand, v in per_candidate.items():
         lines.append(f"| {cand} | {v['worst_throughput_ratio']:.3f} | {v['better_in_both']} | "
                      f"{v['geomean_delay_ratio']:.3f} |")
+    lines += ["", "What each candidate is (its training command; the step of the evaluation it was saved at):", ""]
+    lines += [f"- `{cand}`: `{v['trained_by']}` (step {v['step']})" for cand, v in per_candidate.items()]
     lines += ["", "Throughput ratio to shortest-bl, per network:", "",
               "| candidate | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
     for cand, v in per_candidate.items():
