@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from dgn_routing.core.files import CheckpointError  # noqa: E402
-from dgn_routing.tools.evaluate import ScenarioSpec, evaluate  # noqa: E402
+from dgn_routing.tools.evaluate import ScenarioSpec, against, evaluate  # noqa: E402
 from dgn_routing.core.zoo_split import RULE, split  # noqa: E402
 
 def main() -> int:
@@ -62,18 +62,13 @@ def main() -> int:
     def cell(net: str, policy: str) -> dict | None:
         return next((r for r in rows if r["network"] == net and r["policy"] == policy), None)
 
-    def both(a: dict, b: dict) -> str:
-        """'better' / 'worse' when a beats / trails b in both delay and throughput, else 'mixed'."""
-        if a["mean_delay"] < b["mean_delay"] and a["throughput"] > b["throughput"]:
-            return "better"
-        return "worse" if a["mean_delay"] > b["mean_delay"] and a["throughput"] < b["throughput"] else "mixed"
-
     verdict = []
     for net in chosen:
         bl, ad, model = (cell(net["name"], p) for p in ("shortest-bl", "adaptive", args.policy))
-        verdict.append({"network": net["name"], "delay_ratio": model["mean_delay"] / bl["mean_delay"],
-                        "throughput_ratio": model["throughput"] / bl["throughput"],
-                        "better_in_both": both(model, bl) == "better", "against_adaptive": both(model, ad)})
+        to_bl = against(model, bl)
+        verdict.append({"network": net["name"], "delay_ratio": to_bl["delay_ratio"],
+                        "throughput_ratio": to_bl["throughput_ratio"], "better_in_both": to_bl["both"] == "better",
+                        "against_adaptive": against(model, ad)["both"]})
     better = sum(v["better_in_both"] for v in verdict)
     worst = min(v["throughput_ratio"] for v in verdict)
     vs_adaptive = {k: sum(v["against_adaptive"] == k for v in verdict) for k in ("better", "mixed", "worse")}

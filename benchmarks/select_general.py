@@ -30,7 +30,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from dgn_routing.tools.evaluate import ScenarioSpec, evaluate  # noqa: E402
+from dgn_routing.tools.evaluate import ScenarioSpec, against, evaluate  # noqa: E402
 from dgn_routing.core.zoo_split import VALIDATION_RULE, split  # noqa: E402
 from dgn_routing.learn.registry import read_sidecar  # noqa: E402
 
@@ -90,10 +90,10 @@ def main() -> int:
         for net in validation:
             bl, m = (next(r for r in rows if r["network"] == net["name"] and r["policy"] == p)
                      for p in ("shortest-bl", cand))
-            per_network.append({"network": net["name"], "delay_ratio": m["mean_delay"] / bl["mean_delay"],
-                                "throughput_ratio": m["throughput"] / bl["throughput"],
-                                "better_in_both": bool(m["mean_delay"] < bl["mean_delay"]
-                                                       and m["throughput"] > bl["throughput"])})
+            to_bl = against(m, bl)
+            per_network.append({"network": net["name"], "delay_ratio": to_bl["delay_ratio"],
+                                "throughput_ratio": to_bl["throughput_ratio"],
+                                "better_in_both": to_bl["both"] == "better"})
         per_candidate[cand] = {"per_network": per_network, **score(per_network)}
     for cand in args.candidates:  # what each is: its training command, and which evaluation step
         sidecar = read_sidecar(cand.removeprefix("dgn:"))

@@ -149,3 +149,15 @@ def test_adaptive_leaves_a_full_link_for_an_equally_short_free_one():
     adaptive, no_wait = policy.act(obs, None), make_policy("adaptive:0", topo).act(obs, None)
     assert all(adaptive[b, p] not in (0, k) for b, p, _, k in rewired)  # not the full link, and no waiting
     assert [no_wait[b, p] for b, p, _, _ in rewired] == [k for _, _, _, k in rewired]
+
+
+def test_a_row_against_its_baseline_is_better_or_worse_only_in_both_measures():
+    from dgn_routing.tools.evaluate import against
+
+    base = {"mean_delay": 10.0, "throughput": 2.0}
+    got = against({"mean_delay": 9.0, "throughput": 2.2}, base)
+    assert got["both"] == "better" and got["delay_ratio"] == 0.9 and abs(got["throughput_ratio"] - 1.1) < 1e-12
+    assert against({"mean_delay": 11.0, "throughput": 1.8}, base)["both"] == "worse"
+    # a lower delay with a lower throughput (stranded packets) is not better
+    assert against({"mean_delay": 9.0, "throughput": 1.8}, base)["both"] == "mixed"
+    assert against(base, base)["both"] == "mixed"

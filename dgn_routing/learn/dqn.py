@@ -222,7 +222,7 @@ def train(
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
 
-    spec, _, fixed, max_degree, eval_topo = training_spec(cfg)
+    spec, fixed, max_degree, eval_topo = training_spec(cfg)
     scenario = Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours)
 
     learner = DQNLearner(cfg, spec)
@@ -313,16 +313,17 @@ def _meta(cfg, eval_topo, scenario, step, n_envs, wall_s, metrics: dict, command
     }
 
 
-def training_spec(cfg: DQNConfig) -> tuple[ObsSpec, tuple | None, Topology | None, int, Topology]:
+def training_spec(cfg: DQNConfig) -> tuple[ObsSpec, Topology | None, int, Topology]:
     """The observation spec a model trained by ``cfg`` is built for, with what it comes from:
-    (spec, the pool's spec parsed or None, the fixed topology or None, the training degree,
-    the evaluation topology). Raises ValueError naming an option that cannot be met."""
-    mix = parse_mix(cfg.topology) or parse_zoo(cfg.topology)
+    (spec, the fixed topology or None for a pool, the training degree, the evaluation
+    topology). Raises ValueError naming an option that cannot be met."""
+    zoo = parse_zoo(cfg.topology)
+    mix = parse_mix(cfg.topology) or zoo
     fixed = None if mix else load_topology(cfg.topology)
     if cfg.max_degree:
         max_degree = cfg.max_degree
-    elif mix and len(mix) == 3:  # a Zoo pool: its networks' largest degree
-        max_degree = max(t.max_degree for t in zoo_networks(*mix))
+    elif zoo:  # its networks' largest degree
+        max_degree = max(t.max_degree for t in zoo_networks(*zoo))
     else:
         max_degree = 6 if mix else fixed.max_degree
     eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
@@ -344,7 +345,7 @@ def training_spec(cfg: DQNConfig) -> tuple[ObsSpec, tuple | None, Topology | Non
                    competitors=cfg.competitors, info=cfg.observation, neighbourhood=cfg.neighbourhood,
                    relations=cfg.relations)
     spec.check(eval_topo, cfg.neighbours)
-    return spec, mix, fixed, max_degree, eval_topo
+    return spec, fixed, max_degree, eval_topo
 
 
 def guide_actions(features: np.ndarray, spec: ObsSpec, wait_when_full: bool = True) -> np.ndarray:

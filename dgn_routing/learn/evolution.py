@@ -136,8 +136,8 @@ def select(rewards, eta: float, rng: np.random.Generator, parts: int = 1) -> Gen
 
 
 def _member_networks(cfg: DQNConfig, scenario: Scenario, spec: ObsSpec) -> ParallelNetworks:
-    """A member's own parallel networks: its topology, or its graph pool (``mix:LO-HI`` or ``zoo:LO-HI:DIR``) of
-    graphs up to the spec's degree, with its traffic seed."""
+    """A member's own parallel networks: its topology, or its graph pool (``mix:LO-HI`` or
+    ``zoo:LO-HI:DIR``) of graphs up to the spec's degree, with its traffic seed."""
     pool = make_pool(cfg.topology, spec.max_degree, cfg.seed)
     fixed = None if pool else load_topology(cfg.topology)
     return ParallelNetworks(cfg, scenario, spec, fixed, pool)
@@ -429,7 +429,7 @@ def member_config(evo: EvoConfig, i: int) -> DQNConfig:
 def population_setup(evo: EvoConfig) -> tuple[ObsSpec, Scenario, Topology]:
     """The observation spec every member is built for, the scenario and the evaluation topology."""
     cfg = evo.dqn
-    spec, _, _, _, eval_topo = training_spec(cfg)
+    spec, _, _, eval_topo = training_spec(cfg)
     return spec, Scenario(cfg.packets, arrival=cfg.arrival, neighbours=cfg.neighbours), eval_topo
 
 

@@ -94,6 +94,19 @@ def evaluate(
     return rows
 
 
+def against(row: dict, base: dict) -> dict:
+    """``row``'s mean delay and throughput as ratios to ``base``'s, and in which way it
+    differs in both: "better" (lower delay and higher throughput), "worse", or "mixed"."""
+    if row["mean_delay"] < base["mean_delay"] and row["throughput"] > base["throughput"]:
+        both = "better"
+    elif row["mean_delay"] > base["mean_delay"] and row["throughput"] < base["throughput"]:
+        both = "worse"
+    else:
+        both = "mixed"
+    return {"delay_ratio": row["mean_delay"] / base["mean_delay"],
+            "throughput_ratio": row["throughput"] / base["throughput"], "both": both}
+
+
 def _cell(mean: float, half: float, digits: int) -> str:
     if mean is None or (isinstance(mean, float) and math.isnan(mean)):
         return "-"
