@@ -617,7 +617,6 @@ def test_a_turn_of_the_spin_loop_takes_every_ready_message_before_its_work():
 
     def work():
         seen_by_work.append(len(got))
-        return False
 
     spin([node], until=lambda: len(got) == 20 or time.time() > end, after_callback=work,
          on_exit=starter.destroy_node)

@@ -52,7 +52,7 @@ class MemoryNetwork:
         while True:
             more = False
             for g in self.groups:
-                more |= g.drain()
+                more |= g.drain() == 0.0
             if self.between:
                 to, *rest = self.between.popleft()
                 self.group_of[to].deliver(to, *rest)
@@ -188,9 +188,9 @@ def test_a_router_that_starts_afresh_takes_back_its_queued_question_and_late_sta
     a, b = group.machines[0], group.machines[1]
     a.joined = b.joined = True
     group.asking = [(0, "router 0's table"), (1, "router 1's table")]
-    group.starting = [a, b]
+    group.starting = [(0.0, a), (0.0, b)]
     a.on_fault("router_down", 0, 7, "its lease lapsed")  # the clock names it dead
-    assert group.asking == [(1, "router 1's table")] and group.starting == [b]
+    assert group.asking == [(1, "router 1's table")] and group.starting == [(0.0, b)]
     assert a.table is None and not a.joined and a.tick == 0
     assert any("dropping its state and rejoining" in line for line in net.log)
 
@@ -250,3 +250,143 @@ def test_a_router_can_use_payloads_of_its_unfinished_tick_and_the_next_only_once
     d = m.done_tick
     assert d == 12 and m.joined
     assert [m.can_use(t) for t in (d - 1, d, d + 1, d + 2, d + 3)] == [False, False, True, True, False]
+
+
+def test_a_free_running_tick_that_ends_early_starts_the_next_when_its_period_is_up():
+    """Free-running, a router's next tick starts ``tick_period_ms`` after its last began: the
+    group says how long the spin loop may wait for messages until then, and starts it at
+    the first drain from then on. (Left to the 20 ms timer, a network asked for 1 ms ticks
+    spent most of its time waiting: 180 ticks/s where the work allowed 430.)"""
+    import time
+
+    topo = load_topology("dgn20")
+    settings = MachineSettings(use_policy=False, free_running=True, tick_period_ms=30.0, transitions=False)
+    net = MemoryNetwork(topo, Scenario(packets=40), [range(20)], settings=settings)
+    group = net.groups[0]
+    for m in group.machines.values():
+        m.on_tick(TickStart(1, {}, frozenset(), frozenset()))  # the clock's first: ticking
+    t0 = time.perf_counter()
+    for m in group.machines.values():
+        m.on_timer()
+    wait = group.drain()  # the whole tick: no neighbour is elsewhere
+    assert all(m.done_tick == 1 and m.waiting_for == IDLE for m in group.machines.values())
+    assert wait is not None and 0.0 < wait <= 0.030 - (time.perf_counter() - t0) + 1e-3
+    for m in group.machines.values():
+        m.on_timer()  # the timer leaves them to the group, whose start is due later
+    assert group.drain() > 0.0 and all(m.done_tick == 1 for m in group.machines.values())
+    while wait is not None and not all(m.done_tick == 2 for m in group.machines.values()):
+        time.sleep(wait)  # (each router's own start is due: the group says when the next one is)
+        wait = group.drain()
+    assert all(m.done_tick == 2 for m in group.machines.values()) and wait > 0.0  # and the next is due in turn
+    assert all(m.tick_started - t0 >= 0.030 for m in group.machines.values())
+
+    late = MachineSettings(use_policy=False, free_running=True, tick_period_ms=0.0, transitions=False)
+    net = MemoryNetwork(topo, Scenario(packets=40), [range(20)], settings=late)
+    group = net.groups[0]
+    for m in group.machines.values():
+        m.on_tick(TickStart(1, {}, frozenset(), frozenset()))
+        m.on_timer()
+    assert group.drain() == 0.0  # late already: due at once, so the loop does not wait
+    group.drain()
+    assert all(m.done_tick == 2 for m in group.machines.values())
+
+
+def _random_served_net(spec, seed=0):
+    import torch
+
+    from dgn_routing.learn.dgn import RoutingQNet
+    from dgn_routing.learn.inference import NumpyQNet
+    from dgn_routing.learn.model_config import ModelConfig
+
+    torch.manual_seed(seed)
+    model = RoutingQNet(ModelConfig(kind="dgn", n_features=spec.n_features, n_actions=spec.n_actions, hidden=32,
+                                    heads=4, allow_stay=False, relations=spec.neighbours if spec.relations else 0))
+    return NumpyQNet(model.config, {k: v.numpy() for k, v in model.state_dict().items()})
+
+
+@pytest.mark.parametrize("relations,groups,faults", [
+    (False, [range(20)], None),
+    (True, [range(20)], None),  # rows with relation codes, neighbourhoods by relevance
+    (True, [range(20)], {30: ({0, 5, 11}, set()), 60: (set(), set())}),  # links cut and restored
+])
+def test_a_co_located_batch_runs_once_per_packet_and_decides_as_table_by_table(relations, groups, faults):
+    """A process's own tables hold each packet's row many times over (its holder's, and the
+    copies its neighbours got): the co-located policy's pass runs once per packet and tick,
+    with the values of the tables joined as they are, and the run ends as run_lockstep's."""
+    from dgn_routing.ros.convert import table_rows
+    from dgn_routing.ros.policy_node import join_tables, one_row_per_packet
+
+    topo = load_topology("dgn20")
+    spec = ObsSpec.for_topology(topo, neighbours=3, neighbourhood="relevance" if relations else "index",
+                                relations=relations)
+    scenario = Scenario(packets=40, neighbours=3)
+    qnet = _random_served_net(spec)
+    shared = spec.relations_start if relations else spec.n_features
+    merged_rows, joined_rows = [], []
+
+    def decide(router, table):  # table by table, as run_lockstep asks
+        return qnet.q_rows(table.features, table.neighbours, table.neighbour_mask, table.action_mask,
+                           np.arange(table.n_own)).argmax(-1).astype(np.int64)
+
+    class MergingWire(MemoryWire):
+        def request(self, batch):
+            self.net.questions += 1
+            request = table_rows(batch, [self.group.machines[r].tick for r, _ in batch])
+            joined = join_tables([request])
+            merged = one_row_per_packet(*joined, request.packets, shared)
+            assert merged is not None
+            assert len(merged[0]) == len(np.unique(request.packets)) < len(joined[0]) or len(batch) == 1
+            q_joined, q_merged = qnet.q_rows(*joined), qnet.q_rows(*merged)
+            assert np.allclose(q_merged, q_joined, atol=1e-5)
+            merged_rows.append(len(merged[0]))
+            joined_rows.append(len(joined[0]))
+            actions = q_merged.argmax(-1).astype(np.int64)
+            i = 0
+            for router, table in batch:
+                self.group.machines[router].decided(actions[i:i + table.n_own], None, ("test", 1))
+                i += table.n_own
+            return True
+
+    net = MemoryNetwork(topo, scenario, groups, decide=decide, spec=spec, wire_class=MergingWire)
+    got = rows(net.lockstep(90, seed=5, faults=faults))
+    assert len(got) > 5  # (a random model: few deliveries, but every decision counts)
+    assert got == expected_ended(topo, scenario, decide, 90, seed=5, spec=spec, faults=faults)
+    assert sum(merged_rows) * 3 < sum(joined_rows)  # (dgn20 at 40 packets: about 7 copies of each)
+
+
+def test_a_batch_whose_copies_of_a_packet_disagree_is_joined_as_it_is():
+    """Copies of a packet that differ (a bug, or two ticks given as one) are not merged: the
+    tables are then joined as they are, so no router gets another table's values."""
+    from dgn_routing.ros.convert import table_rows
+    from dgn_routing.ros.policy_node import join_tables, one_row_per_packet
+
+    topo = load_topology("dgn20")
+    spec = ObsSpec.for_topology(topo, neighbours=3)
+    batches = []
+
+    class KeepingWire(MemoryWire):
+        def request(self, batch):
+            batches.append(list(batch))
+            return super().request(batch)
+
+    net = MemoryNetwork(topo, Scenario(packets=40), [range(20)], decide=lambda r, t: np.zeros(t.n_own, np.int64),
+                        spec=spec, wire_class=KeepingWire)
+    net.lockstep(5, seed=1)
+    batch = batches[-1]
+    request = table_rows(batch, [5] * len(batch))
+    joined = join_tables([request])
+    assert one_row_per_packet(*joined, request.packets, spec.n_features) is not None
+    # each table a tick of its own: no two rows are one packet, so nothing merges
+    apart = table_rows(batch, list(range(len(batch))))
+    kept = one_row_per_packet(*join_tables([apart]), apart.packets, spec.n_features)
+    assert len(kept[0]) == len(joined[0])
+    keys, counts = np.unique(request.packets, return_counts=True)
+    copies = np.flatnonzero(request.packets == keys[counts > 1][0])
+    for change in ("features", "neighbours"):
+        f, nb, m, am, own_rows = (x.copy() for x in joined)
+        if change == "features":
+            f[copies[-1], 0] += 0.5
+        else:
+            with_nb = [c for c in copies if m[c].any()]
+            nb[with_nb[0], np.flatnonzero(m[with_nb[0]])[0]] = copies[0]  # a neighbour that is the packet itself
+        assert one_row_per_packet(f, nb, m, am, own_rows, request.packets, spec.n_features) is None, change

@@ -108,7 +108,9 @@ class RouterGroup:
         self.queue: deque = deque()
         self.asking: list = []  # (router, LocalTable) waiting for the next question
         self.reports: list = []  # report_msg arguments, sent together when the work runs out
-        self.starting: list = []  # free-running routers late for their next tick: started at the next drain
+        # free-running routers between ticks, (when the next may start, machine): each starts at
+        # the first drain from then on (a late one at the next), and the spin loop's wait ends by then
+        self.starting: list[tuple[float, RouterMachine]] = []
 
     def add(self, machine: "RouterMachine") -> None:
         self.machines[machine.router] = machine
@@ -130,7 +132,7 @@ class RouterGroup:
         """A router that starts afresh: its queued question and late start go with its state
         (a question sent for it would find no table to act on)."""
         self.asking = [(r, t) for r, t in self.asking if r != router]
-        self.starting = [m for m in self.starting if m.router != router]
+        self.starting = [(at, m) for at, m in self.starting if m.router != router]
 
     def deliver(self, to: int, tick: int, phase: int, sender: int, payload) -> None:
         """A neighbour's payload for router ``to``; a protocol violation is dropped."""
@@ -139,18 +141,29 @@ class RouterGroup:
         except ProtocolViolation as exc:
             self.wire.drop(sender, "exchange", str(exc))
 
-    def drain(self) -> bool:
-        """Run the queued deliveries, and the decisions when they run out; True: work is
-        left for the next call, which should come after the messages that are ready (no wait).
+    def start_at(self, machine: "RouterMachine", at: float) -> None:
+        """Free-running: start ``machine``'s next tick at the first drain from ``at``
+        (``time.perf_counter()`` seconds) on."""
+        self.starting.append((at, machine))
 
-        Free-running routers that end a tick late start the next one here, at the next
-        call: so the process takes its messages between two ticks (an answer, the clock's
-        injections, a swap) even when no router waits for anything. A co-located policy
-        decides once a call, for every router that asked by the time the deliveries ran out."""
-        starting, self.starting = self.starting, []
-        for machine in starting:
-            if machine.waiting_for == IDLE and not machine.stopped:  # (the timer may have started it meanwhile)
-                machine.start_free_tick()
+    def drain(self) -> float | None:
+        """Run the queued deliveries, and the decisions when they run out. Returns how long
+        the next call may wait, in seconds, for messages: 0 where work is left (the next call
+        comes after the messages that are ready), until the next free-running tick is due, or
+        None where nothing is due.
+
+        Free-running routers whose next tick is due start it here, at the first call from
+        then on: so the process takes its messages between two
+        ticks (an answer, the clock's injections, a swap) even when no router waits for
+        anything. A co-located policy decides once a call, for every router that asked by
+        the time the deliveries ran out."""
+        if self.starting:
+            now = time.perf_counter()
+            due = [m for at, m in self.starting if at <= now]
+            self.starting = [(at, m) for at, m in self.starting if at > now]
+            for machine in due:
+                if machine.waiting_for == IDLE and not machine.stopped:  # (the timer may have started it meanwhile)
+                    machine.start_free_tick()
         decided = False
         while True:
             while self.queue:
@@ -164,7 +177,11 @@ class RouterGroup:
         if self.reports:
             batch, self.reports = self.reports, []
             self.wire.publish_reports(batch)
-        return bool(self.starting) or (decided and bool(self.asking))
+        if decided and self.asking:
+            return 0.0
+        if not self.starting:
+            return None
+        return max(0.0, min(at for at, _ in self.starting) - time.perf_counter())
 
 
 class RouterMachine:
@@ -296,8 +313,12 @@ class RouterMachine:
             self.advance()
 
     def on_timer(self) -> None:
-        """Free-running: the tick timer (a tick that ended early starts the next here)."""
-        if self.started and self.waiting_for == IDLE and not self.stopped:
+        """Free-running: the tick timer, which starts the first tick (and any whose start
+        the group lost: a router started afresh), never sooner than ``tick_period_ms`` after
+        the one before."""
+        if (self.started and self.waiting_for == IDLE and not self.stopped
+                and (time.perf_counter() - self.tick_started) * 1000.0 >= self.settings.tick_period_ms
+                and not any(m is self for _, m in self.group.starting)):  # (the group starts that one)
             self.start_free_tick()
 
     def start_free_tick(self) -> None:
@@ -385,9 +406,9 @@ class RouterMachine:
                 self._send_claims(self.core.fallback_actions(self.table))
             elif self.waiting_for == Phase.CLAIMS:
                 self._end_tick(t, got)
-                if (self.settings.free_running and self.started and not self.stopped and t + 1 not in self.ticks
-                        and (time.perf_counter() - self.tick_started) * 1000.0 >= self.settings.tick_period_ms):
-                    self.group.starting.append(self)  # late already: no need to wait for the timer
+                if self.settings.free_running and self.started and not self.stopped and t + 1 not in self.ticks:
+                    # the next tick starts tick_period_ms after this one did (at once if late already)
+                    self.group.start_at(self, self.tick_started + self.settings.tick_period_ms / 1000.0)
                     return
 
     def _end_tick(self, t: int, got: dict) -> None:

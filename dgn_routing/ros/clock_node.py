@@ -282,13 +282,12 @@ class ClockNode(Node):
             return
         self._declare_gone(router, why)
 
-    def after_turn(self) -> bool:
+    def after_turn(self) -> None:
         """(After each turn of the spin loop, every ready message taken) the deaths named meanwhile."""
         going, self.going = self.going, []
         for router, why in going:
             if router not in self.down_routers and not self.finished:  # (what came meanwhile may have told it)
                 self._declare_gone(router, why)
-        return False
 
     def _declare_gone(self, router: int, why: str) -> None:
         self.alive_seen.discard(router)

@@ -163,8 +163,9 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
     runs none; a turn of a timer or of no event polls no more), then ``after_callback()``
     (the routers' in-process deliveries, the policy's batched forward pass). So the work
     of a turn sees everything that had come by then, and batches of it need no reads of
-    their own. When ``after_callback`` returns True it has work left, and the next turn
-    does not wait. ``activity()`` (a count of messages handled, for the recorder): after
+    their own. ``after_callback`` returns None, or the longest the next turn may wait for
+    an event, in seconds (0: it has work left; a free-running router's next tick due).
+    ``activity()`` (a count of messages handled, for the recorder): after
     SIGTERM, go on while it still grows (up to 3 s), so what was already sent is not lost
     at the stop. ``on_exit()`` runs last, before the nodes go, while the context is still up."""
     short_timer_slack()
@@ -172,10 +173,10 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
     for n in nodes:
         ex.add_node(n)
     try:
-        more = False
+        wait = timeout
         while rclpy.ok() and not _TERMINATED and not until():
             before = _MESSAGES[0]
-            ex.spin_once(timeout_sec=0.0 if more else timeout)
+            ex.spin_once(timeout_sec=wait)
             if _MESSAGES[0] != before:  # a message came: so may others, on other topics
                 for _ in range(TURN_MESSAGES):
                     before = _MESSAGES[0]
@@ -183,7 +184,8 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
                     if _MESSAGES[0] == before:
                         break
             if after_callback is not None:
-                more = bool(after_callback())
+                bound = after_callback()
+                wait = timeout if bound is None else min(timeout, bound)
         if _TERMINATED and activity is not None:
             last, quiet_since, end = activity(), time.time(), time.time() + 3.0
             while rclpy.ok() and time.time() < end and time.time() - quiet_since < 0.3:

@@ -233,17 +233,25 @@ class RequestRows:
     action_mask: np.ndarray  # (n, A) bool
     rows: np.ndarray  # (T,) rows of each table
     own: np.ndarray  # (T,) own packets of each table
+    # (n,) each row's packet in its tick as one number, where the tables are known to come
+    # from one set of rules (a co-located policy's own process), so that a packet's rows
+    # agree: the forward pass may then run once per packet (None: a request's, unknown)
+    packets: np.ndarray | None = None
 
 
-def table_rows(tables: list[tuple[int, LocalTable]]) -> RequestRows:
+def table_rows(tables: list[tuple[int, LocalTable]], ticks: list[int] | None = None) -> RequestRows:
     """Several routers' tables as the arrays a request carries (what :func:`request_rows`
-    decodes): how a policy in the routers' own process is asked, with no message between."""
+    decodes): how a policy in the routers' own process is asked, with no message between.
+    ``ticks``: each table's tick, which makes the rows' ``packets`` keys."""
     cat = np.concatenate
+    packets = None
+    if ticks is not None:  # (a slot is below 2**32: tick and slot in one int64)
+        packets = cat([(int(tick) << 32) + t.slots for (_, t), tick in zip(tables, ticks)])
     return RequestRows(cat([t.features for _, t in tables]),
                        cat([np.where(t.neighbour_mask, t.neighbours, -1) for _, t in tables]),
                        cat([t.action_mask for _, t in tables]),
                        np.array([t.features.shape[0] for _, t in tables], np.int64),
-                       np.array([t.n_own for _, t in tables], np.int64))
+                       np.array([t.n_own for _, t in tables], np.int64), packets)
 
 
 def request_rows(msg: InferenceRequest, n_features: int, k: int, n_actions: int, n_routers: int,
@@ -293,16 +301,15 @@ def report_msg(tick: int, router: int, ended: list[Ended], blocked: list[int], d
     """``holding``: the router's packets after the tick (``PacketState``), in slot order in the message."""
     link_ids = sorted(links or {})
     held = sorted(holding or [], key=lambda p: p.slot)
+    # (array.array straight from the lists: a dozen numbers a field, where numpy costs more)
     return TickReport(
         schema_version=SCHEMA_VERSION, tick=tick, router=router,
         ended=[Delivery(pid=e.pid, slot=e.slot, source=e.source, target=e.target, injected_at=e.born, tick=e.tick,
                         delay=e.delay, hops=e.hops, reason=e.reason, router=e.router) for e in ended],
-        blocked=blocked, decisions=decisions, policy_name=policy_name, policy_version=policy_version,
-        fallback=fallback, latency_ms=float(latency_ms),
-        links=_array("i", np.array(link_ids, np.int32)),
-        loads=_array("f", np.array([links[lk] for lk in link_ids], np.float32)),
-        holding=[p.slot for p in held],
-        holding_link=_array("i", np.array([p.link for p in held], np.int32)),
-        holding_remaining=[p.remaining for p in held],
-        holding_born=[p.born for p in held],
+        blocked=array.array("H", blocked), decisions=decisions, policy_name=policy_name,
+        policy_version=policy_version, fallback=fallback, latency_ms=float(latency_ms),
+        links=array.array("i", link_ids), loads=array.array("f", [links[lk] for lk in link_ids]),
+        holding=array.array("H", [p.slot for p in held]), holding_link=array.array("i", [p.link for p in held]),
+        holding_remaining=array.array("H", [p.remaining for p in held]),
+        holding_born=array.array("I", [p.born for p in held]),
     )

@@ -103,6 +103,56 @@ def weights_authority(msg: WeightsBroadcast, trust: Trust, rights: tuple[str, ..
     return why
 
 
+def join_tables(requests: list[RequestRows]):
+    """Requests' tables as one network: ``(features, neighbours, neighbour_mask,
+    action_mask, rows)``, neighbour indices shifted to each table's place (so each row
+    attends only to its own table's rows) and ``rows`` the routers' own packets, each
+    table's first rows, where Q is asked for (the other rows are context)."""
+    sizes = np.concatenate([r.rows for r in requests])
+    starts = np.cumsum(sizes) - sizes
+    local = np.concatenate([r.neighbours for r in requests])
+    nmask = local >= 0
+    nbrs = np.where(nmask, local + np.repeat(starts, sizes)[:, None], 0)
+    own = np.concatenate([r.own for r in requests])
+    ends = np.cumsum(own)
+    rows = np.arange(int(ends[-1])) + np.repeat(starts - (ends - own), own)
+    return (np.concatenate([r.features for r in requests]), nbrs, nmask,
+            np.concatenate([r.action_mask for r in requests]), rows)
+
+
+def one_row_per_packet(features, neighbours, neighbour_mask, action_mask, rows, packets, shared_columns: int):
+    """Joined tables (:func:`join_tables`' arrays) with each packet's rows made
+    one: the same values at every row, since a packet's row is its holder's wherever it is
+    copied, and the pass at the distinct packets costs a fraction (20 routers of dgn20 hold
+    about 290 rows of 40 packets). ``packets``: each row's packet and tick as one number;
+    ``shared_columns``: the columns that every copy of a row holds alike (the relation codes
+    after them are the receiver's, and a two-hop copy has none). The copy kept is one with
+    the most neighbours (a two-hop copy has no neighbourhood). None where two copies of a
+    packet disagree (features, action mask, or a neighbourhood where both have one): the
+    tables are then joined as they are.
+
+    Returns ``(features, neighbours, neighbour_mask, action_mask, rows)`` over the packets."""
+    n = len(packets)
+    has = neighbour_mask.sum(1)
+    order = np.lexsort((-has, packets))
+    sorted_keys = packets[order]
+    first = np.ones(n, bool)
+    first[1:] = sorted_keys[1:] != sorted_keys[:-1]
+    kept = order[first]  # each packet's copy, in packet order
+    packet_of = np.empty(n, np.int64)
+    packet_of[order] = np.cumsum(first) - 1  # each row's packet (index into kept)
+    copy = kept[packet_of]
+    if not (np.array_equal(features[:, :shared_columns], features[copy, :shared_columns])
+            and np.array_equal(action_mask, action_mask[copy])):
+        return None
+    neighbour_packets = np.where(neighbour_mask, packet_of[neighbours], -1)
+    with_neighbours = has > 0
+    if not np.array_equal(neighbour_packets[with_neighbours], neighbour_packets[copy[with_neighbours]]):
+        return None
+    return (features[kept], np.where(neighbour_mask[kept], neighbour_packets[kept], 0), neighbour_mask[kept],
+            action_mask[kept], packet_of[rows])
+
+
 class PolicyServer:
     """A policy node's work on the node it is given: its own :class:`PolicyNode`, or a
     router process's one node (``policy_colocated``), so that process keeps one node."""
@@ -152,6 +202,7 @@ class PolicyServer:
         self.swaps: list[dict] = []  # every swap tried: version, name, accepted, reason
         self.answered = 0
         self.batches = 0
+        self.unmerged = 0  # co-located batches whose packets' copies disagreed: joined as they were
         self.state = state
         self.keeper = keeper
         if state is not None and (state / "swap.json").is_file():
@@ -231,18 +282,16 @@ class PolicyServer:
         all their tables joined as one network (neighbour indices shifted to each table's
         place): the same attention as table by table, with no padding rows."""
         spec, model_spec = self.request_spec, self.policy.spec
-        sizes = np.concatenate([r.rows for r in requests])
-        starts = np.cumsum(sizes) - sizes
-        local = np.concatenate([r.neighbours for r in requests])
-        nmask = local >= 0
-        nbrs = np.where(nmask, local + np.repeat(starts, sizes)[:, None], 0)
-        feats, amask = embed(np.concatenate([r.features for r in requests])[None],
-                             np.concatenate([r.action_mask for r in requests])[None], spec, model_spec)
-        # Q only where it is asked for (the routers' own packets, each table's first rows):
-        # the other rows are context
-        own = np.concatenate([r.own for r in requests])
-        ends = np.cumsum(own)
-        rows = np.arange(int(ends[-1])) + np.repeat(starts - (ends - own), own)
+        joined = join_tables(requests)
+        if all(r.packets is not None for r in requests):
+            merged = one_row_per_packet(*joined, np.concatenate([r.packets for r in requests]),
+                                        spec.relations_start if spec.relations else spec.n_features)
+            if merged is None:
+                self.unmerged += 1
+            else:
+                joined = merged
+        feats, nbrs, nmask, amask, rows = joined
+        feats, amask = embed(feats[None], amask[None], spec, model_spec)
         actions = self._actions(feats[0], nbrs, nmask, amask[0], rows)
         self.batches += 1
         bounds = np.cumsum([int(r.own.sum()) for r in requests])[:-1]

@@ -147,8 +147,9 @@ class RouterProcessNode(Node):
         if params.trainer:
             self.transition_pub = self.create_publisher(Transition, TOPIC_TRANSITIONS, RELIABLE)
         if params.mode == "free-running":
-            # a tick that ends late starts the next at once; the timer starts one that ended
-            # early (and the first), and never wakes the process more often than every 20 ms
+            # a tick that ends starts the next tick_period_ms after it began (RouterGroup.drain, which
+            # bounds the spin loop's wait); the timer starts the first, and never wakes the process
+            # more often than every 20 ms
             self.create_timer(max(params.tick_period_ms, 20.0) / 1000.0, self._on_tick_timer)
         self.start_wait = StartWait(self.get_logger(), "not ready")
         self.create_timer(0.2, self._announce_ready)
@@ -374,6 +375,7 @@ class RouterProcessNode(Node):
         """The process's own policy decides, called directly: the same joined forward
         pass as over DDS, with no request message, no answer message, and no deadline."""
         # (the tables are this process's own: a forward pass that fails is a bug, and ends it)
+        # (the process's own tables, from its ticks: a packet's copies agree, so the pass runs once a packet)
         actions = self.policy.actions_for([table_rows(batch)])[0].astype(np.int64)
         i = 0
         for m, (_, table) in zip(machines, batch):
