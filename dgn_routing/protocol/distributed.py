@@ -168,6 +168,7 @@ class RouterCore:
         self._releases: list[tuple[int, int, float]] = []  # arrivals on its links, both directions
         self._blocked_down: list[int] = []
         self._delivered: list[PacketState] = []
+        self._exists_columns = slot_columns(spec.max_degree, Slot.EXISTS)  # (a table's action mask, every tick)
 
     # ------------------------------------------------------------------ packets
 
@@ -258,19 +259,22 @@ class RouterCore:
         of its links: their loads, and the "releasing" load of the packets one step from
         arriving in either direction and of the ghosts leaving at ``t``."""
         self.t = t
+        if not self.packets:  # (a router with no packets sends no rows: its links' values would go to none)
+            self._own_features, self._own_targets = {}, []
+            return RowsPayload([])
         ending: dict[int, list[tuple[int, float]]] = {lk: [] for lk in self.links}
         for q in (*self.packets.values(), *self.outbound.values()):
             if q.remaining == 1:
                 ending[q.link].append((q.slot, q.size))
-        slot_load = np.zeros(len(self.links), np.float64)
-        slot_rel = np.zeros(len(self.links), np.float64)
+        loads, releasing = [0.0] * len(self.links), [0.0] * len(self.links)
         for i, lk in enumerate(self.links):
             if lk in self.down_links:
                 continue
             total = 0.0
             for _, s in sorted(ending[lk]):  # bincount order: slots ascending, summed from 0, then the ghosts
                 total += s
-            slot_load[i], slot_rel[i] = self.load[lk], total + self._ghost_sum(t, lk)[0]
+            loads[i], releasing[i] = self.load[lk], total + self._ghost_sum(t, lk)[0]
+        slot_load, slot_rel = np.array(loads, np.float64), np.array(releasing, np.float64)
         own = sorted(self.packets.values(), key=lambda q: q.slot)
         r = self.topology.n_routers
         feats = self.observer.static_flat[[self.router * r + p.target for p in own]].copy() if own else \
@@ -352,10 +356,12 @@ class RouterCore:
             if nb is None:
                 continue
             for j, other in enumerate(nb):
-                if other >= 0 and other in index:
-                    nbrs[i, j], mask[i, j] = index[other], True
-        exists = feats[:, slot_columns(self.spec.max_degree, Slot.EXISTS)] > 0.5
-        amask = np.concatenate([np.ones((n_rows, 1), bool), exists], axis=1)
+                at = index.get(other)  # (-1, no packet, is never a slot)
+                if at is not None:
+                    nbrs[i, j] = at
+                    mask[i, j] = True
+        amask = np.ones((n_rows, 1 + self.spec.max_degree), bool)
+        np.greater(feats[:, self._exists_columns], 0.5, out=amask[:, 1:])
         return LocalTable(feats, nbrs, mask, amask, np.array(order, np.int64), len(self._own_rows),
                           np.array(self._own_targets, np.int64))
 
@@ -368,7 +374,7 @@ class RouterCore:
         release their link), deliveries at the target, and the own packets' claims, each
         sent with its packet (a copy, as it is before the move)."""
         sc = self.scenario
-        acts = dict(zip((int(s) for s in own_slots), (int(a) for a in actions)))
+        acts = dict(zip(np.asarray(own_slots).tolist(), np.asarray(actions).tolist()))
         self._claims, self._releases, self._delivered, self._blocked_down = [], [], [], []
         for slot in sorted(self.packets):
             p = self.packets[slot]
@@ -408,6 +414,10 @@ class RouterCore:
         only for higher slots. Returns each event's outcome; updates the replica."""
         cap = self.scenario.capacity
         ghost, ghost_n = self._ghost_sum(t, lk)
+        if not events and not ghost_n:  # a quiet link: only the rule that an empty link holds no load
+            if self.count[lk] == 0:
+                self.load[lk] = 0.0
+            return []
         self.load[lk] -= ghost
         self.count[lk] -= ghost_n
         n_claims = sum(1 for e in events if e[2])
@@ -495,12 +505,14 @@ class RouterCore:
             rewards[p.slot] = sc.reward_delivered
             ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, t - p.born, p.hops, "delivered",
                                self.router))
-        dropped = [p for s, p in sorted(self.packets.items()) if s not in delivered and self._expired(p, t)]
-        for p in dropped:
-            ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, "ttl", self.router))
-        for slot in [s for s, q in self.outbound.items() if self._expired(q, t)]:  # dropped at the far end
-            q = self.outbound.pop(slot)
-            ghosts.append(GhostLoad(q.slot, q.link, t + q.remaining, q.size))
+        dropped = []
+        if sc.ttl > 0:  # (no TTL: nothing to look at)
+            dropped = [p for s, p in sorted(self.packets.items()) if s not in delivered and self._expired(p, t)]
+            for p in dropped:
+                ended.append(Ended(p.slot, p.pid, p.source, p.target, p.born, t, 0, p.hops, "ttl", self.router))
+            for slot in [s for s, q in self.outbound.items() if self._expired(q, t)]:  # dropped at the far end
+                q = self.outbound.pop(slot)
+                ghosts.append(GhostLoad(q.slot, q.link, t + q.remaining, q.size))
         gone = delivered | {p.slot for p in dropped}
         for p in self._delivered + dropped:
             self.packets.pop(p.slot, None)

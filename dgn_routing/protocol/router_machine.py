@@ -439,7 +439,7 @@ class RouterMachine:
 
     def _send_claims(self, actions: np.ndarray) -> None:
         own = self.table.slots[: self.table.n_own]
-        self.last_actions = dict(zip((int(x) for x in own), (int(a) for a in actions)))
+        self.last_actions = dict(zip(own.tolist(), np.asarray(actions).tolist()))
         self._publish(Phase.CLAIMS, self.core.claims_payload(self.tick, own, actions))
 
     def _count_fallback(self, problem: str) -> None:
