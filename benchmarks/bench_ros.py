@@ -370,8 +370,11 @@ def table(result: dict) -> str:
 
 
 def git_commit(tree: str | Path) -> str:
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=tree, capture_output=True,
-                          text=True).stdout.strip()
+    """The tree's commit; a copy that is no checkout (``git archive``) says so, so a table
+    never names a blank commit."""
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=tree, capture_output=True,
+                            text=True).stdout.strip()
+    return commit or f"{tree}: not a git checkout"
 
 
 def main() -> int:
