@@ -379,7 +379,11 @@ def test_a_router_two_processes_claim_is_an_error_its_neighbours_name(tmp_path):
         for p in procs.values():
             p.terminate()
         for p in procs.values():
-            p.wait(timeout=20)
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:  # (fails the test, but leaves no process loading the next)
+                p.kill()
+                raise
         for f in logs.values():
             f.close()
     line = next(x for x in text.splitlines() if "served by more than one process" in x)
@@ -622,6 +626,40 @@ def test_a_turn_of_the_spin_loop_takes_every_ready_message_before_its_work():
          on_exit=starter.destroy_node)
     assert sorted(got) == list(range(20))
     assert [n for n in seen_by_work if n > 0] == [20], seen_by_work
+
+
+STUCK_TEARDOWN = r"""
+import sys, time
+from rclpy.node import Node
+from dgn_routing.ros import common
+common.TEARDOWN_S = 1.0
+common.init_ros()
+node = Node("stuck_teardown")
+node.destroy_node = lambda: time.sleep(3600)  # a teardown that never ends
+print("spinning", flush=True)
+common.spin([node])
+print("returned", flush=True)
+"""
+
+
+def test_a_process_whose_ros_teardown_hangs_still_ends_after_sigterm():
+    """A router process told to stop before it was ready once spun in the EventsExecutor's
+    teardown for 45 minutes at 68% CPU, outliving its test and loading every run after it.
+    Past ``TEARDOWN_S`` of teardown the process dumps its stacks and ends, whatever hangs."""
+    import signal
+
+    proc = subprocess.Popen([sys.executable, "-c", STUCK_TEARDOWN], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=REPO)
+    try:
+        assert proc.stdout.readline().strip() == "spinning"
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, (out, err)
+    assert "returned" not in out and "Timeout" in err, err
 
 
 BURSTER = r"""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import signal
 import sys
@@ -148,6 +149,7 @@ def init_ros(argv: list[str] | None = None) -> None:
 
 
 _MESSAGES = [0]  # messages handed to a callback in this process (see spin)
+TEARDOWN_S = 10.0  # the longest a process's ROS teardown may take once its work has ended
 TURN_MESSAGES = 256  # a turn takes at most this many messages before the work runs (a flood must not starve it)
 
 
@@ -205,6 +207,10 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
                 on_exit()
             except Exception:  # noqa: BLE001 - the context may have gone meanwhile (Ctrl-C)
                 pass
+        # the EventsExecutor's teardown has been seen to spin for good (a router process that
+        # got SIGTERM before it was ready: 45 min at 68% CPU in EventHandler.__exit__, called
+        # from shutdown): past TEARDOWN_S the stacks go to stderr and the process ends (exit 1)
+        faulthandler.dump_traceback_later(TEARDOWN_S, exit=True)
         for n in nodes:
             try:
                 ex.remove_node(n)
@@ -216,6 +222,7 @@ def spin(nodes, until=lambda: False, timeout: float = 0.05, after_callback=None,
         except Exception:  # noqa: BLE001 - shutting down after SIGTERM: the context may be gone
             pass
         rclpy.try_shutdown()
+        faulthandler.cancel_dump_traceback_later()
 
 
 class BadMessageLog:
