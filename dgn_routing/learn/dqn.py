@@ -318,15 +318,15 @@ def training_spec(cfg: DQNConfig) -> tuple[ObsSpec, Topology | None, int, Topolo
     (spec, the fixed topology or None for a pool, the training degree, the evaluation
     topology). Raises ValueError naming an option that cannot be met."""
     zoo = parse_zoo(cfg.topology)
-    mix = parse_mix(cfg.topology) or zoo
-    fixed = None if mix else load_topology(cfg.topology)
+    pooled = parse_mix(cfg.topology) or zoo  # (a graph pool, mix: or zoo:, rather than one topology)
+    fixed = None if pooled else load_topology(cfg.topology)
     if cfg.max_degree:
         max_degree = cfg.max_degree
     elif zoo:  # its networks' largest degree
         max_degree = max(t.max_degree for t in zoo_networks(*zoo))
     else:
-        max_degree = 6 if mix else fixed.max_degree
-    eval_topo = load_topology(cfg.eval_topology or ("dgn20" if mix else cfg.topology))
+        max_degree = 6 if pooled else fixed.max_degree
+    eval_topo = load_topology(cfg.eval_topology or ("dgn20" if pooled else cfg.topology))
     if cfg.observation not in OBS_INFO:
         raise ValueError(f"--observation {cfg.observation!r}: choose one of {', '.join(OBS_INFO)}")
     if cfg.neighbourhood not in NEIGHBOURHOODS:
@@ -334,7 +334,7 @@ def training_spec(cfg: DQNConfig) -> tuple[ObsSpec, Topology | None, int, Topolo
     if cfg.relations and cfg.algo not in ("dgn", "dgn-r", "dgn-m"):
         raise ValueError(f"--relations feed attention: --algo {cfg.algo} has none (use dgn, dgn-r or dgn-m)")
     router_ids = cfg.router_ids or cfg.observation == "original"  # the original names routers by id
-    if router_ids and (mix or eval_topo.n_routers != fixed.n_routers):
+    if router_ids and (pooled or eval_topo.n_routers != fixed.n_routers):
         raise ValueError("router_ids (and --observation original) need one fixed topology "
                          "(they one-hot encode that topology's routers)")
     if cfg.encoder == "slots" and (router_ids or cfg.competitors):

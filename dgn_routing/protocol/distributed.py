@@ -277,8 +277,7 @@ class RouterCore:
         slot_load, slot_rel = np.array(loads, np.float64), np.array(releasing, np.float64)
         own = sorted(self.packets.values(), key=lambda q: q.slot)
         r = self.topology.n_routers
-        feats = self.observer.static_flat[[self.router * r + p.target for p in own]].copy() if own else \
-            np.zeros((0, self.spec.n_features), np.float32)
+        feats = self.observer.static_flat[[self.router * r + p.target for p in own]].copy()
         write_dynamic_features(feats, np.array([p.remaining for p in own], np.int64),
                                np.array([p.size for p in own], np.float64),
                                np.array([p.slot for p in own], np.int64) / self.scenario.packets, slot_load, slot_rel,

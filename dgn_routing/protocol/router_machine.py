@@ -313,12 +313,11 @@ class RouterMachine:
             self.advance()
 
     def on_timer(self) -> None:
-        """Free-running: the tick timer, which starts the first tick (and any whose start
-        the group lost: a router started afresh), never sooner than ``tick_period_ms`` after
-        the one before."""
+        """Free-running: the tick timer, which starts the first tick (of a router that
+        starts, or starts afresh). Every later one the group starts, ``tick_period_ms`` after
+        the one before (a router between two ticks is in its ``starting``)."""
         if (self.started and self.waiting_for == IDLE and not self.stopped
-                and (time.perf_counter() - self.tick_started) * 1000.0 >= self.settings.tick_period_ms
-                and not any(m is self for _, m in self.group.starting)):  # (the group starts that one)
+                and not any(m is self for _, m in self.group.starting)):
             self.start_free_tick()
 
     def start_free_tick(self) -> None:
