@@ -1,7 +1,8 @@
 """Simulator speed: full steps (observation + neighbourhoods + random actions + step) on
 dgn20 at 20/40/60 packets and batch 1..1024, pinned to one core, for both engines, against
 the original code's loop (:class:`dgn_routing.tools.bench.OriginalLoop`) measured in the same run;
-the project's richer reference loop is a second row. Also: Cogentco at 400 packets, the rows with
+the same loop without NumPy in its per-packet path (``PythonOnlyLoop``, faster) and the
+project's richer reference loop are further rows. Also: Cogentco at 400 packets, the rows with
 relation codes beside the plain ones, memory
 as steps grow, and the compiled engine's compile time and first-call cost (fresh processes).
 
@@ -29,7 +30,7 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 from dgn_routing.core.observation import ObsSpec  # noqa: E402
 from dgn_routing.core.sim import Scenario  # noqa: E402
 from dgn_routing.core.topology import dgn20, load_topology  # noqa: E402
-from dgn_routing.tools.bench import bench_original, bench_reference, bench_sim  # noqa: E402
+from dgn_routing.tools.bench import PythonOnlyLoop, bench_original, bench_reference, bench_sim  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 COGENTCO = REPO.parent / "shared" / "topologies" / "topology-zoo" / "Cogentco.graphml"
@@ -120,13 +121,15 @@ def main() -> int:
     for packets in map(int, args.packets.split(",")):
         scenario = Scenario(packets)
         best: dict[tuple[str, int], dict] = {}
-        loop_best = {"original": 0.0, "reference": 0.0}
+        loop_best = {"original": 0.0, "python_only": 0.0, "reference": 0.0}
         # interleave the loops and the batched runs and keep each one's best repeat: the
         # machine's speed drifts over a minute, and a ratio of two numbers timed far apart
         # would measure the drift
         for _ in range(args.repeats):
             loop_best["original"] = max(loop_best["original"], bench_original(
                 topo, packets, steps=50, min_seconds=args.min_seconds)["packet_steps_per_s"])
+            loop_best["python_only"] = max(loop_best["python_only"], bench_original(
+                topo, packets, steps=50, min_seconds=args.min_seconds, loop=PythonOnlyLoop)["packet_steps_per_s"])
             loop_best["reference"] = max(loop_best["reference"], bench_reference(
                 topo, scenario, steps=50, min_seconds=args.min_seconds)["packet_steps_per_s"])
             for engine in ("numpy", "compiled"):
@@ -136,10 +139,12 @@ def main() -> int:
                     if key not in best or r["packet_steps_per_s"] > best[key]["packet_steps_per_s"]:
                         best[key] = r
         loops[packets] = loop_best
-        print(f"{packets} packets: original loop {loop_best['original']:.3g}, reference loop "
+        print(f"{packets} packets: original loop {loop_best['original']:.3g}, python-only loop "
+              f"{loop_best['python_only']:.3g}, reference loop "
               f"{loop_best['reference']:.3g} packet-steps/s", file=sys.stderr)
         for (engine, batch), r in sorted(best.items()):
             r["vs_original_loop"] = r["packet_steps_per_s"] / loop_best["original"]
+            r["vs_python_only_loop"] = r["packet_steps_per_s"] / loop_best["python_only"]
             r["vs_reference_loop"] = r["packet_steps_per_s"] / loop_best["reference"]
             r["repeats"] = args.repeats
             rows.append(r)
@@ -166,6 +171,7 @@ def main() -> int:
             one = next((r for r in at60(engine) if r["batch"] == 1), None)
             summary[engine] = {"best_batch": top["batch"], "best_packet_steps_per_s": top["packet_steps_per_s"],
                                "best_vs_original_loop": top["vs_original_loop"],
+                               "best_vs_python_only_loop": top["vs_python_only_loop"],
                                "batch1_vs_original_loop": one and one["vs_original_loop"]}
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                             text=True).stdout.strip()
@@ -203,13 +209,15 @@ def main() -> int:
     out.write_text(json.dumps(result, indent=2) + "\n")
     lines = [f"# Simulator speed ({result['date']}, commit {commit})", "", f"`{result['command']}`", "",
              "Full steps (observation, neighbourhoods, random actions, step) on dgn20, one core. Loops at "
-             + ", ".join(f"{p} packets: original {v['original']:.3g}, reference {v['reference']:.3g}"
-                         for p, v in loops.items()) + " packet-steps/s.", "",
-             "| packets | engine | batch | packet-steps/s | x original loop | x reference loop | peak traced MB |",
-             "|---|---|---|---|---|---|---|"]
+             + ", ".join(f"{p} packets: original {v['original']:.3g}, python-only {v['python_only']:.3g}, "
+                         f"reference {v['reference']:.3g}" for p, v in loops.items()) + " packet-steps/s.", "",
+             "| packets | engine | batch | packet-steps/s | x original loop | x python-only loop | x reference loop "
+             "| peak traced MB |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['packets']} | {r['engine']} | {r['batch']} | {r['packet_steps_per_s']:.3g} | "
-                     f"{r['vs_original_loop']:.1f} | {r['vs_reference_loop']:.1f} | {r['peak_traced_mb']} |")
+                     f"{r['vs_original_loop']:.1f} | {r['vs_python_only_loop']:.1f} | {r['vs_reference_loop']:.1f} | "
+                     f"{r['peak_traced_mb']} |")
     if cogentco:
         lines += ["", "Cogentco (197 routers), 400 packets:", "", "| engine | batch | packet-steps/s |",
                   "|---|---|---|"]

@@ -8,7 +8,7 @@ from dgn_routing.core import kernels
 from dgn_routing.core.observation import ObsSpec, observe
 from dgn_routing.core.policies import RandomPolicy
 from dgn_routing.core.sim import BatchedRoutingSim, Scenario
-from dgn_routing.core.topology import load_topology
+from dgn_routing.core.topology import dgn20, load_topology
 from dgn_routing.learn.registry import make_policy
 
 OBS_FIELDS = ("features", "neighbours", "neighbour_mask", "action_mask", "node", "target", "in_transit", "size",
@@ -234,3 +234,38 @@ def test_a_topology_with_read_only_tables_runs_on_the_kernels_already_compiled()
             seen = {k: len(getattr(kernels, k).get().signatures) for k in ("step_core", "observe_core", "inject_core")}
     assert {k: len(getattr(kernels, k).get().signatures) for k in seen} == seen  # ... and none new after
     assert all((a == b).all() for a, b in zip(runs[0], runs[1]))
+
+
+@pytest.mark.parametrize("loop", ["OriginalLoop", "PythonOnlyLoop"])
+def test_the_speed_baseline_loops_keep_the_rules_and_observe_35_numbers(loop):
+    """The loops the speed ratios are quoted against (``tools/bench.py``) route by the same
+    rules: a link's load is the sizes of the packets on it and never above 1, a packet on a
+    link sits at one of its ends, and packets arrive (and are replaced) as they go."""
+    import dgn_routing.tools.bench as bench
+
+    topo = dgn20()
+    sim = getattr(bench, loop)(topo, 40, seed=3)
+    data = sim.data
+    links = getattr(sim, "edges", None) or sim.links
+    moved = set()
+    for _ in range(300):
+        before = [(d.now, d.target) for d in data]
+        sim.full_step()
+        moved |= {i for i, d in enumerate(data) if (d.now, d.target) != before[i]}
+        loads = [0.0] * len(links)
+        for d in data:
+            if d.edge != -1:
+                loads[d.edge] += d.size
+                link = links[d.edge]
+                ends = (link.start, link.end) if loop == "OriginalLoop" else (link.a, link.b)
+                assert d.now in ends
+        for link, load in zip(links, loads):
+            assert abs(link.load - load) < 1e-9 and link.load <= 1 + 1e-9
+    assert len(moved) == 40  # every packet moved or was replaced
+    obs = sim.observation()
+    assert all(len(o) == 35 for o in obs)
+    if loop == "OriginalLoop":  # the neighbourhood: self, then the first 3 others at or next to its router
+        for i, d in enumerate(data):
+            near = {d.now, *sim.router[d.now].neighbor}
+            first = [j for j, q in enumerate(data) if j != i and q.now in near][:3]
+            assert d.neigh == [i] + first + [-1] * (3 - len(first))

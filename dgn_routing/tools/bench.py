@@ -3,7 +3,8 @@
 A "full step" is what training needs each step: observation + neighbourhood
 construction, a random policy's actions, and the simulator step. Ratios are quoted
 against :class:`OriginalLoop`, the original code's environment step as plainly as it is
-written there; the project's own richer reference loop is a second baseline.
+written there; the same loop without NumPy in its per-packet path (:class:`PythonOnlyLoop`)
+and the project's own richer reference loop are further rows.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from ..core.reference import ReferenceLoopSim
 from ..core.sim import BatchedRoutingSim, Scenario
 from ..core.topology import Topology
 
-__all__ = ["OriginalLoop", "bench_original", "bench_reference", "bench_sim"]
+__all__ = ["OriginalLoop", "PythonOnlyLoop", "bench_original", "bench_reference", "bench_sim"]
 
 
 def _timed_steps(step, steps: int, min_seconds: float) -> tuple[int, float]:
@@ -108,14 +109,147 @@ class _Data:
 
 
 class OriginalLoop:
-    """The original code's environment loop, as plainly as it is written there: Python
-    objects per router, link and packet; each step a 35-number observation per packet
-    (own: current router, target, current link, size, index; per link of the router: id,
-    both ends, length, load; the first 3 other packets by index at the same or an adjacent
-    router, 5 numbers each, -1 padding), a uniform random action per packet, and one loop
-    over packets in index order (true arrival, shared capacity, replacement). It is the
-    baseline the speed ratios are quoted against, so it keeps the original's cost
-    structure, not this project's richer features."""
+    """The original code's environment loop (``Routing/routers.py``), as plainly as it is
+    written there: plain Python objects per router, link and packet, sizes and new packets
+    from NumPy's legacy generator (so loads are NumPy floats), a replacement pass over the
+    packets at the start of each step, each packet's 35-number observation built as a list
+    and turned into an array (own: current router, target, current link, size, index; per
+    link of the router: id, both ends, length, load; the first 3 other packets by index at
+    the same or an adjacent router, 5 numbers each, -1 padding) with its neighbourhood as a
+    list of indices, a uniform random action per packet, and one loop over packets in index
+    order with a reward and a done flag per packet. Left out, in its favour: the one-hot
+    adjacency matrices (``to_categorical``) the original builds from those lists for its
+    model's input. Two deliberate changes, neither of them a cost: true arrival (a packet is
+    done when its last transit ends) and degrees other than 3. It is the baseline the speed
+    ratios are quoted against; :class:`PythonOnlyLoop` is a faster re-statement without
+    NumPy in the per-packet path, a second row."""
+
+    def __init__(self, topology: Topology, packets: int, seed: int = 0, neighbours: int = 3) -> None:
+        self.np_random, self.random = np.random.RandomState(seed), random.Random(seed)
+        self.neighbours = neighbours
+        self.router = []
+        for r in range(topology.n_routers):
+            router = _PlainRouter()
+            router.edge = [int(x) for x in topology.link_of[r] if x >= 0]
+            router.neighbor = [int(x) for x in topology.nbr_of[r] if x >= 0]
+            self.router.append(router)
+        self.edges = [_PlainEdge(int(a), int(b), int(length))
+                      for (a, b), length in zip(topology.edges, topology.lengths)]
+        n = len(self.router)
+        self.data = [_PlainData(self.np_random.randint(n), self.np_random.randint(n), self.np_random.random(), i)
+                     for i in range(packets)]
+        self.times = [0] * packets
+
+    def replace(self) -> None:
+        """The start of the original's step: a packet at its target gets a new source,
+        target and size."""
+        n_router, data = len(self.router), self.data
+        for i in range(len(data)):
+            self.times[i] = self.times[i] + 1
+            if data[i].now == data[i].target and data[i].edge == -1:
+                data[i].now = self.np_random.randint(n_router)
+                data[i].target = self.np_random.randint(n_router)
+                data[i].time = 0
+                data[i].size = self.np_random.rand()
+                data[i].edge = -1
+                self.times[i] = 0
+
+    def observation(self) -> list:
+        router, edges, data = self.router, self.edges, self.data
+        k = self.neighbours
+        obs = []
+        for i in range(len(data)):
+            ob = []
+            ob.append(data[i].now)
+            ob.append(data[i].target)
+            ob.append(data[i].edge)
+            ob.append(data[i].size)
+            ob.append(data[i].priority)
+            for j in router[data[i].now].edge:
+                ob.append(j)
+                ob.append(edges[j].start)
+                ob.append(edges[j].end)
+                ob.append(edges[j].len)
+                ob.append(edges[j].load)
+            count = 0
+            data[i].neigh = []
+            data[i].neigh.append(i)
+            for j in range(len(data)):
+                if j == i:
+                    continue
+                if (data[j].now in router[data[i].now].neighbor) | (data[j].now == data[i].now):
+                    count += 1
+                    ob.append(data[j].now)
+                    ob.append(data[j].target)
+                    ob.append(data[j].edge)
+                    ob.append(data[j].size)
+                    ob.append(data[i].priority)  # the original's quirk: the observer's own index
+                    data[i].neigh.append(j)
+                if count == k:
+                    break
+            for j in range(k - count):
+                data[i].neigh.append(-1)
+                for _ in range(5):
+                    ob.append(-1)
+            obs.append(np.array(ob))
+        return obs
+
+    def set_action(self, act) -> tuple[list, list]:
+        router, edges, data = self.router, self.edges, self.data
+        reward, done = [0] * len(data), [False] * len(data)
+        for i in range(len(data)):
+            if data[i].edge != -1:
+                data[i].time -= 1
+                if data[i].time == 0:
+                    edges[data[i].edge].load -= data[i].size
+                    data[i].edge = -1
+            elif act[i] == 0:
+                continue
+            else:
+                t = router[data[i].now].edge[act[i] - 1]
+                if edges[t].load + data[i].size > 1:
+                    reward[i] = -0.2
+                else:
+                    data[i].edge = t
+                    data[i].time = edges[t].len
+                    edges[t].load += data[i].size
+                    if edges[t].start == data[i].now:
+                        data[i].now = edges[t].end
+                    else:
+                        data[i].now = edges[t].start
+            if data[i].now == data[i].target and data[i].edge == -1:  # true arrival
+                reward[i] = 10
+                done[i] = True
+        return reward, done
+
+    def full_step(self) -> None:
+        self.replace()
+        self.observation()
+        act = [self.random.randrange(len(self.router[d.now].edge) + 1) for d in self.data]
+        self.set_action(act)
+
+
+class _PlainRouter:
+    def __init__(self) -> None:
+        self.neighbor, self.edge = [], []
+
+
+class _PlainEdge:
+    def __init__(self, x: int, y: int, length: int) -> None:
+        self.start, self.end, self.len, self.load = x, y, length, 0
+
+
+class _PlainData:
+    def __init__(self, x, y, size, priority: int) -> None:
+        self.now, self.target, self.size, self.priority = x, y, size, priority
+        self.time, self.edge, self.neigh = 0, -1, [priority, -1, -1, -1]
+
+
+class PythonOnlyLoop:
+    """The original's loop with NumPy taken out of the per-packet path: Python floats and
+    ``random`` for the draws, the observation left as lists, no one-hot adjacency, slotted
+    objects. What a careful Python programmer would write; it is faster than the original,
+    so ratios against it are the conservative second row."""
 
     def __init__(self, topology: Topology, packets: int, seed: int = 0) -> None:
         self.random = random.Random(seed)
@@ -197,8 +331,10 @@ class OriginalLoop:
         self.step([randrange(len(routers[d.now].edges) + 1) for d in self.data])
 
 
-def bench_original(topology: Topology, packets: int, steps: int, seed: int = 0, min_seconds: float = 0.5) -> dict:
-    """Packet-steps per second of :class:`OriginalLoop`'s full step."""
-    loop = OriginalLoop(topology, packets, seed)
-    n, elapsed = _timed_steps(loop.full_step, steps, min_seconds)
+def bench_original(topology: Topology, packets: int, steps: int, seed: int = 0, min_seconds: float = 0.5,
+                   loop: type = OriginalLoop) -> dict:
+    """Packet-steps per second of ``loop``'s full step (:class:`OriginalLoop` or
+    :class:`PythonOnlyLoop`)."""
+    instance = loop(topology, packets, seed)
+    n, elapsed = _timed_steps(instance.full_step, steps, min_seconds)
     return {"packets": packets, "steps": n, "packet_steps_per_s": n * packets / elapsed}
