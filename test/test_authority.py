@@ -74,12 +74,12 @@ def test_bad_key_files_one_line_exit_2_nothing_started(tmp_path, what):
 
 def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_still_can(tmp_path):
     import rclpy
-    from dgn_routing_msgs.msg import FaultRequest, WeightsBroadcast
+    from dgn_routing_msgs.msg import FaultEvent, FaultRequest, WeightsBroadcast
     from dgn_routing_msgs.srv import SwapPolicy
     from rclpy.node import Node
 
-    from dgn_routing.ros.common import (LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_FAULT_REQUEST, TOPIC_WEIGHTS,
-                                        WEIGHTS_READER)
+    from dgn_routing.ros.common import (LATCHED, RELIABLE, SERVICE_SWAP, TOPIC_FAULT_REQUEST, TOPIC_FAULTS,
+                                        TOPIC_WEIGHTS, WEIGHTS_READER)
     from dgn_routing.ros.convert import SCHEMA_VERSION
     from dgn_routing.ros.launch import launch
     from dgn_routing.ros.params import NetworkParams
@@ -91,7 +91,7 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
     params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW, policy="dgn:dgn20", packets=30, ticks=500,
                            routers_per_process=20, status_every=10, trainer=True, trainer_episode_ticks=40,
                            trainer_eval_steps=60, trainer_out=str(tmp_path / "trainer"), record=str(tmp_path / "bag"))
-    seen = {"weights": []}
+    seen = {"weights": [], "faults": []}
     events = {}
 
     def attack(run):
@@ -99,6 +99,7 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
         node = Node("stranger")
         lock = threading.Lock()
         node.create_subscription(WeightsBroadcast, TOPIC_WEIGHTS, lambda m: seen["weights"].append(m), WEIGHTS_READER)
+        node.create_subscription(FaultEvent, TOPIC_FAULTS, lambda m: seen["faults"].append(m.reason), RELIABLE)
         weights_pub = node.create_publisher(WeightsBroadcast, TOPIC_WEIGHTS, LATCHED)
         fault_pub = node.create_publisher(FaultRequest, TOPIC_FAULT_REQUEST, RELIABLE)
         swap = node.create_client(SwapPolicy, SERVICE_SWAP)
@@ -182,6 +183,11 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
             wait_for_tick(run, last_tick(run) + 20)
             with lock:
                 fault_pub.publish(down)  # a replay of the signed link_down
+            # the clock's refusal, as it goes out (the recording is checked below too)
+            end = time.time() + 20
+            while time.time() < end and not any("replay" in r for r in seen["faults"]):
+                time.sleep(0.05)
+            events["replay_refused_live"] = any("replay" in r for r in seen["faults"])
             # a replay of the trainer's generation 1 once generation 2 runs
             wait_log("swapped to trainer:gen2 v3")
             gen1 = next(m for m in seen["weights"] if m.name == "trainer:gen1")
@@ -218,7 +224,9 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
     refused = [f.reason for f in faults if f.kind == "unauthorized"]
     assert sum("not signed" in r for r in refused) >= 3  # weights, swap, fault
     assert any(stranger.key_id in r for r in refused)
-    assert any("replay" in r and "fault_request" in r for r in refused)
+    clock_log = [line for line in (tmp_path / "logs" / "clock.log").read_text().splitlines() if "fault" in line]
+    assert events["replay_refused_live"], (seen["faults"], clock_log)  # the clock refused the replay as it came
+    assert any("replay" in r and "fault_request" in r for r in refused), refused  # and the recorder kept that
     _, reports = recorded_ended(tmp_path / "bag")
     used = {(r.policy_name, r.policy_version) for r in reports if r.decisions and not r.fallback}
     assert all(v < 100 for _, v in used) and ("dgn:general", 99) not in used  # no stranger's weights ever decided
