@@ -12,7 +12,7 @@ from dgn_routing.core.topology import dgn20, load_topology
 from dgn_routing.learn.registry import make_policy
 
 OBS_FIELDS = ("features", "neighbours", "neighbour_mask", "action_mask", "node", "target", "in_transit", "size",
-              "slot_load", "degree", "next_hop")
+              "degree", "next_hop")
 STATS = ("delivered", "dropped", "lost", "delay_sum", "blocked", "attempts", "load_sum", "reward_sum")
 
 

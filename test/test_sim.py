@@ -317,7 +317,9 @@ def test_feature_columns_read_by_name_are_what_they_say():
     assert np.allclose(f[..., Own.SIZE], sim.size)
     assert np.array_equal(f[..., Own.AT_TARGET] > 0.5, sim.node == sim.target)
     assert np.array_equal(f[..., slot_columns(d, Slot.EXISTS)] > 0.5, obs.action_mask[..., 1:])
-    assert np.allclose(f[..., slot_columns(d, Slot.LOAD)], obs.slot_load / sim.scenario.capacity)
+    slot_load = np.where(topo.link_of[sim.node] >= 0,
+                         np.take_along_axis(sim.load[:, None, :], np.maximum(topo.link_of[sim.node], 0), -1), 0.0)
+    assert np.allclose(f[..., slot_columns(d, Slot.LOAD)], slot_load / sim.scenario.capacity)
     on_path = f[..., slot_columns(d, Slot.ON_PATH)] > 0.5
     at_router = ~obs.in_transit & (sim.node != sim.target)
     assert np.array_equal((1 + on_path.argmax(-1))[at_router], obs.next_hop[at_router])

@@ -144,7 +144,8 @@ def test_guide_actions_are_shortest_path_with_wait():
         sim.step(topo.next_action[sim.node, sim.target])
     o = observe(sim, spec)
     expected = topo.next_action[sim.node, sim.target]
-    load = np.take_along_axis(o.slot_load, np.maximum(expected - 1, 0)[..., None], -1)[..., 0]
+    lk = topo.link_of[sim.node, np.maximum(expected - 1, 0)]  # the link it would take, as the simulator has it
+    load = np.take_along_axis(sim.load, np.maximum(lk, 0), -1)
     expected = np.where(load + sim.size > 1.0, 0, expected)
     got = guide_actions(o.features, spec)
     assert np.array_equal(got, expected)

@@ -399,7 +399,7 @@ def _trailing_zeros(m):
 
 def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, static_flat, link_of_obs, allowed,
                   next_action, degree_of, closed_nbhd, n_routers, dt, inv_length_scale, inv_capacity, k_nbrs,
-                  feats, nb, nb_mask, action_mask, slot_load_out, degree_out, next_hop):
+                  feats, nb, nb_mask, action_mask, degree_out, next_hop):
     """The per-step part of :class:`~dgn_routing.core.observation.Observer`, in place."""
     b_n, p_n = node.shape
     n_links = load.shape[1]
@@ -417,9 +417,9 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
         # index order), then ghosts
         for lk in range(n_links + 1):
             releasing[lk] = 0.0
-        for i in range(p_n):
-            if remaining[b, i] == 1:
-                releasing[link[b, i]] += size[b, i]
+        for i in range(p_n):  # without a branch on the (random) transit: + 0.0 leaves a sum as it is
+            lk = link[b, i]
+            releasing[lk if lk >= 0 else n_links] += size[b, i] * (remaining[b, i] == 1)
         for lk in range(n_links):
             releasing[lk] += t1_ghost[b, lk]
         for i in range(p_n):
@@ -431,13 +431,10 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
             feats[b, i, _TRANSIT_LEFT_COL] = remaining[b, i] * inv_length_scale
             feats[b, i, _SIZE_COL] = size[b, i]
             feats[b, i, _PRIORITY_COL] = i / p_n
-            for k in range(slot_load_out.shape[2]):
-                slot_load_out[b, i, k] = 0.0
             # slots beyond the degree read the padding column (load 0) over zeros already
             for k in range(degree_of[here]):
                 lk = link_of_obs[here, k]
                 ld = load[b, lk] if lk < n_links else 0.0
-                slot_load_out[b, i, k] = ld
                 feats[b, i, _LOAD_COL + _SLOT_WIDTH * k] = ld * inv_capacity
                 feats[b, i, _RELEASING_COL + _SLOT_WIDTH * k] = releasing[lk] * inv_capacity
             for a in range(n_act):

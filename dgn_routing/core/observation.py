@@ -162,7 +162,6 @@ class Observation:
     target: np.ndarray  # (B, P)
     in_transit: np.ndarray  # (B, P) bool
     size: np.ndarray  # (B, P)
-    slot_load: np.ndarray  # (B, P, D) load of the current router's links, 0 beyond degree
     degree: np.ndarray  # (B, P) links of the current router: actions 0..degree are allowed
     next_hop: np.ndarray | None = None  # (B, P) shortest-path action over the usable links
 
@@ -455,6 +454,10 @@ class Observer:
         self._allowed = np.zeros((r, 1 + d), bool)
         self._allowed[:, 0] = True
         self._allowed[:, 1 : 1 + dt] = exists
+        # the compiled kernel copies action masks a word at a time: a row of 1 + D bools as
+        # the widest unsigned ints that tile it (dgn20: one uint32)
+        self._mask_word = next(w for w in (np.uint64, np.uint32, np.uint16, np.uint8)
+                               if (1 + d) % np.dtype(w).itemsize == 0)
         self._n_features = spec.n_features
         self._kernel_tables: tuple | None = None
 
@@ -515,19 +518,15 @@ class Observer:
 
         slot_load = per_packet(load_ext)
         slot_rel = per_packet(releasing)
-        dt = slot_load.shape[2]
         write_dynamic_features(feats, sim.remaining, sim.size, np.arange(p) / p, slot_load, slot_rel, self.spec,
                                self.capacity)
         vacant = getattr(sim, "vacant", None)
         present = None if vacant is None or not vacant.any() else ~vacant
         nb, nb_mask = neighbourhoods(node, self.topology, self.spec.neighbours, present)
-        if dt < self.spec.max_degree:
-            slot_load = np.pad(slot_load, ((0, 0), (0, 0), (0, self.spec.max_degree - dt)))
         degree = np.take(self.topology.degree, node)
         action_mask = np.take(self._allowed, node, axis=0)  # stay, then one action per (usable) link
         next_hop = np.take(self.next_action.reshape(-1), node * r + target)
-        return Observation(feats, nb, nb_mask, action_mask, node, target, in_transit, sim.size, slot_load, degree,
-                           next_hop)
+        return Observation(feats, nb, nb_mask, action_mask, node, target, in_transit, sim.size, degree, next_hop)
 
 
     def _compiled(self, sim: BatchedRoutingSim) -> Observation:
@@ -535,7 +534,7 @@ class Observer:
         b, p = sim.node.shape
         if self._kernel_tables is None:  # what the kernel reads besides the sim's state, built once
             topo = self.topology
-            self._kernel_tables = (self.static_flat, self._link_of, self._allowed,
+            self._kernel_tables = (self.static_flat, self._link_of, self._allowed.view(self._mask_word),
                                    owned(self.next_action.reshape(-1)),
                                    owned(topo.degree), owned(topo.closed_nbhd), topo.n_routers, topo.max_degree,
                                    1.0 / self.spec.length_scale, 1.0 / self.capacity,
@@ -546,14 +545,13 @@ class Observer:
         nb = np.empty((b, p, k), np.int64)
         nb_mask = np.empty((b, p, k), bool)
         action_mask = np.empty((b, p, 1 + d), bool)
-        slot_load = np.empty((b, p, d), np.float64)
         degree = np.empty((b, p), np.int64)
         next_hop = np.empty((b, p), np.int64)
         observe_core.get()(sim.ghost_release(sim.t + 1), sim.node, sim.target, sim.size, sim.remaining, sim.link,
-                           sim.load, sim.vacant, *self._kernel_tables, feats, nb, nb_mask, action_mask, slot_load,
-                           degree, next_hop)
+                           sim.load, sim.vacant, *self._kernel_tables, feats, nb, nb_mask,
+                           action_mask.view(self._mask_word), degree, next_hop)
         return Observation(feats, nb, nb_mask, action_mask, sim.node, sim.target, sim.remaining > 0, sim.size,
-                           slot_load, degree, next_hop)
+                           degree, next_hop)
 
 
 def observe(sim: BatchedRoutingSim, spec: ObsSpec | None = None) -> Observation:

@@ -126,13 +126,10 @@ class LocalTable:
         node = np.full((1, n), router, np.int64)
         target = np.zeros((1, n), np.int64)
         target[0, : self.n_own] = self.own_targets
-        spec_d = self.action_mask.shape[1] - 1
-        loads = self.features[:, slot_columns(spec_d, Slot.LOAD)]
         return Observation(
             self.features[None], self.neighbours[None], self.neighbour_mask[None], self.action_mask[None],
             node, target, (self.features[:, Own.IN_TRANSIT] > 0.5)[None],
-            self.features[:, Own.SIZE][None].astype(np.float64),
-            loads[None].astype(np.float64), np.full((1, n), topology.degree[router], np.int64),
+            self.features[:, Own.SIZE][None].astype(np.float64), np.full((1, n), topology.degree[router], np.int64),
         )
 
 
