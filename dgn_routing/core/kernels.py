@@ -376,18 +376,21 @@ if (_IN_TRANSIT_COL, _TRANSIT_LEFT_COL, _SIZE_COL, _PRIORITY_COL, _LOAD_COL, _RE
                       "dgn_routing.core.features; update them in kernels.py")
 
 
-def _take_without(b, i, ranked, n, nb, nb_mask):
+def _take_without(b, i, ranked, n, nb, nb_mask, picked):
     """Packet ``i``'s neighbourhood: the first k of ``ranked[:n]`` (its router's packets in
-    neighbourhood order) without itself, masked after them."""
+    neighbourhood order, n <= k + 1) without itself, masked after them. In a fixed number
+    of turns, without a branch on the (random) list: every entry is written to ``picked``
+    (scratch of k + 1 or more), and a kept one moves the next write on."""
+    k = nb.shape[2]
     filled = 0
-    for c in range(n):
-        if filled < nb.shape[2] and ranked[c] != i:
-            nb[b, i, filled] = ranked[c]
-            nb_mask[b, i, filled] = True
-            filled += 1
-    for c in range(filled, nb.shape[2]):
-        nb[b, i, c] = 0
-        nb_mask[b, i, c] = False
+    for c in range(min(ranked.shape[0], k + 1)):
+        v = ranked[c]
+        picked[filled] = v
+        filled += (c < n) & (v != i)
+    for c in range(k):
+        found = c < filled
+        nb[b, i, c] = picked[c] if found else 0
+        nb_mask[b, i, c] = found
 
 
 def _trailing_zeros(m):
@@ -410,6 +413,7 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
     near = np.empty(n_routers, np.uint64)
     first = np.empty((n_routers, k_nbrs + 2), np.int64)  # the first k + 1, then a spare column
     n_first = np.empty(n_routers, np.int64)
+    picked = np.empty(k_nbrs + 1, np.int64)
     one = np.uint64(1)
     zero = np.uint64(0)
     for b in range(b_n):
@@ -488,7 +492,7 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
                 n_first[r] = c + (c <= k_nbrs)
         for i in range(p_n):
             r = node[b, i]
-            _take_without(b, i, first[r], 0 if vacant[b, i] else n_first[r], nb, nb_mask)
+            _take_without(b, i, first[r], 0 if vacant[b, i] else n_first[r], nb, nb_mask, picked)
 
 
 observe_core = _Kernel(_observe_core)
@@ -526,6 +530,7 @@ def _relate_core(features, transit_col, on_path_cols, node, link, present, link_
     n_other = np.empty(n_routers, np.int64)
     listed = np.empty((n_routers, first), np.int64)
     n_listed = np.zeros(n_routers, np.int64)
+    picked = np.empty(k_nbrs + 1, np.int64)
     at_bits = np.empty(n_routers, np.uint64)
     competing = np.empty(n_routers, np.uint64)
     one = np.uint64(1)
@@ -612,7 +617,7 @@ def _relate_core(features, transit_col, on_path_cols, node, link, present, link_
                 n_listed[u] = taken
             for i in range(p_n):
                 u = node[b, i]
-                _take_without(b, i, listed[u], n_listed[u] if present[b, i] else 0, nb, nb_mask)
+                _take_without(b, i, listed[u], n_listed[u] if present[b, i] else 0, nb, nb_mask, picked)
         # the members' relations to the packet
         for i in range(p_n):
             u = node[b, i]
