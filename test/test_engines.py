@@ -133,16 +133,18 @@ def test_an_unknown_engine_is_refused_naming_the_choices(monkeypatch):
     assert BatchedRoutingSim(topo, Scenario(10)).engine == "numpy"
 
 
-def test_the_random_policy_picks_the_same_allowed_action_compiled_and_in_numpy(monkeypatch):
-    rng = np.random.default_rng(0)
-    mask = rng.random((50, 30, 7)) < 0.5
+@pytest.mark.parametrize("width", [1, 2, 4, 7, 8])  # 7: the bytes' kernel; the others: one word a row
+def test_the_random_policy_picks_the_same_allowed_action_compiled_and_in_numpy(monkeypatch, width):
+    rng = np.random.default_rng(width)
+    mask = rng.random((50, 30, width)) < 0.5
+    mask[::2] = np.arange(width) < rng.integers(1, width + 1, (25, 30, 1))  # rows that allow a prefix
     mask[..., 0] = True  # stay is always allowed
     obs = type("Obs", (), {"action_mask": mask})()
     compiled = RandomPolicy().act(obs, np.random.default_rng(1))
     monkeypatch.setattr("dgn_routing.core.policies.compiled_unavailable", lambda: "off for this test")
     plain = RandomPolicy().act(obs, np.random.default_rng(1))
     assert np.array_equal(compiled, plain) and np.take_along_axis(mask, plain[..., None], axis=2).all()
-    assert len(np.unique(plain)) == 7
+    assert len(np.unique(plain)) == width
 
 
 def test_the_pettingzoo_env_and_rollouts_run_on_the_compiled_engine_by_default(monkeypatch):

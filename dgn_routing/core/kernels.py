@@ -28,7 +28,7 @@ import numpy as np
 from .features import COMPETES, RELATION_KINDS, SLOT_FEATURES, Own, Relation, Slot, slot_column
 
 __all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "inject_core", "observe_core", "owned",
-           "random_allowed", "relate_core", "resolve_engine", "step_core", "warm"]
+           "random_allowed", "random_allowed_words", "relate_core", "resolve_engine", "step_core", "warm"]
 
 ENGINES = ("compiled", "numpy")
 ENGINE_VARIABLE = "DGN_ROUTING_ENGINE"
@@ -668,6 +668,33 @@ def _random_allowed(u, allowed, out):
 
 
 random_allowed = _Kernel(_random_allowed)
+
+
+def _random_allowed_words(u, allowed, words, out):
+    """:func:`_random_allowed` for masks whose row is one word (``words``: the rows of
+    ``allowed`` as one unsigned int each, 1, 2, 4 or 8 bools). A row that allows exactly
+    its first n actions (no link down: stay, then every link) is told by one compare, and
+    the choice is the pick itself; any other row takes the general rule."""
+    b_n, p_n, n_act = allowed.shape
+    ones = np.uint64(0x0101010101010101) >> np.uint64(8 * (8 - n_act))  # one 1 per bool of a row
+    top = np.uint64(8 * (n_act - 1))
+    for b in range(b_n):
+        for i in range(p_n):
+            w = np.uint64(words[b, i])
+            n = np.int64(((w * ones) >> top) & np.uint64(0xFF))  # the allowed ones: the bytes' sum
+            pick = np.int64(u[b, i] * n)
+            if n > 0 and w == ones >> np.uint64(8 * (n_act - n)):
+                out[b, i] = pick
+            else:
+                seen = 0
+                chosen = 0
+                for a in range(n_act):
+                    seen += allowed[b, i, a]
+                    chosen += seen <= pick
+                out[b, i] = chosen
+
+
+random_allowed_words = _Kernel(_random_allowed_words)
 
 
 def warm() -> float:

@@ -13,7 +13,7 @@ from typing import Protocol
 import numpy as np
 
 from .features import Slot, slot_columns
-from .kernels import compiled_unavailable, random_allowed
+from .kernels import compiled_unavailable, random_allowed, random_allowed_words
 from .observation import Observation, ObsSpec
 from .topology import Topology
 
@@ -28,6 +28,9 @@ class Policy(Protocol):
     def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray: ...
 
 
+_ROW_WORDS = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}  # a mask row of that many bools as one int
+
+
 class RandomPolicy:
     """Uniform over the allowed actions (stay or any usable link)."""
 
@@ -39,7 +42,12 @@ class RandomPolicy:
         u = rng.random(allowed.shape[:-1])
         if compiled_unavailable() is None:  # the same rule, compiled: this choice costs more than a sim step
             out = np.empty(u.shape, np.int64)
-            random_allowed(u, np.ascontiguousarray(allowed), out)
+            allowed = np.ascontiguousarray(allowed)
+            word = _ROW_WORDS.get(allowed.shape[-1])
+            if word is not None:  # a row of 1, 2, 4 or 8 bools read as one int
+                random_allowed_words(u, allowed, allowed.view(word)[..., 0], out)
+            else:
+                random_allowed(u, allowed, out)
             return out
         pick = (u * allowed.sum(axis=-1)).astype(np.int64)
         # the pick-th allowed action (with no fault the allowed ones are 0..degree, so pick itself)
