@@ -38,6 +38,9 @@ _IMPORT_ERROR: str | None = None
 _tried = False
 _warned: set[str] = set()
 _HELPERS = ("_pairwise_block", "_pairwise_sum", "_refusal", "_take_without")  # callees first
+# called per packet with whole arrays: inlined into its kernels, where the call cost more than
+# the work (most of a neighbourhood's take on Cogentco)
+_INLINED = ("_take_without",)
 
 
 def _cache_dir() -> str:
@@ -64,7 +67,8 @@ def _load():
 
             globals()["_trailing_zeros"] = trailing_zeros
             for name in _HELPERS:
-                globals()[name] = nb.njit(cache=True, nogil=True)(globals()[name])
+                inline = "always" if name in _INLINED else "never"
+                globals()[name] = nb.njit(cache=True, nogil=True, inline=inline)(globals()[name])
         except Exception as exc:  # noqa: BLE001 - any failure to import means "not available", said once
             _IMPORT_ERROR = f"{type(exc).__name__}: {exc}"
     return numba
