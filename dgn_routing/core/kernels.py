@@ -37,10 +37,10 @@ numba = None  # imported on first need: every process imports this module, few s
 _IMPORT_ERROR: str | None = None
 _tried = False
 _warned: set[str] = set()
-_HELPERS = ("_pairwise_block", "_pairwise_sum", "_refusal", "_take_without")  # callees first
-# called per packet with whole arrays: inlined into its kernels, where the call cost more than
+_HELPERS = ("_pairwise_block", "_pairwise_sum", "_refusal", "_take_without", "_nth_allowed")  # callees first
+# called per packet with whole arrays: inlined into the kernels, where a call cost more than
 # the work (most of a neighbourhood's take on Cogentco)
-_INLINED = ("_take_without",)
+_INLINED = ("_take_without", "_nth_allowed")
 
 
 def _cache_dir() -> str:
@@ -652,6 +652,17 @@ relate_core = _Kernel(_relate_core)
 
 # ---------------------------------------------------------------------------- policies
 
+def _nth_allowed(allowed, b, i, pick):
+    """The pick-th allowed action of packet ``i`` (counting from 0): the number of allowed
+    prefixes with at most ``pick`` allowed actions, without a branch."""
+    seen = 0
+    chosen = 0
+    for a in range(allowed.shape[2]):
+        seen += allowed[b, i, a]
+        chosen += seen <= pick
+    return chosen
+
+
 def _random_allowed(u, allowed, out):
     """The pick-th allowed action, pick = floor(u * number allowed): RandomPolicy's rule,
     without branches (a random pick would mispredict every one): the chosen action is
@@ -662,13 +673,7 @@ def _random_allowed(u, allowed, out):
             n = 0
             for a in range(n_act):
                 n += allowed[b, i, a]
-            pick = np.int64(u[b, i] * n)
-            seen = 0
-            chosen = 0
-            for a in range(n_act):
-                seen += allowed[b, i, a]
-                chosen += seen <= pick
-            out[b, i] = chosen
+            out[b, i] = _nth_allowed(allowed, b, i, np.int64(u[b, i] * n))
 
 
 random_allowed = _Kernel(_random_allowed)
@@ -690,12 +695,7 @@ def _random_allowed_words(u, allowed, words, out):
             if n > 0 and w == ones >> np.uint64(8 * (n_act - n)):
                 out[b, i] = pick
             else:
-                seen = 0
-                chosen = 0
-                for a in range(n_act):
-                    seen += allowed[b, i, a]
-                    chosen += seen <= pick
-                out[b, i] = chosen
+                out[b, i] = _nth_allowed(allowed, b, i, pick)
 
 
 random_allowed_words = _Kernel(_random_allowed_words)
