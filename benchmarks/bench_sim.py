@@ -84,6 +84,12 @@ print(*rss)
     return {"peak_rss_mb_after_200_steps": round(after_200, 1), "peak_rss_mb_after_2000_steps": round(after_2000, 1)}
 
 
+def keep_best(best: dict, key, result: dict) -> None:
+    """Keep ``result`` under ``key`` if it is the fastest repeat so far."""
+    if key not in best or result["packet_steps_per_s"] > best[key]["packet_steps_per_s"]:
+        best[key] = result
+
+
 def relations_rows(topo, cogentco, min_seconds: float) -> list[dict]:
     """Full steps observing relevance-first neighbourhoods with relation codes (the
     relations benchmark's rows), on both engines, beside the same step with the plain rows:
@@ -134,10 +140,8 @@ def main() -> int:
                 topo, scenario, steps=50, min_seconds=args.min_seconds)["packet_steps_per_s"])
             for engine in ("numpy", "compiled"):
                 for batch in map(int, args.batches.split(",")):
-                    r = bench_sim(topo, scenario, batch=batch, steps=20, min_seconds=args.min_seconds, engine=engine)
-                    key = (engine, batch)
-                    if key not in best or r["packet_steps_per_s"] > best[key]["packet_steps_per_s"]:
-                        best[key] = r
+                    keep_best(best, (engine, batch), bench_sim(topo, scenario, batch=batch, steps=20,
+                                                               min_seconds=args.min_seconds, engine=engine))
         loops[packets] = loop_best
         print(f"{packets} packets: original loop {loop_best['original']:.3g}, python-only loop "
               f"{loop_best['python_only']:.3g}, reference loop "
@@ -153,11 +157,15 @@ def main() -> int:
     cogentco = []
     if COGENTCO.exists():  # the Zoo copy, if you have it (not shipped)
         big = load_topology(str(COGENTCO), largest_component=True)
-        for engine in ("numpy", "compiled"):
-            for batch in (1, 16, 64):
-                r = bench_sim(big, Scenario(400), batch=batch, steps=10, min_seconds=args.min_seconds, engine=engine)
-                cogentco.append(r)
-                print(f"  Cogentco {engine:8s} batch {batch}: {r['packet_steps_per_s']:.3g}", file=sys.stderr)
+        best_big: dict[tuple[str, int], dict] = {}
+        for _ in range(args.repeats):  # interleaved, the best of each kept, as for dgn20
+            for engine in ("numpy", "compiled"):
+                for batch in (1, 16, 64):
+                    keep_best(best_big, (engine, batch), bench_sim(big, Scenario(400), batch=batch, steps=10,
+                                                                   min_seconds=args.min_seconds, engine=engine))
+        cogentco = list(best_big.values())
+        for r in cogentco:
+            print(f"  Cogentco {r['engine']:8s} batch {r['batch']}: {r['packet_steps_per_s']:.3g}", file=sys.stderr)
     relations = relations_rows(topo, big if COGENTCO.exists() else None, args.min_seconds)
     memory = {engine: memory_growth(engine) for engine in ("numpy", "compiled")}
 
