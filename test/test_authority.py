@@ -11,6 +11,7 @@ import pytest
 from conftest import spawn_cli
 from test_ros import NO_VIEW, PACE_MS, last_tick, recorded_ended, ros_env, wait_for_tick  # noqa: F401 - ros_env: autouse fixture
 
+from dgn_routing.core.topology import load_topology
 from dgn_routing.protocol.authority import ReplayGuard, Signer, Trust, keygen, weights_payload
 
 pytestmark = pytest.mark.ros  # starts ROS processes
@@ -87,7 +88,8 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
     from dgn_routing.ros.swap import fault_request
     from dgn_routing.tools.analyze import read_recording
 
-    stranger = Signer.from_file(keygen(tmp_path / "stranger", names=("trainer",))["trainer"][0])
+    stranger_key = keygen(tmp_path / "stranger", names=("trainer",))["trainer"][0]
+    stranger = Signer.from_file(stranger_key)
     params = NetworkParams(lockstep_tick_ms=PACE_MS, markers_hz=NO_VIEW, policy="dgn:dgn20", packets=30, ticks=500,
                            routers_per_process=20, status_every=10, trainer=True, trainer_episode_ticks=40,
                            trainer_eval_steps=60, trainer_out=str(tmp_path / "trainer"), record=str(tmp_path / "bag"))
@@ -196,6 +198,9 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
             # the operator's signed swap, then the trainer's next generation on top of it
             events["swap"] = spawn_cli("swap", "--policy", "dgn:general", "--key", run.params.operator_key, timeout=60)
             events["swapped_at"] = last_tick(run)
+            # `dgn-routing fault` with a key the network does not trust: the clock's reason, exit 2
+            a, b = (str(int(x)) for x in load_topology("dgn20").edges[0])
+            events["stranger_fault"] = spawn_cli("fault", "link", a, b, "down", "--key", str(stranger_key), timeout=60)
             events["done"] = True
         except Exception as exc:  # noqa: BLE001 - said by the assertion below
             import traceback
@@ -217,6 +222,9 @@ def test_strangers_cannot_change_a_running_network_the_operator_and_trainer_stil
     assert events["elsewhere"] == {name: (500, "local", False)
                                    for name in ("/router_0", "/dgn_policy_0", "/dgn_trainer", "/dgn_recorder")}
     assert "swapped to dgn:general" in events["swap"].stdout, events["swap"]
+    fault = events["stranger_fault"]
+    assert fault.returncode == 2 and fault.stderr.count("\n") == 1, fault
+    assert "refused" in fault.stderr and "does not trust" in fault.stderr and stranger.key_id in fault.stderr, fault
     msgs = read_recording(tmp_path / "bag")
     faults = msgs["/dgn/faults"]
     link_events = [(f.kind, f.link) for f in faults if f.kind in ("link_down", "link_up")]

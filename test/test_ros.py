@@ -1301,6 +1301,11 @@ def test_links_cut_network_halved_restored_ros_protocol_and_simulator_agree(tmp_
     assert "is already down" in refused[0].stderr and "router 99 is not in dgn20" in refused[1].stderr
     assert all(r.stderr.count("\n") == 1 for r in refused)
     msgs = read_recording(tmp_path / "bag")
+    # each command printed the tick the clock announced for its link
+    announced = {(f.kind, int(f.link), int(f.tick)) for f in msgs["/dgn/faults"]}
+    for r in results:
+        words = r.stdout.split()  # link L (A-B) down|up from tick T
+        assert (f"link_{words[3]}", int(words[1]), int(words[-1])) in announced, (r.stdout, announced)
     # the fault state from each tick on, as the clock announced it
     down, fault_at = set(), {}
     for f in msgs["/dgn/faults"]:

@@ -27,6 +27,7 @@ from ..protocol.authority import ReplayGuard, request_payload
 from ..protocol.distributed import DeathLedger, Ended, TrafficSource
 from .common import (
     ALIVE,
+    CLOCK_NODE,
     LAPSE_GRACE_S,
     LIVELINESS_LEASE_S,
     RELIABLE,
@@ -56,7 +57,7 @@ SUSPECT_CHECK_S = 0.1  # how often lease suspects are looked at
 
 class ClockNode(Node):
     def __init__(self, params: NetworkParams, topology, exits: queue.SimpleQueue | None = None) -> None:
-        super().__init__("dgn_clock")  # its parameter services show the network's (read-only) parameters
+        super().__init__(CLOCK_NODE)  # its parameter services show the network's (read-only) parameters
         declare_read_only(self, params)
         self.exits = exits  # router ids whose process its launcher saw exit (main: --supervised)
         self.params, self.topology = params, topology

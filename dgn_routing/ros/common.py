@@ -21,7 +21,7 @@ __all__ = ["TOPIC_TICK", "TOPIC_REPORTS", "TOPIC_REQUEST", "response_topic", "TO
            "TOPIC_TRANSITIONS", "TOPIC_FAULT_REQUEST", "SERVICE_SWAP", "TOPIC_MARKERS", "exchange_topic", "RELIABLE",
            "LATCHED", "WEIGHTS_READER", "spin", "BadMessageLog", "init_ros", "ANSWERS", "ANSWERS_READER", "ALIVE",
            "alive_topic", "LIVELINESS_LEASE_S", "LAPSE_GRACE_S", "SILENCE_S", "note_message", "GREETING", "greeting_id",
-           "StartWait"]
+           "StartWait", "CLOCK_NODE"]
 
 TOPIC_TICK = "/dgn/tick"
 TOPIC_REPORTS = "/dgn/reports"
@@ -31,6 +31,7 @@ TOPIC_FAULTS = "/dgn/faults"
 TOPIC_FAULT_REQUEST = "/dgn/fault_request"
 TOPIC_TRANSITIONS = "/dgn/transitions"
 SERVICE_SWAP = "/dgn/swap_policy"
+CLOCK_NODE = "dgn_clock"  # the one clock of a network (its parameters, its fault verdicts)
 TOPIC_MARKERS = "/dgn/markers"  # visualization_msgs/MarkerArray for RViz and Foxglove (viz_node)
 
 

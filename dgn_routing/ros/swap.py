@@ -94,11 +94,13 @@ def _down_links(node, until: float) -> set[int] | None:
 
 def request_link_fault(a: int, b: int, state: str, key: str, topology: str = "dgn20",
                        timeout: float = 10.0) -> tuple[bool, str]:
-    """Ask the clock to cut (``down``) or restore (``up``) the link between routers a and b."""
-    from dgn_routing_msgs.msg import FaultRequest
+    """Ask the clock to cut (``down``) or restore (``up``) the link between routers a and b,
+    and wait for its verdict on ``/dgn/faults``: the tick the change applies from, or the
+    reason it refused (a key it does not trust, a request outside the time window)."""
+    from dgn_routing_msgs.msg import FaultEvent, FaultRequest
 
     from ..core.topology import load_topology
-    from .common import RELIABLE, TOPIC_FAULT_REQUEST
+    from .common import CLOCK_NODE, RELIABLE, TOPIC_FAULT_REQUEST, TOPIC_FAULTS
 
     signer = Signer.from_file(key)
     topo = load_topology(topology, largest_component=True)
@@ -114,18 +116,39 @@ def request_link_fault(a: int, b: int, state: str, key: str, topology: str = "dg
     node = rclpy.create_node("dgn_fault_client", start_parameter_services=False)
     try:
         pub = node.create_publisher(FaultRequest, TOPIC_FAULT_REQUEST, RELIABLE)
+        kind, link = f"link_{state}", links[0]
+        verdicts: list = []  # the clock's events about this link and kind, accepted or refused
+
+        def on_fault(event) -> None:
+            if int(event.link) == link and (event.kind == kind or (
+                    event.kind == "unauthorized" and f": {kind}: " in event.reason)):
+                verdicts.append(event)
+
+        node.create_subscription(FaultEvent, TOPIC_FAULTS, on_fault, RELIABLE)
         end = time.time() + timeout
-        while pub.get_subscription_count() < 1 and time.time() < end:
-            time.sleep(0.05)
-        if pub.get_subscription_count() < 1:
-            return False, "no clock node is listening (is a lockstep network running?)"
+
+        def clock_heard() -> bool:  # the clock reads our requests and we read its events
+            return pub.get_subscription_count() >= 1 and any(
+                info.node_name == CLOCK_NODE for info in node.get_publishers_info_by_topic(TOPIC_FAULTS))
+
+        while not clock_heard() and time.time() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        if not clock_heard():
+            return False, "no clock node is listening (is a network running?)"
         down = _down_links(node, end)  # the network's faults now, from its next tick
-        if down is not None and (links[0] in down) == (state == "down"):
-            return False, f"link {links[0]} ({a}-{b}) is already {state}: nothing changed"
-        pub.publish(fault_request(f"link_{state}", links[0], topo.name, signer,
-                                  f"dgn-routing fault link {a} {b} {state}"))
-        time.sleep(0.5)  # let reliable delivery finish before the node goes
-        return True, f"link {links[0]} ({a}-{b}) {state} from the next tick"
+        if down is not None and (link in down) == (state == "down"):
+            return False, f"link {link} ({a}-{b}) is already {state}: nothing changed"
+        verdicts.clear()  # (an earlier request's, seen while waiting for the tick)
+        pub.publish(fault_request(kind, link, topo.name, signer, f"dgn-routing fault link {a} {b} {state}"))
+        end = max(end, time.time() + 2.0)
+        while not verdicts and time.time() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        if not verdicts:
+            return False, (f"link {link} ({a}-{b}) {state}: the clock did not confirm it within {timeout:.0f} s "
+                           "(it may still apply; see /dgn/faults)")
+        if verdicts[0].kind == "unauthorized":
+            return False, f"link {link} ({a}-{b}) {state} refused: {verdicts[0].reason}"
+        return True, f"link {link} ({a}-{b}) {state} from tick {verdicts[0].tick}"
     finally:
         node.destroy_node()
         if started:
