@@ -66,12 +66,44 @@ def _load():
             from numba.cpython.unsafe.numbers import trailing_zeros
 
             globals()["_trailing_zeros"] = trailing_zeros
+            globals()["_prefetch"] = _compiled_prefetch(nb)
             for name in _HELPERS:
                 inline = "always" if name in _INLINED else "never"
                 globals()[name] = nb.njit(cache=True, nogil=True, inline=inline)(globals()[name])
         except Exception as exc:  # noqa: BLE001 - any failure to import means "not available", said once
             _IMPORT_ERROR = f"{type(exc).__name__}: {exc}"
     return numba
+
+
+def _compiled_prefetch(nb):
+    """LLVM's prefetch hint as a Numba intrinsic (Numba has none of its own):
+    ``_prefetch(table, row)`` asks the cache for the start of a 2-D table's row. A hint
+    only: no result changes with it."""
+    from llvmlite import ir
+    from numba.core import cgutils
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def prefetch(typingctx, table, row):
+        def codegen(context, builder, signature, args):
+            table_type = signature.args[0]
+            array = context.make_array(table_type)(context, builder, args[0])
+            ptr = cgutils.get_item_pointer2(
+                context, builder, data=array.data, shape=cgutils.unpack_tuple(builder, array.shape),
+                strides=cgutils.unpack_tuple(builder, array.strides), layout=table_type.layout,
+                inds=[args[1], context.get_constant(nb.types.intp, 0)], wraparound=False)
+            byte_ptr = ir.IntType(8).as_pointer()
+            i32 = ir.IntType(32)
+            signature_ir = ir.FunctionType(ir.VoidType(), [byte_ptr, i32, i32, i32])
+            fn = cgutils.get_or_insert_function(builder.module, signature_ir, "llvm.prefetch.p0i8")
+            # read, high temporal locality, data cache
+            builder.call(fn, [builder.bitcast(ptr, byte_ptr), ir.Constant(i32, 0), ir.Constant(i32, 3),
+                              ir.Constant(i32, 1)])
+            return context.get_dummy_value()
+
+        return nb.types.void(table, row), codegen
+
+    return prefetch
 
 
 def compiled_unavailable() -> str | None:
@@ -373,6 +405,7 @@ inject_core = _Kernel(_inject_core)
 # this line, which renews the cache, instead of running a stale kernel.
 _IN_TRANSIT_COL, _TRANSIT_LEFT_COL, _SIZE_COL, _PRIORITY_COL = 0, 1, 2, 5
 _LOAD_COL, _RELEASING_COL, _SLOT_WIDTH = 7, 11, 6  # slot 0's load and releasing, a slot block's width
+_PREFETCH_AHEAD, _PREFETCH_ABOVE_BYTES = 8, 1 << 20  # packets ahead; the static tables that pay for it
 if (_IN_TRANSIT_COL, _TRANSIT_LEFT_COL, _SIZE_COL, _PRIORITY_COL, _LOAD_COL, _RELEASING_COL, _SLOT_WIDTH) != (
         Own.IN_TRANSIT, Own.TRANSIT_LEFT, Own.SIZE, Own.PRIORITY, slot_column(0, Slot.LOAD),
         slot_column(0, Slot.RELEASING), SLOT_FEATURES):
@@ -404,6 +437,11 @@ def _trailing_zeros(m):
     return 64 if m == 0 else (m & -m).bit_length() - 1
 
 
+def _prefetch(table, row):
+    """A hint that ``table[row]`` is read soon: nothing in Python; compiled, LLVM's prefetch
+    (:func:`_compiled_prefetch`)."""
+
+
 def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, static_flat, link_of_obs, allowed,
                   next_action, degree_of, closed_nbhd, n_routers, dt, inv_length_scale, inv_capacity, k_nbrs,
                   feats, nb, nb_mask, action_mask, degree_out, next_hop):
@@ -411,6 +449,9 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
     b_n, p_n = node.shape
     n_links = load.shape[1]
     n_feat = static_flat.shape[1]
+    # a static table larger than a core's cache (Cogentco: 9 MB) makes each packet's row a
+    # wait for memory, unless it is asked for a few packets ahead
+    far_table = static_flat.size * static_flat.itemsize > _PREFETCH_ABOVE_BYTES
     n_act = allowed.shape[1]
     releasing = np.empty(n_links + 1, np.float64)
     bucket = np.empty(n_routers, np.uint64)
@@ -431,6 +472,9 @@ def _observe_core(t1_ghost, node, target, size, remaining, link, load, vacant, s
         for lk in range(n_links):
             releasing[lk] += t1_ghost[b, lk]
         for i in range(p_n):
+            if far_table:  # the static row of a packet a few ahead, asked for before it is read
+                ahead = min(i + _PREFETCH_AHEAD, p_n - 1)
+                _prefetch(static_flat, node[b, ahead] * n_routers + target[b, ahead])
             here = node[b, i]
             row = here * n_routers + target[b, i]
             for f in range(n_feat):
