@@ -63,6 +63,13 @@ def _launch(ns: str, env: dict, config, workdir, *extra: str) -> subprocess.Pope
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=REPO)
 
 
+def _log_tails(tmp_path, lines: int = 8) -> dict:
+    """The last lines of every process's log on both hosts: what a failure needs (the folders
+    do not outlive pytest's cleanup of older runs)."""
+    return {f"{log.parent.name}/{log.name}": log.read_text(errors="replace").splitlines()[-lines:]
+            for folder in ("split_a", "split_b") for log in sorted((tmp_path / folder).glob("*.log"))}
+
+
 def _tx_bytes(ns: str, dev: str) -> int:
     out = subprocess.run(["ip", "netns", "exec", ns, "cat", f"/sys/class/net/{dev}/statistics/tx_bytes"],
                          capture_output=True, text=True, check=True)
@@ -82,7 +89,7 @@ def test_network_split_across_two_namespaced_hosts_crosses_the_link_and_equals_t
              _launch(a, _host_env(tmp_path, ip_b), config, tmp_path / "split_a", "--routers", "0-9")]
     outs = [p.communicate(timeout=260)[0] for p in procs]
     assert all(p.returncode == 0 for p in procs), outs
-    assert f"tick {ticks}:" in outs[-1], outs
+    assert f"tick {ticks}:" in outs[-1], (outs, _log_tails(tmp_path))
     crossed = {a: _tx_bytes(a, dev_a) - sent[a], b: _tx_bytes(b, dev_b) - sent[b]}
     split, split_reports = recorded_ended(tmp_path / "split_bag")
     # the run really crossed the link, both ways (a whole run on one host equals the simulator
