@@ -28,7 +28,7 @@ import numpy as np
 from .features import COMPETES, RELATION_KINDS, SLOT_FEATURES, Own, Relation, Slot, slot_column
 
 __all__ = ["ENGINES", "ENGINE_VARIABLE", "compiled_unavailable", "inject_core", "observe_core", "owned",
-           "random_allowed", "random_allowed_words", "relate_core", "resolve_engine", "step_core", "warm"]
+           "random_allowed", "random_allowed_words", "relate_core", "row_word", "resolve_engine", "step_core", "warm"]
 
 ENGINES = ("compiled", "numpy")
 ENGINE_VARIABLE = "DGN_ROUTING_ENGINE"
@@ -135,6 +135,12 @@ def owned(a: np.ndarray) -> np.ndarray:
     not). A read-only array, as Ray hands a topology over, is another signature, and Numba
     compiled the kernels again for it (seen: a trainer's first generation 8-10 s late)."""
     return a if a.flags.c_contiguous and a.flags.writeable else np.array(a, order="C")
+
+
+def row_word(width: int) -> type:
+    """The widest unsigned int whose size divides ``width``: a row of that many bools (an
+    action mask) as whole words, which the kernels copy or compare a word at a time."""
+    return next(w for w in (np.uint64, np.uint32, np.uint16, np.uint8) if width % np.dtype(w).itemsize == 0)
 
 
 class _Kernel:

@@ -55,7 +55,7 @@ import numpy as np
 
 from .features import (COMPETES, OWN_FEATURES, RELATION_KINDS, SLOT_FEATURES, Own, Relation, Slot, ids_start,
                        slot_columns)
-from .kernels import observe_core, owned, relate_core
+from .kernels import observe_core, owned, relate_core, row_word
 from .sim import BatchedRoutingSim
 from .topology import Topology, shortest_path_tables
 
@@ -454,10 +454,7 @@ class Observer:
         self._allowed = np.zeros((r, 1 + d), bool)
         self._allowed[:, 0] = True
         self._allowed[:, 1 : 1 + dt] = exists
-        # the compiled kernel copies action masks a word at a time: a row of 1 + D bools as
-        # the widest unsigned ints that tile it (dgn20: one uint32)
-        self._mask_word = next(w for w in (np.uint64, np.uint32, np.uint16, np.uint8)
-                               if (1 + d) % np.dtype(w).itemsize == 0)
+        self._mask_word = row_word(1 + d)  # the compiled kernel copies action masks by words (dgn20: one)
         self._n_features = spec.n_features
         self._kernel_tables: tuple | None = None
 

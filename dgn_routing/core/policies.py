@@ -13,7 +13,7 @@ from typing import Protocol
 import numpy as np
 
 from .features import Slot, slot_columns
-from .kernels import compiled_unavailable, random_allowed, random_allowed_words
+from .kernels import compiled_unavailable, random_allowed, random_allowed_words, row_word
 from .observation import Observation, ObsSpec
 from .topology import Topology
 
@@ -28,9 +28,6 @@ class Policy(Protocol):
     def act(self, obs: Observation, rng: np.random.Generator) -> np.ndarray: ...
 
 
-_ROW_WORDS = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}  # a mask row of that many bools as one int
-
-
 class RandomPolicy:
     """Uniform over the allowed actions (stay or any usable link)."""
 
@@ -43,8 +40,8 @@ class RandomPolicy:
         if compiled_unavailable() is None:  # the same rule, compiled: this choice costs more than a sim step
             out = np.empty(u.shape, np.int64)
             allowed = np.ascontiguousarray(allowed)
-            word = _ROW_WORDS.get(allowed.shape[-1])
-            if word is not None:  # a row of 1, 2, 4 or 8 bools read as one int
+            word = row_word(allowed.shape[-1])
+            if np.dtype(word).itemsize == allowed.shape[-1]:  # a row of 1, 2, 4 or 8 bools read as one int
                 random_allowed_words(u, allowed, allowed.view(word)[..., 0], out)
             else:
                 random_allowed(u, allowed, out)

@@ -111,7 +111,7 @@ class _Data:
 class OriginalLoop:
     """The original code's environment loop (``Routing/routers.py``), as plainly as it is
     written there: plain Python objects per router, link and packet, sizes and new packets
-    from NumPy's legacy generator (so loads are NumPy floats), a replacement pass over the
+    drawn one at a time from NumPy's legacy generator, a replacement pass over the
     packets at the start of each step, each packet's 35-number observation built as a list
     and turned into an array (own: current router, target, current link, size, index; per
     link of the router: id, both ends, length, load; the first 3 other packets by index at
